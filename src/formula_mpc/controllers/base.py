@@ -1,0 +1,125 @@
+"""The controller interface: what a robot may know, and what it returns.
+
+Every method (FORMULA and the three baselines) is a :class:`Controller`: a frozen object
+holding only configuration, with ``init(spec) -> state`` and
+``act(obs, state) -> (u, state, info)`` (STYLE.md: init/act with explicit state). The
+simulator builds one :class:`Observation` per robot per step from local information only
+(SPEC part 3, issue "Local information only"): the robot's own state, the states (and
+plans) its graph neighbours communicated, and the obstacles and robots within its
+sensing radius.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import IntEnum
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+
+class FilterStatus(IntEnum):
+    """Outcome of the safety filter at one step, as recorded in ``trajectory.csv``."""
+
+    NONE = 0
+    """The method has no safety filter (APF, unfiltered MPC-CLF)."""
+    INACTIVE = 1
+    """The filter returned the nominal input unchanged."""
+    ACTIVE = 2
+    """The filter changed the nominal input and every barrier row holds."""
+    INFEASIBLE = 3
+    """The barrier rows could not all hold within the input bounds; the input is the
+    penalised-slack compromise (counted in ``filter_infeasible``)."""
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """Static facts a robot knows about itself before the run starts.
+
+    Attributes:
+        index: Robot index in the scenario.
+        role: ``"leader"`` or ``"follower"``.
+        slot: Own slot in the leader's body frame, shape ``(2,)`` [m].
+        sources: Robots whose communicated states form the nominal state (graph
+            neighbours and, if ``s_i = 1``, the leader); empty for a leader.
+        source_slots: Their slots, shape ``(k, 2)`` [m].
+        start: Start state, shape ``(4,)``.
+        goal: Goal position of a leader, shape ``(2,)`` [m]; ``None`` for a follower.
+        radius: Own footprint radius [m].
+        dt: Control step [s].
+        safety_distance: Required clearance s [m].
+    """
+
+    index: int
+    role: str
+    slot: Array
+    sources: tuple[int, ...]
+    source_slots: Array
+    start: Array
+    goal: Array | None
+    radius: float
+    dt: float
+    safety_distance: float
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What robot ``index`` knows at time ``t``; nothing global.
+
+    Attributes:
+        t: Time [s].
+        state: Own state ``[px, py, theta, v]``, shape ``(4,)``.
+        source_states: States communicated by ``RobotSpec.sources`` at this step,
+            shape ``(k, 4)``.
+        source_plans: Planned state trajectories those robots broadcast at the previous
+            step, shape ``(k, H + 1, 4)``, or ``None`` when any of them has none.
+        obstacles: Perceived circular obstacles ``[x, y, r]``, shape ``(m, 3)`` [m].
+        others: Perceived robots' states, shape ``(q, 4)`` (neighbours as obstacles).
+        others_radius: Their footprint radii, shape ``(q,)`` [m].
+    """
+
+    t: float
+    state: Array
+    source_states: Array
+    source_plans: Array | None
+    obstacles: Array
+    others: Array
+    others_radius: Array
+
+
+@dataclass(frozen=True)
+class StepInfo:
+    """Diagnostics of one ``act`` call.
+
+    Attributes:
+        u_nominal: The input before the safety filter, shape ``(2,)``.
+        filter_status: Outcome of the safety filter.
+        plan: Planned state trajectory to broadcast, shape ``(H + 1, 4)``, or ``None``.
+        extra: Scalar diagnostics (CLF slack, solver iterations, ...).
+    """
+
+    u_nominal: Array
+    filter_status: FilterStatus = FilterStatus.NONE
+    plan: Array | None = None
+    extra: dict[str, float] = field(default_factory=dict)
+
+
+class Controller(Protocol):
+    """A control method: pure configuration plus ``init``/``act``."""
+
+    name: str
+
+    def init(self, spec: RobotSpec) -> Any:
+        """Return the initial per-robot controller state."""
+        ...
+
+    def act(self, obs: Observation, state: Any) -> tuple[Array, Any, StepInfo]:
+        """Return ``(u, new_state, info)`` with ``u = [a, omega]`` of shape ``(2,)``."""
+        ...
+
+    def parameters(self) -> dict[str, Any]:
+        """Every parameter value, for ``scenario.yaml``."""
+        ...

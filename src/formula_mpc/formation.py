@@ -1,0 +1,141 @@
+"""Leader-follower formation: nominal states and formation error (paper III-A, SPEC part 2).
+
+Follower ``i`` with graph neighbours ``j`` (``c_ij = 1``) and leader link ``s_i`` has the
+nominal state of paper eq. (Eq.nominalstate)::
+
+    x_hat_i = (sum_j c_ij (x_j + Delta_ij) + s_i (x_r + Delta_ir)) / (sum_j c_ij + s_i)
+
+Offsets are slots in the leader's body frame: ``slot_i`` is where robot ``i`` should sit
+relative to the leader (the leader's slot is the origin), so the position part of
+``Delta_ij`` is ``R(theta) (slot_i - slot_j)`` and its heading and speed parts are zero.
+The frame angle ``theta`` is the circular mean of the headings the robot hears; it equals
+the leader's heading once the team is aligned, and it needs no information beyond what the
+robot's neighbours communicate. Headings are averaged on the circle (SPEC: "Angles").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formula_mpc.dynamics import wrap_angle
+
+Array = NDArray[np.float64]
+
+
+def rotation(theta: Array) -> Array:
+    """Planar rotation matrices; ``theta`` shape ``(...)`` -> ``(..., 2, 2)``."""
+    c, s = np.cos(theta), np.sin(theta)
+    return np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=-2)
+
+
+def circular_mean(angles: Array, weights: Array | None = None, axis: int = -1) -> Array:
+    """Weighted mean of angles on the circle [rad], reduced over ``axis``."""
+    angles = np.asarray(angles, dtype=float)
+    w = np.ones_like(angles) if weights is None else np.broadcast_to(weights, angles.shape)
+    return np.arctan2((w * np.sin(angles)).sum(axis), (w * np.cos(angles)).sum(axis))
+
+
+def nominal_state(slot: Array, ref_slots: Array, ref_states: Array) -> Array:
+    """Paper eq. (Eq.nominalstate) for one robot from the states it hears.
+
+    Args:
+        slot: The robot's own slot in the leader's body frame, shape ``(2,)`` [m].
+        ref_slots: Slots of the ``k`` robots it hears (graph neighbours and, if
+            ``s_i = 1``, the leader), shape ``(k, 2)`` [m].
+        ref_states: Their states, shape ``(..., k, 4)``; leading axes (for example a
+            prediction horizon) are kept.
+
+    Returns:
+        Nominal state ``x_hat``, shape ``(..., 4)``.
+    """
+    ref_states = np.asarray(ref_states, dtype=float)
+    ref_slots = np.asarray(ref_slots, dtype=float)
+    if ref_states.shape[-2] == 0:
+        raise ValueError("nominal_state needs at least one communicated state")
+    theta_frame = circular_mean(ref_states[..., 2], axis=-1)  # (...)
+    rot = rotation(theta_frame)  # (..., 2, 2)
+    delta_body = np.asarray(slot, dtype=float) - ref_slots  # (k, 2)
+    delta_world = np.einsum("...ab,kb->...ka", rot, delta_body)  # (..., k, 2)
+    out = np.empty((*ref_states.shape[:-2], 4))
+    out[..., :2] = (ref_states[..., :2] + delta_world).mean(axis=-2)
+    out[..., 2] = theta_frame
+    out[..., 3] = ref_states[..., 3].mean(axis=-1)
+    return out
+
+
+def formation_error(x: Array, x_hat: Array) -> Array:
+    """``e = x - x_hat`` with the heading part wrapped to (-pi, pi]; shape ``(..., 4)``."""
+    e = np.asarray(x, dtype=float) - np.asarray(x_hat, dtype=float)
+    e[..., 2] = wrap_angle(e[..., 2])
+    return e
+
+
+def lyapunov(e: Array) -> Array:
+    """``V = e^T e`` over the last axis; shape ``(...)``."""
+    e = np.asarray(e, dtype=float)
+    return np.einsum("...i,...i->...", e, e)
+
+
+@dataclass(frozen=True)
+class Formation:
+    """Formation shape and communication graph, as data.
+
+    Attributes:
+        slots: Desired position of each robot in the leader's body frame, shape
+            ``(N, 2)``; the leader's row is the origin [m].
+        leader: Index of the leader.
+        neighbors: ``neighbors[i]`` lists the robots follower ``i`` hears (``c_ij = 1``);
+            empty for the leader and for robots outside the formation.
+        hears_leader: ``hears_leader[i]`` is ``s_i``.
+        members: Which robots belong to the formation (followers and the leader).
+    """
+
+    slots: Array
+    leader: int
+    neighbors: tuple[tuple[int, ...], ...]
+    hears_leader: tuple[bool, ...]
+    members: tuple[bool, ...]
+
+    def __post_init__(self) -> None:
+        n = len(self.slots)
+        if np.shape(self.slots) != (n, 2):
+            raise ValueError(f"slots must have shape (N, 2), got {np.shape(self.slots)}")
+        if not (len(self.neighbors) == len(self.hears_leader) == len(self.members) == n):
+            raise ValueError("neighbors, hears_leader and members need one entry per robot")
+        for i in self.followers:
+            if not self.neighbors[i] and not self.hears_leader[i]:
+                raise ValueError(f"follower {i} hears nobody: give it neighbours or s_i = 1")
+            if i in self.neighbors[i]:
+                raise ValueError(f"follower {i} lists itself as a neighbour")
+
+    @property
+    def n_robots(self) -> int:
+        """Number of robots ``N``."""
+        return len(self.slots)
+
+    @property
+    def followers(self) -> tuple[int, ...]:
+        """Indices of the formation's followers."""
+        return tuple(i for i in range(self.n_robots) if self.members[i] and i != self.leader)
+
+    def sources(self, i: int) -> tuple[int, ...]:
+        """Robots whose states enter follower ``i``'s nominal state (neighbours, leader)."""
+        heard = list(self.neighbors[i])
+        if self.hears_leader[i] and self.leader not in heard:
+            heard.append(self.leader)
+        return tuple(heard)
+
+    def nominal_states(self, states: Array) -> Array:
+        """Nominal state of every follower; shape ``(..., N, 4)`` from ``(..., N, 4)``.
+
+        Rows of robots that are not followers are NaN.
+        """
+        states = np.asarray(states, dtype=float)
+        out = np.full(states.shape, np.nan)
+        for i in self.followers:
+            src = list(self.sources(i))
+            out[..., i, :] = nominal_state(self.slots[i], self.slots[src], states[..., src, :])
+        return out

@@ -1,0 +1,78 @@
+"""The leader's reference: its straight path from start to goal (paper IV-A).
+
+The leader's nominal state is the point of its path nearest to it, with the path's
+heading and a cruise speed that ramps down to zero at the goal. Followers take their
+nominal states from the formation (``formation.nominal_state``); the leader takes it from
+here, so every method treats leaders and followers alike.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formula_mpc.config import LeaderConfig
+
+Array = NDArray[np.float64]
+
+
+def _path(start: Array, goal: Array) -> tuple[Array, Array, float]:
+    start = np.asarray(start, dtype=float)[:2]
+    goal = np.asarray(goal, dtype=float)[:2]
+    length = float(np.linalg.norm(goal - start))
+    direction = (goal - start) / length if length > 0 else np.array([1.0, 0.0])
+    return start, direction, length
+
+
+def reference_speed(arc: Array | float, length: float, cfg: LeaderConfig) -> Array:
+    """Reference speed at arc length ``arc`` along a path of ``length`` [m/s]."""
+    remaining = np.clip(length - np.asarray(arc, dtype=float), 0.0, None)
+    return cfg.cruise_speed * np.clip(remaining / cfg.slow_radius, 0.0, 1.0)
+
+
+def leader_nominal(position: Array, start: Array, goal: Array, cfg: LeaderConfig) -> Array:
+    """Leader's nominal state ``[px, py, theta, v]`` for its current position.
+
+    Args:
+        position: Leader position, shape ``(2,)`` (extra trailing entries are ignored) [m].
+        start: Path start, shape ``(2,)`` [m].
+        goal: Path end, shape ``(2,)`` [m].
+        cfg: Cruise speed and slow-down radius.
+
+    Returns:
+        Nominal state, shape ``(4,)``.
+    """
+    origin, direction, length = _path(start, goal)
+    arc = float(np.clip((np.asarray(position, dtype=float)[:2] - origin) @ direction, 0, length))
+    point = origin + arc * direction
+    heading = float(np.arctan2(direction[1], direction[0]))
+    return np.array([point[0], point[1], heading, float(reference_speed(arc, length, cfg))])
+
+
+def leader_reference_trajectory(
+    position: Array, start: Array, goal: Array, cfg: LeaderConfig, dt: float, steps: int
+) -> Array:
+    """Nominal states over a horizon: the reference point advanced at its own speed.
+
+    Args:
+        position: Leader position now, shape ``(2,)`` [m].
+        start: Path start, shape ``(2,)`` [m].
+        goal: Path end, shape ``(2,)`` [m].
+        cfg: Cruise speed and slow-down radius.
+        dt: Step of the horizon [s].
+        steps: Number of steps ``H``.
+
+    Returns:
+        Nominal states at ``t, t + dt, ..., t + H dt``, shape ``(H + 1, 4)``.
+    """
+    origin, direction, length = _path(start, goal)
+    arc = float(np.clip((np.asarray(position, dtype=float)[:2] - origin) @ direction, 0, length))
+    arcs = np.empty(steps + 1)
+    arcs[0] = arc
+    for k in range(steps):
+        arcs[k + 1] = min(length, arcs[k] + dt * float(reference_speed(arcs[k], length, cfg)))
+    out = np.empty((steps + 1, 4))
+    out[:, :2] = origin + arcs[:, None] * direction
+    out[:, 2] = np.arctan2(direction[1], direction[0])
+    out[:, 3] = reference_speed(arcs, length, cfg)
+    return out
