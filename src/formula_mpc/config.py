@@ -12,7 +12,9 @@ Physical fields carry their unit in brackets at the end of the docstring.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
-from typing import Any
+from typing import Any, TypeVar
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -68,7 +70,7 @@ class BarrierFilterConfig:
     """Penalty on each barrier row's slack when the hard QP is infeasible [1]."""
     input_weight_omega: float = 0.1
     """Weight of the turn-rate deviation relative to the acceleration deviation in
-    ``||u - u_ref||^2``; turning is cheaper than braking [s^2]."""
+    ``||u - u_ref||^2``; turning is cheaper than braking [m^2/s^2]."""
 
 
 @dataclass(frozen=True)
@@ -83,6 +85,8 @@ class ClfConfig:
     """Exponential decrease rate of V in the CLF condition V_dot + beta V <= delta [1/s]."""
     slack_weight: float = 10.0
     """Penalty on the CLF slack delta relative to ||u||^2 [1]."""
+    omega_weight: float = 0.1
+    """Weight of omega^2 relative to a^2 in the CLF-QP cost [m^2/s^2]."""
     min_planar_speed: float = 0.05
     """Below this desired planar speed the desired heading is the nominal heading [m/s]."""
 
@@ -120,7 +124,7 @@ def config_to_dict(cfg: Any) -> dict[str, Any]:
     return asdict(cfg)
 
 
-def config_from_dict[T](cls: type[T], data: dict[str, Any] | None) -> T:
+def config_from_dict(cls: type[T], data: dict[str, Any] | None) -> T:
     """Build a config dataclass from a dict, rejecting unknown keys with a clear message.
 
     Raises:
@@ -145,3 +149,162 @@ __all__ = [
     "config_from_dict",
     "config_to_dict",
 ]
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Distributed MPC-CLF of paper eq. (3), one problem per robot (SPEC part 3).
+
+    The horizon problem, discretised with the simulator's RK4 step ``dt``::
+
+        min  sum_k ||u_k||^2 dt + sum_k (slack_weight delta_k + slack_quadratic_weight delta_k^2)
+        s.t. V(e_{k+1}) <= (1 - beta dt) V(e_k) + delta_k,  delta_k >= 0,   k = 0..H-1
+             v_min <= v_k <= v_max (k = 1..H),  u_min <= u_k <= u_max,
+
+    with ``e_k = x_k - x_hat_k`` (heading wrapped) and ``V(e) = e^T diag(error_weights) e``
+    (``e^T e`` by default, as in the paper). See ``docs/mpc.md``.
+    """
+
+    horizon_steps: int = 20
+    """Number of steps ``H`` of the prediction horizon (``H dt`` = 1 s at dt = 0.05 s) [1]."""
+    beta: float = 2.0
+    """Exponential decrease rate of the CLF, ``V_dot + beta V <= 0`` [1/s]."""
+    error_weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    """Diagonal of the CLF weight in ``V = e^T W e`` for ``(px, py, theta, v)`` errors; the
+    paper's ``V = e^T e`` is all ones [1/m^2, 1/m^2, 1/rad^2, s^2/m^2]."""
+    input_weights: tuple[float, float] = (1.0, 1.0)
+    """Diagonal of the effort weight in ``sum_k u_k^T R u_k dt``; the paper's ``||u||^2``
+    is all ones [s^4/m^2, s^2/rad^2]."""
+    slack_weight: float = 1.0e3
+    """Linear penalty on each CLF slack ``delta_k`` (exact-penalty weight) [1]."""
+    slack_quadratic_weight: float = 10.0
+    """Quadratic penalty on each CLF slack; keeps the QP strictly convex [1]."""
+    max_iterations: int = 1
+    """SQP iterations per warm-started solve: 1 is the real-time iteration (RTI), more
+    runs SQP towards convergence [1]."""
+    cold_start_iterations: int = 20
+    """SQP iterations of a solve without a warm start (the first step of a run) [1]."""
+    line_search: bool = True
+    """Backtrack on the exact-penalty merit function when a full SQP step does not decrease
+    it."""
+    clf_curvature: bool = True
+    """Add the CLF rows' Gauss-Newton curvature ``sum_k mu_k 2 G^T W G`` to the condensed
+    Hessian (SPEC "Solver notes": plain Gauss-Newton without it is unusable)."""
+    step_tolerance: float = 1.0e-7
+    """SQP stops when the largest input step is below this [m/s^2, rad/s]."""
+    qp_tolerance: float = 1.0e-9
+    """Primal feasibility tolerance of the daqp QP solver [1]."""
+    solver: str = "fast"
+    """``"fast"`` (condensed SQP/RTI with daqp) or ``"reference"`` (CasADi + IPOPT)."""
+    reference_tolerance: float = 1.0e-10
+    """IPOPT convergence tolerance of the reference solver [1]."""
+    reference_max_iterations: int = 500
+    """IPOPT iteration limit of the reference solver [1]."""
+
+    def __post_init__(self) -> None:
+        if self.horizon_steps < 1:
+            raise ValueError(f"horizon_steps must be >= 1, got {self.horizon_steps}")
+        if not self.beta >= 0:
+            raise ValueError(f"beta must be >= 0, got {self.beta}")
+        if len(self.error_weights) != 4 or min(self.error_weights) < 0:
+            raise ValueError("error_weights needs four non-negative entries")
+        if len(self.input_weights) != 2 or min(self.input_weights) <= 0:
+            raise ValueError("input_weights needs two positive entries")
+        if not (self.slack_weight >= 0 and self.slack_quadratic_weight > 0):
+            raise ValueError("slack_weight >= 0 and slack_quadratic_weight > 0 are required")
+        if self.max_iterations < 1 or self.cold_start_iterations < 1:
+            raise ValueError("max_iterations and cold_start_iterations must be >= 1")
+        if self.solver not in ("fast", "reference"):
+            raise ValueError(f"solver must be 'fast' or 'reference', got {self.solver!r}")
+
+    @classmethod
+    def rti(cls) -> MPCConfig:
+        """Real-time iteration: one SQP step per control step (the default)."""
+        return cls()
+
+    @classmethod
+    def converged(cls) -> MPCConfig:
+        """SQP iterated to convergence at every control step."""
+        return cls(max_iterations=50)
+
+    @classmethod
+    def reference(cls) -> MPCConfig:
+        """The same problem solved by CasADi + IPOPT to tight tolerance (needs casadi)."""
+        return cls(solver="reference")
+
+
+@dataclass(frozen=True)
+class MPCCBFConfig:
+    """MPC-CBF baseline (paper IV-B ii): tracking MPC with discrete-time CBF rows.
+
+    The horizon problem, discretised with the simulator's RK4 step ``dt``::
+
+        min  sum_k (e_{k+1}^T Q e_{k+1} + u_k^T R u_k) dt  (last stage times terminal_weight)
+             + sum_k (slack_weight sigma_k + slack_quadratic_weight sigma_k^2)
+        s.t. h_j(x_{k+1}) >= (1 - gamma_j) h_j(x_k) - sigma_k,  sigma_k >= 0,
+             v_min <= v_k <= v_max,  u_min <= u_k <= u_max,
+
+    with ``h_j = ||p - c_j||^2 - (R_rob + R_j + s + margin)^2`` for every perceived obstacle
+    and neighbour ``j`` (neighbours move along their broadcast plans). See ``docs/mpc.md``.
+    """
+
+    horizon_steps: int = 20
+    """Number of steps ``H`` of the prediction horizon [1]."""
+    position_weight: float = 10.0
+    """Weight of the squared position error in the stage cost [1/(m^2 s)]."""
+    heading_weight: float = 1.0
+    """Weight of the squared heading error in the stage cost [1/(rad^2 s)]."""
+    speed_weight: float = 1.0
+    """Weight of the squared speed error in the stage cost [s/m^2]."""
+    terminal_weight: float = 5.0
+    """Multiplier of the last stage's tracking cost [1]."""
+    input_weights: tuple[float, float] = (1.0, 0.1)
+    """Diagonal of the effort weight ``R`` for ``(a, omega)`` [s^3/m^2, s/rad^2]."""
+    gamma: float = 0.2
+    """Per-step decay of the discrete CBF for obstacles, ``h_{k+1} >= (1 - gamma) h_k``;
+    ``gamma / dt`` is the equivalent continuous rate [1]."""
+    neighbor_gamma: float = 0.1
+    """Per-step CBF decay for neighbours, smaller than ``gamma`` because both robots of a
+    pair react (each takes about half the responsibility) [1]."""
+    margin: float = 0.02
+    """Clearance kept beyond the safety distance s in every barrier [m]."""
+    slack_weight: float = 1.0e4
+    """Linear penalty on each step's CBF slack ``sigma_k`` [1/m^2]."""
+    slack_quadratic_weight: float = 1.0e4
+    """Quadratic penalty on each step's CBF slack [1/m^4]."""
+    max_iterations: int = 1
+    """SQP iterations per warm-started solve (1 = real-time iteration) [1]."""
+    cold_start_iterations: int = 20
+    """SQP iterations of a solve without a warm start [1]."""
+    line_search: bool = True
+    """Backtrack on the exact-penalty merit function."""
+    step_tolerance: float = 1.0e-7
+    """SQP stops when the largest input step is below this [m/s^2, rad/s]."""
+    qp_tolerance: float = 1.0e-9
+    """Primal feasibility tolerance of the daqp QP solver [1]."""
+    solver: str = "fast"
+    """``"fast"`` (condensed SQP/RTI with daqp) or ``"reference"`` (CasADi + IPOPT)."""
+    reference_tolerance: float = 1.0e-10
+    """IPOPT convergence tolerance of the reference solver [1]."""
+    reference_max_iterations: int = 500
+    """IPOPT iteration limit of the reference solver [1]."""
+
+    def __post_init__(self) -> None:
+        if self.horizon_steps < 1:
+            raise ValueError(f"horizon_steps must be >= 1, got {self.horizon_steps}")
+        for name in ("gamma", "neighbor_gamma"):
+            if not 0 < getattr(self, name) <= 1:
+                raise ValueError(f"{name} must lie in (0, 1], got {getattr(self, name)}")
+        if min(self.position_weight, self.heading_weight, self.speed_weight) < 0:
+            raise ValueError("tracking weights must be non-negative")
+        if len(self.input_weights) != 2 or min(self.input_weights) <= 0:
+            raise ValueError("input_weights needs two positive entries")
+        if not (self.slack_weight >= 0 and self.slack_quadratic_weight > 0):
+            raise ValueError("slack_weight >= 0 and slack_quadratic_weight > 0 are required")
+        if self.max_iterations < 1 or self.cold_start_iterations < 1:
+            raise ValueError("max_iterations and cold_start_iterations must be >= 1")
+        if self.solver not in ("fast", "reference"):
+            raise ValueError(f"solver must be 'fast' or 'reference', got {self.solver!r}")
+
+
+__all__ += ["MPCCBFConfig", "MPCConfig"]

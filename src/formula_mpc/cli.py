@@ -1,0 +1,134 @@
+"""``formula``: the command-line interface. Each subcommand calls one library function."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from formula_mpc._version import __version__
+
+EXIT_BAD_INPUT = 2
+
+_METRIC_ROWS = (
+    ("safety_rate", "safety rate"),
+    ("safety_rate_feasible", "safety rate (feasible steps)"),
+    ("avg_formation_error", "avg formation error [m]"),
+    ("avg_min_distance", "avg min distance [m]"),
+    ("min_distance", "min distance [m]"),
+    ("collisions", "collisions [steps]"),
+    ("goal_reached", "goal reached"),
+    ("steps", "steps"),
+    ("filter_infeasible", "filter infeasible [robot-steps]"),
+    ("control_time_ms_median", "control time median [ms]"),
+)
+
+
+def _format_value(value: object) -> str:
+    if isinstance(value, float):
+        return f"{value:.4f}"
+    return "n/a" if value is None else str(value)
+
+
+def metrics_table(metrics: dict[str, object]) -> str:
+    """A short two-column text table of the headline metrics."""
+    width = max(len(label) for _, label in _METRIC_ROWS)
+    return "\n".join(
+        f"  {label:<{width}}  {_format_value(metrics.get(key))}" for key, label in _METRIC_ROWS
+    )
+
+
+def _parse_params(text: str | None) -> dict[str, object]:
+    if not text:
+        return {}
+    try:
+        params = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--params is not valid JSON: {exc.msg} at column {exc.colno}") from exc
+    if not isinstance(params, dict):
+        raise ValueError("--params must be a JSON object, e.g. '{\"safety\": {\"alpha1\": 1.5}}'")
+    return params
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from formula_mpc.run import run
+
+    result = run(
+        args.scenario,
+        args.controller,
+        seed=args.seed,
+        out=Path(args.out),
+        params=_parse_params(args.params),
+        plots=not args.no_plots,
+        progress=not args.quiet,
+    )
+    scenario = result.scenario
+    print(f"{scenario.name} (seed {scenario.seed}) with {args.controller}:")
+    print(metrics_table(result.metrics))
+    print(f"wrote {', '.join(sorted(result.paths))} to {args.out}")
+    return 0
+
+
+def _cmd_scenarios(args: argparse.Namespace) -> int:
+    from formula_mpc.scenarios import scenario_descriptions
+
+    for name, description in scenario_descriptions().items():
+        print(f"{name:<16} {description}")
+    return 0
+
+
+def _cmd_controllers(args: argparse.Namespace) -> int:
+    from formula_mpc.controllers import controller_names
+
+    for name in controller_names():
+        print(name)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``formula``."""
+    parser = argparse.ArgumentParser(
+        prog="formula",
+        description="Safe multi-robot formation control: FORMULA and its baselines.",
+        epilog="Example: formula run --scenario paper-4 --controller clf-cbf-qp --seed 0 "
+        "--out runs/demo",
+    )
+    parser.add_argument("--version", action="version", version=f"formula-mpc {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p_run = sub.add_parser("run", help="simulate one scenario with one method and write its folder")
+    p_run.add_argument("--scenario", default="paper-4",
+                       help="registered name (see `formula scenarios`) or a YAML file")
+    p_run.add_argument("--controller", default="clf-cbf-qp",
+                       help="method name (see `formula controllers`)")
+    p_run.add_argument("--seed", type=int, default=0, help="layout seed of a generated scenario")
+    p_run.add_argument("--out", default="runs/demo", help="output folder")
+    p_run.add_argument("--params", default=None,
+                       help="JSON object of method parameter overrides by group")
+    p_run.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    p_run.add_argument("--quiet", action="store_true", help="no progress bar")
+    p_run.set_defaults(func=_cmd_run)
+
+    p_scen = sub.add_parser("scenarios", help="list the registered scenarios")
+    p_scen.set_defaults(func=_cmd_scenarios)
+    p_ctrl = sub.add_parser("controllers", help="list the registered methods")
+    p_ctrl.set_defaults(func=_cmd_controllers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the process exit code (2 for bad input, never a traceback)."""
+    from formula_mpc.scenarios import ScenarioError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except (ScenarioError, ValueError, FileNotFoundError) as exc:
+        print(f"formula: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())

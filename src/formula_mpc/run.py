@@ -1,0 +1,71 @@
+"""One simulation run from a scenario and a method name to the run folder (``formula run``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from formula_mpc.controllers import make_controller
+from formula_mpc.metrics import compute_metrics
+from formula_mpc.run_output import write_run
+from formula_mpc.scenarios import Scenario, load_scenario
+from formula_mpc.simulate import Trajectory, simulate
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """What one run produced.
+
+    Attributes:
+        scenario: The resolved scenario.
+        trajectory: The recorded trajectory.
+        metrics: The contents of ``metrics.json``.
+        paths: Written files by name (empty when nothing was written).
+    """
+
+    scenario: Scenario
+    trajectory: Trajectory
+    metrics: dict[str, Any]
+    paths: dict[str, Path]
+
+
+def run(
+    scenario: str | Path | Scenario,
+    controller: str,
+    *,
+    seed: int | None = None,
+    out: Path | None = None,
+    params: dict[str, Any] | None = None,
+    plots: bool = True,
+    progress: bool = False,
+) -> RunResult:
+    """Simulate ``controller`` on ``scenario`` and write the run folder.
+
+    Args:
+        scenario: A registered name, a YAML path, or a resolved scenario.
+        controller: A registered method name (see ``formula_mpc.controllers``).
+        seed: Layout seed for generated scenarios (default 0).
+        out: Run folder; nothing is written when ``None``.
+        params: Overrides of the method's configuration.
+        plots: Also write ``trajectory.png`` and ``formation_error.png``.
+        progress: Show a progress bar.
+
+    Returns:
+        The scenario, trajectory, metrics and written paths.
+    """
+    resolved = scenario if isinstance(scenario, Scenario) else load_scenario(scenario, seed=seed)
+    method = make_controller(controller, resolved.robot_params(), resolved.sim_config(), params)
+    trajectory = simulate(resolved, method, progress=progress)
+    metrics = compute_metrics(trajectory, resolved)
+    paths: dict[str, Path] = {}
+    if out is not None:
+        if plots:
+            from formula_mpc.viz import save_run_plots
+
+            title = f"{resolved.name} / {controller} / seed {resolved.seed}"
+            paths.update(save_run_plots(trajectory, resolved, Path(out), title=title))
+        paths.update(
+            write_run(Path(out), resolved, controller, method.parameters(), trajectory, metrics)
+        )
+    return RunResult(scenario=resolved, trajectory=trajectory, metrics=metrics, paths=paths)

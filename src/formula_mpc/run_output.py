@@ -1,0 +1,162 @@
+"""The run output contract (SPEC.md): ``scenario.yaml``, ``trajectory.csv``, ``metrics.json``.
+
+Every file is written atomically (a temporary file in the same folder, then
+``os.replace``), and ``metrics.json`` is written last, so a folder that has it is
+complete and an interrupted run never leaves a half-written file that looks finished.
+
+``trajectory.csv`` has one row per robot per recorded state, time-major, with columns::
+
+    t, robot, role, px, py, theta, v, a, omega, a_nominal, omega_nominal,
+    filter_status, control_time_ms
+
+``a, omega`` are the inputs applied from ``t`` to ``t + dt``; the final state of each robot
+has no input and its input columns are empty. ``filter_status`` is the integer code of
+:class:`formula_mpc.controllers.base.FilterStatus` (0 none, 1 inactive, 2 active,
+3 infeasible). Floats are written with 17 significant digits, so reading the file back
+reproduces the arrays bit for bit.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import yaml
+
+from formula_mpc.simulate import Trajectory
+
+if TYPE_CHECKING:
+    from formula_mpc.scenarios import Scenario
+
+CSV_COLUMNS = (
+    "t",
+    "robot",
+    "role",
+    "px",
+    "py",
+    "theta",
+    "v",
+    "a",
+    "omega",
+    "a_nominal",
+    "omega_nominal",
+    "filter_status",
+    "control_time_ms",
+)
+
+
+def write_atomic(path: Path, text: str | bytes) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = text.encode() if isinstance(text, str) else text
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _num(value: float) -> str:
+    return format(float(value), ".17g")
+
+
+def trajectory_to_csv(trajectory: Trajectory, roles: tuple[str, ...]) -> str:
+    """Render a trajectory in the ``trajectory.csv`` format."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(CSV_COLUMNS)
+    n_steps = trajectory.n_steps
+    for k, t in enumerate(trajectory.times):
+        for i, role in enumerate(roles):
+            x = trajectory.states[k, i]
+            row = [_num(t), i, role, *(_num(value) for value in x)]
+            if k < n_steps:
+                row += [
+                    *(_num(value) for value in trajectory.inputs[k, i]),
+                    *(_num(value) for value in trajectory.nominal_inputs[k, i]),
+                    int(trajectory.filter_status[k, i]),
+                    _num(trajectory.control_time[k, i] * 1e3),
+                ]
+            else:
+                row += ["", "", "", "", "", ""]
+            writer.writerow(row)
+    return buffer.getvalue()
+
+
+def read_trajectory_csv(path: Path) -> Trajectory:
+    """Read a ``trajectory.csv`` back into a :class:`Trajectory` (without extras).
+
+    Raises:
+        ValueError: if the header or the row layout does not match the contract.
+    """
+    with open(path, newline="") as handle:
+        reader = csv.reader(handle)
+        header = tuple(next(reader, ()))
+        if header[: len(CSV_COLUMNS)] != CSV_COLUMNS:
+            raise ValueError(f"{path}: header {header} does not start with {CSV_COLUMNS}")
+        rows = list(reader)
+    robots = sorted({int(row[1]) for row in rows})
+    n = len(robots)
+    if n == 0 or len(rows) % n:
+        raise ValueError(f"{path}: {len(rows)} rows do not split into {n} robots")
+    n_states = len(rows) // n
+    table = np.array([[float(v) if v != "" else np.nan for v in row[3:13]] for row in rows])
+    table = table.reshape(n_states, n, 10)
+    times = np.array([float(rows[k * n][0]) for k in range(n_states)])
+    return Trajectory(
+        times=times,
+        states=table[:, :, 0:4].copy(),
+        inputs=table[:-1, :, 4:6].copy(),
+        nominal_inputs=table[:-1, :, 6:8].copy(),
+        filter_status=table[:-1, :, 8].astype(np.int8),
+        control_time=table[:-1, :, 9] * 1e-3,
+    )
+
+
+def scenario_document(
+    scenario: Scenario, controller_name: str, controller_params: dict[str, Any]
+) -> dict[str, Any]:
+    """The fully resolved scenario plus the controller and every parameter value."""
+    document = scenario.to_yaml_dict()
+    document["controller"] = {"name": controller_name, "params": controller_params}
+    return document
+
+
+def write_run(
+    out_dir: Path,
+    scenario: Scenario,
+    controller_name: str,
+    controller_params: dict[str, Any],
+    trajectory: Trajectory,
+    metrics: dict[str, Any],
+) -> dict[str, Path]:
+    """Write the three contract files of one run; ``metrics.json`` last.
+
+    Returns:
+        The written paths by file name.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "metrics.json").unlink(missing_ok=True)  # the folder is incomplete again
+    paths = {
+        "scenario.yaml": out_dir / "scenario.yaml",
+        "trajectory.csv": out_dir / "trajectory.csv",
+        "metrics.json": out_dir / "metrics.json",
+    }
+    document = scenario_document(scenario, controller_name, controller_params)
+    write_atomic(paths["scenario.yaml"], yaml.safe_dump(document, sort_keys=False))
+    write_atomic(paths["trajectory.csv"], trajectory_to_csv(trajectory, scenario.roles()))
+    write_atomic(paths["metrics.json"], json.dumps(metrics, indent=2) + "\n")
+    return paths

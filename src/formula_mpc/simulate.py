@@ -1,0 +1,220 @@
+"""Fixed-step closed-loop simulation of a team (issue 2, item 7).
+
+Every step, each robot receives an :class:`~formula_mpc.controllers.base.Observation`
+built from local information only: its own state, the states its formation sources
+communicate now (delay-free, paper Assumption 1) and the plans they broadcast at the
+previous step, and the obstacles and robots whose surfaces lie within the sensing radius.
+All robots act on the same snapshot, then the team is integrated by one step.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from formula_mpc.controllers.base import Controller, FilterStatus, Observation, RobotSpec
+from formula_mpc.dynamics import Unicycle
+
+if TYPE_CHECKING:
+    from formula_mpc.scenarios import Scenario
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """A recorded run, time-major.
+
+    Attributes:
+        times: Sample times, shape ``(T + 1,)`` [s].
+        states: States, shape ``(T + 1, N, 4)``.
+        inputs: Applied inputs from ``t_k`` to ``t_k + dt``, shape ``(T, N, 2)``.
+        nominal_inputs: Inputs before the safety filter, shape ``(T, N, 2)``.
+        filter_status: :class:`FilterStatus` codes, shape ``(T, N)``.
+        control_time: Wall-clock time of each robot's ``act`` call, shape ``(T, N)`` [s].
+        extras: Per-step scalar diagnostics by name, each of shape ``(T, N)`` (NaN where
+            a robot did not report it).
+    """
+
+    times: Array
+    states: Array
+    inputs: Array
+    nominal_inputs: Array
+    filter_status: NDArray[np.int8]
+    control_time: Array
+    extras: dict[str, Array] = field(default_factory=dict)
+
+    @property
+    def n_steps(self) -> int:
+        """Number of control steps ``T``."""
+        return len(self.inputs)
+
+
+def robot_specs(scenario: Scenario) -> list[RobotSpec]:
+    """The static facts each robot starts with."""
+    formation = scenario.formation()
+    starts = scenario.start_states()
+    goals = scenario.goals()
+    roles = scenario.roles()
+    sim = scenario.sim_config()
+    radius = scenario.robot_params().radius
+    specs = []
+    for i in range(scenario.n_robots):
+        if formation is not None and roles[i] == "follower":
+            sources = formation.sources(i)
+            slot = formation.slots[i]
+            source_slots = formation.slots[list(sources)]
+        else:
+            sources, slot, source_slots = (), np.zeros(2), np.zeros((0, 2))
+        specs.append(
+            RobotSpec(
+                index=i,
+                role=roles[i],
+                slot=np.asarray(slot, dtype=float),
+                sources=tuple(sources),
+                source_slots=np.asarray(source_slots, dtype=float).reshape(-1, 2),
+                start=starts[i].copy(),
+                goal=None if goals[i] is None else np.asarray(goals[i], dtype=float),
+                radius=radius,
+                dt=sim.dt,
+                safety_distance=sim.safety_distance,
+            )
+        )
+    return specs
+
+
+def perceive(
+    index: int, states: Array, radius: float, obstacles: Array, sensing_radius: float
+) -> tuple[Array, Array, Array]:
+    """Obstacles and robots whose surface is within ``sensing_radius`` of robot ``index``.
+
+    Args:
+        index: The perceiving robot.
+        states: All states, shape ``(N, 4)``.
+        radius: Robot radius (the same for the whole team) [m].
+        obstacles: All obstacles ``[x, y, r]``, shape ``(M, 3)`` [m].
+        sensing_radius: Perception range, surface to surface [m].
+
+    Returns:
+        ``(obstacles (m, 3), other_states (q, 4), other_radii (q,))``.
+    """
+    p = states[index, :2]
+    obstacle_gap = np.linalg.norm(obstacles[:, :2] - p, axis=1) - obstacles[:, 2] - radius
+    robot_gap = np.linalg.norm(states[:, :2] - p, axis=1) - 2.0 * radius
+    seen = robot_gap <= sensing_radius
+    seen[index] = False
+    return obstacles[obstacle_gap <= sensing_radius], states[seen], np.full(seen.sum(), radius)
+
+
+def goals_reached(scenario: Scenario, states: Array) -> bool:
+    """Every robot with a goal is within the goal tolerance of it."""
+    tol = scenario.sim_config().goal_tolerance
+    return all(
+        goal is None or float(np.linalg.norm(states[i, :2] - goal)) <= tol
+        for i, goal in enumerate(scenario.goals())
+    )
+
+
+def simulate(
+    scenario: Scenario,
+    controller: Controller,
+    *,
+    progress: bool = False,
+    stop_when_settled: bool = True,
+) -> Trajectory:
+    """Run ``controller`` on every robot of ``scenario``.
+
+    Args:
+        scenario: A resolved scenario (obstacles placed).
+        controller: The method, shared by every robot (each has its own state).
+        progress: Show a progress bar over steps.
+        stop_when_settled: End early once every goal is reached and every follower sits
+            within the goal tolerance of its nominal position.
+
+    Returns:
+        The recorded trajectory.
+    """
+    sim = scenario.sim_config()
+    dynamics = Unicycle(scenario.robot_params())
+    obstacles = scenario.obstacle_array().reshape(-1, 3)
+    radius = dynamics.params.radius
+    formation = scenario.formation()
+    specs = robot_specs(scenario)
+    n = scenario.n_robots
+    n_steps = round(sim.duration / sim.dt)
+
+    states = np.empty((n_steps + 1, n, 4))
+    states[0] = scenario.start_states()
+    inputs = np.zeros((n_steps, n, 2))
+    nominal = np.zeros((n_steps, n, 2))
+    status = np.zeros((n_steps, n), dtype=np.int8)
+    control_time = np.zeros((n_steps, n))
+    extras: dict[str, Array] = {}
+    controller_states: list[Any] = [controller.init(spec) for spec in specs]
+    plans: list[Array | None] = [None] * n
+
+    steps = tqdm(range(n_steps), desc=f"{scenario.name} {controller.name}", disable=not progress)
+    last = n_steps
+    for k in steps:
+        x = states[k]
+        new_plans: list[Array | None] = [None] * n
+        for i, spec in enumerate(specs):
+            seen_obstacles, others, others_radius = perceive(
+                i, x, radius, obstacles, sim.sensing_radius
+            )
+            src = list(spec.sources)
+            src_plans = [plans[j] for j in src]
+            obs = Observation(
+                t=k * sim.dt,
+                state=x[i].copy(),
+                source_states=x[src].copy(),
+                source_plans=None
+                if not src or any(p is None for p in src_plans)
+                else np.stack(src_plans),  # type: ignore[arg-type]
+                obstacles=seen_obstacles,
+                others=others,
+                others_radius=others_radius,
+            )
+            tic = time.perf_counter()
+            u, controller_states[i], info = controller.act(obs, controller_states[i])
+            control_time[k, i] = time.perf_counter() - tic
+            inputs[k, i] = u
+            nominal[k, i] = info.u_nominal
+            status[k, i] = int(info.filter_status)
+            new_plans[i] = info.plan
+            for key, value in info.extra.items():
+                extras.setdefault(key, np.full((n_steps, n), np.nan))[k, i] = value
+        inputs[k] = dynamics.saturate(x, inputs[k], sim.dt)
+        states[k + 1] = dynamics.step(x, inputs[k], sim.dt)
+        plans = new_plans
+        if stop_when_settled and _settled(scenario, formation, states[k + 1]):
+            last = k + 1
+            break
+    steps.close()
+    return Trajectory(
+        times=np.arange(last + 1) * sim.dt,
+        states=states[: last + 1],
+        inputs=inputs[:last],
+        nominal_inputs=nominal[:last],
+        filter_status=status[:last],
+        control_time=control_time[:last],
+        extras={key: value[:last] for key, value in extras.items()},
+    )
+
+
+def _settled(scenario: Scenario, formation: Any, states: Array) -> bool:
+    if not goals_reached(scenario, states):
+        return False
+    if formation is None or not formation.followers:
+        return True
+    followers = list(formation.followers)
+    error = states[followers, :2] - formation.nominal_states(states)[followers, :2]
+    return bool(np.all(np.linalg.norm(error, axis=1) <= scenario.sim_config().goal_tolerance))
+
+
+__all__ = ["FilterStatus", "Trajectory", "goals_reached", "perceive", "robot_specs", "simulate"]

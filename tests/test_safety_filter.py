@@ -1,0 +1,158 @@
+"""Analytic barrier derivatives and the QP safety filter's answers."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from formula_mpc.barriers import DistanceBarrier
+from formula_mpc.config import BarrierFilterConfig, RobotParams
+from formula_mpc.controllers.base import FilterStatus
+from formula_mpc.dynamics import Unicycle, rk4_step
+from formula_mpc.safety_filter import SafetyFilter, cbf_rows, project
+
+RNG = np.random.default_rng(3)
+BARRIER = DistanceBarrier(robot_radius=0.1, clearance=0.07)
+FILTER = SafetyFilter(BARRIER, Unicycle(RobotParams()), BarrierFilterConfig(), dt=0.05)
+
+
+def test_barrier_gradient_and_hessian_match_finite_differences() -> None:
+    p = RNG.uniform(-2, 2, size=(30, 2))
+    circles = np.column_stack([RNG.uniform(-2, 2, size=(30, 2)), RNG.uniform(0.1, 0.4, 30)])
+    values = BARRIER.evaluate(p, circles)
+    eps = 1e-6
+    for j in range(2):
+        dp = np.zeros(2)
+        dp[j] = eps
+        up, down = BARRIER.evaluate(p + dp, circles), BARRIER.evaluate(p - dp, circles)
+        np.testing.assert_allclose((up.h - down.h) / (2 * eps), values.grad[:, j], atol=1e-7)
+        np.testing.assert_allclose(
+            (up.grad - down.grad) / (2 * eps), values.hess[:, :, j], atol=1e-7
+        )
+
+
+def test_barrier_is_zero_exactly_at_the_required_clearance() -> None:
+    circle = np.array([[1.0, 0.0, 0.3]])
+    on_boundary = np.array([[1.0 - (0.3 + 0.1 + 0.07), 0.0]])
+    assert abs(BARRIER.evaluate(on_boundary, circle).h[0]) < 1e-12
+
+
+def _second_derivative_by_finite_differences(state, u, circle, eps=1e-4):
+    """d^2/dt^2 of h along the flow under constant u, by central differences."""
+
+    def h_of(x):
+        return BARRIER.evaluate(x[None, :2], circle[None]).h[0]
+
+    forward, backward = rk4_step(state, u, eps), rk4_step(state, u, -eps)
+    return (h_of(forward) - 2 * h_of(state) + h_of(backward)) / eps**2
+
+
+def test_cbf_row_is_the_exact_second_time_derivative_of_h() -> None:
+    # The row encodes h_ddot + k1 h_dot + k0 h = A u - b/share; compare with the flow.
+    for _ in range(10):
+        state = np.array([*RNG.uniform(-1, 1, 2), RNG.uniform(-np.pi, np.pi), RNG.uniform(0.1, 1.0)])
+        circle = np.array([*RNG.uniform(-1, 1, 2), 0.2])
+        u = RNG.normal(size=2)
+        values = BARRIER.evaluate(state[None, :2], circle[None])
+        A, b = cbf_rows(state, values.h, values.grad, values.hess, np.zeros((1, 2)),
+                        np.ones(1), alpha1=0.0, alpha2=0.0)
+        h_ddot = (A @ u - b)[0]
+        expected = _second_derivative_by_finite_differences(state, u, circle)
+        np.testing.assert_allclose(h_ddot, expected, rtol=1e-3, atol=1e-4)
+
+
+def test_filter_returns_reference_input_when_no_row_is_active() -> None:
+    state = np.array([0.0, 0.0, 0.0, 0.3])
+    u_ref = np.array([0.2, -0.4])
+    far = np.array([[5.0, 5.0, 0.3]])
+    result = FILTER.certify(state, u_ref, far, np.zeros((0, 4)), np.zeros(0))
+    assert result.status == FilterStatus.INACTIVE
+    np.testing.assert_array_equal(result.u, u_ref)
+
+
+def test_filter_brakes_in_front_of_a_close_obstacle() -> None:
+    state = np.array([0.0, 0.0, 0.0, 0.5])
+    ahead = np.array([[0.75, 0.0, 0.2]])
+    result = FILTER.certify(state, np.array([0.5, 0.0]), ahead, np.zeros((0, 4)), np.zeros(0))
+    assert result.status in (FilterStatus.ACTIVE, FilterStatus.INFEASIBLE)
+    assert result.u[0] < 0.0
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    px=st.floats(-1, 1), py=st.floats(-1, 1), theta=st.floats(-np.pi, np.pi),
+    v=st.floats(0, 0.5), a_ref=st.floats(-3, 3), w_ref=st.floats(-5, 5),
+    n_obs=st.integers(1, 6), seed=st.integers(0, 10_000),
+)
+def test_certified_input_satisfies_every_row_and_the_box(px, py, theta, v, a_ref, w_ref, n_obs,
+                                                         seed) -> None:
+    rng = np.random.default_rng(seed)
+    state = np.array([px, py, theta, v])
+    obstacles = np.column_stack([rng.uniform(-2.5, 2.5, (n_obs, 2)), rng.uniform(0.1, 0.4, n_obs)])
+    clearance = np.linalg.norm(obstacles[:, :2] - state[:2], axis=1) - obstacles[:, 2] - 0.17
+    obstacles = obstacles[clearance > 0.05]
+    u_ref = np.array([a_ref, w_ref])
+    result = FILTER.certify(state, u_ref, obstacles, np.zeros((0, 4)), np.zeros(0))
+    lower, upper = FILTER.dynamics.input_bounds(state, FILTER.dt)
+    assert np.all(np.isfinite(result.u))
+    assert np.all(result.u >= lower - 1e-12) and np.all(result.u <= upper + 1e-12)
+    A, b = FILTER.rows(state, obstacles, np.zeros((0, 4)), np.zeros(0))
+    if result.status != FilterStatus.INFEASIBLE:
+        assert np.all(A @ result.u >= b - 1e-6 * (1 + np.abs(b)))
+
+
+def test_filter_is_optimal_against_a_brute_force_grid() -> None:
+    state = np.array([0.0, 0.0, 0.3, 0.4])
+    obstacles = np.array([[0.7, 0.2, 0.25], [0.5, -0.45, 0.2]])
+    u_ref = np.array([0.8, 0.0])
+    result = FILTER.certify(state, u_ref, obstacles, np.zeros((0, 4)), np.zeros(0))
+    A, b = FILTER.rows(state, obstacles, np.zeros((0, 4)), np.zeros(0))
+    lower, upper = FILTER.dynamics.input_bounds(state, FILTER.dt)
+    grid = np.stack(np.meshgrid(np.linspace(lower[0], upper[0], 401),
+                                np.linspace(lower[1], upper[1], 401)), -1).reshape(-1, 2)
+    feasible = grid[np.all(grid @ A.T >= b, axis=1)]
+    w = np.array([1.0, FILTER.config.input_weight_omega])
+    best = np.min(((feasible - u_ref) ** 2 * w).sum(1))
+    ours = float(((result.u - u_ref) ** 2 * w).sum())
+    assert ours <= best + 1e-9
+
+
+def test_infeasible_rows_give_a_bounded_answer_and_a_status() -> None:
+    A = np.array([[1.0, 0.0], [-1.0, 0.0]])
+    b = np.array([2.0, 2.0])  # a >= 2 and a <= -2: empty
+    lower, upper = np.array([-1.0, -2.0]), np.array([1.0, 2.0])
+    u, status, _ = project(np.zeros(2), A, b, lower, upper, np.ones(2), 1e4)
+    assert status == FilterStatus.INFEASIBLE
+    assert np.all(np.isfinite(u)) and np.all(u >= lower) and np.all(u <= upper)
+
+
+def test_nan_rows_never_reach_the_solver_and_give_braking() -> None:
+    A = np.array([[np.nan, 0.0]])
+    b = np.array([0.0])
+    lower, upper = np.array([-1.0, -2.0]), np.array([1.0, 2.0])
+    u, status, _ = project(np.array([0.5, 0.5]), A, b, lower, upper, np.ones(2), 1e4)
+    assert status == FilterStatus.INFEASIBLE
+    np.testing.assert_array_equal(u, [-1.0, 0.0])
+
+
+def test_head_on_pair_each_take_half_and_together_satisfy_the_condition() -> None:
+    left = np.array([0.0, 0.0, 0.0, 0.4])
+    right = np.array([0.6, 0.0, np.pi, 0.4])
+    radius = np.array([0.1])
+    cfg = FILTER.config
+    ul = FILTER.certify(left, np.array([0.0, 0.0]), np.zeros((0, 3)), right[None], radius).u
+    ur = FILTER.certify(right, np.array([0.0, 0.0]), np.zeros((0, 3)), left[None], radius).u
+    # Pair condition on h(p_l - p_r): h_ddot + k1 h_dot + k0 h >= 0 with both inputs.
+    d = left[:2] - right[:2]
+    vl = left[3] * np.array([np.cos(left[2]), np.sin(left[2])])
+    vr = right[3] * np.array([np.cos(right[2]), np.sin(right[2])])
+    al = ul[0] * np.array([np.cos(left[2]), np.sin(left[2])])
+    ar = ur[0] * np.array([np.cos(right[2]), np.sin(right[2])])
+    h = d @ d - (0.2 + 0.07) ** 2
+    h_dot = 2 * d @ (vl - vr)
+    h_ddot = 2 * (vl - vr) @ (vl - vr) + 2 * d @ (al - ar)
+    k1, k0 = cfg.alpha1 + cfg.alpha2, cfg.alpha1 * cfg.alpha2
+    assert h_ddot + k1 * h_dot + k0 * h >= -1e-9
+    assert ul[0] < 0 and ur[0] < 0  # symmetric: both brake
+    np.testing.assert_allclose(ul, ur, atol=1e-9)
