@@ -68,9 +68,10 @@ class BarrierFilterConfig:
     error of applying a continuous-time condition with a zero-order hold [m]."""
     slack_weight: float = 1.0e4
     """Penalty on each barrier row's slack when the hard QP is infeasible [1]."""
-    input_weight_omega: float = 0.1
+    input_weight_omega: float = 0.001
     """Weight of the turn-rate deviation relative to the acceleration deviation in
-    ``||u - u_ref||^2``; turning is cheaper than braking [m^2/s^2]."""
+    ``||u - u_ref||^2``; much cheaper than braking, so the filter steers around an
+    obstacle while the robot still has speed to turn with, instead of stopping [m^2/s^2]."""
 
 
 @dataclass(frozen=True)
@@ -88,7 +89,7 @@ class ClfConfig:
     omega_weight: float = 0.1
     """Weight of omega^2 relative to a^2 in the CLF-QP cost [m^2/s^2]."""
     min_planar_speed: float = 0.05
-    """Below this desired planar speed the desired heading is the nominal heading [m/s]."""
+    """Below this desired planar speed the desired heading blends into the nominal heading [m/s]."""
 
 
 @dataclass(frozen=True)
@@ -187,6 +188,8 @@ class MPCConfig:
     line_search: bool = True
     """Backtrack on the exact-penalty merit function when a full SQP step does not decrease
     it."""
+    max_backtracks: int = 4
+    """Step halvings the line search tries before it rejects the step [1]."""
     clf_curvature: bool = True
     """Add the CLF rows' Gauss-Newton curvature ``sum_k mu_k 2 G^T W G`` to the condensed
     Hessian (SPEC "Solver notes": plain Gauss-Newton without it is unusable)."""
@@ -278,6 +281,8 @@ class MPCCBFConfig:
     """SQP iterations of a solve without a warm start [1]."""
     line_search: bool = True
     """Backtrack on the exact-penalty merit function."""
+    max_backtracks: int = 4
+    """Step halvings the line search tries before it rejects the step [1]."""
     step_tolerance: float = 1.0e-7
     """SQP stops when the largest input step is below this [m/s^2, rad/s]."""
     qp_tolerance: float = 1.0e-9

@@ -7,10 +7,11 @@ nominal state of paper eq. (Eq.nominalstate)::
 
 Offsets are slots in the leader's body frame: ``slot_i`` is where robot ``i`` should sit
 relative to the leader (the leader's slot is the origin), so the position part of
-``Delta_ij`` is ``R(theta) (slot_i - slot_j)`` and its heading and speed parts are zero.
-The frame angle ``theta`` is the circular mean of the headings the robot hears; it equals
-the leader's heading once the team is aligned, and it needs no information beyond what the
-robot's neighbours communicate. Headings are averaged on the circle (SPEC: "Angles").
+``Delta_ij`` is ``R(theta_r) (slot_i - slot_j)`` with ``theta_r`` the leader's heading,
+and its heading and speed parts are zero. The leader's heading is the one number every
+follower needs beyond its neighbours' states; it is relayed through the communication graph
+(paper Assumption 1: delay-free). The nominal heading is the circular mean of the headings
+the robot hears (SPEC: "Angles").
 """
 
 from __future__ import annotations
@@ -38,7 +39,9 @@ def circular_mean(angles: Array, weights: Array | None = None, axis: int = -1) -
     return np.arctan2((w * np.sin(angles)).sum(axis), (w * np.cos(angles)).sum(axis))
 
 
-def nominal_state(slot: Array, ref_slots: Array, ref_states: Array) -> Array:
+def nominal_state(
+    slot: Array, ref_slots: Array, ref_states: Array, frame_heading: Array | float
+) -> Array:
     """Paper eq. (Eq.nominalstate) for one robot from the states it hears.
 
     Args:
@@ -47,6 +50,8 @@ def nominal_state(slot: Array, ref_slots: Array, ref_states: Array) -> Array:
             ``s_i = 1``, the leader), shape ``(k, 2)`` [m].
         ref_states: Their states, shape ``(..., k, 4)``; leading axes (for example a
             prediction horizon) are kept.
+        frame_heading: Heading of the leader's body frame, shape ``(...)`` or scalar
+            [rad].
 
     Returns:
         Nominal state ``x_hat``, shape ``(..., 4)``.
@@ -55,13 +60,12 @@ def nominal_state(slot: Array, ref_slots: Array, ref_states: Array) -> Array:
     ref_slots = np.asarray(ref_slots, dtype=float)
     if ref_states.shape[-2] == 0:
         raise ValueError("nominal_state needs at least one communicated state")
-    theta_frame = circular_mean(ref_states[..., 2], axis=-1)  # (...)
-    rot = rotation(theta_frame)  # (..., 2, 2)
+    rot = rotation(np.broadcast_to(frame_heading, ref_states.shape[:-2]))  # (..., 2, 2)
     delta_body = np.asarray(slot, dtype=float) - ref_slots  # (k, 2)
     delta_world = np.einsum("...ab,kb->...ka", rot, delta_body)  # (..., k, 2)
     out = np.empty((*ref_states.shape[:-2], 4))
     out[..., :2] = (ref_states[..., :2] + delta_world).mean(axis=-2)
-    out[..., 2] = theta_frame
+    out[..., 2] = circular_mean(ref_states[..., 2], axis=-1)
     out[..., 3] = ref_states[..., 3].mean(axis=-1)
     return out
 
@@ -137,5 +141,7 @@ class Formation:
         out = np.full(states.shape, np.nan)
         for i in self.followers:
             src = list(self.sources(i))
-            out[..., i, :] = nominal_state(self.slots[i], self.slots[src], states[..., src, :])
+            out[..., i, :] = nominal_state(
+                self.slots[i], self.slots[src], states[..., src, :], states[..., self.leader, 2]
+            )
         return out

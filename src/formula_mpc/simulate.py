@@ -145,6 +145,7 @@ def simulate(
     radius = dynamics.params.radius
     formation = scenario.formation()
     specs = robot_specs(scenario)
+    leader = formation.leader if formation is not None and formation.followers else None
     n = scenario.n_robots
     n_steps = round(sim.duration / sim.dt)
 
@@ -179,6 +180,10 @@ def simulate(
                 obstacles=seen_obstacles,
                 others=others,
                 others_radius=others_radius,
+                frame_heading=None if leader is None or i == leader else float(x[leader, 2]),
+                frame_plan=None
+                if leader is None or i == leader or plans[leader] is None
+                else plans[leader][:, 2].copy(),  # type: ignore[index]
             )
             tic = time.perf_counter()
             u, controller_states[i], info = controller.act(obs, controller_states[i])

@@ -79,6 +79,10 @@ class Observation:
         obstacles: Perceived circular obstacles ``[x, y, r]``, shape ``(m, 3)`` [m].
         others: Perceived robots' states, shape ``(q, 4)`` (neighbours as obstacles).
         others_radius: Their footprint radii, shape ``(q,)`` [m].
+        frame_heading: The leader's heading, relayed through the graph, that orients the
+            formation offsets [rad]; ``None`` for a robot outside any formation.
+        frame_plan: The leader's planned headings broadcast at the previous step, shape
+            ``(H + 1,)``, or ``None``.
     """
 
     t: float
@@ -88,6 +92,8 @@ class Observation:
     obstacles: Array
     others: Array
     others_radius: Array
+    frame_heading: float | None = None
+    frame_plan: Array | None = None
 
 
 @dataclass(frozen=True)

@@ -45,8 +45,6 @@ from formula_mpc.safety_filter import SafetyFilter
 
 Array = NDArray[np.float64]
 
-_HEADING_BIAS = 0.01  # [m/s]; keeps theta_d defined (= nominal heading) when w = 0
-
 
 def nominal_target(spec: RobotSpec, obs: Observation, leader: LeaderConfig) -> tuple[Array, Array]:
     """Nominal state and its planar velocity from local information.
@@ -63,7 +61,8 @@ def nominal_target(spec: RobotSpec, obs: Observation, leader: LeaderConfig) -> t
         velocity = x_hat[3] * np.array([np.cos(x_hat[2]), np.sin(x_hat[2])])
         return x_hat, velocity
     src = obs.source_states
-    x_hat = nominal_state(spec.slot, spec.source_slots, src)
+    assert obs.frame_heading is not None
+    x_hat = nominal_state(spec.slot, spec.source_slots, src, obs.frame_heading)
     velocity = (src[:, 3:4] * np.column_stack([np.cos(src[:, 2]), np.sin(src[:, 2])])).mean(0)
     return x_hat, velocity
 
@@ -89,9 +88,10 @@ def clf_input(
     if speed > robot.v_max:
         w *= robot.v_max / speed
         speed = robot.v_max
-    theta_d = np.arctan2(
-        w[1] + _HEADING_BIAS * np.sin(x_hat[2]), w[0] + _HEADING_BIAS * np.cos(x_hat[2])
-    )
+    # Below min_planar_speed the desired heading blends into the nominal heading, so a
+    # robot at rest on its slot (or a leader at its goal) keeps the formation's heading.
+    bias = max(cfg.min_planar_speed - speed, 0.0)
+    theta_d = np.arctan2(w[1] + bias * np.sin(x_hat[2]), w[0] + bias * np.cos(x_hat[2]))
     e_theta = float(wrap_angle(state[2] - theta_d))
     v_d = float(np.clip(speed * np.cos(e_theta), robot.v_min, robot.v_max))
     e_v = state[3] - v_d

@@ -1,0 +1,34 @@
+# formula-mpc: the two set-up commands of the README, and a few helpers.
+#   make demo   create .venv, install, run the main job (writes runs/demo)
+#   make test   create .venv, install with the dev extra, run ruff and the whole test suite
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+TORCH  := torch==2.13.0
+
+.PHONY: demo test lint bench clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+
+demo: $(BIN)/python
+	$(BIN)/pip install --quiet -e .
+	$(BIN)/formula run --scenario paper-4 --controller clf-cbf-qp --seed 0 --out runs/demo
+
+test: $(BIN)/python
+	$(BIN)/pip install --quiet -e ".[dev]"
+	$(BIN)/ruff check src tests benchmarks
+	@$(BIN)/python -m pytest -q; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing"; exit 1; fi; exit $$rc
+
+lint: $(BIN)/python
+	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff format --check src tests benchmarks
+
+bench: $(BIN)/python
+	$(BIN)/pip install --quiet -e ".[dev]"
+	$(BIN)/python benchmarks/bench_mpc.py
+
+clean:
+	rm -rf $(VENV) runs build *.egg-info src/*.egg-info
