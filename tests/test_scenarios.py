@@ -106,7 +106,7 @@ BAD_INPUTS = [
     (
         "start inside obstacle",
         _with("robots.1.start", [2.9, 0.6, 0.0]),
-        "robots.1.start: 'F1' is -0.241 m from obstacles.0",
+        "robots.1.start: 'F1' is -0.159 m from obstacles.0",
     ),
     (
         "start outside workspace",
@@ -167,7 +167,7 @@ def test_several_errors_are_summarised_on_one_line() -> None:
 def test_followers_that_only_hear_each_other_are_rejected() -> None:
     data = _tiny()
     data["robots"][1].update(hears_leader=False, neighbors=["F2"])
-    with pytest.raises(ScenarioError, match="robots.1.neighbors: follower 'F1' has no chain"):
+    with pytest.raises(ScenarioError, match=r"robots\.1\.neighbors: follower 'F1' has no chain"):
         scenario_from_dict(data, source="bad.yaml")
 
 
@@ -184,7 +184,7 @@ def _write(tmp_path: Path, text: str | bytes) -> Path:
          "top level must be a mapping"),
         ("name: x\nextra: " + "[" * MAX_NESTING_DEPTH + "]" * MAX_NESTING_DEPTH,
          f"nesting is deeper than {MAX_NESTING_DEPTH} levels"),
-        ("[" * 200_000 + "]" * 200_000, ""),
+        ("[" * 200_000 + "]" * 200_000, "nesting is deeper than"),
         ("- 1\n- 2\n", "top level must be a mapping of scenario fields, got list"),
         ("just text", "top level must be a mapping of scenario fields, got str"),
         ("", "top level must be a mapping of scenario fields, got NoneType"),
@@ -312,7 +312,8 @@ def test_obstacle_gaps_let_a_robot_through_and_spare_start_and_goal(
             radius, ws = s.robot.radius, s.workspace
             passage = 2 * radius + 2 * s.safety_distance
             centres, radii = obstacles[:, :2], obstacles[:, 2]
-            gaps = np.linalg.norm(centres[:, None] - centres[None], axis=-1) - radii[:, None] - radii
+            gaps = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
+            gaps -= radii[:, None] + radii
             np.fill_diagonal(gaps, np.inf)
             assert gaps.min() >= passage + layout.gap_margin - 1e-9
             walls = np.stack([centres[:, 0] - ws.x_min, ws.x_max - centres[:, 0],
@@ -416,23 +417,16 @@ def test_unresolved_layout_cannot_be_written() -> None:
         read_scenario("paper-2").to_yaml_dict()
 
 
-def test_generator_reports_an_impossible_request() -> None:
+def test_generator_reports_an_impossible_request(tmp_path: Path) -> None:
     data = yaml.safe_load(data_dir().joinpath(SCENARIOS["paper-2"].file).read_text())
     crowded = copy.deepcopy(data)
     crowded["layout"].update(clutter_count=500, max_tries=50)
+    path = tmp_path / "crowded.yaml"
+    path.write_text(yaml.safe_dump(crowded))
     with pytest.raises(ScenarioError, match=r"could not place clutter obstacle \d+ of 500"):
-        load_scenario(_dump(crowded))
+        load_scenario(path)
     narrow = copy.deepcopy(data)
     narrow["layout"]["corridor_half_width"] = 0.1
-    with pytest.raises(ScenarioError, match="corridor_half_width 0.1 m is below"):
-        load_scenario(_dump(narrow))
-
-
-def _dump(data: dict[str, Any]) -> Path:
-    """Write ``data`` to a fresh temporary YAML file."""
-    import tempfile
-
-    folder = Path(tempfile.mkdtemp())
-    path = folder / "generated.yaml"
-    path.write_text(yaml.safe_dump(data))
-    return path
+    path.write_text(yaml.safe_dump(narrow))
+    with pytest.raises(ScenarioError, match=r"corridor_half_width 0\.1 m is below"):
+        load_scenario(path)

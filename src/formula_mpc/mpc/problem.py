@@ -1,0 +1,406 @@
+"""The horizon problem as data: MPC-CLF (paper eq. 3) and the MPC-CBF baseline (IV-B ii).
+
+One robot, horizon ``H``, decision ``u_0 .. u_{H-1}`` and one slack per step and row
+family. Both methods are instances of one problem::
+
+    min   sum_k u_k^T R u_k dt + sum_{k=1}^H (x_k - x_ref_k)^T Q_k (x_k - x_ref_k)
+          + sum_k (w1 delta_k + w2 delta_k^2) + sum_k (w1' sigma_k + w2' sigma_k^2)
+    s.t.  x_{k+1} = RK4(x_k, u_k, dt)                                   (model.py)
+          V(e_{k+1}) <= (1 - beta dt) V(e_k) + delta_k,  delta_k >= 0      (CLF rows)
+          h_j(p_{k+1}) >= (1 - gamma_j) h_j(p_k) - sigma_k, sigma_k >= 0   (CBF rows)
+          v_lower_k <= v_k <= v_upper_k (k = 1..H),   u_lower <= u_k <= u_upper.
+
+MPC-CLF (paper eq. 3, SPEC part 3) has ``R = I``, ``Q = 0`` and the CLF rows, with
+``e = x - x_hat`` and ``V(e) = e^T W e`` (``W = I`` in the paper); the continuous
+``V_dot + beta V <= 0`` becomes the one-step decrease above. MPC-CBF has the tracking cost
+and the discrete CBF rows with ``h_j(p) = ||p - c_j||^2 - r_j^2`` for circles ``(c_j, r_j)``
+that may move along the horizon. Both solvers (``sqp.py``, ``reference.py``) read the same
+:class:`HorizonProblem`, and :func:`evaluate` scores any input sequence against it.
+
+Headings: ``x_ref``'s headings are unwrapped at construction so that ``theta_k -
+x_ref_k`` equals the wrapped heading error ``wrap(theta_k - theta_hat_k)`` at the warm
+start's prediction; the problem is then smooth and both solvers see the same one.
+
+Slacks: for a given input sequence the optimal slacks are
+``delta_k = max(0, V(e_{k+1}) - (1 - beta dt) V(e_k))`` (and the like for ``sigma_k``), so
+the cost of any input sequence, with those slacks, is the exact-penalty merit function.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formula_mpc.config import MPCCBFConfig, MPCConfig, RobotParams
+from formula_mpc.dynamics import wrap_angle
+from formula_mpc.mpc.model import rollout, speed_band
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ClfRows:
+    """Softened CLF decrease rows ``V(e_{k+1}) <= decay V(e_k) + delta_k`` (paper eq. 3).
+
+    Attributes:
+        error_weights: Diagonal of ``W`` in ``V = e^T W e``, shape ``(4,)``.
+        decay: ``1 - beta dt`` [1].
+        slack_weight: Linear penalty ``w1`` on each ``delta_k`` [1].
+        slack_quadratic_weight: Quadratic penalty ``w2`` on each ``delta_k`` [1].
+    """
+
+    error_weights: Array
+    decay: float
+    slack_weight: float
+    slack_quadratic_weight: float
+
+
+@dataclass(frozen=True)
+class CbfRows:
+    """Softened discrete CBF rows ``h_j(p_{k+1}) >= decay_j h_j(p_k) - sigma_k``.
+
+    Attributes:
+        centers: Circle centres along the horizon, shape ``(H + 1, m, 2)`` [m].
+        radii: Keep-out radii ``R_rob + R_j + s + margin``, shape ``(H + 1, m)`` [m].
+        decay: ``1 - gamma_j`` per circle, shape ``(m,)`` [1].
+        slack_weight: Linear penalty on each step's slack ``sigma_k`` [1/m^2].
+        slack_quadratic_weight: Quadratic penalty on each ``sigma_k`` [1/m^4].
+    """
+
+    centers: Array
+    radii: Array
+    decay: Array
+    slack_weight: float
+    slack_quadratic_weight: float
+
+    @property
+    def n_circles(self) -> int:
+        """Number of circles ``m``."""
+        return int(self.radii.shape[1])
+
+
+@dataclass(frozen=True)
+class HorizonProblem:
+    """One robot's horizon NLP (see the module docstring).
+
+    Attributes:
+        x0: Current state, shape ``(4,)``.
+        x_ref: Reference (nominal) states ``x_ref_0 .. x_ref_H`` with unwrapped headings,
+            shape ``(H + 1, 4)``.
+        dt: Step of the horizon, equal to the simulator's [s].
+        u_lower: Lower input bounds ``(a_min, omega_min)``, shape ``(2,)``.
+        u_upper: Upper input bounds ``(a_max, omega_max)``, shape ``(2,)``.
+        v_lower: Lower bounds of ``v_1 .. v_H``, shape ``(H,)`` [m/s].
+        v_upper: Upper bounds of ``v_1 .. v_H``, shape ``(H,)`` [m/s].
+        input_weights: Diagonal of ``R``, shape ``(2,)``.
+        tracking_weights: Diagonal of ``Q_k`` for ``k = 1..H`` (``dt`` and the terminal
+            factor included), shape ``(H, 4)``; zeros for MPC-CLF.
+        clf: CLF rows, or ``None``.
+        cbf: CBF rows, or ``None``.
+    """
+
+    x0: Array
+    x_ref: Array
+    dt: float
+    u_lower: Array
+    u_upper: Array
+    v_lower: Array
+    v_upper: Array
+    input_weights: Array
+    tracking_weights: Array
+    clf: ClfRows | None = None
+    cbf: CbfRows | None = None
+
+    def __post_init__(self) -> None:
+        n = len(self.v_lower)
+        expected = {
+            "x0": (4,),
+            "x_ref": (n + 1, 4),
+            "u_lower": (2,),
+            "u_upper": (2,),
+            "v_upper": (n,),
+            "input_weights": (2,),
+            "tracking_weights": (n, 4),
+        }
+        for name, shape in expected.items():
+            if np.shape(getattr(self, name)) != shape:
+                raise ValueError(
+                    f"HorizonProblem.{name} must have shape {shape}, got "
+                    f"{np.shape(getattr(self, name))}"
+                )
+        if self.cbf is not None:
+            m = self.cbf.n_circles
+            if np.shape(self.cbf.centers) != (n + 1, m, 2) or np.shape(self.cbf.decay) != (m,):
+                raise ValueError(
+                    f"CbfRows: centers {np.shape(self.cbf.centers)}, radii "
+                    f"{np.shape(self.cbf.radii)}, decay {np.shape(self.cbf.decay)} do not "
+                    f"match (H + 1, m, 2), (H + 1, m), (m,) with H = {n}"
+                )
+
+    @property
+    def horizon_steps(self) -> int:
+        """Horizon length ``H``."""
+        return len(self.v_lower)
+
+    def is_finite(self) -> bool:
+        """Whether every number of the problem is finite (checked before any QP call)."""
+        arrays = [self.x0, self.x_ref, self.u_lower, self.u_upper, self.v_lower, self.v_upper,
+                  self.input_weights, self.tracking_weights]
+        if self.clf is not None:
+            arrays += [self.clf.error_weights, np.array([self.clf.decay])]
+        if self.cbf is not None:
+            arrays += [self.cbf.centers, self.cbf.radii, self.cbf.decay]
+        return bool(all(np.isfinite(a).all() for a in arrays)) and np.isfinite(self.dt)
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """An input sequence scored against a :class:`HorizonProblem`.
+
+    Attributes:
+        states: Predicted states, shape ``(H + 1, 4)``.
+        cost: Objective with the optimal slacks for these inputs (the exact-penalty
+            merit) [1].
+        effort_cost: ``sum u^T R u dt`` [1].
+        tracking_cost: ``sum e^T Q e`` [1].
+        clf_slack: Slack each CLF row needs, ``delta_k``, shape ``(H,)``; zeros without
+            CLF rows.
+        cbf_slack: Slack each step's CBF rows need, ``sigma_k``, shape ``(H,)`` [m^2];
+            zeros without CBF rows.
+        input_violation: Largest excursion of an input outside its box [m/s^2, rad/s].
+        speed_violation: Largest excursion of a predicted speed outside its band [m/s].
+    """
+
+    states: Array
+    cost: float
+    effort_cost: float
+    tracking_cost: float
+    clf_slack: Array
+    cbf_slack: Array
+    input_violation: float
+    speed_violation: float
+
+    @property
+    def slack_total(self) -> float:
+        """Sum of all slacks."""
+        return float(self.clf_slack.sum() + self.cbf_slack.sum())
+
+    @property
+    def slack_max(self) -> float:
+        """Largest slack."""
+        return float(max(self.clf_slack.max(initial=0.0), self.cbf_slack.max(initial=0.0)))
+
+
+def clf_excess(problem: HorizonProblem, states: Array) -> Array:
+    """``V(e_{k+1}) - decay V(e_k)`` for ``k = 0..H-1``, shape ``(H,)`` (paper eq. 3)."""
+    assert problem.clf is not None
+    err = states - problem.x_ref
+    lyap = (err * err) @ problem.clf.error_weights
+    return lyap[1:] - problem.clf.decay * lyap[:-1]
+
+
+def cbf_excess(problem: HorizonProblem, states: Array) -> Array:
+    """``decay_j h_j(p_k) - h_j(p_{k+1})`` for every step and circle, shape ``(H, m)``."""
+    assert problem.cbf is not None
+    diff = states[:, None, :2] - problem.cbf.centers
+    barrier = (diff * diff).sum(-1) - problem.cbf.radii**2
+    return problem.cbf.decay * barrier[:-1] - barrier[1:]
+
+
+def evaluate(problem: HorizonProblem, inputs: Array, states: Array | None = None) -> Evaluation:
+    """Score an input sequence: cost with optimal slacks, slacks, hard-bound violations.
+
+    Args:
+        problem: The horizon problem.
+        inputs: Inputs, shape ``(H, 2)``.
+        states: Their rollout, shape ``(H + 1, 4)``, if already computed.
+
+    Returns:
+        The :class:`Evaluation`.
+    """
+    if states is None:
+        states = rollout(problem.x0, inputs, problem.dt)
+    n = problem.horizon_steps
+    effort = problem.dt * float(((inputs * inputs) @ problem.input_weights).sum())
+    err = states[1:] - problem.x_ref[1:]
+    tracking = float((err * err * problem.tracking_weights).sum())
+    slack_cost = 0.0
+    clf_slack = np.zeros(n)
+    cbf_slack = np.zeros(n)
+    if problem.clf is not None:
+        clf_slack = np.maximum(clf_excess(problem, states), 0.0)
+        slack_cost += float(
+            problem.clf.slack_weight * clf_slack.sum()
+            + problem.clf.slack_quadratic_weight * (clf_slack @ clf_slack)
+        )
+    if problem.cbf is not None and problem.cbf.n_circles:
+        cbf_slack = np.maximum(cbf_excess(problem, states).max(axis=1), 0.0)
+        slack_cost += float(
+            problem.cbf.slack_weight * cbf_slack.sum()
+            + problem.cbf.slack_quadratic_weight * (cbf_slack @ cbf_slack)
+        )
+    input_violation = float(
+        max(np.max(inputs - problem.u_upper), np.max(problem.u_lower - inputs), 0.0)
+    )
+    speed = states[1:, 3]
+    speed_violation = float(
+        max(np.max(speed - problem.v_upper), np.max(problem.v_lower - speed), 0.0)
+    )
+    return Evaluation(
+        states=states,
+        cost=effort + tracking + slack_cost,
+        effort_cost=effort,
+        tracking_cost=tracking,
+        clf_slack=clf_slack,
+        cbf_slack=cbf_slack,
+        input_violation=input_violation,
+        speed_violation=speed_violation,
+    )
+
+
+def unwrap_reference(x_ref: Array, headings: Array) -> Array:
+    """Copy of ``x_ref`` with headings shifted by multiples of 2 pi towards ``headings``.
+
+    Args:
+        x_ref: Reference states, shape ``(H + 1, 4)``.
+        headings: Predicted headings, shape ``(H + 1,)`` [rad].
+
+    Returns:
+        ``x_ref`` with ``theta_ref_k = headings_k - wrap(headings_k - theta_ref_k)``.
+    """
+    out = np.array(x_ref, dtype=float)
+    out[:, 2] = headings - wrap_angle(headings - out[:, 2])
+    return out
+
+
+def predicted_headings(x0: Array, inputs: Array | None, n: int, dt: float) -> Array:
+    """Headings ``theta_0 .. theta_H`` of an input sequence (constant without one) [rad]."""
+    headings = np.full(n + 1, float(x0[2]))
+    if inputs is not None:
+        headings[1:] += dt * np.cumsum(np.asarray(inputs, dtype=float)[:, 1])
+    return headings
+
+
+def _bounds(x0: Array, robot: RobotParams, n: int, dt: float) -> dict[str, Array]:
+    v0 = float(x0[3]) if np.isfinite(x0[3]) else 0.0
+    v_lower, v_upper = speed_band(v0, n, robot.v_min, robot.v_max, robot.a_min, robot.a_max, dt)
+    return {
+        "u_lower": np.array([robot.a_min, robot.omega_min]),
+        "u_upper": np.array([robot.a_max, robot.omega_max]),
+        "v_lower": v_lower,
+        "v_upper": v_upper,
+    }
+
+
+def _check_trajectory(name: str, value: Array, n: int) -> Array:
+    value = np.asarray(value, dtype=float)
+    if value.shape != (n + 1, 4):
+        raise ValueError(f"{name} must have shape (H + 1, 4) = ({n + 1}, 4), got {value.shape}")
+    return value
+
+
+def clf_problem(
+    x0: Array,
+    x_hat: Array,
+    robot: RobotParams,
+    cfg: MPCConfig,
+    dt: float,
+    warm_inputs: Array | None = None,
+) -> HorizonProblem:
+    """MPC-CLF problem of paper eq. (3) for one robot.
+
+    Args:
+        x0: Current state, shape ``(4,)``.
+        x_hat: Nominal states over the horizon, ``x_hat_0 .. x_hat_H``, shape ``(H + 1, 4)``
+            (``formation.nominal_state`` over neighbours' plans, or the leader reference).
+        robot: Input and speed limits.
+        cfg: Horizon, ``beta``, weights and slack penalties.
+        dt: Step of the horizon, the simulator's [s].
+        warm_inputs: The warm start's inputs, shape ``(H, 2)``, used to unwrap headings.
+
+    Returns:
+        The :class:`HorizonProblem` (non-finite entries are kept, to be reported by the
+        solver as ``INVALID_INPUT``).
+    """
+    n = cfg.horizon_steps
+    x0 = np.asarray(x0, dtype=float).reshape(4)
+    x_hat = _check_trajectory("x_hat", x_hat, n)
+    headings = predicted_headings(x0, warm_inputs, n, dt)
+    return HorizonProblem(
+        x0=x0,
+        x_ref=unwrap_reference(x_hat, headings),
+        dt=float(dt),
+        input_weights=np.asarray(cfg.input_weights, dtype=float),
+        tracking_weights=np.zeros((n, 4)),
+        clf=ClfRows(
+            error_weights=np.asarray(cfg.error_weights, dtype=float),
+            decay=1.0 - cfg.beta * dt,
+            slack_weight=cfg.slack_weight,
+            slack_quadratic_weight=cfg.slack_quadratic_weight,
+        ),
+        **_bounds(x0, robot, n, dt),
+    )
+
+
+def cbf_problem(
+    x0: Array,
+    x_ref: Array,
+    centers: Array,
+    radii: Array,
+    gammas: Array,
+    robot: RobotParams,
+    cfg: MPCCBFConfig,
+    dt: float,
+    warm_inputs: Array | None = None,
+) -> HorizonProblem:
+    """MPC-CBF baseline problem (paper IV-B ii) for one robot.
+
+    Args:
+        x0: Current state, shape ``(4,)``.
+        x_ref: States to track (formation slot or leader reference), shape ``(H + 1, 4)``.
+        centers: Circle centres along the horizon, shape ``(H + 1, m, 2)`` [m]
+            (see ``plans.circles_over_horizon``).
+        radii: Keep-out radii (robot + circle + safety distance + margin),
+            shape ``(H + 1, m)`` [m].
+        gammas: Per-step CBF decay ``gamma_j`` of each circle, shape ``(m,)`` [1].
+        robot: Input and speed limits.
+        cfg: Horizon, weights and slack penalties.
+        dt: Step of the horizon, the simulator's [s].
+        warm_inputs: The warm start's inputs, shape ``(H, 2)``, used to unwrap headings.
+
+    Returns:
+        The :class:`HorizonProblem`.
+    """
+    n = cfg.horizon_steps
+    x0 = np.asarray(x0, dtype=float).reshape(4)
+    x_ref = _check_trajectory("x_ref", x_ref, n)
+    centers = np.asarray(centers, dtype=float)
+    radii = np.asarray(radii, dtype=float)
+    if centers.ndim != 3 or centers.shape[0] != n + 1 or radii.shape != centers.shape[:2]:
+        raise ValueError(
+            f"centers must have shape (H + 1, m, 2) and radii (H + 1, m) with H = {n}, got "
+            f"{centers.shape} and {radii.shape}"
+        )
+    weights = np.tile(
+        [cfg.position_weight, cfg.position_weight, cfg.heading_weight, cfg.speed_weight],
+        (n, 1),
+    ) * dt
+    weights[-1] *= cfg.terminal_weight
+    headings = predicted_headings(x0, warm_inputs, n, dt)
+    return HorizonProblem(
+        x0=x0,
+        x_ref=unwrap_reference(x_ref, headings),
+        dt=float(dt),
+        input_weights=np.asarray(cfg.input_weights, dtype=float),
+        tracking_weights=weights,
+        cbf=CbfRows(
+            centers=centers,
+            radii=radii,
+            decay=1.0 - np.asarray(gammas, dtype=float).reshape(radii.shape[1]),
+            slack_weight=cfg.slack_weight,
+            slack_quadratic_weight=cfg.slack_quadratic_weight,
+        ),
+        **_bounds(x0, robot, n, dt),
+    )

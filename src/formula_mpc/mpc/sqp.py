@@ -1,0 +1,286 @@
+"""Fast solver: condensed SQP / real-time iteration with a dense QP solved by daqp.
+
+Each iteration linearises the horizon problem around the current inputs (analytic RK4
+sensitivities, ``model.py``), stacks the terms of ``terms.py`` into one dense QP in the
+step ``z = (du, slacks)``::
+
+    min  1/2 z^T P z + q^T z
+    s.t. u_lower - u <= du <= u_upper - u,  slacks >= 0           (simple bounds)
+         J_clf du - delta <= b_clf,  J_cbf du - sigma_k <= b_cbf   (soft rows)
+         v_lower - v <= S^v du <= v_upper - v                      (speed rows)
+
+and solves it with daqp. ``P`` holds the effort, the Gauss-Newton tracking model and the
+CLF rows' curvature weighted by the previous multipliers (SPEC "Solver notes": without
+that curvature the full-step iteration is unusable). An optional backtracking line search
+on the exact-penalty merit (the cost of :func:`~formula_mpc.mpc.problem.evaluate`) keeps
+every accepted step a decrease. ``max_iterations = 1`` is the real-time iteration from the
+shifted previous plan; more iterations converge the SQP.
+
+Inputs are checked for NaN and inf before the QP is built or called (some QP solvers
+silently ignore NaN rows); a failed or skipped solve returns the fallback plan of
+``solution.py``, never NaN.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from time import perf_counter
+
+import daqp
+import numpy as np
+from numpy.typing import NDArray
+
+from formula_mpc.config import MPCCBFConfig, MPCConfig
+from formula_mpc.mpc import terms
+from formula_mpc.mpc.model import project_inputs
+from formula_mpc.mpc.problem import HorizonProblem, evaluate
+from formula_mpc.mpc.solution import (
+    MPCSolution,
+    SolveStatus,
+    WarmStart,
+    fallback_solution,
+    shift,
+)
+
+Array = NDArray[np.float64]
+
+_INF = 1.0e30
+"""daqp's infinite bound."""
+
+
+@dataclass(frozen=True)
+class SQPOptions:
+    """Iteration settings of the fast solver (built from an ``MPCConfig`` or ``MPCCBFConfig``).
+
+    Attributes:
+        max_iterations: Iterations of a warm-started solve (1 = real-time iteration).
+        cold_start_iterations: Iterations of a solve without a warm start.
+        line_search: Backtrack on the merit function.
+        max_backtracks: Step halvings before a step is rejected.
+        clf_curvature: Add the CLF rows' curvature to the Hessian.
+        step_tolerance: Convergence threshold on the largest input step [m/s^2, rad/s].
+        qp_tolerance: daqp primal feasibility tolerance.
+    """
+
+    max_iterations: int
+    cold_start_iterations: int
+    line_search: bool
+    max_backtracks: int
+    clf_curvature: bool
+    step_tolerance: float
+    qp_tolerance: float
+
+    @classmethod
+    def from_config(cls, cfg: MPCConfig | MPCCBFConfig) -> SQPOptions:
+        """Take the solver fields of a method's configuration."""
+        return cls(
+            max_iterations=cfg.max_iterations,
+            cold_start_iterations=cfg.cold_start_iterations,
+            line_search=cfg.line_search,
+            max_backtracks=cfg.max_backtracks,
+            clf_curvature=getattr(cfg, "clf_curvature", False),
+            step_tolerance=cfg.step_tolerance,
+            qp_tolerance=cfg.qp_tolerance,
+        )
+
+
+@dataclass(frozen=True)
+class CondensedQP:
+    """The stacked QP in daqp's layout (simple bounds first in ``lower``/``upper``).
+
+    Attributes:
+        P: Hessian, shape ``(n, n)``.
+        q: Gradient, shape ``(n,)``.
+        A: Row matrix, shape ``(r, n)``.
+        lower: Lower bounds, shape ``(n + r,)``.
+        upper: Upper bounds, shape ``(n + r,)``.
+        clf_rows: Slice of the CLF rows in ``A``'s rows.
+    """
+
+    P: Array
+    q: Array
+    A: Array
+    lower: Array
+    upper: Array
+    clf_rows: slice
+
+    def is_finite(self) -> bool:
+        """Whether every entry is finite (bounds may be daqp's +-1e30)."""
+        return bool(
+            np.isfinite(self.P).all()
+            and np.isfinite(self.q).all()
+            and np.isfinite(self.A).all()
+            and np.isfinite(self.lower).all()
+            and np.isfinite(self.upper).all()
+        )
+
+
+def build_qp(
+    problem: HorizonProblem, lin: terms.Linearization, multipliers: Array | None,
+    clf_curvature: bool,
+) -> CondensedQP:
+    """Stack the linearised terms into one dense QP.
+
+    Args:
+        problem: The horizon problem.
+        lin: Linearisation at the current inputs.
+        multipliers: Previous CLF-row multipliers, shape ``(H,)``, or ``None``.
+        clf_curvature: Whether to add the CLF curvature to ``P``.
+
+    Returns:
+        The :class:`CondensedQP`.
+    """
+    n = problem.horizon_steps
+    nu = 2 * n
+    has_cbf = problem.cbf is not None and problem.cbf.n_circles > 0
+    n_var = nu + n * ((problem.clf is not None) + has_cbf)
+    P = np.zeros((n_var, n_var))
+    q = np.zeros(n_var)
+    diag = np.arange(n_var)
+
+    effort_diag, effort_grad = terms.effort_objective(problem, lin)
+    P[diag[:nu], diag[:nu]] = effort_diag
+    q[:nu] = effort_grad
+    if problem.tracking_weights.any():
+        p_track, q_track = terms.tracking_objective(problem, lin)
+        P[:nu, :nu] += p_track
+        q[:nu] += q_track
+
+    blocks: list[Array] = []
+    lowers: list[Array] = []
+    uppers: list[Array] = []
+    col = nu
+    clf_slice = slice(0, 0)
+    if problem.clf is not None:
+        jac, rhs = terms.clf_rows(problem, lin)
+        block = np.zeros((n, n_var))
+        block[:, :nu] = jac
+        block[np.arange(n), col + np.arange(n)] = -1.0
+        blocks.append(block)
+        lowers.append(np.full(n, -_INF))
+        uppers.append(rhs)
+        clf_slice = slice(0, n)
+        P[diag[col:col + n], diag[col:col + n]] = 2.0 * problem.clf.slack_quadratic_weight
+        q[col:col + n] = problem.clf.slack_weight
+        if clf_curvature and multipliers is not None:
+            P[:nu, :nu] += terms.clf_curvature(problem, lin, multipliers)
+        col += n
+    if has_cbf:
+        assert problem.cbf is not None
+        m = problem.cbf.n_circles
+        jac, rhs = terms.cbf_rows(problem, lin)
+        block = np.zeros((n * m, n_var))
+        block[:, :nu] = jac
+        block[np.arange(n * m), col + np.repeat(np.arange(n), m)] = -1.0
+        blocks.append(block)
+        lowers.append(np.full(n * m, -_INF))
+        uppers.append(rhs)
+        P[diag[col:col + n], diag[col:col + n]] = 2.0 * problem.cbf.slack_quadratic_weight
+        q[col:col + n] = problem.cbf.slack_weight
+        col += n
+    jac_v, lo_v, hi_v = terms.speed_rows(problem, lin)
+    block = np.zeros((n, n_var))
+    block[:, :nu] = jac_v
+    blocks.append(block)
+    lowers.append(lo_v)
+    uppers.append(hi_v)
+
+    box_lo, box_hi = terms.input_box(problem, lin)
+    n_slack = n_var - nu
+    lower = np.concatenate([box_lo, np.zeros(n_slack), *lowers])
+    upper = np.concatenate([box_hi, np.full(n_slack, _INF), *uppers])
+    return CondensedQP(P=P, q=q, A=np.vstack(blocks), lower=lower, upper=upper,
+                       clf_rows=clf_slice)
+
+
+def solve_sqp(
+    problem: HorizonProblem, warm: WarmStart | None, options: SQPOptions
+) -> MPCSolution:
+    """Solve the horizon problem by SQP (real-time iteration with ``max_iterations = 1``).
+
+    Args:
+        problem: The horizon problem.
+        warm: The previous step's shifted plan, or ``None`` for a cold start (zero inputs,
+            ``cold_start_iterations`` iterations).
+        options: Iteration settings.
+
+    Returns:
+        The :class:`~formula_mpc.mpc.solution.MPCSolution`; ``status`` says whether the
+        plan came from the solver or is the fallback.
+    """
+    started = perf_counter()
+    n = problem.horizon_steps
+    if warm is not None and np.shape(warm.inputs) != (n, 2):
+        raise ValueError(f"warm start inputs must have shape ({n}, 2), got "
+                         f"{np.shape(warm.inputs)}")
+    if not problem.is_finite() or (warm is not None and not warm.is_finite()):
+        return fallback_solution(problem, None, SolveStatus.INVALID_INPUT, started,
+                                 perf_counter())
+
+    guess = np.zeros((n, 2)) if warm is None else np.asarray(warm.inputs, dtype=float)
+    inputs = project_inputs(problem.x0, guess, problem.u_lower, problem.u_upper,
+                            problem.v_lower, problem.v_upper, problem.dt)
+    multipliers = None
+    if problem.clf is not None:
+        multipliers = np.zeros(n)
+        if warm is not None and warm.multipliers is not None and len(warm.multipliers) == n:
+            multipliers = np.asarray(warm.multipliers, dtype=float)
+    budget = options.cold_start_iterations if warm is None else options.max_iterations
+
+    lin = terms.linearize(problem, inputs)
+    current = evaluate(problem, inputs, lin.states)
+    status = SolveStatus.ITERATION_LIMIT
+    iterations = qp_iterations = backtracks = 0
+    for iteration in range(budget):
+        qp = build_qp(problem, lin, multipliers, options.clf_curvature)
+        if not qp.is_finite():
+            return fallback_solution(problem, warm, SolveStatus.SOLVER_FAILED, started,
+                                     perf_counter(), iterations)
+        sense = np.zeros(len(qp.upper), dtype=np.int32)
+        z, _, exitflag, info = daqp.solve(qp.P, qp.q, qp.A, qp.upper, qp.lower, sense,
+                                          primal_tol=options.qp_tolerance)
+        iterations += 1
+        qp_iterations += int(info["iterations"])
+        if exitflag < 1 or not np.isfinite(z).all():
+            if iteration == 0:
+                return fallback_solution(problem, warm, SolveStatus.SOLVER_FAILED, started,
+                                         perf_counter(), iterations)
+            break
+        step = z[: 2 * n].reshape(n, 2)
+        if problem.clf is not None:
+            lam = np.asarray(info["lam"])[len(qp.q) + qp.clf_rows.start:
+                                          len(qp.q) + qp.clf_rows.stop]
+            multipliers = np.maximum(lam, 0.0)
+
+        alpha = 1.0
+        trial_inputs = np.clip(inputs + step, problem.u_lower, problem.u_upper)
+        trial = evaluate(problem, trial_inputs)
+        if options.line_search:
+            threshold = current.cost + 1e-12 * (1.0 + abs(current.cost))
+            halvings = 0
+            while trial.cost > threshold and halvings < options.max_backtracks:
+                alpha *= 0.5
+                halvings += 1
+                trial_inputs = np.clip(inputs + alpha * step, problem.u_lower, problem.u_upper)
+                trial = evaluate(problem, trial_inputs)
+            backtracks += halvings
+            if trial.cost > threshold:  # no decrease along the step: keep the iterate
+                break
+        inputs, current = trial_inputs, trial
+        if alpha * float(np.abs(step).max(initial=0.0)) <= options.step_tolerance:
+            status = SolveStatus.CONVERGED
+            break
+        if iteration + 1 < budget:
+            lin = terms.linearize(problem, inputs)
+
+    return MPCSolution(
+        u=inputs[0].copy(),
+        inputs=inputs,
+        states=current.states,
+        status=status,
+        evaluation=current,
+        iterations=iterations,
+        solve_time=perf_counter() - started,
+        warm_start=shift(inputs, multipliers),
+        info={"qp_iterations": float(qp_iterations), "backtracks": float(backtracks)},
+    )

@@ -1,0 +1,131 @@
+"""Linearised terms of the horizon problem, as plain data (objective ``(P, q)``, rows ``(A, b)``).
+
+Every function linearises one part of :class:`~formula_mpc.mpc.problem.HorizonProblem`
+around an input sequence ``u`` in the condensed step ``du`` (the states are eliminated
+through the sensitivities ``S[k] = d x_k / d u`` of ``model.py``). ``sqp.py`` stacks them
+into one dense QP; nothing here knows the solver.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formula_mpc.mpc.model import rollout_with_sensitivities
+from formula_mpc.mpc.problem import HorizonProblem
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Linearization:
+    """Rollout of ``u`` and its sensitivities.
+
+    Attributes:
+        inputs: The linearisation point ``u``, shape ``(H, 2)``.
+        states: ``x_0 .. x_H``, shape ``(H + 1, 4)``.
+        sens: ``S[k] = d x_k / d u``, shape ``(H + 1, 4, 2 H)``.
+        err: ``x_k - x_ref_k``, shape ``(H + 1, 4)``.
+    """
+
+    inputs: Array
+    states: Array
+    sens: Array
+    err: Array
+
+
+def linearize(problem: HorizonProblem, inputs: Array) -> Linearization:
+    """Roll ``inputs`` out and differentiate (analytic RK4 sensitivities)."""
+    states, sens = rollout_with_sensitivities(problem.x0, inputs, problem.dt)
+    return Linearization(inputs=inputs, states=states, sens=sens, err=states - problem.x_ref)
+
+
+def effort_objective(problem: HorizonProblem, lin: Linearization) -> tuple[Array, Array]:
+    """``sum_k (u_k + du_k)^T R (u_k + du_k) dt`` as ``(diag(P), q)``, each ``(2 H,)``."""
+    r = np.tile(problem.input_weights, problem.horizon_steps) * (2.0 * problem.dt)
+    return r, r * lin.inputs.reshape(-1)
+
+
+def tracking_objective(problem: HorizonProblem, lin: Linearization) -> tuple[Array, Array]:
+    """Gauss-Newton model of ``sum_{k>=1} e_k^T Q_k e_k``: ``P = 2 S^T Q S``, ``q = 2 S^T Q e``.
+
+    Returns:
+        ``(P, q)`` of shapes ``(2 H, 2 H)`` and ``(2 H,)``.
+    """
+    root = np.sqrt(problem.tracking_weights)  # (H, 4)
+    weighted = (lin.sens[1:] * root[:, :, None]).reshape(-1, lin.sens.shape[-1])
+    residual = (lin.err[1:] * root).reshape(-1)
+    return 2.0 * weighted.T @ weighted, 2.0 * weighted.T @ residual
+
+
+def clf_rows(problem: HorizonProblem, lin: Linearization) -> tuple[Array, Array]:
+    """Linearised CLF rows (paper eq. 3): ``J_k du - delta_k <= -(V_{k+1} - decay V_k)``.
+
+    ``J_k = 2 e_{k+1}^T W S_{k+1} - decay 2 e_k^T W S_k`` (``S_0 = 0``).
+
+    Returns:
+        ``(J, b)``: row Jacobians ``(H, 2 H)`` and right-hand sides ``(H,)``.
+    """
+    clf = problem.clf
+    assert clf is not None
+    we = lin.err * clf.error_weights  # (H + 1, 4)
+    lyap = (we * lin.err).sum(-1)
+    grad = 2.0 * np.einsum("ki,kij->kj", we, lin.sens)  # d V_k / d u, (H + 1, 2 H)
+    jac = grad[1:] - clf.decay * grad[:-1]
+    return jac, -(lyap[1:] - clf.decay * lyap[:-1])
+
+
+def clf_curvature(problem: HorizonProblem, lin: Linearization, multipliers: Array) -> Array:
+    """Curvature of the active CLF rows: ``sum_k mu_k 2 S_{k+1}^T W S_{k+1}``, ``(2 H, 2 H)``.
+
+    This is the positive Gauss-Newton part of the rows' Lagrangian Hessian (SPEC "Solver
+    notes"); without it the full-step iteration oscillates, because the CLF rows are
+    almost always slack-active with large multipliers. The ``- decay mu_k 2 S_k^T W S_k``
+    part is left out so that the QP stays convex.
+    """
+    clf = problem.clf
+    assert clf is not None
+    mu = np.maximum(multipliers, 0.0)
+    root = np.sqrt(2.0 * mu[:, None] * clf.error_weights)  # (H, 4)
+    weighted = (lin.sens[1:] * root[:, :, None]).reshape(-1, lin.sens.shape[-1])
+    return weighted.T @ weighted
+
+
+def cbf_rows(problem: HorizonProblem, lin: Linearization) -> tuple[Array, Array]:
+    """Linearised discrete CBF rows: ``J_kj du - sigma_k <= h_j(p_{k+1}) - decay_j h_j(p_k)``.
+
+    With ``h_j(p) = ||p - c_j||^2 - r_j^2`` and ``grad h_j = 2 (p - c_j)``,
+    ``J_kj = -(grad h_j(p_{k+1}) S^p_{k+1} - decay_j grad h_j(p_k) S^p_k)``. Rows are ordered
+    step-major (row ``k m + j``).
+
+    Returns:
+        ``(J, b)``: row Jacobians ``(H m, 2 H)`` and right-hand sides ``(H m,)``.
+    """
+    cbf = problem.cbf
+    assert cbf is not None
+    diff = lin.states[:, None, :2] - cbf.centers  # (H + 1, m, 2)
+    barrier = (diff * diff).sum(-1) - cbf.radii**2  # (H + 1, m)
+    grad = 2.0 * np.einsum("kmi,kij->kmj", diff, lin.sens[:, :2])  # (H + 1, m, 2 H)
+    jac = -(grad[1:] - cbf.decay[:, None] * grad[:-1])
+    rhs = barrier[1:] - cbf.decay * barrier[:-1]
+    return jac.reshape(-1, jac.shape[-1]), rhs.reshape(-1)
+
+
+def speed_rows(problem: HorizonProblem, lin: Linearization) -> tuple[Array, Array, Array]:
+    """Speed band ``v_lower - v_k <= S^v_k du <= v_upper - v_k`` for ``k = 1..H`` (exact).
+
+    Returns:
+        ``(J, lower, upper)`` of shapes ``(H, 2 H)``, ``(H,)``, ``(H,)``.
+    """
+    v = lin.states[1:, 3]
+    return lin.sens[1:, 3], problem.v_lower - v, problem.v_upper - v
+
+
+def input_box(problem: HorizonProblem, lin: Linearization) -> tuple[Array, Array]:
+    """Simple bounds of the step: ``u_lower - u <= du <= u_upper - u``, each ``(2 H,)``."""
+    return (
+        (problem.u_lower - lin.inputs).reshape(-1),
+        (problem.u_upper - lin.inputs).reshape(-1),
+    )

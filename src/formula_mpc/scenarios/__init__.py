@@ -1,0 +1,64 @@
+"""Scenarios: validated data loaded from YAML files; obstacle layouts are functions of a seed.
+
+Example:
+    >>> from formula_mpc.scenarios import load_scenario
+    >>> scenario = load_scenario("paper-4", seed=3)
+    >>> scenario.start_states().shape
+    (5, 4)
+"""
+
+from formula_mpc.scenarios.generators import (
+    LAYOUTS,
+    corridor_clearance,
+    corridor_clutter,
+    resolve_scenario,
+    rigid_sweep_clearance,
+)
+from formula_mpc.scenarios.registry import (
+    SCENARIOS,
+    ScenarioEntry,
+    load_scenario,
+    parse_scenario_yaml,
+    read_scenario,
+    read_scenario_file,
+    scenario_descriptions,
+    scenario_names,
+    scenario_to_yaml,
+)
+from formula_mpc.scenarios.schema import (
+    CorridorClutterLayout,
+    Obstacle,
+    RobotEntry,
+    RobotLimits,
+    Scenario,
+    ScenarioError,
+    Workspace,
+    format_validation_error,
+    scenario_from_dict,
+)
+
+__all__ = [
+    "LAYOUTS",
+    "SCENARIOS",
+    "CorridorClutterLayout",
+    "Obstacle",
+    "RobotEntry",
+    "RobotLimits",
+    "Scenario",
+    "ScenarioEntry",
+    "ScenarioError",
+    "Workspace",
+    "corridor_clearance",
+    "corridor_clutter",
+    "format_validation_error",
+    "load_scenario",
+    "parse_scenario_yaml",
+    "read_scenario",
+    "read_scenario_file",
+    "resolve_scenario",
+    "rigid_sweep_clearance",
+    "scenario_descriptions",
+    "scenario_from_dict",
+    "scenario_names",
+    "scenario_to_yaml",
+]

@@ -1,0 +1,252 @@
+"""Seeded obstacle layouts and scenario resolution (SPEC part 8).
+
+A layout generator is a pure function ``(scenario, layout, seed) -> obstacles`` with its
+own ``numpy.random.default_rng(seed)``: the same seed gives the same obstacles on every
+machine. :func:`resolve_scenario` runs the scenario's generator, appends the obstacles to
+the explicit ones, writes every follower's start explicitly and validates the result.
+
+``corridor-clutter`` (the paper's experiments, IV-A). Let the leader's straight path run
+from its start to its goal. The generator keeps a corridor of half-width
+``corridor_half_width`` around that path free of obstacle surfaces, so a compressed
+formation can always pass; it places ``edge_count`` obstacles just outside the corridor,
+alternating sides and staggered along the path, whose surfaces lie ``edge_gap`` beyond
+the corridor edge: the followers' slot lines run through them, so the team must
+compress and re-expand. Then ``clutter_count`` obstacles go anywhere else. Every
+obstacle keeps ``start_clearance`` from each robot's start footprint, ``goal_clearance``
+from each robot's footprint in formation at the goal, and a gap of at least
+``2 radius + 2 safety_distance + gap_margin`` to every other obstacle and to the walls:
+one robot fits through every gap with the safety distance on both sides, so the inflated
+obstacles are disjoint and free space has no closed pocket. Placement is rejection
+sampling with ``max_tries`` attempts per obstacle; coordinates are rounded to 1 mm
+before they are checked.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from types import MappingProxyType
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formula_mpc.formation import rotation
+from formula_mpc.scenarios.schema import (
+    Layout,
+    Scenario,
+    ScenarioError,
+    scenario_from_dict,
+)
+
+Array = NDArray[np.float64]
+
+LayoutGenerator = Callable[[Scenario, Layout, int], Array]
+"""``(scenario, layout, seed) -> obstacles`` of shape ``(M, 3)`` rows ``[x, y, r]`` [m]."""
+
+DEFAULT_SEED = 0
+"""Layout seed used when none is given."""
+
+_DECIMALS = 3
+"""Generated coordinates and radii are rounded to this many decimals of a metre (1 mm)."""
+
+
+def leader_path(scenario: Scenario) -> tuple[Array, Array]:
+    """Start and goal position of the single leader's straight path, each ``(2,)`` [m].
+
+    Raises:
+        ScenarioError: unless the scenario has exactly one leader.
+    """
+    leaders = [i for i, role in enumerate(scenario.roles()) if role == "leader"]
+    if len(leaders) != 1:
+        raise ScenarioError(
+            f"{scenario.name}: a leader path needs exactly one leader, found {len(leaders)}"
+        )
+    goal = scenario.goals()[leaders[0]]
+    assert goal is not None  # leaders have goals (validated)
+    return scenario.start_states()[leaders[0], :2], goal
+
+
+def segment_distance(points: Array, start: Array, end: Array) -> Array:
+    """Distance from points ``(..., 2)`` to the segment ``start``-``end`` [m]; shape ``(...)``."""
+    points = np.asarray(points, dtype=float)
+    axis = end - start
+    length_sq = float(axis @ axis)
+    t = np.zeros(points.shape[:-1]) if length_sq == 0 else ((points - start) @ axis) / length_sq
+    nearest = start + np.clip(t, 0.0, 1.0)[..., None] * axis
+    return np.linalg.norm(points - nearest, axis=-1)
+
+
+def corridor_clearance(scenario: Scenario) -> Array:
+    """Surface distance of each obstacle to the leader's straight path, shape ``(M,)`` [m]."""
+    start, goal = leader_path(scenario)
+    obstacles = scenario.obstacle_array()
+    return segment_distance(obstacles[:, :2], start, goal) - obstacles[:, 2]
+
+
+def goal_footprint(scenario: Scenario) -> Array:
+    """Robot positions with the formation in its slots at the leader's goal, ``(N, 2)`` [m]."""
+    start, goal = leader_path(scenario)
+    heading = float(np.arctan2(*(goal - start)[::-1]))
+    return goal + scenario.slots() @ rotation(np.asarray(heading)).T
+
+
+def rigid_sweep_clearance(scenario: Scenario, step: float = 0.01) -> Array:
+    """Least obstacle clearance of each robot in an ideal rigid formation on the leader's path.
+
+    The leader slides along its straight path from start to goal in steps of ``step``;
+    every robot sits exactly in its slot, rotated to the path heading (a purely geometric
+    stand-in for an unfiltered formation controller). Negative values mean the footprint
+    intersects an obstacle.
+
+    Args:
+        scenario: A resolved scenario with one leader.
+        step: Spacing of the leader positions along the path [m].
+
+    Returns:
+        Minimum over the sweep of the surface distance to the nearest obstacle, shape
+        ``(N,)`` [m]; ``inf`` when there are no obstacles.
+    """
+    start, goal = leader_path(scenario)
+    obstacles = scenario.obstacle_array()
+    if not len(obstacles):
+        return np.full(scenario.n_robots, np.inf)
+    length = float(np.linalg.norm(goal - start))
+    direction = (goal - start) / length
+    offsets = scenario.slots() @ rotation(np.asarray(np.arctan2(direction[1], direction[0]))).T
+    arcs = np.linspace(0.0, length, max(2, int(np.ceil(length / step)) + 1))
+    leader = start + arcs[:, None] * direction  # (K, 2)
+    positions = leader[:, None, :] + offsets[None, :, :]  # (K, N, 2)
+    centre = np.linalg.norm(positions[:, :, None, :] - obstacles[None, None, :, :2], axis=-1)
+    surface = centre - obstacles[None, None, :, 2] - scenario.robot.radius
+    return surface.min(axis=(0, 2))
+
+
+def corridor_clutter(scenario: Scenario, layout: Layout, seed: int) -> Array:
+    """Obstacles of the ``corridor-clutter`` layout (module docstring), for one seed.
+
+    Args:
+        scenario: The scenario (one leader; its existing obstacles are respected).
+        layout: Generator parameters.
+        seed: Seed of ``numpy.random.default_rng``.
+
+    Returns:
+        The generated obstacles only, shape ``(edge_count + clutter_count, 3)`` rows
+        ``[x, y, r]`` [m].
+
+    Raises:
+        ScenarioError: when the corridor is narrower than one robot with its safety
+            distance, or an obstacle cannot be placed within ``max_tries`` attempts.
+    """
+    rng = np.random.default_rng(seed)
+    start, goal = leader_path(scenario)
+    radius = scenario.robot.radius
+    ws = scenario.workspace
+    half_width = layout.corridor_half_width
+    where = f"{scenario.name}: layout (corridor-clutter, seed {seed})"
+    if half_width < radius + scenario.safety_distance:
+        raise ScenarioError(
+            f"{where}: corridor_half_width {half_width} m is below radius + safety_distance "
+            f"= {radius + scenario.safety_distance} m, no robot fits"
+        )
+    min_gap = 2.0 * radius + 2.0 * scenario.safety_distance + layout.gap_margin
+    starts = scenario.start_states()[:, :2]
+    goals = goal_footprint(scenario)
+    length = float(np.linalg.norm(goal - start))
+    direction = (goal - start) / length
+    normal = np.array([-direction[1], direction[0]])
+    placed = [tuple(row) for row in scenario.obstacle_array()]
+
+    def admissible(centre: Array, r: float) -> bool:
+        lo = np.array([ws.x_min, ws.y_min]) + r + min_gap
+        hi = np.array([ws.x_max, ws.y_max]) - r - min_gap
+        if np.any(centre < lo) or np.any(centre > hi):
+            return False
+        if float(segment_distance(centre, start, goal)) - r < half_width:
+            return False
+        if np.min(np.linalg.norm(starts - centre, axis=1)) - r - radius < layout.start_clearance:
+            return False
+        if np.min(np.linalg.norm(goals - centre, axis=1)) - r - radius < layout.goal_clearance:
+            return False
+        if placed:
+            others = np.array(placed)
+            gaps = np.linalg.norm(others[:, :2] - centre, axis=1) - others[:, 2] - r
+            if np.min(gaps) < min_gap:
+                return False
+        return True
+
+    def place(draw: Callable[[], tuple[Array, float]], what: str) -> None:
+        for _ in range(layout.max_tries):
+            centre, r = draw()
+            centre = np.round(centre, _DECIMALS)
+            r = round(r, _DECIMALS)
+            if admissible(centre, r):
+                placed.append((float(centre[0]), float(centre[1]), float(r)))
+                return
+        raise ScenarioError(
+            f"{where}: could not place {what} in {layout.max_tries} tries; lower the count "
+            "or the radii"
+        )
+
+    # Edge obstacles: arc slots between the start and goal footprints, alternating sides.
+    arc_lo = float(np.max((starts - start) @ direction)) + radius + layout.start_clearance
+    arc_hi = float(np.min((goals - start) @ direction)) - radius - layout.goal_clearance
+    if layout.edge_count and arc_hi <= arc_lo:
+        raise ScenarioError(f"{where}: no room for edge obstacles between the start and goal zones")
+    spacing = (arc_hi - arc_lo) / max(layout.edge_count, 1)
+    first_side = 1.0 if rng.random() < 0.5 else -1.0
+    for k in range(layout.edge_count):
+        side = first_side * (-1.0) ** k
+        seg_lo = arc_lo + k * spacing
+
+        def draw_edge(side: float = side, seg_lo: float = seg_lo) -> tuple[Array, float]:
+            r = float(rng.uniform(*layout.edge_radius))
+            gap = float(rng.uniform(*layout.edge_gap))
+            arc = float(rng.uniform(seg_lo, seg_lo + spacing))
+            return start + arc * direction + side * (half_width + gap + r) * normal, r
+
+        place(draw_edge, f"edge obstacle {k + 1} of {layout.edge_count}")
+
+    def draw_clutter() -> tuple[Array, float]:
+        r = float(rng.uniform(*layout.clutter_radius))
+        inset = r + min_gap
+        x = float(rng.uniform(ws.x_min + inset, max(ws.x_max - inset, ws.x_min + inset)))
+        y = float(rng.uniform(ws.y_min + inset, max(ws.y_max - inset, ws.y_min + inset)))
+        return np.array([x, y]), r
+
+    for k in range(layout.clutter_count):
+        place(draw_clutter, f"clutter obstacle {k + 1} of {layout.clutter_count}")
+    n_given = len(scenario.obstacles)
+    return np.array(placed[n_given:], dtype=float).reshape(-1, 3)
+
+
+LAYOUTS: Mapping[str, LayoutGenerator] = MappingProxyType({"corridor-clutter": corridor_clutter})
+"""Layout ``kind`` -> generator."""
+
+
+def resolve_scenario(scenario: Scenario, seed: int | None = None) -> Scenario:
+    """Generate the layout's obstacles and make every start explicit.
+
+    Args:
+        scenario: A validated scenario, possibly with a ``layout``.
+        seed: Layout seed (default :data:`DEFAULT_SEED` when there is a layout); recorded
+            in the result either way.
+
+    Returns:
+        A scenario with explicit ``[px, py, theta, v]`` starts, the generated obstacles
+        appended, ``layout = None`` and ``seed`` set; validated again as a whole.
+
+    Raises:
+        ScenarioError: if generation fails or the result is invalid.
+    """
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
+        raise ScenarioError(f"{scenario.name}: seed must be a non-negative integer, got {seed!r}")
+    obstacles = scenario.obstacle_array()
+    if scenario.layout is not None:
+        seed = DEFAULT_SEED if seed is None else seed
+        generated = LAYOUTS[scenario.layout.kind](scenario, scenario.layout, seed)
+        obstacles = np.concatenate([obstacles, generated])
+    document = scenario.model_dump(mode="json", exclude_none=True, exclude={"layout"})
+    for entry, state in zip(document["robots"], scenario.start_states(), strict=True):
+        entry["start"] = [float(v) for v in state]
+    document["obstacles"] = [{"x": float(x), "y": float(y), "r": float(r)} for x, y, r in obstacles]
+    document["seed"] = seed
+    return scenario_from_dict(document, source=scenario.name)

@@ -1,0 +1,523 @@
+"""The scenario data model and its cross-field validation (SPEC part 8).
+
+A scenario is plain data: the workspace, simulation settings, robot limits, the team
+(roles, starts, goals, formation slots and the communication graph), circular obstacles
+and optionally a seeded ``layout`` that generates more obstacles
+(:mod:`formula_mpc.scenarios.generators`). Every model is a frozen pydantic model that
+rejects unknown keys; every number must be finite. Defaults of the simulation settings and
+robot limits come from :class:`formula_mpc.config.SimConfig` and
+:class:`formula_mpc.config.RobotParams`, so a file states only what it changes.
+
+Errors never escape as multi-line pydantic reports: :func:`scenario_from_dict` raises
+:class:`ScenarioError` with a one-line message that names the file, the field and the
+problem, for example ``paper-4.yaml: robots.2.slot: Field required``.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal, Self
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError, model_validator
+from pydantic_core import PydanticCustomError
+
+from formula_mpc.config import RobotParams, SimConfig
+from formula_mpc.formation import Formation, rotation
+
+Array = NDArray[np.float64]
+
+MAX_STEPS = 1_000_000
+"""Most simulation steps (duration / dt) a scenario may ask for."""
+MAX_ROBOTS = 512
+"""Most robots in one scenario (the validation checks every pair)."""
+MAX_OBSTACLES = 10_000
+"""Most obstacles in one scenario."""
+
+_SIM = SimConfig()
+_ROBOT = RobotParams()
+
+Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+"""A finite real number; ints are accepted, strings and booleans are not."""
+Positive = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0)]
+"""A finite number > 0."""
+NonNegative = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0)]
+"""A finite number >= 0."""
+Name = Annotated[str, Field(strict=True, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
+"""A short identifier: letters, digits, ``_ . -``; at most 64 characters."""
+Count = Annotated[int, Field(strict=True, ge=0, le=MAX_OBSTACLES)]
+"""A non-negative count."""
+
+
+class ScenarioError(ValueError):
+    """An invalid scenario file or definition; the message is one line."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(" ".join(str(message).split()))
+
+
+def _invalid(message: str) -> PydanticCustomError:
+    """A validation error whose message is ``message`` verbatim (field path first)."""
+    return PydanticCustomError("scenario_invalid", "{detail}", {"detail": message})
+
+
+def format_validation_error(exc: ValidationError, source: str) -> str:
+    """One line from a pydantic error: source, dotted location and message of the first error.
+
+    Args:
+        exc: The validation error.
+        source: What was validated, usually the file name (``paper-4.yaml``).
+
+    Returns:
+        For example ``paper-4.yaml: robots.2.slot: Field required (+1 more)``.
+    """
+    errors = exc.errors(include_url=False, include_input=False)
+    if not errors:
+        return f"{source}: invalid scenario"
+    first = errors[0]
+    location = ".".join(str(part) for part in first["loc"])
+    message = " ".join(str(first["msg"]).split())
+    line = f"{source}: {location}: {message}" if location else f"{source}: {message}"
+    if len(errors) > 1:
+        line += f" (+{len(errors) - 1} more)"
+    return line
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Workspace(_Frozen):
+    """Axis-aligned rectangle the robots must stay in; its edges are walls."""
+
+    x_min: Finite
+    """Left wall [m]."""
+    x_max: Finite
+    """Right wall [m]."""
+    y_min: Finite
+    """Bottom wall [m]."""
+    y_max: Finite
+    """Top wall [m]."""
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Self:
+        for lo, hi in (("x_min", "x_max"), ("y_min", "y_max")):
+            if not getattr(self, lo) < getattr(self, hi):
+                raise _invalid(f"{lo} must be below {hi}")
+        return self
+
+    def contains(self, point: Array, margin: float = 0.0) -> bool:
+        """Whether ``point`` (shape ``(2,)``) is at least ``margin`` inside every wall [m]."""
+        x, y = float(point[0]), float(point[1])
+        return (
+            self.x_min + margin <= x <= self.x_max - margin
+            and self.y_min + margin <= y <= self.y_max - margin
+        )
+
+
+class RobotLimits(_Frozen):
+    """Geometry and actuation limits shared by the team; mirrors :class:`RobotParams`."""
+
+    radius: Finite = _ROBOT.radius
+    """Footprint radius [m]."""
+    v_min: Finite = _ROBOT.v_min
+    """Lowest forward speed [m/s]."""
+    v_max: Finite = _ROBOT.v_max
+    """Highest forward speed [m/s]."""
+    a_min: Finite = _ROBOT.a_min
+    """Strongest braking acceleration [m/s^2]."""
+    a_max: Finite = _ROBOT.a_max
+    """Strongest forward acceleration [m/s^2]."""
+    omega_min: Finite = _ROBOT.omega_min
+    """Fastest clockwise turn rate [rad/s]."""
+    omega_max: Finite = _ROBOT.omega_max
+    """Fastest counter-clockwise turn rate [rad/s]."""
+
+    @model_validator(mode="after")
+    def _physical(self) -> Self:
+        try:
+            self.to_params()
+        except ValueError as exc:
+            raise _invalid(str(exc)) from None
+        return self
+
+    def to_params(self) -> RobotParams:
+        """The limits as the library's :class:`RobotParams` (validated there)."""
+        return RobotParams(**self.model_dump())
+
+
+class RobotEntry(_Frozen):
+    """One robot of the team."""
+
+    name: Name
+    """Unique name, used in messages and plots."""
+    role: Literal["leader", "follower"]
+    """A leader tracks its straight path to ``goal``; a follower keeps its ``slot``."""
+    start: tuple[Finite, ...] | None = None
+    """``[px, py, theta]`` or ``[px, py, theta, v]`` [m, m, rad, m/s]; ``v`` defaults to 0.
+    Required for leaders; a follower's default is its slot around the leader's start,
+    with the leader's heading and ``v = 0``."""
+    goal: tuple[Finite, Finite] | None = None
+    """End of a leader's straight path, ``[px, py]`` [m]; followers have none."""
+    slot: tuple[Finite, Finite] | None = None
+    """Desired position relative to the leader in the leader's body frame, ``[forward,
+    left]`` [m]; required for followers, the origin (or omitted) for the leader."""
+    hears_leader: StrictBool = False
+    """Whether this follower receives the leader's state (paper ``s_i``)."""
+    neighbors: tuple[Name, ...] = ()
+    """Robots whose states this follower receives (paper ``c_ij = 1``)."""
+
+    @model_validator(mode="after")
+    def _start_length(self) -> Self:
+        if self.start is not None and len(self.start) not in (3, 4):
+            raise _invalid(
+                f"start: expected [px, py, theta] or [px, py, theta, v], got {len(self.start)} "
+                "numbers"
+            )
+        return self
+
+
+class Obstacle(_Frozen):
+    """A circular obstacle."""
+
+    x: Finite
+    """Centre abscissa [m]."""
+    y: Finite
+    """Centre ordinate [m]."""
+    r: Positive
+    """Radius [m]."""
+
+
+class CorridorClutterLayout(_Frozen):
+    """Seeded obstacles around a free corridor on the leader's straight path.
+
+    See :func:`formula_mpc.scenarios.generators.corridor_clutter`. Distances between
+    obstacles and walls are surface to surface.
+    """
+
+    kind: Literal["corridor-clutter"]
+    """Generator name."""
+    corridor_half_width: Positive
+    """No obstacle surface lies closer than this to the leader's path [m]."""
+    edge_count: Count
+    """Obstacles placed just outside the corridor, alternating sides along the path."""
+    edge_gap: tuple[NonNegative, NonNegative] = (0.0, 0.4)
+    """Range of an edge obstacle's surface distance beyond the corridor edge [m]."""
+    edge_radius: tuple[Positive, Positive] = (0.15, 0.35)
+    """Range of the edge obstacles' radii [m]."""
+    clutter_count: Count = 0
+    """Obstacles placed uniformly anywhere else."""
+    clutter_radius: tuple[Positive, Positive] = (0.15, 0.35)
+    """Range of the clutter obstacles' radii [m]."""
+    start_clearance: NonNegative = 0.6
+    """Least distance from an obstacle to any robot's start footprint [m]."""
+    goal_clearance: NonNegative = 0.6
+    """Least distance from an obstacle to any robot's footprint in formation at the goal [m]."""
+    gap_margin: NonNegative = 0.05
+    """Obstacle-obstacle and obstacle-wall gaps are at least
+    ``2 radius + 2 safety_distance + gap_margin``, so a robot fits through every gap [m]."""
+    max_tries: Annotated[int, Field(strict=True, ge=1, le=1_000_000)] = 2000
+    """Rejection-sampling attempts per obstacle before the generator gives up."""
+
+    @model_validator(mode="after")
+    def _ranges(self) -> Self:
+        for field in ("edge_gap", "edge_radius", "clutter_radius"):
+            lo, hi = getattr(self, field)
+            if lo > hi:
+                raise _invalid(f"{field}: range [{lo}, {hi}] has min above max")
+        return self
+
+
+Layout = CorridorClutterLayout
+"""Every layout kind (a discriminated union on ``kind`` once there are several)."""
+
+
+class Scenario(_Frozen):
+    """A complete scenario: world, team, obstacles and settings.
+
+    Build one with :func:`formula_mpc.scenarios.load_scenario` (registered name or file),
+    which also runs the ``layout`` generator; the result has explicit follower starts,
+    explicit obstacles, ``layout = None`` and the ``seed`` recorded.
+    """
+
+    name: Name
+    """Scenario name (a registered scenario's name equals its registry key)."""
+    description: str = ""
+    """One line for listings."""
+    workspace: Workspace
+    """Walls [m]."""
+    dt: Positive = _SIM.dt
+    """Control and integration step [s]."""
+    duration: Positive = _SIM.duration
+    """Simulated time [s]."""
+    goal_tolerance: Positive = _SIM.goal_tolerance
+    """A robot has reached its goal within this distance [m]."""
+    safety_distance: NonNegative = _SIM.safety_distance
+    """Required surface-to-surface clearance s [m]."""
+    sensing_radius: Positive = _SIM.sensing_radius
+    """Perception range, surface distance [m]."""
+    robot: RobotLimits = RobotLimits()
+    """Limits shared by every robot."""
+    robots: tuple[RobotEntry, ...] = Field(min_length=1, max_length=MAX_ROBOTS)
+    """The team; the order fixes robot indices everywhere."""
+    obstacles: tuple[Obstacle, ...] = Field(default=(), max_length=MAX_OBSTACLES)
+    """Circular obstacles (generated ones are appended by the layout)."""
+    layout: Layout | None = None
+    """Optional seeded obstacle generator; ``None`` once resolved."""
+    seed: Annotated[int, Field(strict=True, ge=0)] | None = None
+    """Seed the layout was generated with (recorded, ignored without a layout)."""
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Self:
+        _check_steps(self)
+        _check_team(self)
+        _check_geometry(self)
+        return self
+
+    # -- accessors ------------------------------------------------------------------
+
+    @property
+    def n_robots(self) -> int:
+        """Number of robots ``N``."""
+        return len(self.robots)
+
+    def names(self) -> tuple[str, ...]:
+        """Robot names in index order."""
+        return tuple(r.name for r in self.robots)
+
+    def roles(self) -> tuple[str, ...]:
+        """``"leader"`` or ``"follower"`` per robot."""
+        return tuple(r.role for r in self.robots)
+
+    def robot_params(self) -> RobotParams:
+        """The team's radius and limits."""
+        return self.robot.to_params()
+
+    def sim_config(self) -> SimConfig:
+        """Step, duration, goal tolerance, safety distance and sensing radius."""
+        return SimConfig(
+            dt=self.dt,
+            duration=self.duration,
+            goal_tolerance=self.goal_tolerance,
+            safety_distance=self.safety_distance,
+            sensing_radius=self.sensing_radius,
+        )
+
+    def start_states(self) -> Array:
+        """Start states ``[px, py, theta, v]``, shape ``(N, 4)``, follower defaults resolved."""
+        return _start_states(self.robots)
+
+    def goals(self) -> list[Array | None]:
+        """Goal position, shape ``(2,)`` [m], per robot; ``None`` for followers."""
+        return [None if r.goal is None else np.array(r.goal, dtype=float) for r in self.robots]
+
+    def obstacle_array(self) -> Array:
+        """Obstacles as rows ``[x, y, r]``, shape ``(M, 3)`` [m]."""
+        return np.array([[o.x, o.y, o.r] for o in self.obstacles], dtype=float).reshape(-1, 3)
+
+    def slots(self) -> Array:
+        """Formation slots in the leader's body frame, shape ``(N, 2)``; zeros for leaders [m]."""
+        return np.array(
+            [(0.0, 0.0) if r.slot is None else r.slot for r in self.robots], dtype=float
+        ).reshape(-1, 2)
+
+    def formation(self) -> Formation | None:
+        """The formation over robot indices, or ``None`` when there are no followers.
+
+        With followers there is exactly one leader and every robot is a member.
+        """
+        roles = self.roles()
+        if "follower" not in roles:
+            return None
+        index = {r.name: i for i, r in enumerate(self.robots)}
+        return Formation(
+            slots=self.slots(),
+            leader=roles.index("leader"),
+            neighbors=tuple(tuple(index[n] for n in r.neighbors) for r in self.robots),
+            hears_leader=tuple(r.hears_leader for r in self.robots),
+            members=(True,) * self.n_robots,
+        )
+
+    def to_yaml_dict(self) -> dict[str, Any]:
+        """The scenario as plain Python data, fully resolved, for ``scenario.yaml``.
+
+        Starts are explicit ``[px, py, theta, v]``, every setting is written, ``seed`` is
+        recorded, and ``Scenario.model_validate`` of the result equals a resolved scenario.
+
+        Raises:
+            ScenarioError: if the layout has not been generated yet (use ``load_scenario``).
+        """
+        if self.layout is not None:
+            raise ScenarioError(
+                f"{self.name}: layout {self.layout.kind!r} is not resolved; build the scenario "
+                "with load_scenario(..., seed=...) before writing it"
+            )
+        document = self.model_dump(mode="json", exclude_none=True, exclude={"layout"})
+        starts = self.start_states()
+        for entry, start in zip(document["robots"], starts, strict=True):
+            entry["start"] = [float(v) for v in start]
+        document["seed"] = self.seed
+        return document
+
+
+# -- cross-field checks (run by Scenario's validator) -------------------------------
+
+
+def _start_states(robots: tuple[RobotEntry, ...]) -> Array:
+    """Start states with defaults: v = 0, followers in slot around the leader's start."""
+    starts = np.zeros((len(robots), 4))
+    leader_start = next(
+        (np.array(r.start, dtype=float) for r in robots if r.role == "leader" and r.start), None
+    )
+    for i, r in enumerate(robots):
+        if r.start is not None:
+            starts[i, : len(r.start)] = r.start
+        elif leader_start is not None and r.slot is not None:
+            theta = float(leader_start[2])
+            starts[i, :2] = leader_start[:2] + rotation(np.asarray(theta)) @ np.array(r.slot)
+            starts[i, 2] = theta
+    return starts
+
+
+def _check_steps(s: Scenario) -> None:
+    steps = s.duration / s.dt
+    if steps < 1.0 - 1e-9:
+        raise _invalid(f"duration: {s.duration} s is shorter than one step dt = {s.dt} s")
+    if steps > MAX_STEPS:
+        raise _invalid(
+            f"duration: {s.duration} s / dt {s.dt} s = {steps:.3g} steps exceeds {MAX_STEPS}"
+        )
+
+
+def _check_team(s: Scenario) -> None:
+    robots = s.robots
+    seen: set[str] = set()
+    for r in robots:
+        if r.name in seen:
+            raise _invalid(f"robots: names must be unique, {r.name!r} appears twice")
+        seen.add(r.name)
+    roles = [r.role for r in robots]
+    leaders = [i for i, role in enumerate(roles) if role == "leader"]
+    has_followers = "follower" in roles
+    if not leaders:
+        raise _invalid("robots: the team needs a leader")
+    if has_followers and len(leaders) != 1:
+        names = ", ".join(repr(robots[i].name) for i in leaders)
+        raise _invalid(f"robots: a team with followers needs exactly one leader, found {names}")
+    for i, r in enumerate(robots):
+        where = f"robots.{i}"
+        if r.role == "leader":
+            if r.goal is None:
+                raise _invalid(f"{where}.goal: leader {r.name!r} needs a goal")
+            if r.start is None:
+                raise _invalid(f"{where}.start: leader {r.name!r} needs a start")
+            if r.slot is not None and any(v != 0.0 for v in r.slot):
+                raise _invalid(f"{where}.slot: the leader's slot is the origin, got {list(r.slot)}")
+            if r.neighbors:
+                raise _invalid(f"{where}.neighbors: leader {r.name!r} follows its path, not robots")
+            if r.hears_leader:
+                raise _invalid(f"{where}.hears_leader: only followers hear the leader")
+            continue
+        if r.goal is not None:
+            raise _invalid(f"{where}.goal: follower {r.name!r} must not have a goal")
+        if r.slot is None:
+            raise _invalid(f"{where}.slot: follower {r.name!r} needs a slot")
+        if len(set(r.neighbors)) != len(r.neighbors):
+            raise _invalid(f"{where}.neighbors: {list(r.neighbors)} lists a robot twice")
+        for n in r.neighbors:
+            if n == r.name:
+                raise _invalid(f"{where}.neighbors: follower {r.name!r} lists itself")
+            if n not in seen:
+                raise _invalid(f"{where}.neighbors: unknown robot {n!r}")
+        if not r.neighbors and not r.hears_leader:
+            raise _invalid(
+                f"{where}: follower {r.name!r} hears nobody; give it neighbors or hears_leader"
+            )
+    if has_followers:
+        _check_anchored(robots, leaders[0])
+
+
+def _check_anchored(robots: tuple[RobotEntry, ...], leader: int) -> None:
+    """Every follower must reach the leader through the robots it hears."""
+    index = {r.name: i for i, r in enumerate(robots)}
+    heard = [
+        {index[n] for n in r.neighbors} | ({leader} if r.hears_leader else set()) for r in robots
+    ]
+    anchored = {leader}
+    changed = True
+    while changed:
+        changed = False
+        for i in range(len(robots)):
+            if i not in anchored and heard[i] & anchored:
+                anchored.add(i)
+                changed = True
+    for i, r in enumerate(robots):
+        if i not in anchored:
+            raise _invalid(
+                f"robots.{i}.neighbors: follower {r.name!r} has no chain of heard robots to the "
+                f"leader {robots[leader].name!r}"
+            )
+
+
+def _check_geometry(s: Scenario) -> None:
+    radius = s.robot.radius
+    clearance = s.safety_distance
+    ws = s.workspace
+    for i, o in enumerate(s.obstacles):
+        if not ws.contains(np.array([o.x, o.y])):
+            raise _invalid(f"obstacles.{i}: centre ({o.x}, {o.y}) lies outside the workspace")
+    starts = _start_states(s.robots)
+    for i, r in enumerate(s.robots):
+        what = "start" if r.start is not None else "start (default: leader start + slot)"
+        if not ws.contains(starts[i], margin=radius):
+            raise _invalid(
+                f"robots.{i}.start: {what} ({starts[i, 0]:.3f}, {starts[i, 1]:.3f}) of "
+                f"{r.name!r} puts its footprint outside the workspace"
+            )
+        if r.goal is not None and not ws.contains(np.array(r.goal), margin=radius):
+            raise _invalid(
+                f"robots.{i}.goal: goal {list(r.goal)} of {r.name!r} puts its footprint outside "
+                "the workspace"
+            )
+    positions = starts[:, :2]
+    centre = np.linalg.norm(positions[:, None, :] - positions[None, :, :], axis=-1)
+    np.fill_diagonal(centre, np.inf)
+    need = 2.0 * radius + clearance
+    if np.any(centre < need):
+        i, j = sorted(np.unravel_index(int(np.argmin(centre)), centre.shape))
+        raise _invalid(
+            f"robots.{j}.start: {s.robots[j].name!r} overlaps {s.robots[i].name!r}: centre "
+            f"distance {centre[i, j]:.3f} m < 2 radius + safety_distance = {need:.3f} m"
+        )
+    obstacles = s.obstacle_array()
+    if len(obstacles):
+        surface = (
+            np.linalg.norm(positions[:, None, :] - obstacles[None, :, :2], axis=-1)
+            - obstacles[None, :, 2]
+            - radius
+        )
+        if np.any(surface < clearance):
+            i, k = np.unravel_index(int(np.argmin(surface)), surface.shape)
+            raise _invalid(
+                f"robots.{i}.start: {s.robots[i].name!r} is {surface[i, k]:.3f} m from "
+                f"obstacles.{k}, below safety_distance {clearance} m"
+            )
+
+
+# -- validation entry point --------------------------------------------------------
+
+
+def scenario_from_dict(data: Any, source: str = "<scenario>") -> Scenario:
+    """Validate plain data as a :class:`Scenario`.
+
+    Raises:
+        ScenarioError: with a one-line message naming ``source`` and the field.
+    """
+    if not isinstance(data, dict):
+        raise ScenarioError(
+            f"{source}: top level must be a mapping of scenario fields, got {type(data).__name__}"
+        )
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as exc:
+        raise ScenarioError(format_validation_error(exc, source)) from None

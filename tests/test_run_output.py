@@ -1,0 +1,138 @@
+"""The run folder: contract files, recomputable metrics, dynamics obeyed, atomic writes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from formula_mpc.cli import main
+from formula_mpc.dynamics import Unicycle
+from formula_mpc.metrics import compute_metrics
+from formula_mpc.run import run
+from formula_mpc.run_output import CSV_COLUMNS, read_trajectory_csv, write_atomic
+from formula_mpc.scenarios import Scenario
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("run")
+    assert main(["run", "--scenario", "paper-8", "--controller", "clf-cbf-qp", "--seed", "3",
+                 "--out", str(out), "--quiet"]) == 0
+    return out
+
+
+def _load(run_dir: Path) -> tuple[Scenario, dict]:
+    document = yaml.safe_load((run_dir / "scenario.yaml").read_text())
+    controller = document.pop("controller")
+    return Scenario.model_validate(document), controller
+
+
+def test_run_writes_the_three_contract_files_and_two_pictures(run_dir: Path) -> None:
+    for name in ("scenario.yaml", "trajectory.csv", "metrics.json", "trajectory.png",
+                 "formation_error.png"):
+        assert (run_dir / name).stat().st_size > 0, name
+    header = (run_dir / "trajectory.csv").read_text().splitlines()[0].split(",")
+    assert tuple(header) == CSV_COLUMNS
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    for key in ("safety_rate", "avg_formation_error", "avg_min_distance", "min_distance",
+                "collisions", "goal_reached", "steps", "filter_infeasible",
+                "control_time_ms_median"):
+        assert key in metrics
+    assert not list(run_dir.glob(".*.tmp"))
+
+
+def test_scenario_yaml_records_controller_and_every_parameter(run_dir: Path) -> None:
+    scenario, controller = _load(run_dir)
+    assert controller["name"] == "clf-cbf-qp"
+    assert {"clf", "leader", "safety"} <= set(controller["params"])
+    assert controller["params"]["safety"]["alpha1"] > 0
+    assert scenario.seed == 3
+    assert len(scenario.obstacle_array()) > 0
+
+
+def test_metrics_match_an_independent_recomputation_from_the_csv(run_dir: Path) -> None:
+    scenario, _ = _load(run_dir)
+    stored = json.loads((run_dir / "metrics.json").read_text())
+    trajectory = read_trajectory_csv(run_dir / "trajectory.csv")
+    assert compute_metrics(trajectory, scenario) == stored
+
+    # Independent, loop-based recomputation of the headline metrics.
+    radius = scenario.robot_params().radius
+    s = scenario.sim_config().safety_distance
+    obstacles = scenario.obstacle_array()
+    d_min = []
+    for x in trajectory.states:
+        d = [np.hypot(*(x[i, :2] - x[j, :2])) - 2 * radius
+             for i in range(len(x)) for j in range(i + 1, len(x))]
+        d += [np.hypot(*(x[i, :2] - o[:2])) - radius - o[2] for i in range(len(x)) for o in obstacles]
+        d_min.append(min(d))
+    d_min = np.array(d_min)
+    assert stored["safety_rate"] == pytest.approx(np.mean(d_min >= s - 1e-9), abs=1e-12)
+    assert stored["min_distance"] == pytest.approx(d_min.min(), abs=1e-12)
+    assert stored["avg_min_distance"] == pytest.approx(d_min.mean(), abs=1e-12)
+    assert stored["collisions"] == int(np.sum(d_min < 0))
+    assert stored["steps"] == len(trajectory.states) - 1
+    assert stored["filter_infeasible"] == int(np.sum(trajectory.filter_status == 3))
+
+
+def test_recorded_trajectory_obeys_the_dynamics_and_every_bound(run_dir: Path) -> None:
+    scenario, _ = _load(run_dir)
+    trajectory = read_trajectory_csv(run_dir / "trajectory.csv")
+    model = Unicycle(scenario.robot_params())
+    dt = scenario.sim_config().dt
+    x, u = trajectory.states, trajectory.inputs
+    lower, upper = model.input_bounds(x[:-1], dt)
+    assert np.all(u >= lower - 1e-12) and np.all(u <= upper + 1e-12)
+    p = scenario.robot_params()
+    assert np.all(x[:, :, 3] >= p.v_min - 1e-12) and np.all(x[:, :, 3] <= p.v_max + 1e-12)
+    np.testing.assert_allclose(model.step(x[:-1], u, dt), x[1:], atol=1e-12)
+    np.testing.assert_allclose(np.diff(trajectory.times), dt, atol=1e-12)
+
+
+def test_atomic_write_leaves_the_old_file_when_interrupted(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    target = tmp_path / "metrics.json"
+    write_atomic(target, "old")
+
+    def interrupted(fd: int) -> None:
+        raise KeyboardInterrupt  # killed after the bytes were written, before the rename
+
+    monkeypatch.setattr("formula_mpc.run_output.os.fsync", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        write_atomic(target, "new and half-written")
+    assert target.read_text() == "old"
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_same_seed_gives_the_same_trajectory() -> None:
+    a = run("paper-4", "clf-cbf-qp", seed=5).trajectory
+    b = run("paper-4", "clf-cbf-qp", seed=5).trajectory
+    np.testing.assert_array_equal(a.states, b.states)
+    c = run("paper-4", "clf-cbf-qp", seed=6).trajectory
+    assert a.states.shape != c.states.shape or not np.array_equal(a.states, c.states)
+
+
+def test_cli_reports_a_bad_scenario_in_one_line_with_exit_code_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: x\nrobots: 3\nbogus: 1\n")
+    assert main(["run", "--scenario", str(bad), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("formula: error:") and "\n" not in err
+    assert main(["run", "--scenario", "no-such", "--out", str(tmp_path / "o")]) == 2
+    assert main(["run", "--controller", "no-such", "--out", str(tmp_path / "o")]) == 2
+
+
+def test_cli_lists_scenarios_and_controllers(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["scenarios"]) == 0
+    listed = capsys.readouterr().out
+    for name in ("paper-2", "paper-4", "paper-8", "intersection"):
+        assert name in listed
+    assert main(["controllers"]) == 0
+    assert "clf-cbf-qp" in capsys.readouterr().out
