@@ -12,7 +12,7 @@ from formula_mpc.simulate import perceive, simulate
 
 def _with_extra_obstacle(scenario, obstacle):
     document = scenario.to_yaml_dict()
-    document["obstacles"] = [*document["obstacles"], dict(zip(("x", "y", "r"), obstacle))]
+    document["obstacles"] = [*document["obstacles"], dict(zip(("x", "y", "r"), obstacle, strict=True))]
     return type(scenario).model_validate(document)
 
 
@@ -57,12 +57,22 @@ def test_a_follower_ignores_robots_it_neither_hears_nor_sees() -> None:
 
     def observe(x: np.ndarray) -> Observation:
         seen, others, radii = perceive(follower, x, 0.1, scenario.obstacle_array(), 1.5)
-        return Observation(t=0.0, state=x[follower], source_states=x[list(spec.sources)],
-                           source_plans=None, obstacles=seen, others=others,
-                           others_radius=radii, frame_heading=float(x[formation.leader, 2]))
+        return Observation(
+            t=0.0,
+            state=x[follower],
+            source_states=x[list(spec.sources)],
+            source_plans=None,
+            obstacles=seen,
+            others=others,
+            others_radius=radii,
+            frame_heading=float(x[formation.leader, 2]),
+        )
 
-    strangers = [j for j in range(len(states))
-                 if j not in spec.sources and j != follower and j != formation.leader]
+    strangers = [
+        j
+        for j in range(len(states))
+        if j not in spec.sources and j != follower and j != formation.leader
+    ]
     assert strangers
     far, farther = states.copy(), states.copy()
     far[strangers, :2] += 30.0  # out of sensing range in both versions, different states
@@ -75,7 +85,9 @@ def test_a_follower_ignores_robots_it_neither_hears_nor_sees() -> None:
 
 @pytest.mark.parametrize("scenario_name", scenario_names())
 @pytest.mark.parametrize("method", controller_names())
-def test_every_method_runs_every_scenario_deterministically(scenario_name: str, method: str) -> None:
+def test_every_method_runs_every_scenario_deterministically(
+    scenario_name: str, method: str
+) -> None:
     scenario = load_scenario(scenario_name, seed=2)
     short = type(scenario).model_validate({**scenario.to_yaml_dict(), "duration": 1.0})
     controller = make_controller(method, short.robot_params(), short.sim_config())

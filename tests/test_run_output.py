@@ -20,27 +20,55 @@ from formula_mpc.scenarios import Scenario
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("run")
-    assert main(["run", "--scenario", "paper-8", "--controller", "clf-cbf-qp", "--seed", "3",
-                 "--out", str(out), "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "--scenario",
+                "paper-8",
+                "--controller",
+                "clf-cbf-qp",
+                "--seed",
+                "3",
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     return out
 
 
 def _load(run_dir: Path) -> tuple[Scenario, dict]:
-    document = yaml.safe_load((run_dir / "scenario.yaml").read_text())
-    controller = document.pop("controller")
-    return Scenario.model_validate(document), controller
+    scenario = Scenario.model_validate(yaml.safe_load((run_dir / "scenario.yaml").read_text()))
+    assert scenario.controller is not None
+    return scenario, scenario.controller.model_dump()
 
 
 def test_run_writes_the_three_contract_files_and_two_pictures(run_dir: Path) -> None:
-    for name in ("scenario.yaml", "trajectory.csv", "metrics.json", "trajectory.png",
-                 "formation_error.png"):
+    for name in (
+        "scenario.yaml",
+        "trajectory.csv",
+        "metrics.json",
+        "trajectory.png",
+        "formation_error.png",
+    ):
         assert (run_dir / name).stat().st_size > 0, name
     header = (run_dir / "trajectory.csv").read_text().splitlines()[0].split(",")
     assert tuple(header) == CSV_COLUMNS
     metrics = json.loads((run_dir / "metrics.json").read_text())
-    for key in ("safety_rate", "avg_formation_error", "avg_min_distance", "min_distance",
-                "collisions", "goal_reached", "steps", "filter_infeasible",
-                "control_time_ms_median"):
+    for key in (
+        "safety_rate",
+        "avg_formation_error",
+        "avg_min_distance",
+        "min_distance",
+        "collisions",
+        "goal_reached",
+        "steps",
+        "filter_infeasible",
+        "control_time_ms_median",
+    ):
         assert key in metrics
     assert not list(run_dir.glob(".*.tmp"))
 
@@ -66,9 +94,14 @@ def test_metrics_match_an_independent_recomputation_from_the_csv(run_dir: Path) 
     obstacles = scenario.obstacle_array()
     d_min = []
     for x in trajectory.states:
-        d = [np.hypot(*(x[i, :2] - x[j, :2])) - 2 * radius
-             for i in range(len(x)) for j in range(i + 1, len(x))]
-        d += [np.hypot(*(x[i, :2] - o[:2])) - radius - o[2] for i in range(len(x)) for o in obstacles]
+        d = [
+            np.hypot(*(x[i, :2] - x[j, :2])) - 2 * radius
+            for i in range(len(x))
+            for j in range(i + 1, len(x))
+        ]
+        d += [
+            np.hypot(*(x[i, :2] - o[:2])) - radius - o[2] for i in range(len(x)) for o in obstacles
+        ]
         d_min.append(min(d))
     d_min = np.array(d_min)
     assert stored["safety_rate"] == pytest.approx(np.mean(d_min >= s - 1e-9), abs=1e-12)
@@ -136,3 +169,13 @@ def test_cli_lists_scenarios_and_controllers(capsys: pytest.CaptureFixture[str])
         assert name in listed
     assert main(["controllers"]) == 0
     assert "clf-cbf-qp" in capsys.readouterr().out
+
+
+def test_a_run_folder_scenario_replays_the_same_run(run_dir: Path, tmp_path: Path) -> None:
+    replay = run(run_dir / "scenario.yaml", out=tmp_path / "replay", plots=False)
+    assert replay.controller == "clf-cbf-qp"
+    original = read_trajectory_csv(run_dir / "trajectory.csv")
+    np.testing.assert_array_equal(replay.trajectory.states, original.states)
+    assert (tmp_path / "replay" / "scenario.yaml").read_text() == (
+        run_dir / "scenario.yaml"
+    ).read_text()

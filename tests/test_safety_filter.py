@@ -51,12 +51,22 @@ def _second_derivative_by_finite_differences(state, u, circle, eps=1e-4):
 def test_cbf_row_is_the_exact_second_time_derivative_of_h() -> None:
     # The row encodes h_ddot + k1 h_dot + k0 h = A u - b/share; compare with the flow.
     for _ in range(10):
-        state = np.array([*RNG.uniform(-1, 1, 2), RNG.uniform(-np.pi, np.pi), RNG.uniform(0.1, 1.0)])
+        state = np.array(
+            [*RNG.uniform(-1, 1, 2), RNG.uniform(-np.pi, np.pi), RNG.uniform(0.1, 1.0)]
+        )
         circle = np.array([*RNG.uniform(-1, 1, 2), 0.2])
         u = RNG.normal(size=2)
         values = BARRIER.evaluate(state[None, :2], circle[None])
-        A, b = cbf_rows(state, values.h, values.grad, values.hess, np.zeros((1, 2)),
-                        np.ones(1), alpha1=0.0, alpha2=0.0)
+        A, b = cbf_rows(
+            state,
+            values.h,
+            values.grad,
+            values.hess,
+            np.zeros((1, 2)),
+            np.ones(1),
+            alpha1=0.0,
+            alpha2=0.0,
+        )
         h_ddot = (A @ u - b)[0]
         expected = _second_derivative_by_finite_differences(state, u, circle)
         np.testing.assert_allclose(h_ddot, expected, rtol=1e-3, atol=1e-4)
@@ -81,12 +91,18 @@ def test_filter_brakes_in_front_of_a_close_obstacle() -> None:
 
 @settings(max_examples=200, deadline=None)
 @given(
-    px=st.floats(-1, 1), py=st.floats(-1, 1), theta=st.floats(-np.pi, np.pi),
-    v=st.floats(0, 0.5), a_ref=st.floats(-3, 3), w_ref=st.floats(-5, 5),
-    n_obs=st.integers(1, 6), seed=st.integers(0, 10_000),
+    px=st.floats(-1, 1),
+    py=st.floats(-1, 1),
+    theta=st.floats(-np.pi, np.pi),
+    v=st.floats(0, 0.5),
+    a_ref=st.floats(-3, 3),
+    w_ref=st.floats(-5, 5),
+    n_obs=st.integers(1, 6),
+    seed=st.integers(0, 10_000),
 )
-def test_certified_input_satisfies_every_row_and_the_box(px, py, theta, v, a_ref, w_ref, n_obs,
-                                                         seed) -> None:
+def test_certified_input_satisfies_every_row_and_the_box(
+    px, py, theta, v, a_ref, w_ref, n_obs, seed
+) -> None:
     rng = np.random.default_rng(seed)
     state = np.array([px, py, theta, v])
     obstacles = np.column_stack([rng.uniform(-2.5, 2.5, (n_obs, 2)), rng.uniform(0.1, 0.4, n_obs)])
@@ -109,8 +125,9 @@ def test_filter_is_optimal_against_a_brute_force_grid() -> None:
     result = FILTER.certify(state, u_ref, obstacles, np.zeros((0, 4)), np.zeros(0))
     A, b = FILTER.rows(state, obstacles, np.zeros((0, 4)), np.zeros(0))
     lower, upper = FILTER.dynamics.input_bounds(state, FILTER.dt)
-    grid = np.stack(np.meshgrid(np.linspace(lower[0], upper[0], 401),
-                                np.linspace(lower[1], upper[1], 401)), -1).reshape(-1, 2)
+    grid = np.stack(
+        np.meshgrid(np.linspace(lower[0], upper[0], 401), np.linspace(lower[1], upper[1], 401)), -1
+    ).reshape(-1, 2)
     feasible = grid[np.all(grid @ A.T >= b, axis=1)]
     w = np.array([1.0, FILTER.config.input_weight_omega])
     best = np.min(((feasible - u_ref) ** 2 * w).sum(1))

@@ -48,7 +48,7 @@ def _parse_params(text: str | None) -> dict[str, object]:
     except json.JSONDecodeError as exc:
         raise ValueError(f"--params is not valid JSON: {exc.msg} at column {exc.colno}") from exc
     if not isinstance(params, dict):
-        raise ValueError("--params must be a JSON object, e.g. '{\"safety\": {\"alpha1\": 1.5}}'")
+        raise ValueError('--params must be a JSON object, e.g. \'{"safety": {"alpha1": 1.5}}\'')
     return params
 
 
@@ -60,12 +60,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
         args.controller,
         seed=args.seed,
         out=Path(args.out),
-        params=_parse_params(args.params),
+        params=_parse_params(args.params) if args.params else None,
         plots=not args.no_plots,
         progress=not args.quiet,
     )
     scenario = result.scenario
-    print(f"{scenario.name} (seed {scenario.seed}) with {args.controller}:")
+    print(f"{scenario.name} (seed {scenario.seed}) with {result.controller}:")
     print(metrics_table(result.metrics))
     print(f"wrote {', '.join(sorted(result.paths))} to {args.out}")
     return 0
@@ -99,14 +99,22 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p_run = sub.add_parser("run", help="simulate one scenario with one method and write its folder")
-    p_run.add_argument("--scenario", default="paper-4",
-                       help="registered name (see `formula scenarios`) or a YAML file")
-    p_run.add_argument("--controller", default="clf-cbf-qp",
-                       help="method name (see `formula controllers`)")
+    p_run.add_argument(
+        "--scenario",
+        default="paper-4",
+        help="registered name (see `formula scenarios`) or a YAML file",
+    )
+    p_run.add_argument(
+        "--controller",
+        default=None,
+        help="method name (see `formula controllers`); default: the one "
+        "recorded in a run's scenario.yaml, else clf-cbf-qp",
+    )
     p_run.add_argument("--seed", type=int, default=0, help="layout seed of a generated scenario")
     p_run.add_argument("--out", default="runs/demo", help="output folder")
-    p_run.add_argument("--params", default=None,
-                       help="JSON object of method parameter overrides by group")
+    p_run.add_argument(
+        "--params", default=None, help="JSON object of method parameter overrides by group"
+    )
     p_run.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p_run.add_argument("--quiet", action="store_true", help="no progress bar")
     p_run.set_defaults(func=_cmd_run)

@@ -243,8 +243,8 @@ class MPCCBFConfig:
     The horizon problem, discretised with the simulator's RK4 step ``dt``::
 
         min  sum_k (e_{k+1}^T Q e_{k+1} + u_k^T R u_k) dt  (last stage times terminal_weight)
-             + sum_k (slack_weight sigma_k + slack_quadratic_weight sigma_k^2)
-        s.t. h_j(x_{k+1}) >= (1 - gamma_j) h_j(x_k) - sigma_k,  sigma_k >= 0,
+             + sum_kj (slack_weight sigma_kj + slack_quadratic_weight sigma_kj^2)
+        s.t. h_j(x_{k+1}) >= (1 - gamma_j) h_j(x_k) - sigma_kj,  sigma_kj >= 0,
              v_min <= v_k <= v_max,  u_min <= u_k <= u_max,
 
     with ``h_j = ||p - c_j||^2 - (R_rob + R_j + s + margin)^2`` for every perceived obstacle
@@ -272,9 +272,9 @@ class MPCCBFConfig:
     margin: float = 0.02
     """Clearance kept beyond the safety distance s in every barrier [m]."""
     slack_weight: float = 1.0e4
-    """Linear penalty on each step's CBF slack ``sigma_k`` [1/m^2]."""
+    """Linear penalty on each CBF row's slack ``sigma_kj`` [1/m^2]."""
     slack_quadratic_weight: float = 1.0e4
-    """Quadratic penalty on each step's CBF slack [1/m^4]."""
+    """Quadratic penalty on each CBF row's slack [1/m^4]."""
     max_iterations: int = 1
     """SQP iterations per warm-started solve (1 = real-time iteration) [1]."""
     cold_start_iterations: int = 20

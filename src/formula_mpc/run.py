@@ -12,6 +12,8 @@ from formula_mpc.run_output import write_run
 from formula_mpc.scenarios import Scenario, load_scenario
 from formula_mpc.simulate import Trajectory, simulate
 
+DEFAULT_CONTROLLER = "clf-cbf-qp"
+
 
 @dataclass(frozen=True)
 class RunResult:
@@ -19,12 +21,14 @@ class RunResult:
 
     Attributes:
         scenario: The resolved scenario.
+        controller: Name of the method that ran.
         trajectory: The recorded trajectory.
         metrics: The contents of ``metrics.json``.
         paths: Written files by name (empty when nothing was written).
     """
 
     scenario: Scenario
+    controller: str
     trajectory: Trajectory
     metrics: dict[str, Any]
     paths: dict[str, Path]
@@ -32,7 +36,7 @@ class RunResult:
 
 def run(
     scenario: str | Path | Scenario,
-    controller: str,
+    controller: str | None = None,
     *,
     seed: int | None = None,
     out: Path | None = None,
@@ -44,10 +48,13 @@ def run(
 
     Args:
         scenario: A registered name, a YAML path, or a resolved scenario.
-        controller: A registered method name (see ``formula_mpc.controllers``).
+        controller: A registered method name (see ``formula_mpc.controllers``); ``None``
+            replays the method recorded in the scenario (a run's ``scenario.yaml``), or
+            uses ``clf-cbf-qp``.
         seed: Layout seed for generated scenarios (default 0).
         out: Run folder; nothing is written when ``None``.
-        params: Overrides of the method's configuration.
+        params: Overrides of the method's configuration; ``None`` takes the recorded
+            parameters when the recorded method is the one that runs.
         plots: Also write ``trajectory.png`` and ``formation_error.png``.
         progress: Show a progress bar.
 
@@ -55,6 +62,11 @@ def run(
         The scenario, trajectory, metrics and written paths.
     """
     resolved = scenario if isinstance(scenario, Scenario) else load_scenario(scenario, seed=seed)
+    recorded = resolved.controller
+    if controller is None:
+        controller = recorded.name if recorded is not None else DEFAULT_CONTROLLER
+    if params is None:
+        params = recorded.params if recorded is not None and recorded.name == controller else {}
     method = make_controller(controller, resolved.robot_params(), resolved.sim_config(), params)
     trajectory = simulate(resolved, method, progress=progress)
     metrics = compute_metrics(trajectory, resolved)
@@ -68,4 +80,10 @@ def run(
         paths.update(
             write_run(Path(out), resolved, controller, method.parameters(), trajectory, metrics)
         )
-    return RunResult(scenario=resolved, trajectory=trajectory, metrics=metrics, paths=paths)
+    return RunResult(
+        scenario=resolved,
+        controller=controller,
+        trajectory=trajectory,
+        metrics=metrics,
+        paths=paths,
+    )

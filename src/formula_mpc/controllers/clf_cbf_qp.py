@@ -37,7 +37,7 @@ from formula_mpc.config import (
     config_from_dict,
     config_to_dict,
 )
-from formula_mpc.controllers.base import FilterStatus, Observation, RobotSpec, StepInfo
+from formula_mpc.controllers.base import Observation, RobotSpec, StepInfo
 from formula_mpc.dynamics import Unicycle, wrap_angle
 from formula_mpc.formation import nominal_state
 from formula_mpc.reference import leader_nominal
@@ -151,7 +151,10 @@ class ClfCbfQp:
 
     def parameters(self) -> dict[str, Any]:
         """Every parameter of the method, for ``scenario.yaml``."""
-        out: dict[str, Any] = {"clf": config_to_dict(self.clf), "leader": config_to_dict(self.leader)}
+        out: dict[str, Any] = {
+            "clf": config_to_dict(self.clf),
+            "leader": config_to_dict(self.leader),
+        }
         if self.safety is not None:
             out["safety"] = config_to_dict(self.safety)
         return out

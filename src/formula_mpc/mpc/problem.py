@@ -1,13 +1,13 @@
 """The horizon problem as data: MPC-CLF (paper eq. 3) and the MPC-CBF baseline (IV-B ii).
 
-One robot, horizon ``H``, decision ``u_0 .. u_{H-1}`` and one slack per step and row
-family. Both methods are instances of one problem::
+One robot, horizon ``H``, decision ``u_0 .. u_{H-1}`` and one slack per soft row (per step
+for the CLF, per step and circle for the CBF). Both methods are instances of one problem::
 
     min   sum_k u_k^T R u_k dt + sum_{k=1}^H (x_k - x_ref_k)^T Q_k (x_k - x_ref_k)
-          + sum_k (w1 delta_k + w2 delta_k^2) + sum_k (w1' sigma_k + w2' sigma_k^2)
+          + sum_k (w1 delta_k + w2 delta_k^2) + sum_kj (w1' sigma_kj + w2' sigma_kj^2)
     s.t.  x_{k+1} = RK4(x_k, u_k, dt)                                   (model.py)
           V(e_{k+1}) <= (1 - beta dt) V(e_k) + delta_k,  delta_k >= 0      (CLF rows)
-          h_j(p_{k+1}) >= (1 - gamma_j) h_j(p_k) - sigma_k, sigma_k >= 0   (CBF rows)
+          h_j(p_{k+1}) >= (1 - gamma_j) h_j(p_k) - sigma_kj, sigma_kj >= 0 (CBF rows)
           v_lower_k <= v_k <= v_upper_k (k = 1..H),   u_lower <= u_k <= u_upper.
 
 MPC-CLF (paper eq. 3, SPEC part 3) has ``R = I``, ``Q = 0`` and the CLF rows, with
@@ -22,7 +22,7 @@ x_ref_k`` equals the wrapped heading error ``wrap(theta_k - theta_hat_k)`` at th
 start's prediction; the problem is then smooth and both solvers see the same one.
 
 Slacks: for a given input sequence the optimal slacks are
-``delta_k = max(0, V(e_{k+1}) - (1 - beta dt) V(e_k))`` (and the like for ``sigma_k``), so
+``delta_k = max(0, V(e_{k+1}) - (1 - beta dt) V(e_k))`` (and the like for ``sigma_kj``), so
 the cost of any input sequence, with those slacks, is the exact-penalty merit function.
 """
 
@@ -59,14 +59,14 @@ class ClfRows:
 
 @dataclass(frozen=True)
 class CbfRows:
-    """Softened discrete CBF rows ``h_j(p_{k+1}) >= decay_j h_j(p_k) - sigma_k``.
+    """Softened discrete CBF rows ``h_j(p_{k+1}) >= decay_j h_j(p_k) - sigma_kj``.
 
     Attributes:
         centers: Circle centres along the horizon, shape ``(H + 1, m, 2)`` [m].
         radii: Keep-out radii ``R_rob + R_j + s + margin``, shape ``(H + 1, m)`` [m].
         decay: ``1 - gamma_j`` per circle, shape ``(m,)`` [1].
-        slack_weight: Linear penalty on each step's slack ``sigma_k`` [1/m^2].
-        slack_quadratic_weight: Quadratic penalty on each ``sigma_k`` [1/m^4].
+        slack_weight: Linear penalty on each row's slack ``sigma_kj`` [1/m^2].
+        slack_quadratic_weight: Quadratic penalty on each ``sigma_kj`` [1/m^4].
     """
 
     centers: Array
@@ -167,8 +167,8 @@ class Evaluation:
         tracking_cost: ``sum e^T Q e`` [1].
         clf_slack: Slack each CLF row needs, ``delta_k``, shape ``(H,)``; zeros without
             CLF rows.
-        cbf_slack: Slack each step's CBF rows need, ``sigma_k``, shape ``(H,)`` [m^2];
-            zeros without CBF rows.
+        cbf_slack: Slack each CBF row needs, ``sigma_kj``, shape ``(H, m)`` [m^2]; shape
+            ``(H, 0)`` without CBF rows.
         input_violation: Largest excursion of an input outside its box [m/s^2, rad/s].
         speed_violation: Largest excursion of a predicted speed outside its band [m/s].
     """
@@ -228,7 +228,7 @@ def evaluate(problem: HorizonProblem, inputs: Array, states: Array | None = None
     tracking = float((err * err * problem.tracking_weights).sum())
     slack_cost = 0.0
     clf_slack = np.zeros(n)
-    cbf_slack = np.zeros(n)
+    cbf_slack = np.zeros((n, 0))
     if problem.clf is not None:
         clf_slack = np.maximum(clf_excess(problem, states), 0.0)
         slack_cost += float(
@@ -236,10 +236,10 @@ def evaluate(problem: HorizonProblem, inputs: Array, states: Array | None = None
             + problem.clf.slack_quadratic_weight * (clf_slack @ clf_slack)
         )
     if problem.cbf is not None and problem.cbf.n_circles:
-        cbf_slack = np.maximum(cbf_excess(problem, states).max(axis=1), 0.0)
+        cbf_slack = np.maximum(cbf_excess(problem, states), 0.0)
         slack_cost += float(
             problem.cbf.slack_weight * cbf_slack.sum()
-            + problem.cbf.slack_quadratic_weight * (cbf_slack @ cbf_slack)
+            + problem.cbf.slack_quadratic_weight * (cbf_slack * cbf_slack).sum()
         )
     input_violation = float(
         max(np.max(inputs - problem.u_upper), np.max(problem.u_lower - inputs), 0.0)

@@ -87,7 +87,7 @@ def _structure(problem: HorizonProblem) -> _Structure:
 def _build(structure: _Structure, tolerance: float, max_iterations: int) -> _Compiled:
     ca = _import_casadi()
     n, m = structure.horizon, structure.circles
-    n_slack = n * (structure.clf + (m > 0))
+    n_slack = n * structure.clf + n * m
     w = ca.SX.sym("w", 2 * n + n_slack)
     count = 4 + 4 * (n + 1) + 1 + 2 + 4 * n
     count += 7 if structure.clf else 0
@@ -133,14 +133,14 @@ def _build(structure: _Structure, tolerance: float, max_iterations: int) -> _Com
     if m:
         centers = ca.reshape(take((n + 1) * m * 2), 2, (n + 1) * m)
         radii, cbf_decay, w1, w2 = take((n + 1) * m), take(m), take(1), take(1)
-        sigma = w[col:col + n]
-        col += n
+        sigma = w[col:col + n * m]
+        col += n * m
 
         def barrier(k: int, j: int) -> Any:
             c = centers[:, k * m + j]
             return ca.sumsqr(states[k][:2] - c) - radii[k * m + j] ** 2
 
-        rows += [cbf_decay[j] * barrier(k, j) - barrier(k + 1, j) - sigma[k]
+        rows += [cbf_decay[j] * barrier(k, j) - barrier(k + 1, j) - sigma[k * m + j]
                  for k in range(n) for j in range(m)]
         cost += w1 * ca.sum1(sigma) + w2 * ca.sumsqr(sigma)
     rows += [states[k + 1][3] for k in range(n)]
@@ -162,7 +162,7 @@ def _optimal_slacks(problem: HorizonProblem, states: Array) -> list[Array]:
     if problem.clf is not None:
         out.append(np.maximum(clf_excess(problem, states), 0.0))
     if problem.cbf is not None and problem.cbf.n_circles:
-        out.append(np.maximum(cbf_excess(problem, states).max(axis=1), 0.0))
+        out.append(np.maximum(cbf_excess(problem, states), 0.0).reshape(-1))
     return out
 
 
@@ -180,7 +180,7 @@ def _shift_duals(duals: dict[str, Any], problem: HorizonProblem) -> dict[str, Ar
 
     families = [1] * (problem.clf is not None)
     m = problem.cbf.n_circles if problem.cbf is not None else 0
-    var_blocks = [2, *families, *([1] if m else [])]
+    var_blocks = [2, *families, *([m] if m else [])]
     row_blocks = [*families, *([m] if m else []), 1]
     return {"lam_x0": shifted(np.asarray(duals["lam_x"]).ravel(), var_blocks),
             "lam_g0": shifted(np.asarray(duals["lam_g"]).ravel(), row_blocks)}

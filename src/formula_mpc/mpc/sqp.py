@@ -2,14 +2,16 @@
 
 Each iteration linearises the horizon problem around the current inputs (analytic RK4
 sensitivities, ``model.py``), stacks the terms of ``terms.py`` into one dense QP in the
-step ``z = (du, slacks)``::
+input step ``du``::
 
-    min  1/2 z^T P z + q^T z
-    s.t. u_lower - u <= du <= u_upper - u,  slacks >= 0           (simple bounds)
-         J_clf du - delta <= b_clf,  J_cbf du - sigma_k <= b_cbf   (soft rows)
+    min  1/2 du^T P du + q^T du + sum (w1 s + w2 s^2) over the soft rows' slacks s
+    s.t. u_lower - u <= du <= u_upper - u                          (simple bounds)
+         J_clf du - delta <= b_clf,  J_cbf du - sigma <= b_cbf     (soft rows, s >= 0)
          v_lower - v <= S^v du <= v_upper - v                      (speed rows)
 
-and solves it with daqp. ``P`` holds the effort, the Gauss-Newton tracking model and the
+and solves it with daqp, whose soft constraints carry exactly this slack penalty (so the
+slacks are no QP variables: 40 variables instead of 60 at H = 20, which halves the QP
+time). ``P`` holds the effort, the Gauss-Newton tracking model and the
 CLF rows' curvature weighted by the previous multipliers (SPEC "Solver notes": without
 that curvature the full-step iteration is unusable). An optional backtracking line search
 on the exact-penalty merit (the cost of :func:`~formula_mpc.mpc.problem.evaluate`) keeps
@@ -88,12 +90,19 @@ class SQPOptions:
 class CondensedQP:
     """The stacked QP in daqp's layout (simple bounds first in ``lower``/``upper``).
 
+    Soft rows carry their slack penalty ``w1 s + w2 s^2`` as daqp soft constraints (linear
+    weight ``w1``, reciprocal quadratic weight ``rho = 1 / (2 w2)``), so the slacks are
+    not variables of the QP: ``n = 2 H``.
+
     Attributes:
         P: Hessian, shape ``(n, n)``.
         q: Gradient, shape ``(n,)``.
         A: Row matrix, shape ``(r, n)``.
         lower: Lower bounds, shape ``(n + r,)``.
         upper: Upper bounds, shape ``(n + r,)``.
+        sense: daqp constraint types (0 hard, 8 soft), shape ``(n + r,)``.
+        soft_linear: Linear slack weight of each constraint, shape ``(n + r,)``.
+        soft_rho: Reciprocal quadratic slack weight of each constraint, shape ``(n + r,)``.
         clf_rows: Slice of the CLF rows in ``A``'s rows.
     """
 
@@ -102,24 +111,26 @@ class CondensedQP:
     A: Array
     lower: Array
     upper: Array
+    sense: NDArray[np.int32]
+    soft_linear: Array
+    soft_rho: Array
     clf_rows: slice
 
     def is_finite(self) -> bool:
         """Whether every entry is finite (bounds may be daqp's +-1e30)."""
-        return bool(
-            np.isfinite(self.P).all()
-            and np.isfinite(self.q).all()
-            and np.isfinite(self.A).all()
-            and np.isfinite(self.lower).all()
-            and np.isfinite(self.upper).all()
-        )
+        total = self.P.sum() + self.q.sum() + self.A.sum() + self.lower.sum() + self.upper.sum()
+        return bool(np.isfinite(total))
+
+
+_SOFT = 8
+"""daqp's sense flag of a soft constraint."""
 
 
 def build_qp(
     problem: HorizonProblem, lin: terms.Linearization, multipliers: Array | None,
     clf_curvature: bool,
 ) -> CondensedQP:
-    """Stack the linearised terms into one dense QP.
+    """Stack the linearised terms into one dense QP in the input step ``du``.
 
     Args:
         problem: The horizon problem.
@@ -132,65 +143,67 @@ def build_qp(
     """
     n = problem.horizon_steps
     nu = 2 * n
-    has_cbf = problem.cbf is not None and problem.cbf.n_circles > 0
-    n_var = nu + n * ((problem.clf is not None) + has_cbf)
-    P = np.zeros((n_var, n_var))
-    q = np.zeros(n_var)
-    diag = np.arange(n_var)
+    clf, cbf = problem.clf, problem.cbf
+    m = cbf.n_circles if cbf is not None else 0
+    n_clf = n if clf is not None else 0
+    n_rows = n_clf + n * m + n
+    size = nu + n_rows
 
-    effort_diag, effort_grad = terms.effort_objective(problem, lin)
-    P[diag[:nu], diag[:nu]] = effort_diag
-    q[:nu] = effort_grad
+    effort_diag, q = terms.effort_objective(problem, lin)
+    P = np.diag(effort_diag)
     if problem.tracking_weights.any():
         p_track, q_track = terms.tracking_objective(problem, lin)
-        P[:nu, :nu] += p_track
-        q[:nu] += q_track
-
-    blocks: list[Array] = []
-    lowers: list[Array] = []
-    uppers: list[Array] = []
-    col = nu
-    clf_slice = slice(0, 0)
-    if problem.clf is not None:
-        jac, rhs = terms.clf_rows(problem, lin)
-        block = np.zeros((n, n_var))
-        block[:, :nu] = jac
-        block[np.arange(n), col + np.arange(n)] = -1.0
-        blocks.append(block)
-        lowers.append(np.full(n, -_INF))
-        uppers.append(rhs)
-        clf_slice = slice(0, n)
-        P[diag[col:col + n], diag[col:col + n]] = 2.0 * problem.clf.slack_quadratic_weight
-        q[col:col + n] = problem.clf.slack_weight
+        P += p_track
+        q = q + q_track
+    A = np.empty((n_rows, nu))
+    lower = np.empty(size)
+    upper = np.empty(size)
+    lower[:nu], upper[:nu] = terms.input_box(problem, lin)
+    sense = np.zeros(size, dtype=np.int32)
+    soft_linear = np.zeros(size)
+    soft_rho = np.ones(size)
+    row = 0
+    if clf is not None:
+        A[:n], upper[nu:nu + n] = terms.clf_rows(problem, lin)
+        lower[nu:nu + n] = -_INF
+        sense[nu:nu + n] = _SOFT
+        soft_linear[nu:nu + n] = clf.slack_weight
+        soft_rho[nu:nu + n] = 0.5 / clf.slack_quadratic_weight
         if clf_curvature and multipliers is not None:
-            P[:nu, :nu] += terms.clf_curvature(problem, lin, multipliers)
-        col += n
-    if has_cbf:
-        assert problem.cbf is not None
-        m = problem.cbf.n_circles
-        jac, rhs = terms.cbf_rows(problem, lin)
-        block = np.zeros((n * m, n_var))
-        block[:, :nu] = jac
-        block[np.arange(n * m), col + np.repeat(np.arange(n), m)] = -1.0
-        blocks.append(block)
-        lowers.append(np.full(n * m, -_INF))
-        uppers.append(rhs)
-        P[diag[col:col + n], diag[col:col + n]] = 2.0 * problem.cbf.slack_quadratic_weight
-        q[col:col + n] = problem.cbf.slack_weight
-        col += n
-    jac_v, lo_v, hi_v = terms.speed_rows(problem, lin)
-    block = np.zeros((n, n_var))
-    block[:, :nu] = jac_v
-    blocks.append(block)
-    lowers.append(lo_v)
-    uppers.append(hi_v)
+            P += terms.clf_curvature(problem, lin, multipliers)
+        row = n
+    if m:
+        assert cbf is not None
+        rows = slice(row, row + n * m)
+        cons = slice(nu + row, nu + row + n * m)
+        A[rows], upper[cons] = terms.cbf_rows(problem, lin)
+        lower[cons] = -_INF
+        sense[cons] = _SOFT
+        soft_linear[cons] = cbf.slack_weight
+        soft_rho[cons] = 0.5 / cbf.slack_quadratic_weight
+        row += n * m
+    A[row:], lower[nu + row:], upper[nu + row:] = terms.speed_rows(problem, lin)
+    return CondensedQP(P=P, q=q, A=A, lower=lower, upper=upper, sense=sense,
+                       soft_linear=soft_linear, soft_rho=soft_rho,
+                       clf_rows=slice(0, n_clf))
 
-    box_lo, box_hi = terms.input_box(problem, lin)
-    n_slack = n_var - nu
-    lower = np.concatenate([box_lo, np.zeros(n_slack), *lowers])
-    upper = np.concatenate([box_hi, np.full(n_slack, _INF), *uppers])
-    return CondensedQP(P=P, q=q, A=np.vstack(blocks), lower=lower, upper=upper,
-                       clf_rows=clf_slice)
+
+def solve_qp(qp: CondensedQP, tolerance: float) -> tuple[Array, Array, int, int]:
+    """Solve a :class:`CondensedQP` with daqp.
+
+    Returns:
+        ``(z, lam, exitflag, iterations)``: primal step ``(n,)``, multipliers ``(n + r,)``
+        (positive for an active upper bound), daqp's exit flag (1 optimal, 2 optimal with
+        soft rows relaxed, negative on failure) and its iteration count.
+    """
+    model = daqp.Model()
+    model.settings = {"primal_tol": tolerance}
+    if model.setup(qp.P, qp.q, qp.A, qp.upper, qp.lower, qp.sense)[0] < 0:
+        return np.full(len(qp.q), np.nan), np.zeros(len(qp.upper)), -100, 0
+    if (qp.sense == _SOFT).any():
+        model.soft_weights(rho_u=qp.soft_rho, w_u=qp.soft_linear)
+    z, _, exitflag, info = model.solve()
+    return np.asarray(z), np.asarray(info["lam"]), int(exitflag), int(info["iterations"])
 
 
 def solve_sqp(
@@ -236,11 +249,9 @@ def solve_sqp(
         if not qp.is_finite():
             return fallback_solution(problem, warm, SolveStatus.SOLVER_FAILED, started,
                                      perf_counter(), iterations)
-        sense = np.zeros(len(qp.upper), dtype=np.int32)
-        z, _, exitflag, info = daqp.solve(qp.P, qp.q, qp.A, qp.upper, qp.lower, sense,
-                                          primal_tol=options.qp_tolerance)
+        z, lam, exitflag, qp_iters = solve_qp(qp, options.qp_tolerance)
         iterations += 1
-        qp_iterations += int(info["iterations"])
+        qp_iterations += qp_iters
         if exitflag < 1 or not np.isfinite(z).all():
             if iteration == 0:
                 return fallback_solution(problem, warm, SolveStatus.SOLVER_FAILED, started,
@@ -248,9 +259,7 @@ def solve_sqp(
             break
         step = z[: 2 * n].reshape(n, 2)
         if problem.clf is not None:
-            lam = np.asarray(info["lam"])[len(qp.q) + qp.clf_rows.start:
-                                          len(qp.q) + qp.clf_rows.stop]
-            multipliers = np.maximum(lam, 0.0)
+            multipliers = np.maximum(lam[len(qp.q):len(qp.q) + qp.clf_rows.stop], 0.0)
 
         alpha = 1.0
         trial_inputs = np.clip(inputs + step, problem.u_lower, problem.u_upper)

@@ -94,7 +94,7 @@ def clf_curvature(problem: HorizonProblem, lin: Linearization, multipliers: Arra
 
 
 def cbf_rows(problem: HorizonProblem, lin: Linearization) -> tuple[Array, Array]:
-    """Linearised discrete CBF rows: ``J_kj du - sigma_k <= h_j(p_{k+1}) - decay_j h_j(p_k)``.
+    """Linearised discrete CBF rows: ``J_kj du - sigma_kj <= h_j(p_{k+1}) - decay_j h_j(p_k)``.
 
     With ``h_j(p) = ||p - c_j||^2 - r_j^2`` and ``grad h_j = 2 (p - c_j)``,
     ``J_kj = -(grad h_j(p_{k+1}) S^p_{k+1} - decay_j grad h_j(p_k) S^p_k)``. Rows are ordered

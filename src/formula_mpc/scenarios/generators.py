@@ -227,8 +227,8 @@ def resolve_scenario(scenario: Scenario, seed: int | None = None) -> Scenario:
 
     Args:
         scenario: A validated scenario, possibly with a ``layout``.
-        seed: Layout seed (default :data:`DEFAULT_SEED` when there is a layout); recorded
-            in the result either way.
+        seed: Layout seed (default :data:`DEFAULT_SEED` when there is a layout, the
+            scenario's own recorded seed when there is none); recorded in the result.
 
     Returns:
         A scenario with explicit ``[px, py, theta, v]`` starts, the generated obstacles
@@ -240,6 +240,8 @@ def resolve_scenario(scenario: Scenario, seed: int | None = None) -> Scenario:
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
         raise ScenarioError(f"{scenario.name}: seed must be a non-negative integer, got {seed!r}")
     obstacles = scenario.obstacle_array()
+    if seed is None and scenario.layout is None:
+        seed = scenario.seed  # a resolved file (a run's scenario.yaml) keeps its seed
     if scenario.layout is not None:
         seed = DEFAULT_SEED if seed is None else seed
         generated = LAYOUTS[scenario.layout.kind](scenario, scenario.layout, seed)

@@ -228,6 +228,15 @@ class CorridorClutterLayout(_Frozen):
         return self
 
 
+class ControllerChoice(_Frozen):
+    """The method a run used, with every parameter value (written into ``scenario.yaml``)."""
+
+    name: str
+    """Registered method name."""
+    params: dict[str, Any] = Field(default_factory=dict)
+    """Parameter groups of the method, e.g. ``{"safety": {"alpha1": 2.0}}``."""
+
+
 Layout = CorridorClutterLayout
 """Every layout kind (a discriminated union on ``kind`` once there are several)."""
 
@@ -266,6 +275,9 @@ class Scenario(_Frozen):
     """Optional seeded obstacle generator; ``None`` once resolved."""
     seed: Annotated[int, Field(strict=True, ge=0)] | None = None
     """Seed the layout was generated with (recorded, ignored without a layout)."""
+    controller: ControllerChoice | None = None
+    """The method and parameters of a recorded run; ``formula run`` uses it when no
+    ``--controller`` is given, so a run folder's ``scenario.yaml`` replays the run."""
 
     @model_validator(mode="after")
     def _consistent(self) -> Self:

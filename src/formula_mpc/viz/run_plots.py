@@ -10,22 +10,32 @@ import matplotlib
 
 matplotlib.use("Agg")
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.axes import Axes  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
-from matplotlib.patches import Circle, Rectangle  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle, Rectangle
 
-from formula_mpc.metrics import formation_errors  # noqa: E402
-from formula_mpc.run_output import write_atomic  # noqa: E402
+from formula_mpc.metrics import formation_errors
+from formula_mpc.run_output import write_atomic
 
 if TYPE_CHECKING:
     from formula_mpc.scenarios import Scenario
     from formula_mpc.simulate import Trajectory
 
 LEADER_COLOUR = "tab:red"
-FOLLOWER_COLOURS = ("m", "tab:blue", "tab:green", "c", "tab:orange", "tab:purple",
-                    "tab:brown", "tab:olive", "tab:pink", "tab:gray")
+FOLLOWER_COLOURS = (
+    "m",
+    "tab:blue",
+    "tab:green",
+    "c",
+    "tab:orange",
+    "tab:purple",
+    "tab:brown",
+    "tab:olive",
+    "tab:pink",
+    "tab:gray",
+)
 FOOTPRINT_EVERY_S = 2.0  # [s] between drawn footprints
 
 
@@ -43,8 +53,16 @@ def plot_trajectory(trajectory: Trajectory, scenario: Scenario, ax: Axes | None 
         height = ws.y_max - ws.y_min
         fig, ax = plt.subplots(figsize=(10, max(3.0, 10 * height / width)))
     fig = ax.figure
-    ax.add_patch(Rectangle((ws.x_min, ws.y_min), ws.x_max - ws.x_min, ws.y_max - ws.y_min,
-                           fill=False, edgecolor="k", linewidth=1.0))
+    ax.add_patch(
+        Rectangle(
+            (ws.x_min, ws.y_min),
+            ws.x_max - ws.x_min,
+            ws.y_max - ws.y_min,
+            fill=False,
+            edgecolor="k",
+            linewidth=1.0,
+        )
+    )
     for x, y, r in scenario.obstacle_array():
         ax.add_patch(Circle((x, y), r, facecolor="0.6", edgecolor="0.3"))
     radius = scenario.robot_params().radius
@@ -56,8 +74,13 @@ def plot_trajectory(trajectory: Trajectory, scenario: Scenario, ax: Axes | None 
         colour = _colour(i, role, follower_rank)
         follower_rank += role == "follower"
         path = trajectory.states[:, i, :2]
-        ax.plot(path[:, 0], path[:, 1], color=colour, linewidth=1.6 if role == "leader" else 1.1,
-                label=f"{names[i]} ({role})")
+        ax.plot(
+            path[:, 0],
+            path[:, 1],
+            color=colour,
+            linewidth=1.6 if role == "leader" else 1.1,
+            label=f"{names[i]} ({role})",
+        )
         for k in range(0, len(path), every):
             ax.add_patch(Circle(path[k], radius, fill=False, edgecolor=colour, linewidth=0.6))
         ax.add_patch(Circle(path[-1], radius, facecolor=colour, edgecolor="k", linewidth=0.6))
@@ -73,8 +96,9 @@ def plot_trajectory(trajectory: Trajectory, scenario: Scenario, ax: Axes | None 
     return fig
 
 
-def plot_formation_error(trajectory: Trajectory, scenario: Scenario,
-                         ax: Axes | None = None) -> Figure:
+def plot_formation_error(
+    trajectory: Trajectory, scenario: Scenario, ax: Axes | None = None
+) -> Figure:
     """Position formation error ``||p_i - p_hat_i||`` of every follower over time (Fig. 7b)."""
     if ax is None:
         fig, ax = plt.subplots(figsize=(8, 3.2))
@@ -84,11 +108,21 @@ def plot_formation_error(trajectory: Trajectory, scenario: Scenario,
     names = scenario.names()
     followers = formation.followers if formation is not None else ()
     for rank, i in enumerate(followers):
-        ax.plot(trajectory.times, np.linalg.norm(errors[:, rank, :2], axis=-1),
-                color=FOLLOWER_COLOURS[rank % len(FOLLOWER_COLOURS)], label=names[i])
+        ax.plot(
+            trajectory.times,
+            np.linalg.norm(errors[:, rank, :2], axis=-1),
+            color=FOLLOWER_COLOURS[rank % len(FOLLOWER_COLOURS)],
+            label=names[i],
+        )
     if not followers:
-        ax.text(0.5, 0.5, "no formation in this scenario", ha="center", va="center",
-                transform=ax.transAxes)
+        ax.text(
+            0.5,
+            0.5,
+            "no formation in this scenario",
+            ha="center",
+            va="center",
+            transform=ax.transAxes,
+        )
     ax.set_xlabel("t [s]")
     ax.set_ylabel("formation error [m]")
     ax.grid(alpha=0.3)
@@ -104,14 +138,17 @@ def _save(fig: Figure, path: Path) -> None:
     write_atomic(path, buffer.getvalue())
 
 
-def save_run_plots(trajectory: Trajectory, scenario: Scenario, out_dir: Path,
-                   title: str = "") -> dict[str, Path]:
+def save_run_plots(
+    trajectory: Trajectory, scenario: Scenario, out_dir: Path, title: str = ""
+) -> dict[str, Path]:
     """Write ``trajectory.png`` and ``formation_error.png`` into ``out_dir``."""
     out_dir = Path(out_dir)
     fig = plot_trajectory(trajectory, scenario)
     fig.axes[0].set_title(title)
-    paths = {"trajectory.png": out_dir / "trajectory.png",
-             "formation_error.png": out_dir / "formation_error.png"}
+    paths = {
+        "trajectory.png": out_dir / "trajectory.png",
+        "formation_error.png": out_dir / "formation_error.png",
+    }
     _save(fig, paths["trajectory.png"])
     fig = plot_formation_error(trajectory, scenario)
     fig.axes[0].set_title(title)
