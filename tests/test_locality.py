@@ -12,7 +12,8 @@ from formula_mpc.simulate import perceive, simulate
 
 def _with_extra_obstacle(scenario, obstacle):
     document = scenario.to_yaml_dict()
-    document["obstacles"] = [*document["obstacles"], dict(zip(("x", "y", "r"), obstacle, strict=True))]
+    added = dict(zip(("x", "y", "r"), obstacle, strict=True))
+    document["obstacles"] = [*document["obstacles"], added]
     return type(scenario).model_validate(document)
 
 

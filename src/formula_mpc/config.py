@@ -81,7 +81,8 @@ class ClfConfig:
     position_gain: float = 1.0
     """Desired planar velocity = slot velocity + position_gain * position error [1/s]."""
     heading_weight: float = 1.0
-    """Weight of the squared heading error in V relative to the squared speed error [m^2/s^2/rad^2]."""
+    """Weight of the squared heading error in V relative to the squared speed error
+    [m^2/s^2/rad^2]."""
     beta: float = 4.0
     """Exponential decrease rate of V in the CLF condition V_dot + beta V <= delta [1/s]."""
     slack_weight: float = 10.0
