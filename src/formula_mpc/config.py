@@ -89,6 +89,8 @@ class ClfConfig:
     """Penalty on the CLF slack delta relative to ||u||^2 [1]."""
     omega_weight: float = 0.1
     """Weight of omega^2 relative to a^2 in the CLF-QP cost [m^2/s^2]."""
+    turnaround_distance: float = 0.3
+    """A robot less than this far past its slot stops instead of turning around [m]."""
     min_planar_speed: float = 0.05
     """Below this desired planar speed the desired heading blends into the nominal heading [m/s]."""
 

@@ -88,10 +88,18 @@ def clf_input(
     if speed > robot.v_max:
         w *= robot.v_max / speed
         speed = robot.v_max
-    # Below min_planar_speed the desired heading blends into the nominal heading, so a
-    # robot at rest on its slot (or a leader at its goal) keeps the formation's heading.
-    bias = max(cfg.min_planar_speed - speed, 0.0)
-    theta_d = np.arctan2(w[1] + bias * np.sin(x_hat[2]), w[0] + bias * np.cos(x_hat[2]))
+    heading = np.array([np.cos(state[2]), np.sin(state[2])])
+    slot_distance = float(np.linalg.norm(x_hat[:2] - state[:2]))
+    if w @ heading < 0.0 and slot_distance < cfg.turnaround_distance:
+        # Slightly past the slot (a leader that overshot its goal, a follower ahead of
+        # its slot): a unicycle that cannot reverse would have to U-turn. Stop instead,
+        # facing the formation's heading, and let the slot come to the robot.
+        theta_d, speed = float(x_hat[2]), 0.0
+    else:
+        # Below min_planar_speed the desired heading blends into the nominal heading, so
+        # a robot at rest on its slot keeps the formation's heading.
+        bias = max(cfg.min_planar_speed - speed, 0.0)
+        theta_d = np.arctan2(w[1] + bias * np.sin(x_hat[2]), w[0] + bias * np.cos(x_hat[2]))
     e_theta = float(wrap_angle(state[2] - theta_d))
     v_d = float(np.clip(speed * np.cos(e_theta), robot.v_min, robot.v_max))
     e_v = state[3] - v_d
