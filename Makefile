@@ -1,6 +1,7 @@
 # formula-mpc: the two set-up commands of the README, and a few helpers.
 #   make demo   create .venv, install, run the main job (writes runs/demo)
-#   make test   create .venv, install with the dev extra, run ruff and the whole test suite
+#   make test   create .venv, install with the dev and train extras (torch 2.13.0 CPU first),
+#               run ruff and the whole test suite
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
@@ -17,7 +18,8 @@ demo: $(BIN)/python
 	$(BIN)/formula run --scenario paper-4 --controller clf-cbf-qp --seed 0 --out runs/demo
 
 test: $(BIN)/python
-	$(BIN)/pip install --quiet -e ".[dev]"
+	$(BIN)/pip install --quiet $(TORCH)
+	$(BIN)/pip install --quiet -e ".[dev,train]"
 	$(BIN)/ruff check src tests benchmarks
 	@$(BIN)/python -m pytest -q; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing"; exit 1; fi; exit $$rc

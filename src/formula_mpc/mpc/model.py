@@ -19,36 +19,49 @@ horizon. Headings are not wrapped here (the horizon problem wants them continuou
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
 
 
-def _fine_grid(x0: Array, inputs: Array, dt: float) -> tuple[Array, Array]:
-    """Speed and heading at the step nodes and midpoints (the RK4 stage times).
+def _grid(x0: Array, inputs: Array, dt: float) -> tuple[Array, Array]:
+    """Speed and heading at the RK4 stage times, and the velocity there as complex numbers.
 
-    Both are piecewise linear in time, so on the half-step grid ``t = 0, dt/2, dt, ..``
-    they are cumulative sums of ``u dt / 2``. Returns ``(fine, z)``: ``fine[2k] = (v_k,
-    theta_k)``, ``fine[2k + 1] = (v_{k+1/2}, theta_{k+1/2})``, shape ``(2 H + 1, 2)``, and
-    ``z = v exp(i theta)`` on that grid (planar velocity as a complex number).
+    Speed and heading are piecewise linear in time, so on the half-step grid
+    ``t = 0, dt/2, dt, ..`` they are cumulative sums of ``u dt / 2``.
+
+    Returns:
+        ``(fine, Y)``: ``fine[2k] = (v_k, theta_k)`` and ``fine[2k + 1] = (v_{k+1/2},
+        theta_{k+1/2})``, shape ``(2 H + 1, 2)``; ``Y[0] = v exp(i theta)`` (the planar
+        velocity) and ``Y[1] = exp(i theta)`` on that grid, shape ``(2, 2 H + 1)``.
     """
     fine = np.empty((2 * len(inputs) + 1, 2))
     fine[0] = x0[3], x0[2]
     np.cumsum(np.repeat(inputs * (0.5 * dt), 2, axis=0), axis=0, out=fine[1:])
     fine[1:] += fine[0]
-    return fine, fine[:, 0] * np.exp(1j * fine[:, 1])
+    grid = np.empty((2, len(fine)), dtype=complex)
+    np.exp(1j * fine[:, 1], out=grid[1])
+    np.multiply(fine[:, 0], grid[1], out=grid[0])
+    return fine, grid
 
 
-def _assemble(x0: Array, fine: Array, increments: Array) -> Array:
-    states = np.empty((len(increments) + 1, 4))
+def _simpson(grid: Array, dt: float) -> Array:
+    """``dt/6 (y_k + 4 y_{k+1/2} + y_{k+1})`` per step: RK4's position update, shape ``(2, H)``."""
+    return (dt / 6.0) * (grid[:, 0:-1:2] + 4.0 * grid[:, 1::2] + grid[:, 2::2])
+
+
+def _states(x0: Array, fine: Array, increments: Array) -> Array:
+    """Stack positions (cumulated complex increments), headings and speeds, ``(H + 1, 4)``."""
+    n = len(increments)
+    states = np.empty((n + 1, 4))
     states[0, :2] = x0[:2]
     positions = np.cumsum(increments)
-    states[1:, 0] = positions.real
-    states[1:, 1] = positions.imag
-    states[1:, :2] += x0[:2]
-    states[:, 2] = fine[::2, 1]
-    states[:, 3] = fine[::2, 0]
+    positions += complex(x0[0], x0[1])
+    states[1:, :2] = positions.view(float).reshape(n, 2)
+    states[:, 2:] = fine[::2, ::-1]
     return states
 
 
@@ -63,9 +76,8 @@ def rollout(x0: Array, inputs: Array, dt: float) -> Array:
     Returns:
         States ``x_0 .. x_H``, shape ``(H + 1, 4)``; headings continuous (not wrapped).
     """
-    fine, z = _fine_grid(x0, inputs, dt)
-    increments = (dt / 6.0) * (z[0:-1:2] + 4.0 * z[1::2] + z[2::2])  # Simpson = RK4
-    return _assemble(x0, fine, increments)
+    fine, grid = _grid(x0, inputs, dt)
+    return _states(x0, fine, _simpson(grid[:1], dt)[0])
 
 
 def rollout_with_sensitivities(x0: Array, inputs: Array, dt: float) -> tuple[Array, Array]:
@@ -95,27 +107,41 @@ def rollout_with_sensitivities(x0: Array, inputs: Array, dt: float) -> tuple[Arr
         component ``i`` of ``u_j`` (the order of ``inputs.reshape(-1)``).
     """
     n = len(inputs)
-    fine, z = _fine_grid(x0, inputs, dt)
-    increments = (dt / 6.0) * (z[0:-1:2] + 4.0 * z[1::2] + z[2::2])
-    states = _assemble(x0, fine, increments)
-
-    e = np.exp(1j * fine[:, 1])
-    h6 = dt / 6.0
-    # per_step[0] = d dp_m / d v_m, per_step[1] = d dp_m / d theta_m; direct[c] = d dp_j / d u_j,c
-    per_step = np.empty((2, n + 1), dtype=complex)
-    per_step[:, 0] = 0.0
-    np.cumsum(np.stack([h6 * (e[0:-1:2] + 4.0 * e[1::2] + e[2::2]), 1j * increments]),
-              axis=1, out=per_step[:, 1:])
-    direct = (h6 * dt) * np.stack([2.0 * e[1::2] + e[2::2], 1j * (2.0 * z[1::2] + z[2::2])])
-    lower = np.tri(n + 1, n, -1)  # lower[k, j] = 1 for j < k
-    # grad[c, k, j] = d p_k / d u_{j,c}, complex, shape (2, H + 1, H).
-    grad = (dt * (per_step[:, :, None] - per_step[:, None, 1:]) + direct[:, None, :]) * lower
-
-    sens = np.zeros((n + 1, 4, n, 2))
+    fine, grid = _grid(x0, inputs, dt)
+    simpson = _simpson(grid, dt)  # [dp_m, d dp_m / d v_m]
+    states = _states(x0, fine, simpson[0])
+    template, lower, to_a_omega = _structure(n, dt)
+    # chain[c, i] = dt sum_{m < i} (d dp_m / d v_m for c = a; i dp_m for c = omega)
+    chain = np.zeros((2, n + 1), dtype=complex)
+    np.cumsum(simpson[::-1] * to_a_omega[:, :1], axis=1, out=chain[:, 1:])
+    # direct[c, j] = d dp_j / d u_{j,c}: [dt^2/6 (2 e + e), i dt^2/6 (2 z + z)]
+    direct = (2.0 * grid[::-1, 1::2] + grid[::-1, 2::2]) * to_a_omega[:, 1:]
+    # grad[c, k, j] = d p_k / d u_{j,c} = (chain[c, k] - chain[c, j + 1] + direct[c, j]) [j < k]
+    grad = (chain[:, :, None] - (chain[:, 1:] - direct)[:, None, :]) * lower
+    sens = template.copy()
     sens[:, :2] = grad.view(float).reshape(2, n + 1, n, 2).transpose(1, 3, 2, 0)
-    sens[:, 2, :, 1] = dt * lower
-    sens[:, 3, :, 0] = dt * lower
     return states, sens.reshape(n + 1, 4, 2 * n)
+
+
+@functools.lru_cache(maxsize=16)
+def _structure(n: int, dt: float) -> tuple[Array, Array, Array]:
+    """Constant parts of the sensitivities (memoised, read-only).
+
+    Returns:
+        ``(template, lower, factors)``: the sensitivity tensor with its heading and speed
+        rows ``d theta_k / d omega_j = d v_k / d a_j = dt [j < k]`` filled in, shape
+        ``(H + 1, 4, H, 2)``; the mask ``lower[k, j] = [j < k]``, shape ``(H + 1, H)``; and
+        the complex factors ``[[dt, dt^2/6], [i dt, i dt^2/6]]`` of the chain and direct
+        terms for ``(a, omega)``, shape ``(2, 2)``.
+    """
+    lower = np.tri(n + 1, n, -1)
+    template = np.zeros((n + 1, 4, n, 2))
+    template[:, 2, :, 1] = dt * lower
+    template[:, 3, :, 0] = dt * lower
+    factors = np.array([[dt, dt * dt / 6.0], [1j * dt, 1j * dt * dt / 6.0]])
+    for array in (template, lower, factors):
+        array.flags.writeable = False
+    return template, lower, factors
 
 
 def project_inputs(
@@ -146,7 +172,10 @@ def project_inputs(
     Returns:
         Projected inputs, shape ``(H, 2)``.
     """
-    out = np.clip(inputs, u_lower, u_upper)
+    out = np.minimum(np.maximum(inputs, u_lower), u_upper)
+    speeds = x0[3] + dt * np.cumsum(out[:, 0])
+    if (speeds >= v_lower).all() and (speeds <= v_upper).all():
+        return out
     a_lo, a_hi = float(u_lower[0]), float(u_upper[0])
     accel = out[:, 0].tolist()
     lo, hi = v_lower.tolist(), v_upper.tolist()

@@ -28,6 +28,7 @@ the cost of any input sequence, with those slacks, is the exact-penalty merit fu
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -144,15 +145,23 @@ class HorizonProblem:
         """Horizon length ``H``."""
         return len(self.v_lower)
 
+    @functools.cached_property
+    def has_tracking(self) -> bool:
+        """Whether the tracking cost is present (any ``tracking_weights`` non-zero)."""
+        return bool(self.tracking_weights.any())
+
     def is_finite(self) -> bool:
         """Whether every number of the problem is finite (checked before any QP call)."""
-        arrays = [self.x0, self.x_ref, self.u_lower, self.u_upper, self.v_lower, self.v_upper,
-                  self.input_weights, self.tracking_weights]
+        total = (self.x0.sum() + self.x_ref.sum() + self.u_lower.sum() + self.u_upper.sum()
+                 + self.v_lower.sum() + self.v_upper.sum() + self.input_weights.sum()
+                 + self.tracking_weights.sum() + self.dt)
         if self.clf is not None:
-            arrays += [self.clf.error_weights, np.array([self.clf.decay])]
+            total += self.clf.error_weights.sum() + self.clf.decay
         if self.cbf is not None:
-            arrays += [self.cbf.centers, self.cbf.radii, self.cbf.decay]
-        return bool(all(np.isfinite(a).all() for a in arrays)) and np.isfinite(self.dt)
+            total += self.cbf.centers.sum() + self.cbf.radii.sum() + self.cbf.decay.sum()
+        # A sum is finite only if every term is (NaN and inf propagate; the entries are far
+        # too small to overflow).
+        return bool(np.isfinite(total))
 
 
 @dataclass(frozen=True)
@@ -223,9 +232,11 @@ def evaluate(problem: HorizonProblem, inputs: Array, states: Array | None = None
     if states is None:
         states = rollout(problem.x0, inputs, problem.dt)
     n = problem.horizon_steps
-    effort = problem.dt * float(((inputs * inputs) @ problem.input_weights).sum())
-    err = states[1:] - problem.x_ref[1:]
-    tracking = float((err * err * problem.tracking_weights).sum())
+    effort = problem.dt * float((inputs * inputs).sum(axis=0) @ problem.input_weights)
+    tracking = 0.0
+    if problem.has_tracking:
+        err = states[1:] - problem.x_ref[1:]
+        tracking = float((err * err * problem.tracking_weights).sum())
     slack_cost = 0.0
     clf_slack = np.zeros(n)
     cbf_slack = np.zeros((n, 0))
@@ -241,12 +252,12 @@ def evaluate(problem: HorizonProblem, inputs: Array, states: Array | None = None
             problem.cbf.slack_weight * cbf_slack.sum()
             + problem.cbf.slack_quadratic_weight * (cbf_slack * cbf_slack).sum()
         )
-    input_violation = float(
-        max(np.max(inputs - problem.u_upper), np.max(problem.u_lower - inputs), 0.0)
+    input_violation = max(
+        float(np.maximum(inputs - problem.u_upper, problem.u_lower - inputs).max()), 0.0
     )
     speed = states[1:, 3]
-    speed_violation = float(
-        max(np.max(speed - problem.v_upper), np.max(problem.v_lower - speed), 0.0)
+    speed_violation = max(
+        float(np.maximum(speed - problem.v_upper, problem.v_lower - speed).max()), 0.0
     )
     return Evaluation(
         states=states,

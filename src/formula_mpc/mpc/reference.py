@@ -60,8 +60,8 @@ class _Structure:
 class _Compiled:
     cold: Any
     warm: Any
-    n_var: int
-    n_rows: int
+    n_slack: int
+    n_soft: int
 
 
 def _parameters(problem: HorizonProblem) -> Array:
@@ -80,15 +80,20 @@ def _parameters(problem: HorizonProblem) -> Array:
 
 def _structure(problem: HorizonProblem) -> _Structure:
     m = problem.cbf.n_circles if problem.cbf is not None else 0
-    return _Structure(problem.horizon_steps, problem.clf is not None,
-                      bool(problem.tracking_weights.any()), m)
+    return _Structure(problem.horizon_steps, problem.clf is not None, problem.has_tracking, m)
 
 
 def _build(structure: _Structure, tolerance: float, max_iterations: int) -> _Compiled:
+    """The NLP in multiple-shooting form (states as variables, RK4 as equality rows).
+
+    Variables ``w = (u_0..u_{H-1}, x_1..x_H, delta, sigma)``; rows ``g = (RK4 defects,
+    CLF rows, CBF rows)``. Eliminating the states gives exactly the condensed problem of
+    ``problem.py``; keeping them makes IPOPT's derivatives sparse and cheap.
+    """
     ca = _import_casadi()
     n, m = structure.horizon, structure.circles
     n_slack = n * structure.clf + n * m
-    w = ca.SX.sym("w", 2 * n + n_slack)
+    w = ca.SX.sym("w", 2 * n + 4 * n + n_slack)
     count = 4 + 4 * (n + 1) + 1 + 2 + 4 * n
     count += 7 if structure.clf else 0
     count += (n + 1) * m * 3 + m + 2 if m else 0
@@ -102,18 +107,20 @@ def _build(structure: _Structure, tolerance: float, max_iterations: int) -> _Com
     x0, x_ref, dt = take(4), ca.reshape(take(4 * (n + 1)), 4, n + 1), take(1)
     input_weights, tracking_weights = take(2), ca.reshape(take(4 * n), 4, n)
     u = ca.reshape(w[: 2 * n], 2, n)
+    x_var = ca.reshape(w[2 * n: 6 * n], 4, n)
+    states = [x0] + [x_var[:, k] for k in range(n)]
 
     def xdot(x: Any, uk: Any) -> Any:  # paper eq. (1): f(x) + g(x) u
         return ca.vertcat(x[3] * ca.cos(x[2]), x[3] * ca.sin(x[2]), uk[1], uk[0])
 
-    states = [x0]
+    defects = []
     for k in range(n):
-        x = states[-1]
+        x = states[k]
         k1 = xdot(x, u[:, k])
         k2 = xdot(x + dt / 2 * k1, u[:, k])
         k3 = xdot(x + dt / 2 * k2, u[:, k])
         k4 = xdot(x + dt * k3, u[:, k])
-        states.append(x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4))
+        defects.append(states[k + 1] - (x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)))
 
     cost = 0
     for k in range(n):
@@ -122,7 +129,7 @@ def _build(structure: _Structure, tolerance: float, max_iterations: int) -> _Com
             e = states[k + 1] - x_ref[:, k + 1]
             cost += ca.dot(tracking_weights[:, k], e**2)
     rows = []
-    col = 2 * n
+    col = 6 * n
     if structure.clf:
         error_weights, decay, w1, w2 = take(4), take(1), take(1), take(1)
         delta = w[col:col + n]
@@ -143,8 +150,7 @@ def _build(structure: _Structure, tolerance: float, max_iterations: int) -> _Com
         rows += [cbf_decay[j] * barrier(k, j) - barrier(k + 1, j) - sigma[k * m + j]
                  for k in range(n) for j in range(m)]
         cost += w1 * ca.sum1(sigma) + w2 * ca.sumsqr(sigma)
-    rows += [states[k + 1][3] for k in range(n)]
-    nlp = {"x": w, "p": p, "f": cost, "g": ca.vertcat(*rows)}
+    nlp = {"x": w, "p": p, "f": cost, "g": ca.vertcat(*defects, *rows)}
     base = {"ipopt.tol": tolerance, "ipopt.max_iter": max_iterations,
             "ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False}
     warm_opts = {**base, "ipopt.warm_start_init_point": "yes",
@@ -154,7 +160,7 @@ def _build(structure: _Structure, tolerance: float, max_iterations: int) -> _Com
                  "ipopt.warm_start_mult_bound_push": 1e-9, "ipopt.mu_init": 1e-6}
     return _Compiled(cold=ca.nlpsol("mpc_cold", "ipopt", nlp, base),
                      warm=ca.nlpsol("mpc_warm", "ipopt", nlp, warm_opts),
-                     n_var=int(w.numel()), n_rows=len(rows))
+                     n_slack=n_slack, n_soft=len(rows))
 
 
 def _optimal_slacks(problem: HorizonProblem, states: Array) -> list[Array]:
@@ -180,8 +186,8 @@ def _shift_duals(duals: dict[str, Any], problem: HorizonProblem) -> dict[str, Ar
 
     families = [1] * (problem.clf is not None)
     m = problem.cbf.n_circles if problem.cbf is not None else 0
-    var_blocks = [2, *families, *([m] if m else [])]
-    row_blocks = [*families, *([m] if m else []), 1]
+    var_blocks = [2, 4, *families, *([m] if m else [])]
+    row_blocks = [4, *families, *([m] if m else [])]
     return {"lam_x0": shifted(np.asarray(duals["lam_x"]).ravel(), var_blocks),
             "lam_g0": shifted(np.asarray(duals["lam_g"]).ravel(), row_blocks)}
 
@@ -225,18 +231,22 @@ class ReferenceSolver:
         guess = np.zeros((n, 2)) if warm is None else np.asarray(warm.inputs, dtype=float)
         guess = project_inputs(problem.x0, guess, problem.u_lower, problem.u_upper,
                                problem.v_lower, problem.v_upper, problem.dt)
-        slacks = _optimal_slacks(problem, evaluate(problem, guess).states)
-        w0 = np.concatenate([guess.reshape(-1), *slacks])
-        n_slack = compiled.n_var - 2 * n
-        lbx = np.concatenate([np.tile(problem.u_lower, n), np.zeros(n_slack)])
-        ubx = np.concatenate([np.tile(problem.u_upper, n), np.full(n_slack, np.inf)])
-        n_soft = compiled.n_rows - n
-        lbg = np.concatenate([np.full(n_soft, -np.inf), problem.v_lower])
-        ubg = np.concatenate([np.zeros(n_soft), problem.v_upper])
+        states = evaluate(problem, guess).states
+        w0 = np.concatenate([guess.reshape(-1), states[1:].reshape(-1),
+                             *_optimal_slacks(problem, states)])
+        x_lo = np.full((n, 4), -np.inf)
+        x_hi = np.full((n, 4), np.inf)
+        x_lo[:, 3], x_hi[:, 3] = problem.v_lower, problem.v_upper
+        lbx = np.concatenate([np.tile(problem.u_lower, n), x_lo.reshape(-1),
+                              np.zeros(compiled.n_slack)])
+        ubx = np.concatenate([np.tile(problem.u_upper, n), x_hi.reshape(-1),
+                              np.full(compiled.n_slack, np.inf)])
+        lbg = np.concatenate([np.zeros(4 * n), np.full(compiled.n_soft, -np.inf)])
+        ubg = np.zeros(4 * n + compiled.n_soft)
         args = {"x0": w0, "p": _parameters(problem), "lbx": lbx, "ubx": ubx,
                 "lbg": lbg, "ubg": ubg}
         duals = warm.reference if warm is not None else None
-        if duals is not None and len(duals.get("lam_g0", ())) == compiled.n_rows:
+        if duals is not None and len(duals.get("lam_g0", ())) == len(lbg):
             solver = compiled.warm
             args.update(lam_x0=duals["lam_x0"], lam_g0=duals["lam_g0"])
         else:
@@ -252,7 +262,7 @@ class ReferenceSolver:
         inputs = np.clip(w_opt[: 2 * n].reshape(n, 2), problem.u_lower, problem.u_upper)
         evaluation = evaluate(problem, inputs)
         lam_g = np.asarray(result["lam_g"]).ravel()
-        multipliers = np.maximum(lam_g[:n], 0.0) if problem.clf is not None else None
+        multipliers = np.maximum(lam_g[4 * n:5 * n], 0.0) if problem.clf is not None else None
         next_warm = shift(inputs, multipliers)
         next_warm = WarmStart(inputs=next_warm.inputs, multipliers=next_warm.multipliers,
                               reference=_shift_duals(result, problem))

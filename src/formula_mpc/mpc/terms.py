@@ -72,7 +72,7 @@ def clf_rows(problem: HorizonProblem, lin: Linearization) -> tuple[Array, Array]
     assert clf is not None
     we = lin.err * clf.error_weights  # (H + 1, 4)
     lyap = (we * lin.err).sum(-1)
-    grad = 2.0 * np.einsum("ki,kij->kj", we, lin.sens)  # d V_k / d u, (H + 1, 2 H)
+    grad = 2.0 * (we[:, None, :] @ lin.sens)[:, 0]  # d V_k / d u, (H + 1, 2 H)
     jac = grad[1:] - clf.decay * grad[:-1]
     return jac, -(lyap[1:] - clf.decay * lyap[:-1])
 

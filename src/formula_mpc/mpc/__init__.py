@@ -1,0 +1,178 @@
+"""Per-robot horizon MPC: MPC-CLF (paper eq. 3) and the MPC-CBF baseline (paper IV-B ii).
+
+Pure functions over arrays, with the solver state explicit::
+
+    solver = make_solver(MPCConfig())            # "fast" SQP/RTI, or "reference" (IPOPT)
+    sol = solve_clf(solver, x0, x_hat, robot, cfg, dt, warm=None)
+    u, plan, warm = sol.u, sol.states, sol.warm_start   # apply u, broadcast plan
+
+Layout: ``model`` (RK4 rollout and analytic sensitivities), ``problem`` (the NLP as
+data and its evaluation), ``terms`` (its linearisation as QP data), ``sqp`` (the fast
+solver), ``reference`` (CasADi + IPOPT, imported lazily), ``plans`` (communicated plans,
+nominal trajectories, moving circles), ``solution`` (results, warm starts, fallback).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formula_mpc.config import MPCCBFConfig, MPCConfig, RobotParams
+from formula_mpc.mpc.plans import (
+    circles_over_horizon,
+    constant_velocity_plan,
+    frame_headings,
+    nominal_trajectory,
+    shift_plan,
+    source_trajectories,
+)
+from formula_mpc.mpc.problem import (
+    CbfRows,
+    ClfRows,
+    Evaluation,
+    HorizonProblem,
+    cbf_problem,
+    clf_problem,
+    evaluate,
+)
+from formula_mpc.mpc.solution import MPCSolution, SolveStatus, WarmStart
+from formula_mpc.mpc.sqp import SQPOptions, solve_sqp
+
+Array = NDArray[np.float64]
+
+
+class HorizonSolver(Protocol):
+    """Anything that solves a :class:`HorizonProblem` from a warm start."""
+
+    def solve(self, problem: HorizonProblem, warm: WarmStart | None) -> MPCSolution:
+        """Return the plan and its diagnostics; never raises on a failed solve."""
+        ...
+
+
+@dataclass(frozen=True)
+class FastSolver:
+    """The condensed SQP / real-time iteration with daqp (``sqp.py``).
+
+    Attributes:
+        options: Iteration settings.
+    """
+
+    options: SQPOptions
+
+    def solve(self, problem: HorizonProblem, warm: WarmStart | None) -> MPCSolution:
+        """Solve ``problem`` from ``warm`` (see :func:`~formula_mpc.mpc.sqp.solve_sqp`)."""
+        return solve_sqp(problem, warm, self.options)
+
+
+def make_solver(cfg: MPCConfig | MPCCBFConfig, solver: str | None = None) -> HorizonSolver:
+    """Build the solver a configuration names.
+
+    Args:
+        cfg: Method configuration (its ``solver`` field and solver settings).
+        solver: ``"fast"`` or ``"reference"``, overriding ``cfg.solver``.
+
+    Raises:
+        ValueError: for an unknown solver name.
+        ImportError: for ``"reference"`` without CasADi installed.
+    """
+    name = cfg.solver if solver is None else solver
+    if name == "fast":
+        return FastSolver(SQPOptions.from_config(cfg))
+    if name == "reference":
+        from formula_mpc.mpc.reference import ReferenceSolver, _import_casadi
+
+        _import_casadi()
+        return ReferenceSolver.from_config(cfg)
+    raise ValueError(f"unknown MPC solver {name!r}; choose 'fast' or 'reference'")
+
+
+def solve_clf(
+    solver: HorizonSolver,
+    x0: Array,
+    x_hat: Array,
+    robot: RobotParams,
+    cfg: MPCConfig,
+    dt: float,
+    warm: WarmStart | None = None,
+) -> MPCSolution:
+    """One MPC-CLF step (paper eq. 3) for one robot.
+
+    Args:
+        solver: From :func:`make_solver`.
+        x0: Own state, shape ``(4,)``.
+        x_hat: Nominal states over the horizon, shape ``(H + 1, 4)``.
+        robot: Limits.
+        cfg: MPC-CLF configuration.
+        dt: Control step [s].
+        warm: Previous solution's ``warm_start``, or ``None``.
+
+    Returns:
+        The :class:`MPCSolution` (apply ``u``, broadcast ``states``, keep ``warm_start``).
+    """
+    problem = clf_problem(x0, x_hat, robot, cfg, dt, None if warm is None else warm.inputs)
+    return solver.solve(problem, warm)
+
+
+def solve_cbf(
+    solver: HorizonSolver,
+    x0: Array,
+    x_ref: Array,
+    centers: Array,
+    radii: Array,
+    gammas: Array,
+    robot: RobotParams,
+    cfg: MPCCBFConfig,
+    dt: float,
+    warm: WarmStart | None = None,
+) -> MPCSolution:
+    """One MPC-CBF step (paper IV-B ii) for one robot; circles from
+    :func:`~formula_mpc.mpc.plans.circles_over_horizon`.
+
+    Args:
+        solver: From :func:`make_solver`.
+        x0: Own state, shape ``(4,)``.
+        x_ref: States to track, shape ``(H + 1, 4)``.
+        centers: Circle centres, shape ``(H + 1, m, 2)`` [m].
+        radii: Keep-out radii, shape ``(H + 1, m)`` [m].
+        gammas: Per-circle CBF decay, shape ``(m,)`` [1].
+        robot: Limits.
+        cfg: MPC-CBF configuration.
+        dt: Control step [s].
+        warm: Previous solution's ``warm_start``, or ``None``.
+
+    Returns:
+        The :class:`MPCSolution`.
+    """
+    problem = cbf_problem(x0, x_ref, centers, radii, gammas, robot, cfg, dt,
+                          None if warm is None else warm.inputs)
+    return solver.solve(problem, warm)
+
+
+__all__ = [
+    "CbfRows",
+    "ClfRows",
+    "Evaluation",
+    "FastSolver",
+    "HorizonProblem",
+    "HorizonSolver",
+    "MPCSolution",
+    "SQPOptions",
+    "SolveStatus",
+    "WarmStart",
+    "cbf_problem",
+    "circles_over_horizon",
+    "clf_problem",
+    "constant_velocity_plan",
+    "evaluate",
+    "frame_headings",
+    "make_solver",
+    "nominal_trajectory",
+    "shift_plan",
+    "solve_cbf",
+    "solve_clf",
+    "solve_sqp",
+    "source_trajectories",
+]

@@ -1,0 +1,168 @@
+"""What robots communicate, and the horizon data built from it.
+
+Communication choice (``docs/mpc.md``): every robot broadcasts the state trajectory it
+planned at the previous step. A receiver shifts that plan by one step (the distributed-MPC
+practice), re-anchors it on the sender's current state, and feeds the plans of its
+sources through paper eq. (Eq.nominalstate) (``formation.nominal_state``) to get its
+nominal trajectory ``x_hat_0 .. x_hat_H``. When a plan is missing (first step, a sender
+without one) the sender's current state is extrapolated at constant speed and heading.
+The same plans, as moving circles, give the MPC-CBF baseline its neighbour barriers.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formula_mpc.dynamics import wrap_angle
+from formula_mpc.formation import nominal_state
+
+Array = NDArray[np.float64]
+
+
+def constant_velocity_plan(state: Array, steps: int, dt: float) -> Array:
+    """Extrapolate a state at constant speed and heading.
+
+    Args:
+        state: State ``[px, py, theta, v]``, shape ``(..., 4)``.
+        steps: Horizon ``H``.
+        dt: Step [s].
+
+    Returns:
+        States at ``t, t + dt, .., t + H dt``, shape ``(..., H + 1, 4)``.
+    """
+    state = np.asarray(state, dtype=float)
+    times = np.arange(steps + 1) * dt  # (H + 1,)
+    out = np.repeat(state[..., None, :], steps + 1, axis=-2)
+    speed = state[..., None, 3] * times
+    out[..., 0] += speed * np.cos(state[..., None, 2])
+    out[..., 1] += speed * np.sin(state[..., None, 2])
+    return out
+
+
+def shift_plan(plan: Array, dt: float, current: Array | None = None) -> Array:
+    """Advance a broadcast plan by one step.
+
+    The plan made at ``t - dt`` covers ``t - dt .. t + (H - 1) dt``; drop its first state
+    and extend the last at constant speed and heading. With ``current`` (the sender's
+    state now), the whole shifted plan is translated so that it starts there (position,
+    heading and speed offsets; the heading offset wrapped), which keeps it consistent when
+    the sender applied an input other than its plan's first (a safety filter).
+
+    Args:
+        plan: Planned states, shape ``(..., H + 1, 4)``.
+        dt: Step [s].
+        current: The sender's current state, shape ``(..., 4)``, or ``None``.
+
+    Returns:
+        Shifted plan, shape ``(..., H + 1, 4)``.
+    """
+    plan = np.asarray(plan, dtype=float)
+    tail = constant_velocity_plan(plan[..., -1, :], 1, dt)[..., 1:, :]
+    out = np.concatenate([plan[..., 1:, :], tail], axis=-2)
+    if current is not None:
+        offset = np.asarray(current, dtype=float) - out[..., 0, :]
+        offset[..., 2] = wrap_angle(offset[..., 2])
+        out = out + offset[..., None, :]
+    return out
+
+
+def source_trajectories(
+    source_states: Array, source_plans: Array | None, steps: int, dt: float
+) -> Array:
+    """Predicted trajectories of the robots a robot hears.
+
+    Args:
+        source_states: Their current states, shape ``(k, 4)``.
+        source_plans: Their plans broadcast at the previous step, shape ``(k, H' + 1, 4)``,
+            or ``None``. Used when ``H' = H``; rows holding NaN fall back too.
+        steps: Horizon ``H``.
+        dt: Step [s].
+
+    Returns:
+        Trajectories, shape ``(k, H + 1, 4)``: shifted, re-anchored plans, or
+        constant-velocity extrapolation where a plan is missing.
+    """
+    source_states = np.asarray(source_states, dtype=float)
+    out = constant_velocity_plan(source_states, steps, dt)
+    if source_plans is not None and np.shape(source_plans)[-2] == steps + 1:
+        shifted = shift_plan(source_plans, dt, current=source_states)
+        usable = np.isfinite(shifted).all(axis=(-1, -2))
+        out[usable] = shifted[usable]
+    return out
+
+
+def frame_headings(frame_heading: float, frame_plan: Array | None, steps: int) -> Array:
+    """The leader's heading (the formation frame) along the horizon.
+
+    Args:
+        frame_heading: The leader's heading now, relayed through the graph [rad].
+        frame_plan: The leader's planned headings broadcast at the previous step, shape
+            ``(H + 1,)``, or ``None``.
+        steps: Horizon ``H``.
+
+    Returns:
+        Headings at ``t .. t + H dt``, shape ``(H + 1,)`` [rad]: the shifted plan
+        re-anchored on ``frame_heading``, or ``frame_heading`` held constant.
+    """
+    out = np.full(steps + 1, float(frame_heading))
+    if frame_plan is not None and np.shape(frame_plan) == (steps + 1,):
+        plan = np.asarray(frame_plan, dtype=float)
+        shifted = np.concatenate([plan[1:], plan[-1:]])
+        if np.isfinite(shifted).all():
+            out += shifted - shifted[0]
+    return out
+
+
+def nominal_trajectory(
+    slot: Array, source_slots: Array, trajectories: Array, headings: Array | float
+) -> Array:
+    """Paper eq. (Eq.nominalstate) along the horizon.
+
+    Args:
+        slot: The robot's slot in the leader's body frame, shape ``(2,)`` [m].
+        source_slots: Slots of the robots it hears, shape ``(k, 2)`` [m].
+        trajectories: Their predicted trajectories, shape ``(k, H + 1, 4)``.
+        headings: The formation frame's heading along the horizon, shape ``(H + 1,)``
+            (see :func:`frame_headings`), or a scalar [rad].
+
+    Returns:
+        Nominal states ``x_hat_0 .. x_hat_H``, shape ``(H + 1, 4)``.
+    """
+    return nominal_state(slot, source_slots, np.swapaxes(trajectories, 0, 1), headings)
+
+
+def circles_over_horizon(
+    obstacles: Array,
+    others: Array,
+    others_radius: Array,
+    robot_radius: float,
+    clearance: float,
+    steps: int,
+) -> tuple[Array, Array]:
+    """Keep-out circles for the MPC-CBF rows: static obstacles and moving robots.
+
+    Args:
+        obstacles: Circular obstacles ``[x, y, r]``, shape ``(m, 3)`` [m].
+        others: Other robots' predicted trajectories, shape ``(q, H + 1, 4)``.
+        others_radius: Their radii, shape ``(q,)`` [m].
+        robot_radius: Own radius [m].
+        clearance: Safety distance plus margin, added to every keep-out radius [m].
+        steps: Horizon ``H``.
+
+    Returns:
+        ``(centers, radii)`` of shapes ``(H + 1, m + q, 2)`` and ``(H + 1, m + q)``
+        [m]; obstacles first, then robots. The keep-out radius is
+        ``robot_radius + r + clearance``.
+    """
+    obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
+    others = np.asarray(others, dtype=float).reshape(-1, steps + 1, 4)
+    others_radius = np.asarray(others_radius, dtype=float).reshape(-1)
+    m, q = len(obstacles), len(others)
+    centers = np.empty((steps + 1, m + q, 2))
+    centers[:, :m] = obstacles[:, :2]
+    centers[:, m:] = np.swapaxes(others[..., :2], 0, 1)
+    radii = np.empty((steps + 1, m + q))
+    radii[:, :m] = obstacles[:, 2] + robot_radius + clearance
+    radii[:, m:] = others_radius + robot_radius + clearance
+    return centers, radii
