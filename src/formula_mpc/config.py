@@ -96,6 +96,19 @@ class ClfConfig:
 
 
 @dataclass(frozen=True)
+class APFConfig:
+    """Artificial potential field baseline (paper IV-B i); no safety filter."""
+
+    influence_distance: float = 0.5
+    """Obstacles and robots repel only when their clearance beyond s is below this [m]."""
+    repulsion_gain: float = 0.05
+    """Repulsive velocity = gain (1/rho - 1/rho_0) away from the circle, rho the clearance
+    beyond s [m^2/s]."""
+    min_clearance: float = 1e-3
+    """Clearance used in place of smaller (or negative) ones, keeping the field finite [m]."""
+
+
+@dataclass(frozen=True)
 class LeaderConfig:
     """Reference the leader tracks: a carrot on its straight path from start to goal."""
 
@@ -193,9 +206,10 @@ class MPCConfig:
     it."""
     max_backtracks: int = 4
     """Step halvings the line search tries before it rejects the step [1]."""
-    clf_curvature: bool = True
-    """Add the CLF rows' Gauss-Newton curvature ``sum_k mu_k 2 G^T W G`` to the condensed
-    Hessian (SPEC "Solver notes": plain Gauss-Newton without it is unusable)."""
+    clf_curvature: str = "lagrangian"
+    """CLF curvature in the condensed SQP Hessian: ``"lagrangian"`` (the rows' Lagrangian
+    Gauss-Newton Hessian, negative coefficients clipped), ``"rows"`` (each row's
+    ``mu_k 2 G^T W G``) or ``"none"`` (plain Gauss-Newton, unusable: SPEC "Solver notes")."""
     step_tolerance: float = 1.0e-7
     """SQP stops when the largest input step is below this [m/s^2, rad/s]."""
     qp_tolerance: float = 1.0e-9
@@ -222,6 +236,10 @@ class MPCConfig:
             raise ValueError("max_iterations and cold_start_iterations must be >= 1")
         if self.solver not in ("fast", "reference"):
             raise ValueError(f"solver must be 'fast' or 'reference', got {self.solver!r}")
+        if self.clf_curvature not in ("lagrangian", "rows", "none"):
+            raise ValueError(
+                f"clf_curvature must be 'lagrangian', 'rows' or 'none', got {self.clf_curvature!r}"
+            )
 
     @classmethod
     def rti(cls) -> MPCConfig:

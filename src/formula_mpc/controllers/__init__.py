@@ -23,6 +23,7 @@ from formula_mpc.controllers.base import (
 
 CONTROLLERS: Mapping[str, str] = MappingProxyType(
     {
+        "apf": "formula_mpc.controllers.apf:build",
         "clf": "formula_mpc.controllers.clf_cbf_qp:build_unfiltered",
         "clf-cbf-qp": "formula_mpc.controllers.clf_cbf_qp:build",
     }

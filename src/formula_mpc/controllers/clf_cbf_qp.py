@@ -68,7 +68,12 @@ def nominal_target(spec: RobotSpec, obs: Observation, leader: LeaderConfig) -> t
 
 
 def clf_input(
-    state: Array, x_hat: Array, p_hat_dot: Array, robot: RobotParams, cfg: ClfConfig
+    state: Array,
+    x_hat: Array,
+    p_hat_dot: Array,
+    robot: RobotParams,
+    cfg: ClfConfig,
+    push: Array | None = None,
 ) -> tuple[Array, float, float]:
     """CLF-QP nominal input (closed form of the one-row QP in the module docstring).
 
@@ -78,12 +83,16 @@ def clf_input(
         p_hat_dot: Velocity of the nominal position, shape ``(2,)`` [m/s].
         robot: Limits (``v_max`` caps the desired speed).
         cfg: Gains, rate and slack weight.
+        push: Extra planar velocity added to the desired velocity before the cap, shape
+            ``(2,)`` [m/s]; the APF baseline's repulsion.
 
     Returns:
         ``(u, V, delta)``: the input ``[a, omega]`` before any bound, the CLF value and
         the slack the QP used.
     """
     w = p_hat_dot + cfg.position_gain * (x_hat[:2] - state[:2])
+    if push is not None:
+        w = w + push
     speed = float(np.linalg.norm(w))
     if speed > robot.v_max:
         w *= robot.v_max / speed
