@@ -199,6 +199,12 @@ class MPCConfig:
     max_iterations: int = 1
     """SQP iterations per warm-started solve: 1 is the real-time iteration (RTI), more
     runs SQP towards convergence [1]."""
+    transient_iterations: int = 3
+    """Extra SQP iterations allowed while the last step still cut the cost by at least
+    ``transient_decrease`` (start-up and other fast transients); 0 is the pure RTI [1]."""
+    transient_decrease: float = 0.1
+    """Relative cost decrease ``(J_old - J_new) / (|J_new| + 1e-4)`` above which a
+    warm-started solve keeps iterating (up to ``transient_iterations``) [1]."""
     cold_start_iterations: int = 20
     """SQP iterations of a solve without a warm start (the first step of a run) [1]."""
     line_search: bool = True
@@ -234,6 +240,8 @@ class MPCConfig:
             raise ValueError("slack_weight >= 0 and slack_quadratic_weight > 0 are required")
         if self.max_iterations < 1 or self.cold_start_iterations < 1:
             raise ValueError("max_iterations and cold_start_iterations must be >= 1")
+        if self.transient_iterations < 0:
+            raise ValueError("transient_iterations must be >= 0")
         if self.solver not in ("fast", "reference"):
             raise ValueError(f"solver must be 'fast' or 'reference', got {self.solver!r}")
         if self.clf_curvature not in ("lagrangian", "rows", "none"):
@@ -243,13 +251,13 @@ class MPCConfig:
 
     @classmethod
     def rti(cls) -> MPCConfig:
-        """Real-time iteration: one SQP step per control step (the default)."""
-        return cls()
+        """Pure real-time iteration: exactly one SQP step per control step."""
+        return cls(transient_iterations=0)
 
     @classmethod
     def converged(cls) -> MPCConfig:
         """SQP iterated to convergence at every control step."""
-        return cls(max_iterations=50)
+        return cls(max_iterations=50, transient_iterations=0)
 
     @classmethod
     def reference(cls) -> MPCConfig:
@@ -298,6 +306,11 @@ class MPCCBFConfig:
     """Quadratic penalty on each CBF row's slack [1/m^4]."""
     max_iterations: int = 1
     """SQP iterations per warm-started solve (1 = real-time iteration) [1]."""
+    transient_iterations: int = 3
+    """Extra SQP iterations allowed while the last step still cut the cost by at least
+    ``transient_decrease``; 0 is the pure RTI [1]."""
+    transient_decrease: float = 0.1
+    """Relative cost decrease above which a warm-started solve keeps iterating [1]."""
     cold_start_iterations: int = 20
     """SQP iterations of a solve without a warm start [1]."""
     line_search: bool = True
@@ -329,6 +342,8 @@ class MPCCBFConfig:
             raise ValueError("slack_weight >= 0 and slack_quadratic_weight > 0 are required")
         if self.max_iterations < 1 or self.cold_start_iterations < 1:
             raise ValueError("max_iterations and cold_start_iterations must be >= 1")
+        if self.transient_iterations < 0:
+            raise ValueError("transient_iterations must be >= 0")
         if self.solver not in ("fast", "reference"):
             raise ValueError(f"solver must be 'fast' or 'reference', got {self.solver!r}")
 
@@ -352,12 +367,19 @@ class TrainConfig:
     """Seed of the weight initialisation, the stage-1 samples and the batch order [1]."""
     workspace: tuple[float, float, float, float] = (0.0, 10.0, 0.0, 4.5)
     """``(x_min, x_max, y_min, y_max)`` of the sampled positions and obstacle centres [m]."""
-    obstacle_radius_range: tuple[float, float] = (0.1, 0.4)
-    """Range of sampled circle radii: covers the scenario generators' 0.15-0.35 m obstacles
-    and neighbours (circles of the robot radius, SPEC) [m]."""
+    workspace_padding: float = 0.5
+    """Circle centres and uniform positions are drawn from the workspace grown by this on
+    every side, so that obstacles at the walls are interior points of the training data [m]."""
+    obstacle_radius_range: tuple[float, float] = (0.05, 0.45)
+    """Range of sampled circle radii: the scenario generators' 0.15-0.35 m obstacles and
+    neighbours (circles of the robot radius, 0.1 m, SPEC) with a margin on both sides [m]."""
     position_scale: float = 2.0
     """``L`` of the fixed input map: relative positions enter as ``(p - c) / L``, and the
     network output is multiplied by ``L^2`` so that ``h`` is in m^2 [m]."""
+    centre_feature_scale: float = 0.1
+    """The circle centre enters the network as this times its position scaled to [-1, 1]
+    over the workspace: small, so that the network starts out nearly translation invariant,
+    like the analytic barrier; the input map stays invertible [1]."""
     robot: RobotParams = RobotParams()
     """Robot radius and input bounds (the input box of the differentiable projection)."""
     safety_distance: float = 0.05
@@ -378,15 +400,28 @@ class TrainConfig:
     stage2_regression_weight: float = 0.0
     """Stage-2 weight of the regression term; 0 is the paper's "same loss" [1/m^2]."""
     learning_rate: float = 1.0e-3
-    """Adam step size of both stages [1]."""
+    """Adam step size at the start of each stage (paper: 1e-3) [1]."""
+    final_learning_rate: float = 1.0e-5
+    """Adam step size at the end of each stage, reached by cosine decay; equal to
+    ``learning_rate`` for the paper's constant rate (which leaves a noise floor of about
+    1 cm on the zero level set, docs/neural_cbf.md) [1]."""
     batch_size: int = 512
     """Mini-batch size of both stages [1]."""
     stage1_steps: int = 20_000
     """Adam steps of stage 1 [1]."""
     stage1_samples: int = 400_000
     """Size of the stage-1 sample pool [1]."""
-    boundary_fraction: float = 0.6
+    boundary_fraction: float = 0.5
     """Fraction of stage-1 samples placed near the zero level set of ``h_true`` [1]."""
+    local_fraction: float = 0.3
+    """Fraction of stage-1 samples uniform over the disc of surface distance
+    ``local_range`` around the circle; the rest are uniform over the workspace [1]."""
+    local_range: float = 1.5
+    """Surface distance of the local disc: the sensing radius, beyond which the filter
+    never evaluates the barrier [m]."""
+    regression_range: float | None = 1.5
+    """The regression term covers pairs within this surface distance (``None``: all);
+    beyond it only the hinge terms act, as only the sign of ``h`` matters there [m]."""
     boundary_band: float = 0.3
     """Near-boundary samples lie within this surface distance of the boundary [m]."""
     stage2_steps: int = 10_000
@@ -427,17 +462,23 @@ class TrainConfig:
         r0, r1 = self.obstacle_radius_range
         if not 0 < r0 < r1:
             raise ValueError(f"obstacle_radius_range must be 0 < lo < hi, got {(r0, r1)}")
+        if not 0 < self.final_learning_rate <= self.learning_rate:
+            raise ValueError("0 < final_learning_rate <= learning_rate is required")
         if not (self.position_scale > 0 and self.gamma > 0 and self.dt > 0):
             raise ValueError("position_scale, gamma and dt must be positive")
         if min(self.sigma, self.regression_weight, self.stage2_regression_weight) < 0:
             raise ValueError("sigma and the regression weights must be >= 0")
-        if min(self.safety_distance, self.target_margin) < 0:
-            raise ValueError("safety_distance and target_margin must be >= 0")
+        if min(self.safety_distance, self.target_margin, self.workspace_padding) < 0:
+            raise ValueError("safety_distance, target_margin and workspace_padding must be >= 0")
+        if not self.centre_feature_scale > 0:
+            raise ValueError(f"centre_feature_scale must be > 0, got {self.centre_feature_scale}")
         if self.batch_size < 2 or min(self.stage1_steps, self.stage2_steps) < 0:
             raise ValueError("batch_size >= 2 and non-negative step counts are required")
         if self.stage1_samples < self.batch_size:
             raise ValueError("stage1_samples must be at least batch_size")
-        for name in ("boundary_fraction", "stage2_replay_fraction"):
+        if self.boundary_fraction + self.local_fraction > 1:
+            raise ValueError("boundary_fraction + local_fraction must be <= 1")
+        for name in ("boundary_fraction", "local_fraction", "stage2_replay_fraction"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)}")
         if not (self.grid_spacing > 0 and self.grid_radii and self.grid_centres):
@@ -499,3 +540,79 @@ class TrainConfig:
 
 
 __all__ += ["TrainConfig"]
+
+
+@dataclass(frozen=True)
+class DeadlockConfig:
+    """Event-triggered deadlock detector and resolver (paper III-C; docs/deadlock.md).
+
+    A robot is *stalled* at a step when it is slower than ``speed_threshold``, its safety
+    filter materially changes its nominal input (cuts the acceleration by more than
+    ``accel_cut_threshold`` or changes the turn rate by more than ``turn_change_threshold``,
+    both against the nominal input clipped to the input box), and it is farther than
+    ``distance_threshold`` from its slot (follower) or goal (leader). The detector fires
+    once a stall has lasted ``stall_window``. While it is active, a controller with
+    ``enabled`` rotates the position part of ``x_hat - x`` clockwise (to the robot's right)
+    by ``turn_angle``. It releases after at least ``min_active_time`` once the robot has
+    moved at ``release_speed`` or more for ``release_window`` (or is near its target), and
+    in any case after ``max_active_time``.
+    """
+
+    enabled: bool = True
+    """Whether a controller applies the perturbation; the detector runs either way, and
+    ``False`` is the ablation without the resolver."""
+    speed_threshold: float = 0.08
+    """A robot slower than this may be stalled (about a quarter of the leader's cruise
+    speed) [m/s]."""
+    stall_window: float = 1.0
+    """How long the stall condition must hold before the detector fires [s]."""
+    accel_cut_threshold: float = 0.1
+    """The filter materially changes the nominal input when it cuts the commanded
+    acceleration by more than this (or changes the turn rate by more than
+    ``turn_change_threshold``) [m/s^2]."""
+    turn_change_threshold: float = 0.5
+    """The filter materially changes the nominal input when it changes the commanded turn
+    rate by more than this (or cuts the acceleration by more than
+    ``accel_cut_threshold``) [rad/s]."""
+    distance_threshold: float = 0.3
+    """A robot farther than this from its slot (follower) or goal (leader) still has a high
+    CLF cost [m]."""
+    turn_angle: float = 1.5707963267948966
+    """Clockwise rotation of the position part of ``x_hat - x``, the same for every robot
+    ("keep right"), in (0, pi): pi/2 sends a stalled robot to its right [rad]."""
+    rotate_heading: bool = True
+    """Also turn the nominal heading clockwise by ``turn_angle``, so the perturbed nominal
+    is the nominal rotated rigidly about the robot."""
+    min_active_time: float = 2.0
+    """The resolver stays active at least this long once it fires [s]."""
+    release_speed: float = 0.12
+    """The conflict has cleared once the robot has moved at least this fast for
+    ``release_window``; above ``speed_threshold`` (hysteresis) [m/s]."""
+    release_window: float = 0.5
+    """How long the robot must keep ``release_speed`` without a break to clear [s]."""
+    max_active_time: float = 8.0
+    """The resolver releases after this long even if the conflict persists; a new stall
+    window must then pass before it fires again [s]."""
+
+    def __post_init__(self) -> None:
+        positive = (
+            "speed_threshold",
+            "stall_window",
+            "accel_cut_threshold",
+            "turn_change_threshold",
+            "distance_threshold",
+            "release_window",
+            "max_active_time",
+        )
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if not 0 < self.turn_angle < 3.141592653589793:
+            raise ValueError(f"turn_angle must lie in (0, pi), got {self.turn_angle}")
+        if not self.release_speed >= self.speed_threshold:
+            raise ValueError("release_speed must be at least speed_threshold (hysteresis)")
+        if not 0 <= self.min_active_time <= self.max_active_time:
+            raise ValueError("0 <= min_active_time <= max_active_time is required")
+
+
+__all__ += ["DeadlockConfig"]

@@ -26,6 +26,8 @@ CONTROLLERS: Mapping[str, str] = MappingProxyType(
         "apf": "formula_mpc.controllers.apf:build",
         "clf": "formula_mpc.controllers.clf_cbf_qp:build_unfiltered",
         "clf-cbf-qp": "formula_mpc.controllers.clf_cbf_qp:build",
+        "mpc-clf": "formula_mpc.controllers.mpc_clf:build",
+        "mpc-cbf": "formula_mpc.controllers.mpc_cbf:build",
     }
 )
 """Method name -> ``module:function`` that builds it."""

@@ -146,8 +146,9 @@ def solve_cbf(
     Returns:
         The :class:`MPCSolution`.
     """
-    problem = cbf_problem(x0, x_ref, centers, radii, gammas, robot, cfg, dt,
-                          None if warm is None else warm.inputs)
+    problem = cbf_problem(
+        x0, x_ref, centers, radii, gammas, robot, cfg, dt, None if warm is None else warm.inputs
+    )
     return solver.solve(problem, warm)
 
 

@@ -26,6 +26,9 @@ from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
 
+_accumulate = np.add.accumulate
+"""Cumulative sum without ``np.cumsum``'s Python wrapper (a few microseconds a call)."""
+
 
 def _grid(x0: Array, inputs: Array, dt: float) -> tuple[Array, Array]:
     """Speed and heading at the RK4 stage times, and the velocity there as complex numbers.
@@ -40,7 +43,7 @@ def _grid(x0: Array, inputs: Array, dt: float) -> tuple[Array, Array]:
     """
     fine = np.empty((2 * len(inputs) + 1, 2))
     fine[0] = x0[3], x0[2]
-    np.cumsum(np.repeat(inputs * (0.5 * dt), 2, axis=0), axis=0, out=fine[1:])
+    _accumulate(np.repeat(inputs * (0.5 * dt), 2, axis=0), axis=0, out=fine[1:])
     fine[1:] += fine[0]
     grid = np.empty((2, len(fine)), dtype=complex)
     np.exp(1j * fine[:, 1], out=grid[1])
@@ -58,7 +61,7 @@ def _states(x0: Array, fine: Array, increments: Array) -> Array:
     n = len(increments)
     states = np.empty((n + 1, 4))
     states[0, :2] = x0[:2]
-    positions = np.cumsum(increments)
+    positions = _accumulate(increments)
     positions += complex(x0[0], x0[1])
     states[1:, :2] = positions.view(float).reshape(n, 2)
     states[:, 2:] = fine[::2, ::-1]
@@ -113,7 +116,7 @@ def rollout_with_sensitivities(x0: Array, inputs: Array, dt: float) -> tuple[Arr
     template, lower, to_a_omega = _structure(n, dt)
     # chain[c, i] = dt sum_{m < i} (d dp_m / d v_m for c = a; i dp_m for c = omega)
     chain = np.zeros((2, n + 1), dtype=complex)
-    np.cumsum(simpson[::-1] * to_a_omega[:, :1], axis=1, out=chain[:, 1:])
+    _accumulate(simpson[::-1] * to_a_omega[:, :1], axis=1, out=chain[:, 1:])
     # direct[c, j] = d dp_j / d u_{j,c}: [dt^2/6 (2 e + e), i dt^2/6 (2 z + z)]
     direct = (2.0 * grid[::-1, 1::2] + grid[::-1, 2::2]) * to_a_omega[:, 1:]
     # grad[c, k, j] = d p_k / d u_{j,c} = (chain[c, k] - chain[c, j + 1] + direct[c, j]) [j < k]
@@ -173,7 +176,7 @@ def project_inputs(
         Projected inputs, shape ``(H, 2)``.
     """
     out = np.minimum(np.maximum(inputs, u_lower), u_upper)
-    speeds = x0[3] + dt * np.cumsum(out[:, 0])
+    speeds = x0[3] + dt * _accumulate(out[:, 0])
     if (speeds >= v_lower).all() and (speeds <= v_upper).all():
         return out
     a_lo, a_hi = float(u_lower[0]), float(u_upper[0])
@@ -189,8 +192,9 @@ def project_inputs(
     return out
 
 
-def speed_band(v0: float, n: int, v_min: float, v_max: float, a_min: float, a_max: float,
-               dt: float) -> tuple[Array, Array]:
+def speed_band(
+    v0: float, n: int, v_min: float, v_max: float, a_min: float, a_max: float, dt: float
+) -> tuple[Array, Array]:
     """Speed bounds of ``v_1 .. v_H``, relaxed only where they are unreachable from ``v0``.
 
     From inside ``[v_min, v_max]`` the band is the robot's. A speed outside it (a hand-made

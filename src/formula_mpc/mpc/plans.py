@@ -58,8 +58,12 @@ def shift_plan(plan: Array, dt: float, current: Array | None = None) -> Array:
         Shifted plan, shape ``(..., H + 1, 4)``.
     """
     plan = np.asarray(plan, dtype=float)
-    tail = constant_velocity_plan(plan[..., -1, :], 1, dt)[..., 1:, :]
-    out = np.concatenate([plan[..., 1:, :], tail], axis=-2)
+    out = np.empty_like(plan)
+    out[..., :-1, :] = plan[..., 1:, :]
+    last = plan[..., -1, :]
+    out[..., -1, :] = last
+    out[..., -1, 0] += dt * last[..., 3] * np.cos(last[..., 2])
+    out[..., -1, 1] += dt * last[..., 3] * np.sin(last[..., 2])
     if current is not None:
         offset = np.asarray(current, dtype=float) - out[..., 0, :]
         offset[..., 2] = wrap_angle(offset[..., 2])
@@ -84,11 +88,12 @@ def source_trajectories(
         constant-velocity extrapolation where a plan is missing.
     """
     source_states = np.asarray(source_states, dtype=float)
-    out = constant_velocity_plan(source_states, steps, dt)
-    if source_plans is not None and np.shape(source_plans)[-2] == steps + 1:
-        shifted = shift_plan(source_plans, dt, current=source_states)
-        usable = np.isfinite(shifted).all(axis=(-1, -2))
-        out[usable] = shifted[usable]
+    if source_plans is None or np.shape(source_plans)[-2] != steps + 1:
+        return constant_velocity_plan(source_states, steps, dt)
+    out = shift_plan(source_plans, dt, current=source_states)
+    usable = np.isfinite(out).all(axis=(-1, -2))
+    if not usable.all():
+        out[~usable] = constant_velocity_plan(source_states[~usable], steps, dt)
     return out
 
 

@@ -29,7 +29,9 @@ the cost of any input sequence, with those slacks, is the exact-penalty merit fu
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -39,6 +41,23 @@ from formula_mpc.dynamics import wrap_angle
 from formula_mpc.mpc.model import rollout, speed_band
 
 Array = NDArray[np.float64]
+
+# Direct ufunc reductions: the ``ndarray.sum``/``max`` methods go through a Python wrapper
+# that costs about a microsecond per call, and the solver makes dozens per solve.
+_sum = np.add.reduce
+_max = np.maximum.reduce
+
+
+def all_finite(*arrays: Array, extra: float = 0.0) -> bool:
+    """Whether every entry of ``arrays`` (and ``extra``) is finite.
+
+    One sum per array: a sum is finite only if all its terms are (NaN and inf propagate,
+    and the solver's numbers are far too small to overflow).
+    """
+    total = extra
+    for array in arrays:
+        total += _sum(array, axis=None)
+    return bool(math.isfinite(total))
 
 
 @dataclass(frozen=True)
@@ -146,22 +165,34 @@ class HorizonProblem:
         return len(self.v_lower)
 
     @functools.cached_property
+    def effort_diagonal(self) -> Array:
+        """Hessian diagonal ``2 R dt`` of the effort over ``u.reshape(-1)``, ``(2 H,)``."""
+        return np.tile(self.input_weights, self.horizon_steps) * (2.0 * self.dt)
+
+    @functools.cached_property
     def has_tracking(self) -> bool:
         """Whether the tracking cost is present (any ``tracking_weights`` non-zero)."""
         return bool(self.tracking_weights.any())
 
     def is_finite(self) -> bool:
         """Whether every number of the problem is finite (checked before any QP call)."""
-        total = (self.x0.sum() + self.x_ref.sum() + self.u_lower.sum() + self.u_upper.sum()
-                 + self.v_lower.sum() + self.v_upper.sum() + self.input_weights.sum()
-                 + self.tracking_weights.sum() + self.dt)
+        arrays = [
+            self.x0,
+            self.x_ref,
+            self.u_lower,
+            self.u_upper,
+            self.v_lower,
+            self.v_upper,
+            self.input_weights,
+            self.tracking_weights,
+        ]
+        total = self.dt
         if self.clf is not None:
-            total += self.clf.error_weights.sum() + self.clf.decay
+            arrays.append(self.clf.error_weights)
+            total += self.clf.decay
         if self.cbf is not None:
-            total += self.cbf.centers.sum() + self.cbf.radii.sum() + self.cbf.decay.sum()
-        # A sum is finite only if every term is (NaN and inf propagate; the entries are far
-        # too small to overflow).
-        return bool(np.isfinite(total))
+            arrays += [self.cbf.centers, self.cbf.radii, self.cbf.decay]
+        return all_finite(*arrays, extra=total)
 
 
 @dataclass(frozen=True)
@@ -218,46 +249,88 @@ def cbf_excess(problem: HorizonProblem, states: Array) -> Array:
     return problem.cbf.decay * barrier[:-1] - barrier[1:]
 
 
-def evaluate(problem: HorizonProblem, inputs: Array, states: Array | None = None) -> Evaluation:
-    """Score an input sequence: cost with optimal slacks, slacks, hard-bound violations.
+class CostParts(NamedTuple):
+    """The objective of an input sequence, term by term, with its optimal slacks."""
 
-    Args:
-        problem: The horizon problem.
-        inputs: Inputs, shape ``(H, 2)``.
-        states: Their rollout, shape ``(H + 1, 4)``, if already computed.
+    effort: float
+    tracking: float
+    slack_cost: float
+    clf_slack: Array
+    cbf_slack: Array
 
-    Returns:
-        The :class:`Evaluation`.
-    """
-    if states is None:
-        states = rollout(problem.x0, inputs, problem.dt)
+    @property
+    def total(self) -> float:
+        """The objective (the exact-penalty merit)."""
+        return self.effort + self.tracking + self.slack_cost
+
+
+def cost_parts(problem: HorizonProblem, inputs: Array, states: Array) -> CostParts:
+    """Objective terms and optimal slacks of ``inputs`` (shape ``(H, 2)``) with their
+    rollout ``states`` (shape ``(H + 1, 4)``)."""
     n = problem.horizon_steps
-    effort = problem.dt * float((inputs * inputs).sum(axis=0) @ problem.input_weights)
+    effort = problem.dt * float(_sum(inputs * inputs, 0) @ problem.input_weights)
     tracking = 0.0
     if problem.has_tracking:
         err = states[1:] - problem.x_ref[1:]
-        tracking = float((err * err * problem.tracking_weights).sum())
+        tracking = float(_sum(err * err * problem.tracking_weights, axis=None))
     slack_cost = 0.0
     clf_slack = np.zeros(n)
     cbf_slack = np.zeros((n, 0))
     if problem.clf is not None:
         clf_slack = np.maximum(clf_excess(problem, states), 0.0)
         slack_cost += float(
-            problem.clf.slack_weight * clf_slack.sum()
+            problem.clf.slack_weight * _sum(clf_slack)
             + problem.clf.slack_quadratic_weight * (clf_slack @ clf_slack)
         )
     if problem.cbf is not None and problem.cbf.n_circles:
         cbf_slack = np.maximum(cbf_excess(problem, states), 0.0)
         slack_cost += float(
-            problem.cbf.slack_weight * cbf_slack.sum()
-            + problem.cbf.slack_quadratic_weight * (cbf_slack * cbf_slack).sum()
+            problem.cbf.slack_weight * _sum(cbf_slack, axis=None)
+            + problem.cbf.slack_quadratic_weight * _sum(cbf_slack * cbf_slack, axis=None)
         )
+    return CostParts(effort, tracking, slack_cost, clf_slack, cbf_slack)
+
+
+def merit(problem: HorizonProblem, inputs: Array, states: Array) -> float:
+    """Cost of an input sequence with its optimal slacks (the exact-penalty merit).
+
+    Args:
+        problem: The horizon problem.
+        inputs: Inputs, shape ``(H, 2)``.
+        states: Their rollout, shape ``(H + 1, 4)``.
+    """
+    return cost_parts(problem, inputs, states).total
+
+
+def evaluate(
+    problem: HorizonProblem,
+    inputs: Array,
+    states: Array | None = None,
+    parts: CostParts | None = None,
+) -> Evaluation:
+    """Score an input sequence: cost with optimal slacks, slacks, hard-bound violations.
+
+    Args:
+        problem: The horizon problem.
+        inputs: Inputs, shape ``(H, 2)``.
+        states: Their rollout, shape ``(H + 1, 4)``, if already computed.
+        parts: Their :func:`cost_parts`, if already computed.
+
+    Returns:
+        The :class:`Evaluation`.
+    """
+    if states is None:
+        states = rollout(problem.x0, inputs, problem.dt)
+    if parts is None:
+        parts = cost_parts(problem, inputs, states)
+    effort, tracking, slack_cost, clf_slack, cbf_slack = parts
     input_violation = max(
-        float(np.maximum(inputs - problem.u_upper, problem.u_lower - inputs).max()), 0.0
+        float(_max(np.maximum(inputs - problem.u_upper, problem.u_lower - inputs), axis=None)),
+        0.0,
     )
     speed = states[1:, 3]
     speed_violation = max(
-        float(np.maximum(speed - problem.v_upper, problem.v_lower - speed).max()), 0.0
+        float(_max(np.maximum(speed - problem.v_upper, problem.v_lower - speed))), 0.0
     )
     return Evaluation(
         states=states,
@@ -394,10 +467,13 @@ def cbf_problem(
             f"centers must have shape (H + 1, m, 2) and radii (H + 1, m) with H = {n}, got "
             f"{centers.shape} and {radii.shape}"
         )
-    weights = np.tile(
-        [cfg.position_weight, cfg.position_weight, cfg.heading_weight, cfg.speed_weight],
-        (n, 1),
-    ) * dt
+    weights = (
+        np.tile(
+            [cfg.position_weight, cfg.position_weight, cfg.heading_weight, cfg.speed_weight],
+            (n, 1),
+        )
+        * dt
+    )
     weights[-1] *= cfg.terminal_weight
     headings = predicted_headings(x0, warm_inputs, n, dt)
     return HorizonProblem(

@@ -32,10 +32,12 @@ from formula_mpc.mpc.solution import (
 
 Array = NDArray[np.float64]
 
-_SUCCESS = {"Solve_Succeeded": SolveStatus.CONVERGED,
-            "Solved_To_Acceptable_Level": SolveStatus.CONVERGED,
-            "Maximum_Iterations_Exceeded": SolveStatus.ITERATION_LIMIT,
-            "Maximum_CpuTime_Exceeded": SolveStatus.ITERATION_LIMIT}
+_SUCCESS = {
+    "Solve_Succeeded": SolveStatus.CONVERGED,
+    "Solved_To_Acceptable_Level": SolveStatus.CONVERGED,
+    "Maximum_Iterations_Exceeded": SolveStatus.ITERATION_LIMIT,
+    "Maximum_CpuTime_Exceeded": SolveStatus.ITERATION_LIMIT,
+}
 
 
 def _import_casadi() -> Any:
@@ -66,15 +68,24 @@ class _Compiled:
 
 def _parameters(problem: HorizonProblem) -> Array:
     """Every number of ``problem`` in the order ``_build`` reads them."""
-    parts = [problem.x0, problem.x_ref.reshape(-1), [problem.dt], problem.input_weights,
-             problem.tracking_weights.reshape(-1)]
+    parts = [
+        problem.x0,
+        problem.x_ref.reshape(-1),
+        [problem.dt],
+        problem.input_weights,
+        problem.tracking_weights.reshape(-1),
+    ]
     if problem.clf is not None:
         clf = problem.clf
         parts += [clf.error_weights, [clf.decay, clf.slack_weight, clf.slack_quadratic_weight]]
     if problem.cbf is not None and problem.cbf.n_circles:
         cbf = problem.cbf
-        parts += [cbf.centers.reshape(-1), cbf.radii.reshape(-1), cbf.decay,
-                  [cbf.slack_weight, cbf.slack_quadratic_weight]]
+        parts += [
+            cbf.centers.reshape(-1),
+            cbf.radii.reshape(-1),
+            cbf.decay,
+            [cbf.slack_weight, cbf.slack_quadratic_weight],
+        ]
     return np.concatenate([np.asarray(p, dtype=float).reshape(-1) for p in parts])
 
 
@@ -83,7 +94,9 @@ def _structure(problem: HorizonProblem) -> _Structure:
     return _Structure(problem.horizon_steps, problem.clf is not None, problem.has_tracking, m)
 
 
-def _build(structure: _Structure, tolerance: float, max_iterations: int) -> _Compiled:
+def _build(
+    structure: _Structure, tolerance: float, max_iterations: int, warm_mu: float
+) -> _Compiled:
     """The NLP in multiple-shooting form (states as variables, RK4 as equality rows).
 
     Variables ``w = (u_0..u_{H-1}, x_1..x_H, delta, sigma)``; rows ``g = (RK4 defects,
@@ -107,7 +120,7 @@ def _build(structure: _Structure, tolerance: float, max_iterations: int) -> _Com
     x0, x_ref, dt = take(4), ca.reshape(take(4 * (n + 1)), 4, n + 1), take(1)
     input_weights, tracking_weights = take(2), ca.reshape(take(4 * n), 4, n)
     u = ca.reshape(w[: 2 * n], 2, n)
-    x_var = ca.reshape(w[2 * n: 6 * n], 4, n)
+    x_var = ca.reshape(w[2 * n : 6 * n], 4, n)
     states = [x0] + [x_var[:, k] for k in range(n)]
 
     def xdot(x: Any, uk: Any) -> Any:  # paper eq. (1): f(x) + g(x) u
@@ -132,7 +145,7 @@ def _build(structure: _Structure, tolerance: float, max_iterations: int) -> _Com
     col = 6 * n
     if structure.clf:
         error_weights, decay, w1, w2 = take(4), take(1), take(1), take(1)
-        delta = w[col:col + n]
+        delta = w[col : col + n]
         col += n
         lyap = [ca.dot(error_weights, (states[k] - x_ref[:, k]) ** 2) for k in range(n + 1)]
         rows += [lyap[k + 1] - decay * lyap[k] - delta[k] for k in range(n)]
@@ -140,27 +153,43 @@ def _build(structure: _Structure, tolerance: float, max_iterations: int) -> _Com
     if m:
         centers = ca.reshape(take((n + 1) * m * 2), 2, (n + 1) * m)
         radii, cbf_decay, w1, w2 = take((n + 1) * m), take(m), take(1), take(1)
-        sigma = w[col:col + n * m]
+        sigma = w[col : col + n * m]
         col += n * m
 
         def barrier(k: int, j: int) -> Any:
             c = centers[:, k * m + j]
             return ca.sumsqr(states[k][:2] - c) - radii[k * m + j] ** 2
 
-        rows += [cbf_decay[j] * barrier(k, j) - barrier(k + 1, j) - sigma[k * m + j]
-                 for k in range(n) for j in range(m)]
+        rows += [
+            cbf_decay[j] * barrier(k, j) - barrier(k + 1, j) - sigma[k * m + j]
+            for k in range(n)
+            for j in range(m)
+        ]
         cost += w1 * ca.sum1(sigma) + w2 * ca.sumsqr(sigma)
     nlp = {"x": w, "p": p, "f": cost, "g": ca.vertcat(*defects, *rows)}
-    base = {"ipopt.tol": tolerance, "ipopt.max_iter": max_iterations,
-            "ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False}
-    warm_opts = {**base, "ipopt.warm_start_init_point": "yes",
-                 "ipopt.warm_start_bound_push": 1e-9, "ipopt.warm_start_bound_frac": 1e-9,
-                 "ipopt.warm_start_slack_bound_push": 1e-9,
-                 "ipopt.warm_start_slack_bound_frac": 1e-9,
-                 "ipopt.warm_start_mult_bound_push": 1e-9, "ipopt.mu_init": 1e-6}
-    return _Compiled(cold=ca.nlpsol("mpc_cold", "ipopt", nlp, base),
-                     warm=ca.nlpsol("mpc_warm", "ipopt", nlp, warm_opts),
-                     n_slack=n_slack, n_soft=len(rows))
+    base = {
+        "ipopt.tol": tolerance,
+        "ipopt.max_iter": max_iterations,
+        "ipopt.print_level": 0,
+        "ipopt.sb": "yes",
+        "print_time": False,
+    }
+    warm_opts = {
+        **base,
+        "ipopt.warm_start_init_point": "yes",
+        "ipopt.warm_start_bound_push": 1e-9,
+        "ipopt.warm_start_bound_frac": 1e-9,
+        "ipopt.warm_start_slack_bound_push": 1e-9,
+        "ipopt.warm_start_slack_bound_frac": 1e-9,
+        "ipopt.warm_start_mult_bound_push": 1e-9,
+        "ipopt.mu_init": warm_mu,
+    }
+    return _Compiled(
+        cold=ca.nlpsol("mpc_cold", "ipopt", nlp, base),
+        warm=ca.nlpsol("mpc_warm", "ipopt", nlp, warm_opts),
+        n_slack=n_slack,
+        n_soft=len(rows),
+    )
 
 
 def _optimal_slacks(problem: HorizonProblem, states: Array) -> list[Array]:
@@ -179,8 +208,8 @@ def _shift_duals(duals: dict[str, Any], problem: HorizonProblem) -> dict[str, Ar
     def shifted(values: Array, blocks: list[int]) -> Array:
         out, start = [], 0
         for per_step in blocks:
-            block = values[start:start + n * per_step]
-            out.append(np.concatenate([block[per_step:], block[len(block) - per_step:]]))
+            block = values[start : start + n * per_step]
+            out.append(np.concatenate([block[per_step:], block[len(block) - per_step :]]))
             start += n * per_step
         return np.concatenate(out)
 
@@ -188,8 +217,10 @@ def _shift_duals(duals: dict[str, Any], problem: HorizonProblem) -> dict[str, Ar
     m = problem.cbf.n_circles if problem.cbf is not None else 0
     var_blocks = [2, 4, *families, *([m] if m else [])]
     row_blocks = [4, *families, *([m] if m else [])]
-    return {"lam_x0": shifted(np.asarray(duals["lam_x"]).ravel(), var_blocks),
-            "lam_g0": shifted(np.asarray(duals["lam_g"]).ravel(), row_blocks)}
+    return {
+        "lam_x0": shifted(np.asarray(duals["lam_x"]).ravel(), var_blocks),
+        "lam_g0": shifted(np.asarray(duals["lam_g"]).ravel(), row_blocks),
+    }
 
 
 @dataclass
@@ -199,17 +230,19 @@ class ReferenceSolver:
     Attributes:
         tolerance: IPOPT ``tol`` [1].
         max_iterations: IPOPT ``max_iter`` [1].
+        warm_mu: IPOPT's initial barrier parameter ``mu_init`` on a primal-dual warm
+            start [1].
     """
 
     tolerance: float = 1.0e-10
     max_iterations: int = 500
+    warm_mu: float = 1.0e-6
     _compiled: dict[_Structure, _Compiled] = field(default_factory=dict, repr=False)
 
     @classmethod
     def from_config(cls, cfg: MPCConfig | MPCCBFConfig) -> ReferenceSolver:
         """Take the reference tolerance and iteration limit of a configuration."""
-        return cls(tolerance=cfg.reference_tolerance,
-                   max_iterations=cfg.reference_max_iterations)
+        return cls(tolerance=cfg.reference_tolerance, max_iterations=cfg.reference_max_iterations)
 
     def solve(self, problem: HorizonProblem, warm: WarmStart | None) -> MPCSolution:
         """Solve ``problem`` from ``warm`` (the shifted previous plan and IPOPT's duals).
@@ -221,30 +254,42 @@ class ReferenceSolver:
         started = perf_counter()
         n = problem.horizon_steps
         if not problem.is_finite() or (warm is not None and not warm.is_finite()):
-            return fallback_solution(problem, None, SolveStatus.INVALID_INPUT, started,
-                                     perf_counter())
+            return fallback_solution(
+                problem, None, SolveStatus.INVALID_INPUT, started, perf_counter()
+            )
         structure = _structure(problem)
         if structure not in self._compiled:
-            self._compiled[structure] = _build(structure, self.tolerance, self.max_iterations)
+            self._compiled[structure] = _build(
+                structure, self.tolerance, self.max_iterations, self.warm_mu
+            )
         compiled = self._compiled[structure]
 
         guess = np.zeros((n, 2)) if warm is None else np.asarray(warm.inputs, dtype=float)
-        guess = project_inputs(problem.x0, guess, problem.u_lower, problem.u_upper,
-                               problem.v_lower, problem.v_upper, problem.dt)
+        guess = project_inputs(
+            problem.x0,
+            guess,
+            problem.u_lower,
+            problem.u_upper,
+            problem.v_lower,
+            problem.v_upper,
+            problem.dt,
+        )
         states = evaluate(problem, guess).states
-        w0 = np.concatenate([guess.reshape(-1), states[1:].reshape(-1),
-                             *_optimal_slacks(problem, states)])
+        w0 = np.concatenate(
+            [guess.reshape(-1), states[1:].reshape(-1), *_optimal_slacks(problem, states)]
+        )
         x_lo = np.full((n, 4), -np.inf)
         x_hi = np.full((n, 4), np.inf)
         x_lo[:, 3], x_hi[:, 3] = problem.v_lower, problem.v_upper
-        lbx = np.concatenate([np.tile(problem.u_lower, n), x_lo.reshape(-1),
-                              np.zeros(compiled.n_slack)])
-        ubx = np.concatenate([np.tile(problem.u_upper, n), x_hi.reshape(-1),
-                              np.full(compiled.n_slack, np.inf)])
+        lbx = np.concatenate(
+            [np.tile(problem.u_lower, n), x_lo.reshape(-1), np.zeros(compiled.n_slack)]
+        )
+        ubx = np.concatenate(
+            [np.tile(problem.u_upper, n), x_hi.reshape(-1), np.full(compiled.n_slack, np.inf)]
+        )
         lbg = np.concatenate([np.zeros(4 * n), np.full(compiled.n_soft, -np.inf)])
         ubg = np.zeros(4 * n + compiled.n_soft)
-        args = {"x0": w0, "p": _parameters(problem), "lbx": lbx, "ubx": ubx,
-                "lbg": lbg, "ubg": ubg}
+        args = {"x0": w0, "p": _parameters(problem), "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
         duals = warm.reference if warm is not None else None
         if duals is not None and len(duals.get("lam_g0", ())) == len(lbg):
             solver = compiled.warm
@@ -257,15 +302,19 @@ class ReferenceSolver:
         iterations = int(stats.get("iter_count", 0))
         w_opt = np.asarray(result["x"]).ravel()
         if status == SolveStatus.SOLVER_FAILED or not np.isfinite(w_opt).all():
-            return fallback_solution(problem, warm, SolveStatus.SOLVER_FAILED, started,
-                                     perf_counter(), iterations)
+            return fallback_solution(
+                problem, warm, SolveStatus.SOLVER_FAILED, started, perf_counter(), iterations
+            )
         inputs = np.clip(w_opt[: 2 * n].reshape(n, 2), problem.u_lower, problem.u_upper)
         evaluation = evaluate(problem, inputs)
         lam_g = np.asarray(result["lam_g"]).ravel()
-        multipliers = np.maximum(lam_g[4 * n:5 * n], 0.0) if problem.clf is not None else None
+        multipliers = np.maximum(lam_g[4 * n : 5 * n], 0.0) if problem.clf is not None else None
         next_warm = shift(inputs, multipliers)
-        next_warm = WarmStart(inputs=next_warm.inputs, multipliers=next_warm.multipliers,
-                              reference=_shift_duals(result, problem))
+        next_warm = WarmStart(
+            inputs=next_warm.inputs,
+            multipliers=next_warm.multipliers,
+            reference=_shift_duals(result, problem),
+        )
         return MPCSolution(
             u=inputs[0].copy(),
             inputs=inputs,

@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formula_mpc.mpc.model import project_inputs
-from formula_mpc.mpc.problem import Evaluation, HorizonProblem, evaluate
+from formula_mpc.mpc.problem import Evaluation, HorizonProblem, all_finite, evaluate
 
 Array = NDArray[np.float64]
 
@@ -38,17 +38,20 @@ class WarmStart:
         inputs: Initial guess of ``u_0 .. u_{H-1}``, shape ``(H, 2)``.
         multipliers: Multipliers of the soft rows (CLF or CBF) at the guess, shape
             ``(H,)`` or ``(H * m,)``; they weight the CLF curvature in the SQP Hessian.
+        qp_duals: The last QP's multipliers, shifted, to warm-start daqp's active set,
+            or ``None``.
         reference: The reference solver's own primal-dual guess (opaque), or ``None``.
     """
 
     inputs: Array
     multipliers: Array | None = None
+    qp_duals: Array | None = None
     reference: dict[str, Any] | None = None
 
     def is_finite(self) -> bool:
         """Whether the guess holds only finite numbers."""
-        ok = bool(np.isfinite(self.inputs).all())
-        return ok and (self.multipliers is None or bool(np.isfinite(self.multipliers).all()))
+        extras = [a for a in (self.multipliers, self.qp_duals) if a is not None]
+        return all_finite(self.inputs, *extras)
 
 
 @dataclass(frozen=True)
@@ -127,7 +130,7 @@ def shift(inputs: Array, multipliers: Array | None, rows_per_step: int = 1) -> W
     mult = None
     if multipliers is not None:
         r = rows_per_step
-        mult = np.concatenate([multipliers[r:], multipliers[len(multipliers) - r:]])
+        mult = np.concatenate([multipliers[r:], multipliers[len(multipliers) - r :]])
     return WarmStart(inputs=shifted, multipliers=mult)
 
 
@@ -167,11 +170,21 @@ def fallback_solution(
     The warm start's plan, projected onto the input and speed bounds, when it and the own
     state are finite; otherwise :func:`braking_inputs`.
     """
-    finite_state = bool(np.isfinite(problem.x0).all() and np.isfinite(problem.v_lower).all()
-                        and np.isfinite(problem.v_upper).all())
+    finite_state = bool(
+        np.isfinite(problem.x0).all()
+        and np.isfinite(problem.v_lower).all()
+        and np.isfinite(problem.v_upper).all()
+    )
     if warm is not None and warm.is_finite() and finite_state and problem.is_finite():
-        inputs = project_inputs(problem.x0, warm.inputs, problem.u_lower, problem.u_upper,
-                                problem.v_lower, problem.v_upper, problem.dt)
+        inputs = project_inputs(
+            problem.x0,
+            warm.inputs,
+            problem.u_lower,
+            problem.u_upper,
+            problem.v_lower,
+            problem.v_upper,
+            problem.dt,
+        )
     else:
         inputs = braking_inputs(problem)
     with np.errstate(invalid="ignore", over="ignore"):

@@ -44,7 +44,7 @@ def linearize(problem: HorizonProblem, inputs: Array) -> Linearization:
 
 def effort_objective(problem: HorizonProblem, lin: Linearization) -> tuple[Array, Array]:
     """``sum_k (u_k + du_k)^T R (u_k + du_k) dt`` as ``(diag(P), q)``, each ``(2 H,)``."""
-    r = np.tile(problem.input_weights, problem.horizon_steps) * (2.0 * problem.dt)
+    r = problem.effort_diagonal
     return r, r * lin.inputs.reshape(-1)
 
 
@@ -71,24 +71,46 @@ def clf_rows(problem: HorizonProblem, lin: Linearization) -> tuple[Array, Array]
     clf = problem.clf
     assert clf is not None
     we = lin.err * clf.error_weights  # (H + 1, 4)
-    lyap = (we * lin.err).sum(-1)
+    lyap = np.add.reduce(we * lin.err, axis=1)
     grad = 2.0 * (we[:, None, :] @ lin.sens)[:, 0]  # d V_k / d u, (H + 1, 2 H)
     jac = grad[1:] - clf.decay * grad[:-1]
     return jac, -(lyap[1:] - clf.decay * lyap[:-1])
 
 
-def clf_curvature(problem: HorizonProblem, lin: Linearization, multipliers: Array) -> Array:
-    """Curvature of the active CLF rows: ``sum_k mu_k 2 S_{k+1}^T W S_{k+1}``, ``(2 H, 2 H)``.
+def clf_curvature(
+    problem: HorizonProblem, lin: Linearization, multipliers: Array, mode: str = "lagrangian"
+) -> Array:
+    """Gauss-Newton curvature of the CLF rows for the SQP Hessian, shape ``(2 H, 2 H)``.
 
-    This is the positive Gauss-Newton part of the rows' Lagrangian Hessian (SPEC "Solver
-    notes"); without it the full-step iteration oscillates, because the CLF rows are
-    almost always slack-active with large multipliers. The ``- decay mu_k 2 S_k^T W S_k``
-    part is left out so that the QP stays convex.
+    The CLF rows are almost always slack-active with large multipliers ``mu_k``, so their
+    curvature must enter the Hessian (SPEC "Solver notes"). With the multipliers of the
+    previous QP, the rows' Lagrangian ``sum_k mu_k (V_{k+1} - decay V_k)`` collects on each
+    ``V_m`` the coefficient ``c_m = mu_{m-1} - decay mu_m`` (``c_H = mu_{H-1}``), and the
+    Gauss-Newton Hessian of ``V_m`` is ``2 S_m^T W S_m``. Modes:
+
+    * ``"lagrangian"``: ``sum_m max(c_m, 0) 2 S_m^T W S_m``, the Lagrangian's Gauss-Newton
+      Hessian with negative coefficients clipped so that the QP stays convex;
+    * ``"rows"``: ``sum_k mu_k 2 S_{k+1}^T W S_{k+1}``, every row's positive part (the
+      SPEC's form). It overestimates the curvature about ``1 / (beta dt)``-fold where
+      consecutive rows are active, which damps the steps: measured cost gaps of a few
+      percent against about 1e-5 for ``"lagrangian"`` (``benchmarks/bench_mpc.py``).
+
+    Args:
+        problem: The horizon problem (with CLF rows).
+        lin: Linearisation.
+        multipliers: CLF-row multipliers ``mu_0 .. mu_{H-1}``, shape ``(H,)``.
+        mode: ``"lagrangian"`` or ``"rows"``.
     """
     clf = problem.clf
     assert clf is not None
     mu = np.maximum(multipliers, 0.0)
-    root = np.sqrt(2.0 * mu[:, None] * clf.error_weights)  # (H, 4)
+    if mode == "lagrangian":
+        coefficient = mu.copy()
+        coefficient[:-1] -= clf.decay * mu[1:]
+        mu = np.maximum(coefficient, 0.0)
+    elif mode != "rows":
+        raise ValueError(f"unknown CLF curvature mode {mode!r}")
+    root = np.sqrt(2.0 * mu[:, None] * clf.error_weights)  # (H, 4), rows m = 1..H
     weighted = (lin.sens[1:] * root[:, :, None]).reshape(-1, lin.sens.shape[-1])
     return weighted.T @ weighted
 

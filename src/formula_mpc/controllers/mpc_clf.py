@@ -1,0 +1,129 @@
+"""MPC-CLF controller (paper eq. 3, SPEC part 3): the distributed formation MPC alone.
+
+Each robot solves its own horizon problem (``formula_mpc.mpc``) from local information:
+
+* nominal trajectory: a leader tracks its straight path
+  (``reference.leader_reference_trajectory``); a follower applies paper eq.
+  (Eq.nominalstate) along the horizon to the plans its sources broadcast at the previous
+  step, shifted by one step and re-anchored on their current states, with the leader's
+  planned heading as the formation frame (constant-velocity extrapolation where a plan is
+  missing; ``mpc.plans``);
+* solve: the fast SQP / real-time iteration from the shifted previous plan (or the
+  CasADi + IPOPT reference with ``mpc.solver = "reference"``);
+* output: the first input, saturated exactly as the simulator does, and the planned state
+  trajectory as ``StepInfo.plan`` for the neighbours.
+
+This method has no safety filter (it is not expected to be safe); FORMULA adds the neural
+barrier filter on top of its input.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formula_mpc.config import (
+    LeaderConfig,
+    MPCConfig,
+    RobotParams,
+    SimConfig,
+    config_from_dict,
+    config_to_dict,
+)
+from formula_mpc.controllers.base import Observation, RobotSpec, StepInfo
+from formula_mpc.dynamics import Unicycle
+from formula_mpc.formation import circular_mean
+from formula_mpc.mpc import (
+    HorizonSolver,
+    WarmStart,
+    frame_headings,
+    make_solver,
+    nominal_trajectory,
+    solve_clf,
+    source_trajectories,
+)
+from formula_mpc.reference import leader_reference_trajectory
+
+Array = NDArray[np.float64]
+
+
+def horizon_reference(
+    spec: RobotSpec, obs: Observation, steps: int, dt: float, leader: LeaderConfig
+) -> Array:
+    """Nominal states ``x_hat_0 .. x_hat_H`` of one robot from what it knows.
+
+    Args:
+        spec: The robot's static facts (role, slot, sources, goal).
+        obs: This step's observation (own state, sources' states and plans, frame).
+        steps: Horizon ``H``.
+        dt: Control step [s].
+        leader: The leader's path-following reference.
+
+    Returns:
+        Shape ``(H + 1, 4)``.
+    """
+    if spec.role == "leader" or not spec.sources:
+        goal = spec.goal if spec.goal is not None else obs.state[:2]
+        return leader_reference_trajectory(obs.state[:2], spec.start, goal, leader, dt, steps)
+    trajectories = source_trajectories(obs.source_states, obs.source_plans, steps, dt)
+    heading = obs.frame_heading
+    if heading is None:
+        heading = float(circular_mean(obs.source_states[:, 2]))
+    headings = frame_headings(heading, obs.frame_plan, steps)
+    return nominal_trajectory(spec.slot, spec.source_slots, trajectories, headings)
+
+
+@dataclass(frozen=True)
+class MpcState:
+    """Per-robot state: the spec and the solver's warm start (the shifted last plan)."""
+
+    spec: RobotSpec
+    warm: WarmStart | None = None
+
+
+@dataclass(frozen=True)
+class MpcClf:
+    """The MPC-CLF method; ``solver`` is built from ``mpc`` (the reference solver keeps a
+    memo of its compiled NLPs, nothing else)."""
+
+    robot: RobotParams
+    sim: SimConfig
+    mpc: MPCConfig
+    leader: LeaderConfig
+    solver: HorizonSolver = field(compare=False, repr=False)
+    name: str = "mpc-clf"
+
+    def init(self, spec: RobotSpec) -> MpcState:
+        """Initial state: no plan yet (the first solve is a cold start)."""
+        return MpcState(spec=spec)
+
+    def act(self, obs: Observation, state: MpcState) -> tuple[Array, MpcState, StepInfo]:
+        """Solve the horizon problem from the shifted previous plan; apply its first input."""
+        dt = self.sim.dt
+        x_hat = horizon_reference(state.spec, obs, self.mpc.horizon_steps, dt, self.leader)
+        sol = solve_clf(self.solver, obs.state, x_hat, self.robot, self.mpc, dt, state.warm)
+        u = Unicycle(self.robot).saturate(obs.state, sol.u, dt)
+        info = StepInfo(u_nominal=sol.u, plan=sol.states, extra=sol.summary())
+        return u, MpcState(spec=state.spec, warm=sol.warm_start), info
+
+    def parameters(self) -> dict[str, Any]:
+        """Every parameter of the method, for ``scenario.yaml``."""
+        return {"mpc": config_to_dict(self.mpc), "leader": config_to_dict(self.leader)}
+
+
+def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> MpcClf:
+    """Registry entry ``mpc-clf``: parameter groups ``mpc`` (``MPCConfig``) and ``leader``."""
+    unknown = sorted(set(params) - {"mpc", "leader"})
+    if unknown:
+        raise ValueError(f"unknown parameter group(s) {unknown}; known: ['leader', 'mpc']")
+    mpc = config_from_dict(MPCConfig, params.get("mpc"))
+    return MpcClf(
+        robot=robot,
+        sim=sim,
+        mpc=mpc,
+        leader=config_from_dict(LeaderConfig, params.get("leader")),
+        solver=make_solver(mpc),
+    )
