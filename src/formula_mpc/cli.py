@@ -71,6 +71,34 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from formula_mpc.experiments import reproduce
+
+    try:
+        result = reproduce(
+            args.preset,
+            args.out,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            seeds=args.seeds,
+            progress=not args.quiet,
+            retry_errors=args.retry_errors,
+        )
+    except KeyboardInterrupt:
+        print("formula: interrupted; rerun the same command to resume", file=sys.stderr)
+        return 130
+    for message in result.plan.skipped:
+        print(f"note: {message}")
+    print(
+        f"{len(result.rows)} runs ({result.ran} run now, {result.reused} reused, "
+        f"{result.errors} with errors) on {result.workers} worker(s) in {result.elapsed_s:.1f} s"
+    )
+    tables = [str(p) for name, p in result.paths.items() if not name.startswith("figures/")]
+    n_figures = sum(name.startswith("figures/") for name in result.paths)
+    print(f"wrote {', '.join(tables)} and {n_figures} figures in {Path(args.out) / 'figures'}")
+    return 0
+
+
 def _cmd_scenarios(args: argparse.Namespace) -> int:
     from formula_mpc.scenarios import scenario_descriptions
 
@@ -118,6 +146,32 @@ def build_parser() -> argparse.ArgumentParser:
     p_run.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p_run.add_argument("--quiet", action="store_true", help="no progress bar")
     p_run.set_defaults(func=_cmd_run)
+
+    p_rep = sub.add_parser(
+        "reproduce",
+        help="run the paper's experiment (Table I, Figs. 7-8) as a resumable sweep",
+        description="Runs every (scenario, method, seed) of the preset, skipping runs "
+        "already complete in --out, then writes results.csv, table1.md, deadlock.md and "
+        "figures/. Safe to interrupt and rerun.",
+    )
+    p_rep.add_argument("--preset", default="quick", help="quick (minutes) or full (100 seeds)")
+    p_rep.add_argument("--out", default="runs/reproduce", help="output folder")
+    p_rep.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="worker processes; 1 = serial without Dask (default: every CPU if Dask is "
+        "installed, else 1)",
+    )
+    p_rep.add_argument(
+        "--scheduler", default=None, help="address of an existing Dask scheduler, tcp://HOST:PORT"
+    )
+    p_rep.add_argument("--seeds", type=int, default=None, help="seeds per cell (overrides preset)")
+    p_rep.add_argument(
+        "--retry-errors", action="store_true", help="rerun runs whose recorded result is an error"
+    )
+    p_rep.add_argument("--quiet", action="store_true", help="no progress bar")
+    p_rep.set_defaults(func=_cmd_reproduce)
 
     p_scen = sub.add_parser("scenarios", help="list the registered scenarios")
     p_scen.set_defaults(func=_cmd_scenarios)

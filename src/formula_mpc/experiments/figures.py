@@ -1,0 +1,182 @@
+"""Sweep figures: Fig. 7a/b on a representative seed, Fig. 8, and box plots per metric.
+
+Every figure is drawn from files the sweep wrote (run folders and result rows), so the
+figures of a finished output folder can be redrawn without simulating anything.
+
+* ``fig7a.png`` / ``fig7b.png``: trajectories and formation error of the representative
+  run (the preset's ``representative`` scenario and seed, with the first of its
+  ``representative_methods`` that has a complete run).
+* ``fig8.png``: the first deadlock scenario with complete runs, one panel per deadlock
+  method (FORMULA with and without its resolver).
+* ``box_<metric>.png``: one box per method and team size over the seeds of each cell,
+  for every metric in :data:`BOX_METRICS`; the mean is the white diamond.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt
+from matplotlib.figure import Figure
+
+from formula_mpc.experiments.presets import Preset
+from formula_mpc.experiments.results import cell_rows
+from formula_mpc.run_output import read_trajectory_csv, write_atomic
+from formula_mpc.scenarios import Scenario, read_scenario_file
+from formula_mpc.simulate import Trajectory
+
+BOX_METRICS = (
+    ("safety_rate", "safety rate"),
+    ("avg_formation_error", "avg formation error [m]"),
+    ("avg_min_distance", "avg min distance [m]"),
+    ("min_distance", "min distance [m]"),
+    ("collisions", "collisions [states]"),
+    ("control_time_ms_median", "control time per step, median [ms]"),
+)
+"""Metric key and axis label of every box plot."""
+METHOD_COLOURS = ("tab:orange", "tab:purple", "tab:blue", "tab:green", "tab:red", "tab:gray")
+
+
+def run_folder(out: Path, scenario: str, method: str, seed: int) -> Path:
+    """Run folder of a task inside a sweep's output folder."""
+    return Path(out) / "runs" / scenario / method / f"seed-{seed}"
+
+
+def load_run(run_dir: Path) -> tuple[Trajectory, Scenario]:
+    """The trajectory and resolved scenario of a complete run folder.
+
+    Raises:
+        FileNotFoundError: if the folder has no ``metrics.json`` (incomplete run).
+    """
+    run_dir = Path(run_dir)
+    if not (run_dir / "metrics.json").is_file():
+        raise FileNotFoundError(f"{run_dir}: no metrics.json, the run is not complete")
+    trajectory = read_trajectory_csv(run_dir / "trajectory.csv")
+    return trajectory, read_scenario_file(run_dir / "scenario.yaml")
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    write_atomic(path, buffer.getvalue())
+    return path
+
+
+def representative(out: Path, preset: Preset) -> tuple[str, Path] | None:
+    """``(method label, run folder)`` of the Fig. 7 run, or ``None`` if none is complete."""
+    scenario, seed = preset.representative
+    for label in preset.representative_methods:
+        folder = run_folder(out, scenario, label, seed)
+        if (folder / "metrics.json").is_file():
+            return label, folder
+    return None
+
+
+def save_fig7(out: Path, preset: Preset, fig_dir: Path) -> dict[str, Path]:
+    """Write ``fig7a.png`` and ``fig7b.png`` of the representative run (if any)."""
+    from formula_mpc.viz import plot_formation_error, plot_trajectory
+
+    found = representative(out, preset)
+    if found is None:
+        return {}
+    label, folder = found
+    trajectory, scenario = load_run(folder)
+    title = f"{scenario.name} / {label} / seed {scenario.seed}"
+    fig = plot_trajectory(trajectory, scenario)
+    fig.axes[0].set_title(f"(a) trajectories: {title}")
+    paths = {"fig7a.png": _save(fig, fig_dir / "fig7a.png")}
+    fig = plot_formation_error(trajectory, scenario)
+    fig.axes[0].set_title(f"(b) formation error: {title}")
+    paths["fig7b.png"] = _save(fig, fig_dir / "fig7b.png")
+    return paths
+
+
+def save_fig8(out: Path, preset: Preset, fig_dir: Path) -> dict[str, Path]:
+    """Write ``fig8.png``: the first deadlock scenario with runs, a panel per method."""
+    from formula_mpc.viz import plot_trajectory
+
+    for scenario in preset.deadlock_scenarios:
+        panels = []
+        for method in preset.deadlock_methods:
+            folder = run_folder(out, scenario, method.label, preset.first_seed)
+            if (folder / "metrics.json").is_file():
+                panels.append((method.label, folder))
+        if not panels:
+            continue
+        fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 5.5), squeeze=False)
+        for ax, (label, folder) in zip(axes[0], panels, strict=True):
+            trajectory, resolved = load_run(folder)
+            plot_trajectory(trajectory, resolved, ax=ax)
+            ax.set_title(f"{resolved.name} / {label} / seed {resolved.seed}")
+        return {"fig8.png": _save(fig, fig_dir / "fig8.png")}
+    return {}
+
+
+def plot_metric_boxes(
+    rows: Sequence[dict[str, Any]], preset: Preset, key: str, label: str
+) -> Figure:
+    """Box plot of ``key`` per team scenario (x groups) and method (boxes) over seeds."""
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    methods = preset.methods
+    width = 0.8 / max(1, len(methods))
+    ticks, tick_labels = [], []
+    for s_index, scenario in enumerate(preset.scenarios):
+        for m_index, method in enumerate(methods):
+            sample = [
+                float(r[key])
+                for r in cell_rows(rows, scenario, method.label)
+                if isinstance(r.get(key), int | float)
+            ]
+            if not sample:
+                continue
+            position = s_index + (m_index - (len(methods) - 1) / 2) * width
+            colour = METHOD_COLOURS[m_index % len(METHOD_COLOURS)]
+            parts = ax.boxplot(
+                [sample],
+                positions=[position],
+                widths=0.85 * width,
+                patch_artist=True,
+                showmeans=True,
+                meanprops={"marker": "D", "markerfacecolor": "white", "markeredgecolor": "k"},
+                medianprops={"color": "k"},
+                flierprops={"markersize": 3},
+            )
+            for box in parts["boxes"]:
+                box.set_facecolor(colour)
+                box.set_alpha(0.75)
+        followers = next((r["followers"] for r in rows if r.get("scenario") == scenario), None)
+        ticks.append(s_index)
+        tick_labels.append(f"{scenario}\n({followers} followers)" if followers else scenario)
+    for m_index, method in enumerate(methods):
+        if any(r.get("method") == method.label for r in rows):
+            colour = METHOD_COLOURS[m_index % len(METHOD_COLOURS)]
+            ax.bar(0, 0, color=colour, label=method.label)
+    ax.set_xticks(ticks, tick_labels)
+    ax.set_xlim(-0.5, max(0.5, len(preset.scenarios) - 0.5))
+    ax.set_ylabel(label)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=7, ncol=len(methods), loc="best")
+    ax.set_title(f"{label}: per run, over seeds (preset {preset.name})")
+    return fig
+
+
+def save_figures(out: Path, rows: Sequence[dict[str, Any]], preset: Preset) -> dict[str, Path]:
+    """Write every sweep figure into ``out/figures``; returns the paths by file name."""
+    fig_dir = Path(out) / "figures"
+    paths = save_fig7(out, preset, fig_dir)
+    paths.update(save_fig8(out, preset, fig_dir))
+    team = [r for r in rows if r.get("group") == "team" and r.get("status") == "ok"]
+    if team:
+        for key, label in BOX_METRICS:
+            if any(isinstance(r.get(key), int | float) for r in team):
+                name = f"box_{key}.png"
+                paths[name] = _save(plot_metric_boxes(team, preset, key, label), fig_dir / name)
+    return paths

@@ -1,0 +1,426 @@
+"""The sweep: a task list of (scenario, method, seed) runs, executed serially or on Dask.
+
+Each task writes its run folder ``OUT/runs/<scenario>/<method>/seed-<k>/`` through
+:func:`formula_mpc.run.run` (``metrics.json`` last) and then its result row, atomically,
+as ``result.json`` in the same folder. ``result.json`` is the task's completion marker:
+it carries the task's identity hash (package version, scenario, registry name,
+parameters, seed, duration), so a rerun of the same command skips every task whose
+``result.json`` matches and redoes every other one from an empty folder. Killing the
+sweep at any point and rerunning it therefore gives the same ``results.csv`` as an
+uninterrupted run.
+
+A task that raises is recorded (``status = "error"``, the exception and its traceback in
+``result.json``) and the sweep goes on; it counts as complete, so a rerun does not
+repeat a deterministic failure unless asked to (``retry_errors``). A task lost to the
+execution engine itself (a worker killed, the scheduler gone) is reported in the table
+but not persisted, so the next rerun runs it again.
+
+Workers: ``workers = 1`` runs every task in this process, without Dask. More workers
+start a ``dask.distributed.LocalCluster`` of single-threaded worker processes;
+``scheduler = "tcp://HOST:PORT"`` uses an existing cluster instead (its workers must see
+``OUT`` at the same path, e.g. on a shared file system). Every task is a pure function of
+its description, so serial and parallel sweeps write identical results.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+import traceback
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from formula_mpc import controllers
+from formula_mpc._version import __version__
+from formula_mpc.experiments.presets import MethodSpec, Preset
+from formula_mpc.run_output import write_atomic
+from formula_mpc.scenarios import Scenario, ScenarioError, load_scenario, read_scenario
+
+RESULT_FILE = "result.json"
+"""Name of a task's completion marker inside its run folder."""
+RESULT_SCHEMA = 1
+"""Version of the ``result.json`` layout."""
+TEAM = "team"
+"""Task group of the Table I scenarios."""
+DEADLOCK = "deadlock"
+"""Task group of the deadlock scenarios."""
+
+
+class SweepError(ValueError):
+    """A sweep that cannot start (bad workers, Dask missing); the message is one line."""
+
+
+@dataclass(frozen=True)
+class Task:
+    """One run of a sweep.
+
+    Attributes:
+        scenario: Registered scenario name.
+        method: The method and its parameter overrides.
+        seed: Layout seed.
+        group: :data:`TEAM` (Table I) or :data:`DEADLOCK`.
+        followers: Number of followers in the scenario.
+        n_robots: Number of robots in the scenario.
+        duration: Simulated time override [s]; ``None`` keeps the scenario's.
+        plots: Also write the run's PNG figures.
+    """
+
+    scenario: str
+    method: MethodSpec
+    seed: int
+    group: str
+    followers: int
+    n_robots: int
+    duration: float | None = None
+    plots: bool = False
+
+    @property
+    def relpath(self) -> Path:
+        """Run folder relative to the sweep's output folder."""
+        return Path("runs") / self.scenario / self.method.label / f"seed-{self.seed}"
+
+    @property
+    def task_id(self) -> str:
+        """Hash of everything that determines the run's result (not ``plots``).
+
+        The package version is part of it: results of another release are not reused.
+        """
+        identity = {
+            "version": __version__,
+            "scenario": self.scenario,
+            "label": self.method.label,
+            "controller": self.method.controller,
+            "params": self.method.params,
+            "seed": self.seed,
+            "duration": self.duration,
+        }
+        text = json.dumps(identity, sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The tasks of a preset and what was left out.
+
+    Attributes:
+        tasks: Every task, in table order (scenario, method, seed).
+        skipped: One message per method or scenario that is not registered yet.
+        missing_methods: Labels of the methods that were skipped.
+        missing_scenarios: Names of the scenarios that were skipped.
+    """
+
+    tasks: tuple[Task, ...]
+    skipped: tuple[str, ...]
+    missing_methods: tuple[str, ...]
+    missing_scenarios: tuple[str, ...]
+
+
+def plan(preset: Preset) -> Plan:
+    """The task list of ``preset``; unregistered methods and scenarios are skipped.
+
+    Args:
+        preset: What to run.
+
+    Returns:
+        The tasks in a fixed order and a message for everything skipped.
+    """
+    registered = set(controllers.CONTROLLERS)
+    skipped: list[str] = []
+    missing_methods: list[str] = []
+    missing_scenarios: list[str] = []
+    tasks: list[Task] = []
+    for m in (*preset.methods, *preset.deadlock_methods):
+        if m.controller not in registered and m.label not in missing_methods:
+            missing_methods.append(m.label)
+            skipped.append(
+                f"method {m.label!r} skipped: controller {m.controller!r} is not registered "
+                f"(registered: {', '.join(sorted(registered))})"
+            )
+    groups = (
+        (TEAM, preset.scenarios, preset.methods, preset.seeds),
+        (DEADLOCK, preset.deadlock_scenarios, preset.deadlock_methods, preset.deadlock_seeds),
+    )
+    for group, names, methods, n_seeds in groups:
+        for name in names:
+            try:
+                scenario = read_scenario(name)
+            except ScenarioError as exc:
+                missing_scenarios.append(name)
+                skipped.append(f"scenario {name!r} skipped: {exc}")
+                continue
+            followers = scenario.roles().count("follower")
+            count = n_seeds if scenario.layout is not None else 1
+            seeds = range(preset.first_seed, preset.first_seed + count)
+            for m in methods:
+                if m.label in missing_methods:
+                    continue
+                tasks.extend(
+                    Task(
+                        scenario=name,
+                        method=m,
+                        seed=seed,
+                        group=group,
+                        followers=followers,
+                        n_robots=scenario.n_robots,
+                        duration=preset.duration,
+                        plots=seed == preset.plot_seed,
+                    )
+                    for seed in seeds
+                )
+    return Plan(tuple(tasks), tuple(skipped), tuple(missing_methods), tuple(missing_scenarios))
+
+
+def with_duration(scenario: Scenario, duration: float | None) -> Scenario:
+    """``scenario`` with its simulated time replaced (validated again) [s]."""
+    if duration is None:
+        return scenario
+    return Scenario.model_validate({**scenario.model_dump(), "duration": float(duration)})
+
+
+def _row(task: Task) -> dict[str, Any]:
+    return {
+        "scenario": task.scenario,
+        "group": task.group,
+        "followers": task.followers,
+        "n_robots": task.n_robots,
+        "method": task.method.label,
+        "controller": task.method.controller,
+        "seed": task.seed,
+        "status": "ok",
+        "error": "",
+        "wall_time_s": 0.0,
+    }
+
+
+def execute_task(task: Task, out: str | Path) -> dict[str, Any]:
+    """Run one task, write its folder and ``result.json``; never raises for a failing run.
+
+    Args:
+        task: The run.
+        out: The sweep's output folder.
+
+    Returns:
+        The result row: task columns, ``status`` (``ok`` or ``error``), ``error``,
+        ``wall_time_s`` [s] and every metric of ``metrics.json``.
+    """
+    from formula_mpc.run import run
+
+    run_dir = Path(out) / task.relpath
+    if run_dir.exists():
+        shutil.rmtree(run_dir)  # an incomplete earlier attempt: start from nothing
+    row = _row(task)
+    trace = ""
+    tic = time.perf_counter()
+    try:
+        scenario = with_duration(load_scenario(task.scenario, seed=task.seed), task.duration)
+        result = run(
+            scenario,
+            task.method.controller,
+            out=run_dir,
+            params=json.loads(json.dumps(task.method.params)),
+            plots=task.plots,
+        )
+        row.update({k: v for k, v in result.metrics.items() if k not in row})
+    except Exception as exc:
+        row["status"] = "error"
+        row["error"] = " ".join(f"{type(exc).__name__}: {exc}".split())
+        trace = traceback.format_exc()
+    row["wall_time_s"] = time.perf_counter() - tic
+    record = {"schema": RESULT_SCHEMA, "task_id": task.task_id, "row": row, "traceback": trace}
+    text = json.dumps(record, indent=2) + "\n"
+    write_atomic(run_dir / RESULT_FILE, text)
+    return json.loads(text)["row"]  # exactly what a rerun will read back
+
+
+def load_result(task: Task, out: str | Path) -> dict[str, Any] | None:
+    """The recorded row of a complete task, or ``None`` if it must run (again)."""
+    run_dir = Path(out) / task.relpath
+    try:
+        record = json.loads((run_dir / RESULT_FILE).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(record, dict) or record.get("task_id") != task.task_id:
+        return None
+    row = record.get("row")
+    if not isinstance(row, dict):
+        return None
+    if row.get("status") == "ok" and not (run_dir / "metrics.json").is_file():
+        return None
+    return row
+
+
+def lost_row(task: Task, exc: BaseException) -> dict[str, Any]:
+    """The row of a task the execution engine lost (not persisted: a rerun retries it)."""
+    row = _row(task)
+    row["status"] = "error"
+    row["error"] = " ".join(f"not run by the engine: {type(exc).__name__}: {exc}".split())
+    return row
+
+
+def default_workers() -> int:
+    """Worker count when none is given: every CPU if Dask is installed, else 1."""
+    try:
+        import distributed  # noqa: F401
+    except ImportError:
+        return 1
+    return max(1, os.cpu_count() or 1)
+
+
+def execute(
+    tasks: Iterable[Task],
+    out: str | Path,
+    *,
+    workers: int = 1,
+    scheduler: str | None = None,
+    on_done: Callable[[Task, dict[str, Any]], None] | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Run ``tasks`` and return their rows by task id.
+
+    Args:
+        tasks: Tasks to run (complete ones should be filtered out before).
+        out: The sweep's output folder (absolute on a remote cluster's shared file system).
+        workers: 1 runs in this process; more start a local Dask cluster.
+        scheduler: Address of an existing Dask scheduler; overrides ``workers``.
+        on_done: Called after each task with its row (progress bars).
+
+    Raises:
+        SweepError: for ``workers < 1`` or when Dask is needed but not installed.
+    """
+    tasks = list(tasks)
+    if workers < 1:
+        raise SweepError(f"workers must be >= 1, got {workers}")
+    rows: dict[str, dict[str, Any]] = {}
+    if not tasks:
+        return rows
+    if scheduler is None and workers == 1:
+        for task in tasks:
+            rows[task.task_id] = execute_task(task, out)
+            if on_done is not None:
+                on_done(task, rows[task.task_id])
+        return rows
+    try:
+        from distributed import Client, LocalCluster, as_completed
+    except ImportError as exc:
+        raise SweepError(
+            "parallel sweeps need Dask: pip install 'formula-mpc[dist]' (or use --workers 1)"
+        ) from exc
+    out = str(Path(out).resolve())
+    if scheduler is not None:
+        client = Client(scheduler)
+        cluster = None
+    else:
+        cluster = LocalCluster(
+            n_workers=min(workers, len(tasks)),
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+        )
+        client = Client(cluster)
+    try:
+        # largest teams first (longest runs first shortens the makespan); order of the
+        # results does not depend on it
+        futures = {
+            client.submit(
+                execute_task,
+                task,
+                out,
+                key=f"{task.method.label}-{task.task_id}",
+                priority=task.n_robots,
+            ): task
+            for task in tasks
+        }
+        for future in as_completed(futures):
+            task = futures[future]
+            try:
+                row = future.result()
+            except Exception as exc:  # the engine lost the task, not the run's own error
+                row = lost_row(task, exc)
+            rows[task.task_id] = row
+            if on_done is not None:
+                on_done(task, row)
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    return rows
+
+
+@dataclass(frozen=True)
+class SweepOutcome:
+    """What :func:`run_sweep` did.
+
+    Attributes:
+        plan: The planned tasks and skipped items.
+        rows: One row per task, in plan order.
+        reused: Tasks found complete and skipped.
+        ran: Tasks run now.
+    """
+
+    plan: Plan
+    rows: tuple[dict[str, Any], ...]
+    reused: int
+    ran: int
+
+
+def run_sweep(
+    preset: Preset,
+    out: str | Path,
+    *,
+    workers: int = 1,
+    scheduler: str | None = None,
+    progress: bool = True,
+    retry_errors: bool = False,
+) -> SweepOutcome:
+    """Run every incomplete task of ``preset`` and collect every task's row.
+
+    Args:
+        preset: What to run.
+        out: Output folder; task folders go under ``out/runs``.
+        workers: 1 runs serially in this process; more use a local Dask cluster.
+        scheduler: Address of an existing Dask scheduler (``tcp://HOST:PORT``).
+        progress: Show a progress bar over runs.
+        retry_errors: Also rerun tasks whose recorded status is ``error``.
+
+    Returns:
+        The plan, the rows in plan order, and how many tasks were reused and run.
+    """
+    out = Path(out)
+    the_plan = plan(preset)
+    done: dict[str, dict[str, Any]] = {}
+    todo: list[Task] = []
+    for task in the_plan.tasks:
+        row = load_result(task, out)
+        if row is None or (retry_errors and row.get("status") != "ok"):
+            todo.append(task)
+        else:
+            done[task.task_id] = row
+    bar = tqdm(
+        total=len(the_plan.tasks),
+        initial=len(done),
+        desc="reproduce",
+        unit="run",
+        disable=not progress,
+    )
+    errors = 0
+
+    def tick(task: Task, row: dict[str, Any]) -> None:
+        nonlocal errors
+        errors += row.get("status") != "ok"
+        bar.set_postfix_str(f"{task.scenario} {task.method.label} seed {task.seed}; {errors} err")
+        bar.update()
+
+    try:
+        done.update(execute(todo, out, workers=workers, scheduler=scheduler, on_done=tick))
+    finally:
+        bar.close()
+    rows = tuple(done[task.task_id] for task in the_plan.tasks)
+    return SweepOutcome(
+        plan=the_plan, rows=rows, reused=len(the_plan.tasks) - len(todo), ran=len(todo)
+    )
