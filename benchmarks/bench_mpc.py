@@ -1,32 +1,43 @@
-"""Benchmark the per-robot MPC solvers: fast SQP/RTI (daqp) against CasADi + IPOPT.
+"""Benchmark the per-robot MPC solvers on instances recorded from real closed-loop runs.
 
 Run on demand (not a test)::
 
-    python benchmarks/bench_mpc.py                 # MPC-CLF and MPC-CBF tables
-    python benchmarks/bench_mpc.py --steps 40 --followers 2
+    python benchmarks/bench_mpc.py         # solver tables and closed loop, ~7 min
+    python benchmarks/bench_mpc.py --closed-loop-seeds 0 --paper-weight-seeds 0  # ~1 min
 
-Instances come from a closed loop of a leader on a straight path and followers in a V,
-the fast MPC-CLF in the loop (``formula_mpc.dynamics.Unicycle.step`` integrates, the
-nominal trajectories come from the neighbours' shifted plans through
-``formation.nominal_state``); every robot-step's problem and warm start is recorded, then
-every solver solves every recorded problem, interleaved instance by instance so that all
-of them see the same machine load (each after one untimed solve of the same instance):
+Instances. ``paper-4`` (seed 0) is simulated with the ``mpc-clf`` controller (fast solver);
+a thin wrapper around the controller records, at every robot-step, what the solver was
+given: the robot's state ``x0``, its nominal trajectory ``x_hat`` (from the plans its
+sources broadcast, exactly as the controller computes it) and the warm start it carried.
+The same is done with ``mpc-cbf`` for the MPC-CBF table (tracking reference, circles).
+From the recorded robot-steps, ``--windows`` windows of ``--window-steps`` consecutive
+steps, spread evenly over the run, give a few hundred instances (every robot of every
+step in a window), covering the start-up transient, the passage through the clutter and
+the arrival.
 
-* ``fast RTI``: the default, one SQP iteration from the recorded shifted plan, and up to
-  ``transient_iterations`` more while an iteration still cuts the cost by 10 % or more;
-* ``fast RTI, pure``: exactly one iteration;
-* ``fast SQP``: the same solver iterated to convergence;
-* ``reference``: IPOPT (tol 1e-10) on the same NLP, warm-started primal-dual from its own
-  previous solution of the same robot (its own chain, so it never starts from the fast
-  solver's answer);
-* ablations: the pure RTI without the CLF curvature (plain Gauss-Newton) and with the
-  SPEC's per-row curvature ``sum_k mu_k 2 G_k^T G_k`` instead of the Lagrangian's.
+Solvers, each on every instance, interleaved instance by instance so that all of them
+see the same machine load (each timed solve after one untimed solve of the same instance):
 
-The cost gap is ``(J - J_ref) / (|J_ref| + 1e-4)``: relative, with an absolute floor (the
-cost of a 0.01 m/s^2 input held over the 1-s horizon) below which differences are
-meaningless. Violations are of the hard constraints (input box, speed band); the soft rows
-hold by construction with the slacks the plan needs. A second table does the same for the
-MPC-CBF baseline on a robot passing an obstacle and a crossing neighbour.
+* ``fast`` (default): the real-time iteration from the recorded shifted plan, with up to
+  ``transient_iterations`` more SQP iterations while an iteration still cuts the cost by
+  10 % or more; ``fast, pure RTI`` exactly one iteration; ``fast, converged`` the same
+  SQP iterated to convergence; ablations without the CLF curvature (plain Gauss-Newton)
+  and with the SPEC's per-row curvature;
+* ``reference``: CasADi + IPOPT (tol 1e-10) on the same NLP, warm-started primal-dual
+  from its own solution of the same robot at the previous step (its own chain, primed
+  untimed on the step before each window, so it never starts from the fast answer).
+
+Columns: per-solve time, wall-clock (``perf_counter``) and process CPU time
+(``process_time``), median and p95 [ms], and the reference's median over the solver's
+(``ref/this``, from CPU times); the relative cost gap ``(J - J_ref) / (|J_ref| + 1e-4)``
+(median, p95, max; the floor is the cost of a 0.01 m/s^2 input held over the 1-s
+horizon); the largest violation of a hard constraint (input box, speed band; the CLF and
+CBF rows hold by construction with the slacks the plan reports).
+
+Closed loop (``--closed-loop-seeds``): ``paper-4`` with ``mpc-clf``, fast against
+``{"mpc": {"solver": "reference"}}``, average formation error per seed and over seeds
+(target: within 2 %); again with the paper's ``V = e^T e`` (``--paper-weight-seeds``),
+since the default's heading weight 0.1 makes the start-up NLP multimodal (docs/mpc.md).
 """
 
 from __future__ import annotations
@@ -37,37 +48,37 @@ import datetime
 import os
 import platform
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from formula_mpc.config import LeaderConfig, MPCCBFConfig, MPCConfig, RobotParams
-from formula_mpc.dynamics import Unicycle
+from formula_mpc.config import MPCCBFConfig, MPCConfig
+from formula_mpc.controllers import make_controller
+from formula_mpc.controllers.base import Observation, StepInfo
 from formula_mpc.mpc import (
     HorizonProblem,
     HorizonSolver,
     MPCSolution,
     WarmStart,
-    cbf_problem,
-    circles_over_horizon,
-    clf_problem,
-    constant_velocity_plan,
-    frame_headings,
     make_solver,
-    nominal_trajectory,
-    source_trajectories,
 )
-from formula_mpc.reference import leader_reference_trajectory
+from formula_mpc.run import run as run_scenario
+from formula_mpc.scenarios import load_scenario
+from formula_mpc.simulate import simulate
 
-ROBOT = RobotParams()
-DT = 0.05
 COST_FLOOR = 1e-4
+TARGET_MEDIAN_MS = 0.3
+TARGET_SPEED_UP = 6.0
+TARGET_GAP = 1e-3
+TARGET_VIOLATION = 1e-6
+TARGET_CLOSED_LOOP = 0.02
 
 
 @dataclass(frozen=True)
 class Instance:
-    """One robot-step: the problem and the fast solver's warm start before the solve."""
+    """One robot-step: the problem the solver was given and the warm start it carried."""
 
     robot: int
     step: int
@@ -75,81 +86,71 @@ class Instance:
     warm: WarmStart | None
 
 
-def formation(n_followers: int) -> tuple[np.ndarray, list[list[int]]]:
-    """Slots of a V behind the leader and each follower's sources (the one ahead + leader)."""
-    slots = [[0.0, 0.0]]
-    sources: list[list[int]] = [[]]
-    for i in range(1, n_followers + 1):
-        rank, side = (i + 1) // 2, 1 if i % 2 else -1
-        slots.append([-0.6 * rank, 0.5 * rank * side])
-        sources.append([0] if rank == 1 else [i - 2, 0])
-    return np.array(slots), sources
+@dataclass
+class Recording:
+    """A controller wrapper that keeps every robot-step's horizon problem and warm start."""
+
+    inner: Any
+    n_robots: int
+    instances: list[Instance]
+
+    @property
+    def name(self) -> str:
+        return self.inner.name
+
+    def init(self, spec: Any) -> Any:
+        return self.inner.init(spec)
+
+    def act(self, obs: Observation, state: Any) -> tuple[np.ndarray, Any, StepInfo]:
+        step = len(self.instances) // self.n_robots
+        problem = problem_of(self.inner, obs, state)
+        self.instances.append(Instance(state.spec.index, step, problem, state.warm))
+        return self.inner.act(obs, state)
+
+    def parameters(self) -> dict[str, Any]:
+        return self.inner.parameters()
 
 
-def clf_instances(n_followers: int, steps: int, seed: int) -> Iterator[Instance]:
-    """Closed loop of the fast MPC-CLF; yields every robot-step's problem and warm start."""
-    cfg = MPCConfig()
-    n = cfg.horizon_steps
-    rng = np.random.default_rng(seed)
-    slots, sources = formation(n_followers)
-    count = len(slots)
-    x = np.zeros((count, 4))
-    x[1:, :2] = slots[1:] + rng.uniform(-0.3, 0.3, (count - 1, 2))
-    x[1:, 2] = rng.uniform(-0.5, 0.5, count - 1)
-    start, goal = np.zeros(2), np.array([8.0, 0.0])
-    solver, dyn = make_solver(cfg), Unicycle(ROBOT)
-    plans: list[np.ndarray | None] = [None] * count
-    warm: list[WarmStart | None] = [None] * count
-    for step in range(steps):
-        u = np.zeros((count, 2))
-        new_plans: list[np.ndarray | None] = [None] * count
-        for i in range(count):
-            if i == 0:
-                x_hat = leader_reference_trajectory(x[0, :2], start, goal, LeaderConfig(), DT, n)
-            else:
-                src = sources[i]
-                have = all(plans[j] is not None for j in src)
-                traj = source_trajectories(
-                    x[src], np.array([plans[j] for j in src]) if have else None, n, DT
-                )
-                leader_plan = plans[0]
-                headings = frame_headings(
-                    x[0, 2], None if leader_plan is None else leader_plan[:, 2], n
-                )
-                x_hat = nominal_trajectory(slots[i], slots[src], traj, headings)
-            problem = clf_problem(
-                x[i], x_hat, ROBOT, cfg, DT, None if warm[i] is None else warm[i].inputs
-            )
-            yield Instance(i, step, problem, warm[i])
-            sol = solver.solve(problem, warm[i])
-            warm[i], new_plans[i], u[i] = sol.warm_start, sol.states, sol.u
-        x = dyn.step(x, u, DT)
-        plans = new_plans
+def problem_of(controller: Any, obs: Observation, state: Any) -> HorizonProblem:
+    """The problem ``controller.act`` hands its solver for this observation (captured
+    from a copy of the controller whose solver records it)."""
+    captured: list[HorizonProblem] = []
+
+    @dataclass(frozen=True)
+    class Capture:
+        def solve(self, problem: HorizonProblem, warm: WarmStart | None) -> MPCSolution:
+            captured.append(problem)
+            return controller.solver.solve(problem, warm)
+
+    dataclasses.replace(controller, solver=Capture()).act(obs, state)
+    return captured[0]
 
 
-def cbf_instances(steps: int) -> Iterator[Instance]:
-    """Closed loop of the fast MPC-CBF: a robot passing an obstacle and a crossing robot."""
-    cfg = MPCCBFConfig()
-    n = cfg.horizon_steps
-    obstacles = np.array([[1.2, 0.25, 0.25]])
-    x = np.array([0.0, 0.0, 0.0, 0.3])
-    other = np.array([2.4, 1.2, -np.pi / 2, 0.25])
-    solver, dyn = make_solver(cfg), Unicycle(ROBOT)
-    warm = None
-    for step in range(steps):
-        x_ref = constant_velocity_plan(np.array([0.3 + 0.3 * step * DT, 0.0, 0.0, 0.3]), n, DT)
-        neighbour = constant_velocity_plan(other, n, DT)[None]
-        centers, radii = circles_over_horizon(
-            obstacles, neighbour, [ROBOT.radius], ROBOT.radius, 0.05 + cfg.margin, n
-        )
-        gammas = np.array([cfg.gamma, cfg.neighbor_gamma])
-        problem = cbf_problem(
-            x, x_ref, centers, radii, gammas, ROBOT, cfg, DT, None if warm is None else warm.inputs
-        )
-        yield Instance(0, step, problem, warm)
-        sol = solver.solve(problem, warm)
-        x, warm = dyn.step(x, sol.u, DT), sol.warm_start
-        other = dyn.step(other, np.zeros(2), DT)
+def record(scenario_name: str, controller_name: str, seed: int) -> list[Instance]:
+    """Every robot-step of a closed-loop run of ``controller_name`` on the scenario."""
+    scenario = load_scenario(scenario_name, seed=seed)
+    controller = make_controller(controller_name, scenario.robot_params(), scenario.sim_config())
+    recording = Recording(controller, scenario.n_robots, [])
+    simulate(scenario, recording)
+    return recording.instances
+
+
+def windows(
+    instances: list[Instance], count: int, length: int
+) -> tuple[list[Instance], list[Instance]]:
+    """``count`` windows of ``length`` consecutive steps spread over the run.
+
+    Returns:
+        ``(timed, primers)``: every robot-step inside the windows, and the robot-steps
+        just before each window (solved untimed by the reference to start its chain).
+    """
+    steps = max(inst.step for inst in instances) + 1
+    starts = np.linspace(1, max(steps - length, 1), count).astype(int)
+    chosen = {s + k for s in starts for k in range(length)}
+    before = {s - 1 for s in starts}
+    timed = [i for i in instances if i.step in chosen and i.warm is not None]
+    primers = [i for i in instances if i.step in before and i.step not in chosen]
+    return timed, primers
 
 
 def gap(sol: MPCSolution, ref: MPCSolution) -> float:
@@ -161,51 +162,35 @@ Solve = Callable[[Instance, bool], MPCSolution]
 moves its state on only when ``advance`` is true, so repeated solves see the same start."""
 
 
-def timed(solve: Solve, inst: Instance, repeats: int) -> MPCSolution:
+def timed(solve: Solve, inst: Instance, repeats: int) -> tuple[MPCSolution, float, float]:
     """One untimed solve (the solvers run interleaved, and the one after IPOPT would
-    otherwise pay for the caches IPOPT evicted), then ``repeats`` solves; the last result,
-    carrying the median solve time (robust to one-off preemption on a shared machine)."""
+    otherwise pay for the caches IPOPT evicted), then ``repeats`` solves.
+
+    Returns:
+        The last solution and the median wall-clock and CPU time per solve [s].
+    """
     solve(inst, False)
-    sols = [solve(inst, r == repeats - 1) for r in range(repeats)]
-    times = sorted(sol.solve_time for sol in sols)
-    return dataclasses.replace(sols[-1], solve_time=times[len(times) // 2])
-
-
-def run(
-    instances: list[Instance], solvers: dict[str, Solve], reference: Solve, repeats: int
-) -> tuple[dict[str, dict[str, np.ndarray]], int]:
-    """Solve every instance with every solver, interleaved; returns per-solver solve times,
-    cost gaps to the reference and hard-constraint violations, and the number of instances
-    on which the reference did not converge."""
-    for inst in instances[:10]:  # warm-up: first calls allocate and build
-        for solve in solvers.values():
-            solve(inst, False)
-    out = {name: {"time": [], "gap": [], "violation": []} for name in [*solvers, "reference"]}
-    ref_failed = 0
-    for inst in instances:
-        ref = timed(reference, inst, repeats)
-        out["reference"]["time"].append(ref.solve_time)
-        if ref.status.name != "CONVERGED":
-            ref_failed += 1
-        for name, solve in solvers.items():
-            sol = timed(solve, inst, repeats)
-            out[name]["time"].append(sol.solve_time)
-            out[name]["violation"].append(
-                max(sol.evaluation.input_violation, sol.evaluation.speed_violation)
-            )
-            if ref.ok:
-                out[name]["gap"].append(gap(sol, ref))
-    return {k: {m: np.asarray(v) for m, v in d.items()} for k, d in out.items()}, ref_failed
+    walls, cpus = [], []
+    sol = None
+    for r in range(repeats):
+        wall, cpu = time.perf_counter(), time.process_time()
+        sol = solve(inst, r == repeats - 1)
+        cpus.append(time.process_time() - cpu)
+        walls.append(time.perf_counter() - wall)
+    assert sol is not None
+    return sol, float(np.median(walls)), float(np.median(cpus))
 
 
 def chained(solver: HorizonSolver) -> Solve:
     """The reference, warm-started from its own previous solution of the same robot."""
-    chain: dict[int, WarmStart | None] = {}
+    chain: dict[int, tuple[int, WarmStart]] = {}
 
     def solve(inst: Instance, advance: bool) -> MPCSolution:
-        sol = solver.solve(inst.problem, chain.get(inst.robot))
+        last = chain.get(inst.robot)
+        warm = last[1] if last is not None and last[0] == inst.step - 1 else None
+        sol = solver.solve(inst.problem, warm)
         if advance:
-            chain[inst.robot] = sol.warm_start
+            chain[inst.robot] = (inst.step, sol.warm_start)
         return sol
 
     return solve
@@ -216,22 +201,127 @@ def fast(solver: HorizonSolver) -> Solve:
     return lambda inst, _: solver.solve(inst.problem, inst.warm)
 
 
-def table(title: str, results: dict[str, dict[str, np.ndarray]], ref_failed: int, n: int) -> str:
-    ref_median = np.median(results["reference"]["time"])
+Results = dict[str, dict[str, list[float]]]
+
+
+def compare(
+    instances: list[Instance],
+    primers: list[Instance],
+    solvers: dict[str, Solve],
+    reference: Solve,
+    repeats: int,
+) -> tuple[Results, int]:
+    """Solve every instance with every solver, interleaved.
+
+    Returns:
+        Per solver: wall and CPU times, cost gaps to the reference and hard-constraint
+        violations; and the number of instances on which IPOPT did not converge.
+    """
+    for inst in instances[:10]:  # warm-up: first calls allocate, build and compile
+        for solve in solvers.values():
+            solve(inst, False)
+    primer = {(inst.robot, inst.step): inst for inst in primers}
+    names = [*solvers, "reference"]
+    out: Results = {k: {"wall": [], "cpu": [], "gap": [], "violation": []} for k in names}
+    ref_failed = 0
+    for inst in instances:
+        if (inst.robot, inst.step - 1) in primer:  # a window starts: prime the chain
+            reference(primer[inst.robot, inst.step - 1], True)
+        ref, wall, cpu = timed(reference, inst, repeats)
+        out["reference"]["wall"].append(wall)
+        out["reference"]["cpu"].append(cpu)
+        ref_failed += ref.status.name != "CONVERGED"
+        for name, solve in solvers.items():
+            sol, wall, cpu = timed(solve, inst, repeats)
+            out[name]["wall"].append(wall)
+            out[name]["cpu"].append(cpu)
+            ev = sol.evaluation
+            out[name]["violation"].append(max(ev.input_violation, ev.speed_violation))
+            if ref.ok:
+                out[name]["gap"].append(gap(sol, ref))
+    return out, ref_failed
+
+
+def table(title: str, results: Results, ref_failed: int, n: int) -> str:
+    ref_cpu = np.median(results["reference"]["cpu"])
     lines = [
-        f"\n{title}: {n} instances (reference not converged on {ref_failed})",
-        f"{'solver':<26}{'median ms':>10}{'p95 ms':>9}{'ref/this':>9}"
-        f"{'gap med':>10}{'gap p95':>10}{'gap max':>10}{'max viol':>10}",
+        f"\n{title}: {n} recorded instances (IPOPT not converged on {ref_failed})",
+        f"{'solver':<26}{'wall med':>9}{'wall p95':>9}{'cpu med':>9}{'cpu p95':>9}"
+        f"{'ref/this':>9}{'gap med':>10}{'gap p95':>10}{'gap max':>10}{'max viol':>10}",
     ]
     for name, r in results.items():
-        t = r["time"] * 1e3
-        row = f"{name:<26}{np.median(t):>10.3f}{np.percentile(t, 95):>9.3f}"
-        row += f"{ref_median * 1e3 / np.median(t):>9.1f}"
+        wall, cpu = np.array(r["wall"]) * 1e3, np.array(r["cpu"]) * 1e3
+        row = f"{name:<26}{np.median(wall):>9.3f}{np.percentile(wall, 95):>9.3f}"
+        row += f"{np.median(cpu):>9.3f}{np.percentile(cpu, 95):>9.3f}"
+        row += f"{ref_cpu * 1e3 / np.median(cpu):>9.1f}"
         if name != "reference":
-            g = r["gap"]
+            g = np.array(r["gap"])
             row += f"{np.median(g):>10.1e}{np.percentile(g, 95):>10.1e}{g.max():>10.1e}"
-            row += f"{r['violation'].max():>10.1e}"
+            row += f"{max(r['violation']):>10.1e}"
         lines.append(row)
+    return "\n".join(lines)
+
+
+def verdict(results: Results, name: str = "fast (default)") -> str:
+    r, ref = results[name], results["reference"]
+    wall, cpu = np.median(r["wall"]) * 1e3, np.median(r["cpu"]) * 1e3
+    speed_up = np.median(ref["cpu"]) / np.median(r["cpu"])
+    checks = [
+        (
+            f"median <= {TARGET_MEDIAN_MS} ms (cpu {cpu:.3f}, wall {wall:.3f})",
+            cpu <= TARGET_MEDIAN_MS,
+        ),
+        (f">= {TARGET_SPEED_UP:.0f}x the reference ({speed_up:.1f}x)", speed_up >= TARGET_SPEED_UP),
+        (
+            f"median gap <= {TARGET_GAP:.0e} ({np.median(r['gap']):.1e})",
+            np.median(r["gap"]) <= TARGET_GAP,
+        ),
+        (
+            f"max violation <= {TARGET_VIOLATION:.0e} ({max(r['violation']):.1e})",
+            max(r["violation"]) <= TARGET_VIOLATION,
+        ),
+    ]
+    return (
+        "targets ("
+        + name
+        + "): "
+        + "; ".join(f"{text} {'ok' if ok else 'MISSED'}" for text, ok in checks)
+    )
+
+
+def closed_loop(seeds: int, params: dict[str, Any], label: str) -> str:
+    """Average formation error on paper-4, fast against reference, per seed.
+
+    ``mpc-clf`` has no barrier, so on ``paper-4`` the seed (the obstacle layout) does not
+    change its trajectory; the seeds are run all the same, as the target asks.
+    """
+    lines = [
+        f"\nclosed loop: paper-4, mpc-clf {label}, {seeds} seeds; average formation error [mm]",
+        f"{'seed':>4}{'fast':>10}{'reference':>11}{'rel. diff':>11}{'fast s':>8}{'ref s':>8}",
+    ]
+    fast_err, ref_err = [], []
+    reference = {**params, "solver": "reference"}
+    for seed in range(seeds):
+        row = []
+        for mpc in (params, reference):
+            started = time.process_time()
+            metrics = run_scenario("paper-4", "mpc-clf", seed=seed, params={"mpc": mpc}).metrics
+            row.append((metrics["avg_formation_error"], time.process_time() - started))
+        fast_err.append(row[0][0])
+        ref_err.append(row[1][0])
+        rel = (row[0][0] - row[1][0]) / row[1][0]
+        lines.append(
+            f"{seed:>4}{row[0][0] * 1e3:>10.3f}{row[1][0] * 1e3:>11.3f}{rel:>+11.2%}"
+            f"{row[0][1]:>8.1f}{row[1][1]:>8.1f}"
+        )
+    mean_fast, mean_ref = np.mean(fast_err), np.mean(ref_err)
+    rel = (mean_fast - mean_ref) / mean_ref
+    ok = abs(rel) <= TARGET_CLOSED_LOOP
+    lines.append(
+        f"mean{mean_fast * 1e3:>10.3f}{mean_ref * 1e3:>11.3f}{rel:>+11.2%}   "
+        f"target |diff| <= {TARGET_CLOSED_LOOP:.0%}: {'ok' if ok else 'MISSED'} "
+        "(CPU seconds per run)"
+    )
     return "\n".join(lines)
 
 
@@ -245,31 +335,42 @@ def machine() -> str:
     import casadi
     import daqp  # noqa: F401
 
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     return (
-        f"{datetime.date.today()}  {cpu}, {os.cpu_count()} cores, load {load:.2f}; "
-        f"Python {platform.python_version()}, numpy {np.__version__}, casadi {casadi.__version__}"
+        f"{datetime.date.today()}  {cpu}, nproc {os.cpu_count()}, load average "
+        f"{load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; Python {platform.python_version()}, "
+        f"numpy {np.__version__}, casadi {casadi.__version__}"
     )
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--followers", type=int, default=4)
-    parser.add_argument("--steps", type=int, default=60, help="closed-loop steps per robot")
+    parser.add_argument("--scenario", default="paper-4")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--cbf-steps", type=int, default=160)
+    parser.add_argument("--windows", type=int, default=6, help="windows of consecutive steps")
+    parser.add_argument("--window-steps", type=int, default=10, help="steps per window")
+    parser.add_argument("--cbf-windows", type=int, default=4)
     parser.add_argument("--repeats", type=int, default=3, help="timed solves per instance")
+    parser.add_argument("--closed-loop-seeds", type=int, default=10)
+    parser.add_argument(
+        "--paper-weight-seeds",
+        type=int,
+        default=2,
+        help="closed loop again with error_weights = (1, 1, 1, 1), the paper's V = e^T e",
+    )
     args = parser.parse_args()
 
     print(machine())
     started = time.perf_counter()
-    clf = [i for i in clf_instances(args.followers, args.steps, args.seed) if i.warm is not None]
-    results, failed = run(
+    recorded = record(args.scenario, "mpc-clf", args.seed)
+    clf, primers = windows(recorded, args.windows, args.window_steps)
+    results, failed = compare(
         clf,
+        primers,
         {
-            "fast RTI (default)": fast(make_solver(MPCConfig())),
-            "fast RTI, pure (1 iter)": fast(make_solver(MPCConfig.rti())),
-            "fast SQP (converged)": fast(make_solver(MPCConfig.converged())),
+            "fast (default)": fast(make_solver(MPCConfig())),
+            "fast, pure RTI": fast(make_solver(MPCConfig.rti())),
+            "fast, converged SQP": fast(make_solver(MPCConfig.converged())),
             "pure RTI, Gauss-Newton": fast(
                 make_solver(MPCConfig(clf_curvature="none", transient_iterations=0))
             ),
@@ -280,26 +381,38 @@ def main() -> None:
         chained(make_solver(MPCConfig(), "reference")),
         args.repeats,
     )
-    print(table("MPC-CLF (paper eq. 3), H = 20, dt = 0.05 s", results, failed, len(clf)))
+    title = f"MPC-CLF (paper eq. 3), H = 20, dt = 0.05 s, {args.scenario} seed {args.seed}"
+    print(table(title, results, failed, len(clf)))
+    print(verdict(results))
 
-    cbf = [i for i in cbf_instances(args.cbf_steps) if i.warm is not None]
-    results, failed = run(
+    recorded = record(args.scenario, "mpc-cbf", args.seed)
+    cbf, primers = windows(recorded, args.cbf_windows, args.window_steps)
+    results, failed = compare(
         cbf,
+        primers,
         {
-            "fast RTI (default)": fast(make_solver(MPCCBFConfig())),
-            "fast RTI, pure (1 iter)": fast(make_solver(MPCCBFConfig(transient_iterations=0))),
-            "fast SQP (converged)": fast(
+            "fast (default)": fast(make_solver(MPCCBFConfig())),
+            "fast, pure RTI": fast(make_solver(MPCCBFConfig(transient_iterations=0))),
+            "fast, converged SQP": fast(
                 make_solver(MPCCBFConfig(max_iterations=50, transient_iterations=0))
             ),
         },
         chained(make_solver(MPCCBFConfig(), "reference")),
         args.repeats,
     )
-    print(table("MPC-CBF (paper IV-B ii), 1 obstacle + 1 robot", results, failed, len(cbf)))
-    print(
-        f"\n(total {time.perf_counter() - started:.1f} s; wall-clock time per solve, median of "
-        f"{args.repeats} repeats per instance)"
-    )
+    rows = np.mean([i.problem.cbf.n_circles for i in cbf]) * MPCCBFConfig().horizon_steps
+    kept = np.mean([np.count_nonzero(i.problem.cbf_candidates) for i in cbf])
+    title = f"MPC-CBF (paper IV-B ii), {args.scenario} seed {args.seed}"
+    print(table(title, results, failed, len(cbf)))
+    print(f"CBF rows per problem: {rows:.0f}, of which {kept:.0f} may bind and enter the QP")
+    print(f"(solver tables: {time.perf_counter() - started:.0f} s)")
+
+    if args.closed_loop_seeds:
+        print(closed_loop(args.closed_loop_seeds, {}, "(default MPCConfig)"))
+    if args.paper_weight_seeds:
+        paper = {"error_weights": [1.0, 1.0, 1.0, 1.0]}
+        print(closed_loop(args.paper_weight_seeds, paper, "with the paper's V = e^T e"))
+    print(f"\n(total {time.perf_counter() - started:.0f} s)")
 
 
 if __name__ == "__main__":

@@ -42,7 +42,13 @@ from formula_mpc.mpc.sqp import SQPOptions, build_qp, shift_duals, solve_qp
 
 ROBOT = RobotParams()
 DT = 0.05
-CONVERGED = MPCConfig(max_iterations=100, cold_start_iterations=100)
+PAPER_V = (1.0, 1.0, 1.0, 1.0)
+"""The paper's ``V = e^T e``. ``MPCConfig``'s default weighs the heading error 0.1, which
+makes the start-up NLP multimodal: the fast SQP/RTI and IPOPT then settle in different
+local minima (``docs/mpc.md``, "Measured"), so the solver-accuracy tests below, which
+compare the two, use the paper's weights; ``test_default_weights_*`` check the default."""
+
+CONVERGED = MPCConfig(max_iterations=100, cold_start_iterations=100, error_weights=PAPER_V)
 
 COST_FLOOR = 1e-4
 """Absolute floor of the relative cost gap's denominator: the cost of a 0.01 m/s^2 input
@@ -250,7 +256,7 @@ def closed_loop_instances(cfg: MPCConfig, steps: int, seed: int = 0):
 def test_real_time_iteration_tracks_the_reference_in_closed_loop():
     """RTI (one SQP step from the shifted plan) against IPOPT on the same problems."""
     pytest.importorskip("casadi", reason="the reference solver needs CasADi (dev extra)")
-    cfg = MPCConfig()
+    cfg = MPCConfig(error_weights=PAPER_V)
     fast, reference = make_solver(cfg), make_solver(cfg, "reference")
     gaps, violations = [], []
     for problem, warm in closed_loop_instances(cfg, steps=40):
@@ -267,7 +273,7 @@ def test_plain_gauss_newton_is_worse_than_with_clf_curvature():
     """SPEC "Solver notes": dropping the CLF rows' curvature ruins the RTI's cost."""
     medians = {}
     for mode in ("lagrangian", "none"):
-        cfg = MPCConfig(clf_curvature=mode)
+        cfg = MPCConfig(clf_curvature=mode, error_weights=PAPER_V)
         opts = SQPOptions.from_config(CONVERGED)
         fast = make_solver(cfg)
         gaps = [
@@ -292,8 +298,9 @@ def test_clf_condition_holds_on_the_first_step_when_its_slack_is_zero():
         if sol.evaluation.clf_slack[0] > 0.0:
             continue
         x1 = dyn.step(problem.x0, sol.u, DT)
-        v0 = lyapunov(formation_error(problem.x0, problem.x_ref[0]))
-        v1 = lyapunov(formation_error(x1, problem.x_ref[1]))
+        w = np.sqrt(np.asarray(cfg.error_weights))  # V = e^T W e, W diagonal
+        v0 = lyapunov(w * formation_error(problem.x0, problem.x_ref[0]))
+        v1 = lyapunov(w * formation_error(x1, problem.x_ref[1]))
         assert v1 <= (1.0 - cfg.beta * DT) * v0 + 1e-10
         checked += 1
     assert checked > 10
@@ -370,26 +377,39 @@ def test_qp_failure_falls_back_to_the_warm_start(monkeypatch):
 
 def test_daqp_soft_rows_equal_explicit_slack_variables():
     """The QP with soft rows has the answer of the QP with explicit penalised slacks."""
-    problem = random_clf_instance(np.random.default_rng(7), MPCConfig())
+    x0 = np.array([0.0, 0.5, 0.0, 0.05])  # crawling beside a resting slot: the slack binds
+    problem = clf_problem(x0, moving_reference(0.0, 0.0, 20), ROBOT, MPCConfig(), DT)
     lin = terms.linearize(problem, np.zeros((20, 2)))
     qp = build_qp(problem, lin, np.full(20, 50.0), "lagrangian")
     z, lam, flag, _ = solve_qp(qp, 1e-9)
     assert flag >= 1
-    # Explicit form: variables (du, delta), rows J du - delta <= b, delta >= 0.
-    n, clf = 20, problem.clf
+    n, clf, soft = 20, problem.clf, slice(40, 60)
+    # The QP's CLF rows are the rows of terms.clf_rows scaled by sigma = w1, their slack
+    # priced w1 / sigma and w2 / sigma^2: the same penalty w1 delta + w2 delta^2 per row.
+    jac, rhs = terms.clf_rows(problem, lin)
+    sigma = clf.slack_weight
+    np.testing.assert_allclose(qp.A[:n], sigma * jac, rtol=1e-15)
+    np.testing.assert_allclose(qp.upper[soft], sigma * rhs, rtol=1e-15)
+    w1, w2 = qp.soft_linear[soft], 0.5 / qp.soft_rho[soft]
+    np.testing.assert_allclose(w1 * sigma, clf.slack_weight)
+    np.testing.assert_allclose(w2 * sigma**2, clf.slack_quadratic_weight)
+    assert (qp.A[:n] @ z - qp.upper[soft]).max() > 1e-3  # some rows need slack here
+    # Explicit form: variables (du, s), rows A du - s <= b, s >= 0.
     P = np.zeros((3 * n, 3 * n))
     P[: 2 * n, : 2 * n] = qp.P
-    P[2 * n :, 2 * n :] = 2 * clf.slack_quadratic_weight * np.eye(n)
-    q = np.concatenate([qp.q, np.full(n, clf.slack_weight)])
+    P[2 * n :, 2 * n :] = np.diag(2.0 * w2)
+    q = np.concatenate([qp.q, w1])
     A = np.zeros((2 * n, 3 * n))
     A[:, : 2 * n] = qp.A
     A[:n, 2 * n :] = -np.eye(n)
     upper = np.concatenate([qp.upper[: 2 * n], np.full(n, 1e30), qp.upper[2 * n :]])
     lower = np.concatenate([qp.lower[: 2 * n], np.zeros(n), qp.lower[2 * n :]])
-    x, _, flag2, info = daqp.solve(P, q, A, upper, lower, np.zeros(5 * n, dtype=np.int32))
+    x, _, flag2, info = daqp.solve(
+        P, q, A, upper, lower, np.zeros(5 * n, dtype=np.int32), primal_tol=1e-12
+    )
     assert flag2 == 1
     np.testing.assert_allclose(z, x[: 2 * n], atol=1e-7)
-    np.testing.assert_allclose(lam[2 * n : 3 * n], info["lam"][3 * n : 4 * n], atol=1e-5)
+    np.testing.assert_allclose(lam[2 * n : 3 * n], info["lam"][3 * n : 4 * n], atol=1e-6)
     # The answer satisfies the hard rows and bounds.
     assert (qp.A[n:] @ z <= qp.upper[3 * n :] + 1e-9).all()
     assert (qp.lower[: 2 * n] - 1e-9 <= z).all() and (z <= qp.upper[: 2 * n] + 1e-9).all()

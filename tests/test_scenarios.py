@@ -22,6 +22,7 @@ from formula_mpc.scenarios import (
     parse_scenario_yaml,
     read_scenario,
     read_scenario_file,
+    resolve_scenario,
     rigid_sweep_clearance,
     scenario_descriptions,
     scenario_from_dict,
@@ -137,16 +138,19 @@ BAD_INPUTS = [
     ("hears_leader as text", _with("robots.1.hears_leader", "yes"), "robots.1.hears_leader: Inp"),
     (
         "two leaders with followers",
-        _with("robots.1", {"name": "F1", "role": "leader", "start": [1.0, 1.9, 0.0],
-                           "goal": [3.0, 2.0]}),
+        _with(
+            "robots.1",
+            {"name": "F1", "role": "leader", "start": [1.0, 1.9, 0.0], "goal": [3.0, 2.0]},
+        ),
         "robots: a team with followers needs exactly one leader, found 'L', 'F1'",
     ),
     ("negative obstacle radius", _with("obstacles.0.r", -0.2), "obstacles.0.r: Input should be"),
 ]
 
 
-@pytest.mark.parametrize(("data", "expected"), [c[1:] for c in BAD_INPUTS],
-                         ids=[c[0] for c in BAD_INPUTS])
+@pytest.mark.parametrize(
+    ("data", "expected"), [c[1:] for c in BAD_INPUTS], ids=[c[0] for c in BAD_INPUTS]
+)
 def test_bad_scenario_is_rejected_with_one_line_naming_the_field(
     data: dict[str, Any], expected: str
 ) -> None:
@@ -180,24 +184,40 @@ def _write(tmp_path: Path, text: str | bytes) -> Path:
 @pytest.mark.parametrize(
     ("text", "expected"),
     [
-        ("[" * (MAX_NESTING_DEPTH + 5) + "]" * (MAX_NESTING_DEPTH + 5),
-         "top level must be a mapping"),
-        ("name: x\nextra: " + "[" * MAX_NESTING_DEPTH + "]" * MAX_NESTING_DEPTH,
-         f"nesting is deeper than {MAX_NESTING_DEPTH} levels"),
+        (
+            "[" * (MAX_NESTING_DEPTH + 5) + "]" * (MAX_NESTING_DEPTH + 5),
+            "top level must be a mapping",
+        ),
+        (
+            "name: x\nextra: " + "[" * MAX_NESTING_DEPTH + "]" * MAX_NESTING_DEPTH,
+            f"nesting is deeper than {MAX_NESTING_DEPTH} levels",
+        ),
         ("[" * 200_000 + "]" * 200_000, "nesting is deeper than"),
         ("- 1\n- 2\n", "top level must be a mapping of scenario fields, got list"),
         ("just text", "top level must be a mapping of scenario fields, got str"),
         ("", "top level must be a mapping of scenario fields, got NoneType"),
         ("name: [1, 2\n", "invalid YAML"),
         ("a: &x [*x]\n", "a YAML alias refers to itself"),
-        ("a: &a [1,1,1,1,1,1,1,1,1,1]\nb: &b [*a,*a,*a,*a,*a,*a,*a,*a,*a,*a]\n"
-         "c: &c [*b,*b,*b,*b,*b,*b,*b,*b,*b,*b]\nd: &d [*c,*c,*c,*c,*c,*c,*c,*c,*c,*c]\n"
-         "e: &e [*d,*d,*d,*d,*d,*d,*d,*d,*d,*d]\nf: [*e,*e,*e,*e,*e,*e,*e,*e,*e,*e]\n",
-         "expands to more than"),
+        (
+            "a: &a [1,1,1,1,1,1,1,1,1,1]\nb: &b [*a,*a,*a,*a,*a,*a,*a,*a,*a,*a]\n"
+            "c: &c [*b,*b,*b,*b,*b,*b,*b,*b,*b,*b]\nd: &d [*c,*c,*c,*c,*c,*c,*c,*c,*c,*c]\n"
+            "e: &e [*d,*d,*d,*d,*d,*d,*d,*d,*d,*d]\nf: [*e,*e,*e,*e,*e,*e,*e,*e,*e,*e]\n",
+            "expands to more than",
+        ),
         ("name: !!python/object/apply:os.system [echo hi]\n", "invalid YAML"),
     ],
-    ids=["deep-list-top", "deep-mapping", "very-deep", "list", "scalar", "empty", "syntax",
-         "self-alias", "alias-bomb", "python-tag"],
+    ids=[
+        "deep-list-top",
+        "deep-mapping",
+        "very-deep",
+        "list",
+        "scalar",
+        "empty",
+        "syntax",
+        "self-alias",
+        "alias-bomb",
+        "python-tag",
+    ],
 )
 def test_bad_file_is_rejected_with_one_line(tmp_path: Path, text: str, expected: str) -> None:
     with pytest.raises(ScenarioError) as info:
@@ -271,10 +291,36 @@ def test_same_seed_same_obstacles_different_seeds_differ() -> None:
 
 
 def test_scenario_without_layout_ignores_the_seed_but_records_it() -> None:
-    a, b = load_scenario("intersection", seed=3), load_scenario("intersection")
+    data = yaml.safe_load(data_dir().joinpath(SCENARIOS["intersection"].file).read_text())
+    del data["perturbation"]
+    fixed = scenario_from_dict(data, "intersection.yaml")
+    a, b = resolve_scenario(fixed, seed=3), resolve_scenario(fixed)
     assert (a.seed, b.seed) == (3, None)
     np.testing.assert_array_equal(a.start_states(), b.start_states())
     assert a.obstacle_array().shape == (0, 3)
+
+
+def test_perturbation_seed_zero_is_exact_and_other_seeds_move_starts_and_goals_slightly() -> None:
+    for name in ("intersection", "head-on", "narrow-passage"):
+        exact = load_scenario(name, seed=0)
+        assert exact == load_scenario(name)
+        written = read_scenario(name)
+        assert written.perturbation is not None
+        np.testing.assert_array_equal(exact.start_states(), written.start_states())
+        for seed in (1, 2, 3):
+            moved = load_scenario(name, seed=seed)
+            offset = np.linalg.norm(
+                moved.start_states()[:, :2] - exact.start_states()[:, :2], axis=1
+            )
+            turn = np.angle(np.exp(1j * (moved.start_states()[:, 2] - exact.start_states()[:, 2])))
+            assert offset.max() > 0.0
+            assert offset.max() <= 0.05 + 1e-9
+            assert np.abs(turn).max() <= np.deg2rad(3) + 1e-9
+            for g_moved, g_exact in zip(moved.goals(), exact.goals(), strict=True):
+                if g_exact is not None:
+                    assert np.linalg.norm(g_moved - g_exact) <= 0.05 + 1e-9
+            assert moved == load_scenario(name, seed=seed)
+            assert resolve_scenario(moved) == moved  # a run's scenario.yaml replays exactly
 
 
 def test_generated_obstacle_counts_match_the_layout(
@@ -316,11 +362,20 @@ def test_obstacle_gaps_let_a_robot_through_and_spare_start_and_goal(
             gaps -= radii[:, None] + radii
             np.fill_diagonal(gaps, np.inf)
             assert gaps.min() >= passage + layout.gap_margin - 1e-9
-            walls = np.stack([centres[:, 0] - ws.x_min, ws.x_max - centres[:, 0],
-                              centres[:, 1] - ws.y_min, ws.y_max - centres[:, 1]], axis=1)
+            walls = np.stack(
+                [
+                    centres[:, 0] - ws.x_min,
+                    ws.x_max - centres[:, 0],
+                    centres[:, 1] - ws.y_min,
+                    ws.y_max - centres[:, 1],
+                ],
+                axis=1,
+            )
             assert (walls - radii[:, None]).min() >= passage
-            for footprint, clearance in ((s.start_states()[:, :2], layout.start_clearance),
-                                         (goal_footprint(s), layout.goal_clearance)):
+            for footprint, clearance in (
+                (s.start_states()[:, :2], layout.start_clearance),
+                (goal_footprint(s), layout.goal_clearance),
+            ):
                 d = np.linalg.norm(footprint[:, None] - centres[None], axis=-1) - radii - radius
                 assert d.min() >= clearance - 1e-9
 

@@ -55,12 +55,16 @@ def _parse_params(text: str | None) -> dict[str, object]:
 def _cmd_run(args: argparse.Namespace) -> int:
     from formula_mpc.run import run
 
+    params = _parse_params(args.params) if args.params else None
+    if args.no_deadlock:
+        params = dict(params or {})
+        params["deadlock"] = {**params.get("deadlock", {}), "enabled": False}
     result = run(
         args.scenario,
         args.controller,
         seed=args.seed,
         out=Path(args.out),
-        params=_parse_params(args.params) if args.params else None,
+        params=params,
         plots=not args.no_plots,
         progress=not args.quiet,
     )
@@ -143,6 +147,8 @@ def build_parser() -> argparse.ArgumentParser:
     p_run.add_argument(
         "--params", default=None, help="JSON object of method parameter overrides by group"
     )
+    p_run.add_argument("--no-deadlock", action="store_true",
+                       help="run FORMULA without its deadlock resolver (ablation)")
     p_run.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p_run.add_argument("--quiet", action="store_true", help="no progress bar")
     p_run.set_defaults(func=_cmd_run)

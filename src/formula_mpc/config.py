@@ -11,7 +11,7 @@ Physical fields carry their unit in brackets at the end of the docstring.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, TypeVar
 
 T = TypeVar("T")
@@ -72,6 +72,16 @@ class BarrierFilterConfig:
     """Weight of the turn-rate deviation relative to the acceleration deviation in
     ``||u - u_ref||^2``; much cheaper than braking, so the filter steers around an
     obstacle while the robot still has speed to turn with, instead of stopping [m^2/s^2]."""
+
+
+@dataclass(frozen=True)
+class BarrierChoice:
+    """Which position barrier FORMULA's safety filter uses."""
+
+    kind: str = "neural"
+    """``"neural"`` (the learned barrier, paper III-B) or ``"analytic"`` (ablation)."""
+    weights: str | None = None
+    """Weights file of the neural barrier; ``None`` is the shipped default."""
 
 
 @dataclass(frozen=True)
@@ -141,8 +151,13 @@ def config_to_dict(cfg: Any) -> dict[str, Any]:
     return asdict(cfg)
 
 
-def config_from_dict(cls: type[T], data: dict[str, Any] | None) -> T:
+def config_from_dict(cls: type[T], data: dict[str, Any] | None, base: T | None = None) -> T:
     """Build a config dataclass from a dict, rejecting unknown keys with a clear message.
+
+    Args:
+        cls: The config class.
+        data: Field overrides.
+        base: A preset to override instead of the class defaults.
 
     Raises:
         ValueError: if ``data`` names a field that ``cls`` does not have.
@@ -154,6 +169,8 @@ def config_from_dict(cls: type[T], data: dict[str, Any] | None) -> T:
         raise ValueError(
             f"unknown {cls.__name__} field(s) {unknown}; known fields: {sorted(known)}"
         )
+    if base is not None:
+        return replace(base, **data)  # type: ignore[type-var]
     return cls(**data)
 
 
@@ -178,8 +195,8 @@ class MPCConfig:
         s.t. V(e_{k+1}) <= (1 - beta dt) V(e_k) + delta_k,  delta_k >= 0,   k = 0..H-1
              v_min <= v_k <= v_max (k = 1..H),  u_min <= u_k <= u_max,
 
-    with ``e_k = x_k - x_hat_k`` (heading wrapped) and ``V(e) = e^T diag(error_weights) e``
-    (``e^T e`` by default, as in the paper). See ``docs/mpc.md``.
+    with ``e_k = x_k - x_hat_k`` (heading wrapped) and ``V(e) = e^T diag(error_weights) e``.
+    See ``docs/mpc.md``.
     """
 
     horizon_steps: int = 20
@@ -188,7 +205,8 @@ class MPCConfig:
     """Exponential decrease rate of the CLF, ``V_dot + beta V <= 0`` [1/s]."""
     error_weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
     """Diagonal of the CLF weight in ``V = e^T W e`` for ``(px, py, theta, v)`` errors; the
-    paper's ``V = e^T e`` is all ones [1/m^2, 1/m^2, 1/rad^2, s^2/m^2]."""
+    paper's ``V = e^T e`` is all ones (``MPCConfig.formula()`` lowers the heading weight)
+    [1/m^2, 1/m^2, 1/rad^2, s^2/m^2]."""
     input_weights: tuple[float, float] = (1.0, 1.0)
     """Diagonal of the effort weight in ``sum_k u_k^T R u_k dt``; the paper's ``||u||^2``
     is all ones [s^4/m^2, s^2/rad^2]."""
@@ -263,6 +281,18 @@ class MPCConfig:
     def reference(cls) -> MPCConfig:
         """The same problem solved by CasADi + IPOPT to tight tolerance (needs casadi)."""
         return cls(solver="reference")
+
+    @classmethod
+    def formula(cls) -> MPCConfig:
+        """FORMULA's MPC-CLF: heading error weighted 0.1 in ``V``.
+
+        With the paper's ``V = e^T e`` a unicycle beside its slot cannot turn towards it
+        without raising ``V``, so behind a safety filter the followers settle 0.03-0.24 m
+        off their slots (paper-4, seed 1). A heading weight of 0.1 lets them turn and
+        settle: the average formation error over seeds 0-4 drops from 0.129 m (CLF+CBF-QP)
+        to 0.090 m on paper-4 (docs/formula.md).
+        """
+        return cls(error_weights=(1.0, 1.0, 0.1, 1.0))
 
 
 @dataclass(frozen=True)
@@ -388,17 +418,20 @@ class TrainConfig:
     """Control step, for the speed-aware input box [s]."""
     filter: BarrierFilterConfig = BarrierFilterConfig()
     """Exponential-CBF rates, filter margin and input weights of the run-time filter."""
-    target_margin: float = 0.0
-    """Extra clearance of the training target beyond ``s + filter.margin``; a documented
-    conservative knob should the learned zero level set need one [m]."""
+    target_margin: float = 0.01
+    """Extra clearance of the training target beyond ``s + filter.margin``: the derivative
+    and control terms pull the learned zero level set 0.5-2 cm inwards, and this margin
+    keeps it clear of the false-safe limit ``s`` (docs/neural_cbf.md) [m]."""
     gamma: float = 1.0e-3
     """Hinge margin of paper eq. (lcbf) [m^2, and m^2/s^2 in the derivative term]."""
     sigma: float = 0.02
     """Weight of ``||u_check - u_hat||_W^2`` against the CBF loss [s^4]."""
     regression_weight: float = 1.0
     """Stage-1 weight of the regression term ``E[(h - h_true)^2]`` [1/m^2]."""
-    stage2_regression_weight: float = 0.0
-    """Stage-2 weight of the regression term; 0 is the paper's "same loss" [1/m^2]."""
+    stage2_regression_weight: float = 1.0
+    """Stage-2 weight of the regression term; 0 is the paper's "same loss", which lets the
+    zero level set drift 1-2 cm inwards and the shape away from the analytic barrier
+    (docs/neural_cbf.md) [1/m^2]."""
     learning_rate: float = 1.0e-3
     """Adam step size at the start of each stage (paper: 1e-3) [1]."""
     final_learning_rate: float = 1.0e-5
@@ -577,9 +610,10 @@ class DeadlockConfig:
     distance_threshold: float = 0.3
     """A robot farther than this from its slot (follower) or goal (leader) still has a high
     CLF cost [m]."""
-    turn_angle: float = 1.5707963267948966
+    turn_angle: float = 2.0943951023931953
     """Clockwise rotation of the position part of ``x_hat - x``, the same for every robot
-    ("keep right"), in (0, pi): pi/2 sends a stalled robot to its right [rad]."""
+    ("keep right"), in (0, pi); 2 pi/3 sends a stalled robot to its right and a little
+    back [rad]."""
     rotate_heading: bool = True
     """Also turn the nominal heading clockwise by ``turn_angle``, so the perturbed nominal
     is the nominal rotated rigidly about the robot."""

@@ -28,14 +28,21 @@ Array = NDArray[np.float64]
 
 def rotation(theta: Array) -> Array:
     """Planar rotation matrices; ``theta`` shape ``(...)`` -> ``(..., 2, 2)``."""
-    c, s = np.cos(theta), np.sin(theta)
-    return np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=-2)
+    theta = np.asarray(theta, dtype=float)
+    out = np.empty((*theta.shape, 2, 2))
+    np.cos(theta, out=out[..., 0, 0])
+    np.sin(theta, out=out[..., 1, 0])
+    np.negative(out[..., 1, 0], out=out[..., 0, 1])
+    out[..., 1, 1] = out[..., 0, 0]
+    return out
 
 
 def circular_mean(angles: Array, weights: Array | None = None, axis: int = -1) -> Array:
     """Weighted mean of angles on the circle [rad], reduced over ``axis``."""
     angles = np.asarray(angles, dtype=float)
-    w = np.ones_like(angles) if weights is None else np.broadcast_to(weights, angles.shape)
+    if weights is None:  # unit weights: w * sin = sin exactly
+        return np.arctan2(np.sin(angles).sum(axis), np.cos(angles).sum(axis))
+    w = np.broadcast_to(weights, angles.shape)
     return np.arctan2((w * np.sin(angles)).sum(axis), (w * np.cos(angles)).sum(axis))
 
 

@@ -15,6 +15,20 @@ robot-obstacle distance.
 * ``goal_reached``: every robot with a goal ends within the goal tolerance of it.
 * ``filter_infeasible``: number of (step, robot) pairs whose filter was infeasible.
 * ``control_time_ms_median`` / ``_p95``: per robot and step, the time of one ``act`` call.
+
+Deadlock and mission metrics (docs/deadlock.md):
+
+* ``deadlock_events`` / ``time_in_deadlock_s``: the deadlock detector of
+  :mod:`formula_mpc.deadlock` (default :class:`~formula_mpc.config.DeadlockConfig`)
+  replayed offline on the recorded speeds, nominal and applied inputs and distances to
+  slot or goal: how often it fired, summed over robots, and the robot-seconds it was on.
+* ``time_to_goal_s``: per robot, the first recorded time at which it arrived (a leader
+  within ``goal_tolerance`` of its goal; a follower within ``goal_tolerance`` of its
+  nominal position while its leader is at its goal); ``None`` if never.
+* ``workspace_exits``: number of recorded states at which some footprint crosses a wall.
+* ``success``: no collision, no workspace exit, and every team arrived within the run:
+  each robot outside a formation reached its goal, and each formation had one recorded
+  state at which its leader and all its followers had arrived at once.
 """
 
 from __future__ import annotations
@@ -24,7 +38,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from formula_mpc.config import DeadlockConfig
 from formula_mpc.controllers.base import FilterStatus
+from formula_mpc.deadlock import activations, filter_change, replay
+from formula_mpc.dynamics import Unicycle
 from formula_mpc.formation import Formation, formation_error
 
 if TYPE_CHECKING:
@@ -74,6 +91,111 @@ def formation_errors(states: Array, formation: Formation | None) -> Array:
     followers = list(formation.followers)
     nominal = formation.nominal_states(states)
     return formation_error(states[:, followers], nominal[:, followers])
+
+
+def target_distances(states: Array, scenario: Scenario) -> Array:
+    """Distance of every robot to its target at every state, shape ``(T + 1, N)`` [m].
+
+    The target of a robot with a goal (a leader) is its goal; a follower's is its nominal
+    position ``p_hat`` (paper eq. (Eq.nominalstate), the unperturbed slot).
+    """
+    states = np.asarray(states, dtype=float)
+    out = np.zeros(states.shape[:2])
+    for i, goal in enumerate(scenario.goals()):
+        if goal is not None:
+            out[:, i] = np.linalg.norm(states[:, i, :2] - goal, axis=-1)
+    formation = scenario.formation()
+    if formation is not None and formation.followers:
+        followers = list(formation.followers)
+        nominal = formation.nominal_states(states)
+        out[:, followers] = np.linalg.norm(
+            states[:, followers, :2] - nominal[:, followers, :2], axis=-1
+        )
+    return out
+
+
+def arrived(states: Array, scenario: Scenario) -> NDArray[np.bool_]:
+    """Whether each robot has arrived at each state, shape ``(T + 1, N)``.
+
+    A robot with a goal has arrived within ``goal_tolerance`` of it; a follower when it is
+    within ``goal_tolerance`` of its nominal position while its leader has arrived.
+    """
+    tolerance = scenario.sim_config().goal_tolerance
+    near = target_distances(states, scenario) <= tolerance
+    formation = scenario.formation()
+    if formation is not None:
+        followers = list(formation.followers)
+        near[:, followers] &= near[:, [formation.leader]]
+    return near
+
+
+def deadlock_flags(
+    trajectory: Trajectory, scenario: Scenario, cfg: DeadlockConfig | None = None
+) -> NDArray[np.bool_]:
+    """The deadlock detector replayed on a recorded run, shape ``(T, N)``.
+
+    Uses only ``trajectory.csv`` data: the speed and target distance at the start of each
+    step and the filter's change of the nominal input (against the input box at that
+    state). ``flags[k, i]`` is the detector's flag in force during step ``k``, exactly what
+    a controller with the same configuration applies (:func:`formula_mpc.deadlock.replay`).
+
+    Args:
+        trajectory: The recorded run.
+        scenario: Its scenario (robot limits, goals, formation).
+        cfg: Detector thresholds; default :class:`DeadlockConfig`, the same ruler for every
+            method.
+    """
+    cfg = DeadlockConfig() if cfg is None else cfg
+    dt = scenario.sim_config().dt
+    before = trajectory.states[:-1]
+    lower, upper = Unicycle(scenario.robot_params()).input_bounds(before, dt)
+    change = filter_change(trajectory.nominal_inputs, trajectory.inputs, lower, upper)
+    distance = target_distances(before, scenario)
+    return replay(cfg, before[..., 3], change, distance, dt)
+
+
+def workspace_exits(states: Array, scenario: Scenario) -> int:
+    """Number of states at which some robot's footprint crosses a workspace wall."""
+    ws = scenario.workspace
+    r = scenario.robot_params().radius
+    p = np.asarray(states, dtype=float)[..., :2]
+    outside = (
+        (p[..., 0] < ws.x_min + r)
+        | (p[..., 0] > ws.x_max - r)
+        | (p[..., 1] < ws.y_min + r)
+        | (p[..., 1] > ws.y_max - r)
+    )
+    return int(outside.any(axis=1).sum())
+
+
+def mission_metrics(trajectory: Trajectory, scenario: Scenario) -> dict[str, Any]:
+    """``deadlock_events``, ``time_in_deadlock_s``, ``time_to_goal_s``, ``workspace_exits``
+    and ``success`` (module docstring; docs/deadlock.md)."""
+    dt = scenario.sim_config().dt
+    flags = deadlock_flags(trajectory, scenario)
+    arrival = arrived(trajectory.states, scenario)
+    time_to_goal: list[float | None] = [
+        round(float(trajectory.times[np.argmax(column)]), 9) if column.any() else None
+        for column in arrival.T
+    ]
+    formation = scenario.formation()
+    members = set() if formation is None else {formation.leader, *formation.followers}
+    teams_arrived = all(
+        time_to_goal[i] is not None for i in range(scenario.n_robots) if i not in members
+    )
+    if members:
+        teams_arrived &= bool(arrival[:, sorted(members)].all(axis=1).any())
+    d_min = min_clearance(
+        trajectory.states, scenario.robot_params().radius, scenario.obstacle_array()
+    )
+    exits = workspace_exits(trajectory.states, scenario)
+    return {
+        "deadlock_events": int(activations(flags).sum()),
+        "time_in_deadlock_s": round(float(flags.sum() * dt), 9),
+        "time_to_goal_s": time_to_goal,
+        "workspace_exits": exits,
+        "success": bool(teams_arrived and exits == 0 and not np.any(d_min < 0.0)),
+    }
 
 
 def _finite_or_none(value: float) -> float | None:
@@ -128,4 +250,5 @@ def compute_metrics(trajectory: Trajectory, scenario: Scenario) -> dict[str, Any
         else 0.0,
         "control_time_ms_median": float(np.median(control_ms)) if control_ms.size else 0.0,
         "control_time_ms_p95": float(np.percentile(control_ms, 95)) if control_ms.size else 0.0,
+        **mission_metrics(trajectory, scenario),
     }

@@ -8,6 +8,8 @@ here, so every method treats leaders and followers alike.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -67,12 +69,24 @@ def leader_reference_trajectory(
     """
     origin, direction, length = _path(start, goal)
     arc = float(np.clip((np.asarray(position, dtype=float)[:2] - origin) @ direction, 0, length))
-    arcs = np.empty(steps + 1)
-    arcs[0] = arc
-    for k in range(steps):
-        arcs[k + 1] = min(length, arcs[k] + dt * float(reference_speed(arcs[k], length, cfg)))
     out = np.empty((steps + 1, 4))
-    out[:, :2] = origin + arcs[:, None] * direction
+    if math.isfinite(arc) and cfg.slow_radius > 0:
+        # reference_speed in Python floats: the same arithmetic, without arrays per step.
+        cruise, slow = cfg.cruise_speed, cfg.slow_radius
+        arcs, speeds = [arc], []
+        for _ in range(steps + 1):
+            speeds.append(cruise * min(max(max(length - arc, 0.0) / slow, 0.0), 1.0))
+            arc = min(length, arc + dt * speeds[-1])
+            arcs.append(arc)
+        arcs.pop()
+        out[:, 3] = speeds
+        out[:, :2] = origin + np.array(arcs)[:, None] * direction
+    else:
+        path = np.empty(steps + 1)
+        path[0] = arc
+        for k in range(steps):
+            path[k + 1] = min(length, path[k] + dt * float(reference_speed(path[k], length, cfg)))
+        out[:, 3] = reference_speed(path, length, cfg)
+        out[:, :2] = origin + path[:, None] * direction
     out[:, 2] = np.arctan2(direction[1], direction[0])
-    out[:, 3] = reference_speed(arcs, length, cfg)
     return out

@@ -7,8 +7,9 @@ The network maps a robot position ``p`` and one circle ``(c, r)`` to ``h`` [m^2]
     h  = L^2 y
 
 The fixed affine input map ``(M, m)`` feeds the network ``(p - c) / L``, the radius
-scaled to [-1, 1] over the training range, and the circle centre scaled to [-1, 1] over
-the workspace; ``L^2`` rescales the output to m^2, the unit of the analytic barrier
+scaled to [-1, 1] over the training range, and the circle centre scaled to [-k, k] over
+the workspace (``TrainConfig.centre_feature_scale``); ``L^2`` rescales the output to m^2,
+the unit of the analytic barrier
 ``||p - c||^2 - (R_rob + r + s')^2`` that the network imitates. The map is invertible,
 so this is still an MLP on the paper's five inputs; :mod:`formula_mpc.training` trains
 it and stores ``M``, ``m`` and ``L^2`` with the weights. Here ``M`` and ``m`` are folded
@@ -19,14 +20,16 @@ Derivatives with respect to ``p`` are written out by hand (no torch at run time)
 ``a1 = W1' x + b1'``, ``J = W1'[:, :2]`` (constant), ``D = W2 diag(silu'(a1)) J`` and
 ``a2 = W2 silu(a1) + b2``::
 
-    grad h = D^T (w3' * silu'(a2))
+    grad h = D^T (w3' * silu'(a2)) = J^T (silu'(a1) * W2^T (w3' * silu'(a2)))
     hess h = D^T diag(w3' * silu''(a2)) D + J^T diag((W2^T (w3' * silu'(a2))) * silu''(a1)) J
 
 with ``silu(a) = a s(a)``, ``silu' = s (1 + a (1 - s))``, ``silu'' = s (1 - s) (2 + a (1 - 2 s))``
 and ``s`` the logistic function.
 
 Weights file: safetensors (an 8-byte little-endian header length, a JSON header, raw
-little-endian tensors), read here with numpy alone; a JSON sidecar with the same stem
+little-endian tensors), read and written here with numpy alone (the writer is
+deterministic: sorted names and keys, so equal weights give equal bytes and sha256); a
+JSON sidecar with the same stem
 records the training configuration, data seeds, validation figures and the file's
 sha256, which :meth:`NeuralBarrier.load` checks.
 """
@@ -37,13 +40,13 @@ import hashlib
 import json
 import math
 import struct
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.special import expit
 
 from formula_mpc.barriers.base import BarrierValues
 
@@ -77,6 +80,9 @@ TENSOR_SHAPES: dict[str, tuple[int, ...]] = {
 """Every tensor of a weights file and its shape."""
 METADATA_KEYS = ("format", "version", "robot_radius", "clearance")
 """Metadata entries a weights file must carry (``robot_radius``, ``clearance`` in m)."""
+
+SCRATCH_ROWS = 4096
+"""Largest batch whose scratch arrays :meth:`NeuralBarrier.evaluate` keeps between calls."""
 
 _DTYPES = {"F64": np.dtype("<f8"), "F32": np.dtype("<f4")}
 _MAX_HEADER = 1 << 20
@@ -147,6 +153,36 @@ def read_safetensors(path: Path) -> tuple[dict[str, Array], dict[str, str]]:
     return tensors, {str(k): str(v) for k, v in dict(metadata).items()}
 
 
+def write_safetensors(path: Path, tensors: dict[str, Array], metadata: dict[str, str]) -> None:
+    """Write float64 tensors as safetensors, byte-for-byte deterministically.
+
+    Tensors are stored in name order, the JSON header has sorted keys and no spaces
+    (padded with spaces to a multiple of 8 bytes, as the format allows), so the same
+    arrays and metadata always give the same file and sha256.
+
+    Args:
+        path: Output file.
+        tensors: Arrays by name; written as little-endian float64.
+        metadata: String entries of the header's ``__metadata__``.
+    """
+    header: dict[str, Any] = {"__metadata__": {k: str(metadata[k]) for k in sorted(metadata)}}
+    blobs = []
+    offset = 0
+    for name in sorted(tensors):
+        array = np.ascontiguousarray(tensors[name], dtype=_DTYPES["F64"])
+        blob = array.tobytes()
+        header[name] = {
+            "dtype": "F64",
+            "shape": list(array.shape),
+            "data_offsets": [offset, offset + len(blob)],
+        }
+        blobs.append(blob)
+        offset += len(blob)
+    text = json.dumps(header, separators=(",", ":"), sort_keys=True).encode("utf-8")
+    text += b" " * (-len(text) % 8)
+    Path(path).write_bytes(struct.pack("<Q", len(text)) + text + b"".join(blobs))
+
+
 def read_sidecar(weights_path: Path) -> dict[str, Any]:
     """Load the JSON sidecar of a weights file and check the file's sha256 against it.
 
@@ -193,10 +229,48 @@ def check_tensors(tensors: dict[str, Array], source: str) -> None:
 
 
 def silu_derivatives(a: Array) -> tuple[Array, Array, Array]:
-    """``silu(a)``, ``silu'(a)`` and ``silu''(a)`` elementwise."""
-    s = expit(a)
-    one_minus = 1.0 - s
-    return a * s, s * (1.0 + a * one_minus), s * one_minus * (2.0 + a * (1.0 - 2.0 * s))
+    """``silu(a)``, ``silu'(a)`` and ``silu''(a)`` elementwise (``a`` is left unchanged).
+
+    The logistic function is ``s = (1 + tanh(a / 2)) / 2``, which cannot overflow; with
+    ``q = s (1 - s)``: ``silu = a s``, ``silu' = s + a q``, ``silu'' = q (2 + a - 2 a s)``.
+    """
+    s = np.tanh(0.5 * a)
+    s *= 0.5
+    s += 0.5
+    q = s - s * s
+    silu = a * s
+    d = a * q
+    d += s
+    dd = 2.0 + a
+    dd -= 2.0 * silu
+    dd *= q
+    return silu, d, dd
+
+
+def _silu_derivatives_into(a: Array, silu: Array, d: Array, dd: Array, tmp: Array) -> None:
+    """:func:`silu_derivatives` written into ``silu``, ``d``, ``dd`` (``tmp`` is scratch)."""
+    np.multiply(a, 0.5, out=tmp)
+    np.tanh(tmp, out=tmp)
+    tmp *= 0.5
+    tmp += 0.5  # s
+    np.multiply(a, tmp, out=silu)
+    np.multiply(tmp, tmp, out=dd)
+    np.subtract(tmp, dd, out=dd)  # q = s - s^2
+    np.multiply(a, dd, out=d)
+    d += tmp  # s + a q
+    np.multiply(silu, -2.0, out=tmp)
+    tmp += a
+    tmp += 2.0
+    dd *= tmp  # q (2 + a - 2 a s)
+
+
+def _silu(a: Array) -> Array:
+    """``silu(a)`` in place."""
+    s = np.tanh(0.5 * a)
+    s *= 0.5
+    s += 0.5
+    a *= s
+    return a
 
 
 @dataclass(frozen=True, eq=False)
@@ -229,12 +303,17 @@ class NeuralBarrier:
     source: str = "<arrays>"
 
     def __post_init__(self) -> None:
+        # Derived constants (not fields): the input Jacobian J = w1[:, :2] of the first
+        # layer's pre-activation in position is constant, so the second layer's position
+        # Jacobian is d1 @ [J0 * W2^T | J1 * W2^T], one matmul; J_j J_j^T flattened, (64, 4).
         jac = self.w1[:, :2]
-        # Rows J_j J_j^T of the constant input Jacobian, flattened: (64, 4).
-        object.__setattr__(self, "_jac", jac)
-        object.__setattr__(self, "_jac_outer", np.einsum("ji,jk->jik", jac, jac).reshape(-1, 4))
-        object.__setattr__(self, "_w2t", np.ascontiguousarray(self.w2.T))
+        w2t = np.ascontiguousarray(self.w2.T)
+        object.__setattr__(self, "_jac", np.ascontiguousarray(jac))
         object.__setattr__(self, "_w1t", np.ascontiguousarray(self.w1.T))
+        object.__setattr__(self, "_w2t", w2t)
+        object.__setattr__(self, "_w2_jac", np.hstack([jac[:, :1] * w2t, jac[:, 1:] * w2t]))
+        object.__setattr__(self, "_jac_outer", np.einsum("ji,jk->jik", jac, jac).reshape(-1, 4))
+        object.__setattr__(self, "_scratch", threading.local())
 
     @classmethod
     def from_tensors(
@@ -293,9 +372,11 @@ class NeuralBarrier:
     def value(self, positions: Array, circles: Array) -> Array:
         """Barrier values only, shape ``(n,)`` [m^2]; cheaper than :meth:`evaluate`."""
         x = _inputs(positions, circles)
-        s1, _, _ = silu_derivatives(x @ self._w1t + self.b1)
-        s2, _, _ = silu_derivatives(s1 @ self._w2t + self.b2)
-        return s2 @ self.w3 + self.b3
+        a1 = x @ self._w1t  # type: ignore[attr-defined]
+        a1 += self.b1
+        a2 = _silu(a1) @ self._w2t  # type: ignore[attr-defined]
+        a2 += self.b2
+        return _silu(a2) @ self.w3 + self.b3
 
     def evaluate(self, positions: Array, circles: Array) -> BarrierValues:
         """Value, gradient and Hessian in position for ``n`` pairs in one batched pass.
@@ -309,25 +390,57 @@ class NeuralBarrier:
         """
         x = _inputs(positions, circles)
         n = len(x)
-        jac: Array = self._jac  # type: ignore[attr-defined]
-        s1, d1, dd1 = silu_derivatives(x @ self._w1t + self.b1)
-        s2, d2, dd2 = silu_derivatives(s1 @ self._w2t + self.b2)
+        buf = self._buffers(n)
+        a1, s1, d1, dd1 = buf["a1"], buf["s1"], buf["d1"], buf["dd1"]
+        a2, s2, d2, dd2 = buf["a2"], buf["s2"], buf["d2"], buf["dd2"]
+        beta, back, curv, tmp = buf["beta"], buf["back"], buf["curv"], buf["tmp"]
+        jacobian = buf["jacobian"]
+        np.matmul(x, self._w1t, out=a1)  # type: ignore[attr-defined]
+        a1 += self.b1
+        _silu_derivatives_into(a1, s1, d1, dd1, tmp)
+        np.matmul(s1, self._w2t, out=a2)  # type: ignore[attr-defined]
+        a2 += self.b2
+        _silu_derivatives_into(a2, s2, d2, dd2, tmp)
         h = s2 @ self.w3 + self.b3
-        # D[:, :, i] = W2 (silu'(a1) * J[:, i]): both columns in one matmul, (2n, 64).
-        stacked = np.concatenate([d1 * jac[:, 0], d1 * jac[:, 1]], axis=0) @ self._w2t
-        d_x, d_y = stacked[:n], stacked[n:]
-        beta = d2 * self.w3
-        grad = np.column_stack([(beta * d_x).sum(axis=1), (beta * d_y).sum(axis=1)])
-        curv = dd2 * self.w3
-        cd_x = curv * d_x
-        h_xy = (cd_x * d_y).sum(axis=1)
-        inner = ((beta @ self.w2) * dd1) @ self._jac_outer  # type: ignore[attr-defined]
-        hess = inner.reshape(n, 2, 2)
-        hess[:, 0, 0] += (cd_x * d_x).sum(axis=1)
-        hess[:, 0, 1] += h_xy
-        hess[:, 1, 0] += h_xy
-        hess[:, 1, 1] += (curv * d_y * d_y).sum(axis=1)
-        return BarrierValues(h=h, grad=grad, hess=hess)
+        # D_x, D_y = d a2 / d px, d a2 / d py, each (n, 64), from one matmul.
+        np.matmul(d1, self._w2_jac, out=jacobian)  # type: ignore[attr-defined]
+        d_x, d_y = jacobian[:, :HIDDEN], jacobian[:, HIDDEN:]
+        np.multiply(d2, self.w3, out=beta)
+        np.matmul(beta, self.w2, out=back)  # W2^T (w3' * silu'(a2)), the layer-1 adjoint
+        np.multiply(back, d1, out=tmp)
+        grad = tmp @ self._jac  # type: ignore[attr-defined]
+        np.multiply(dd2, self.w3, out=curv)
+        np.multiply(back, dd1, out=tmp)
+        hess = tmp @ self._jac_outer  # type: ignore[attr-defined]
+        np.multiply(curv, d_x, out=tmp)
+        h_xy = np.einsum("ij,ij->i", tmp, d_y)
+        hess[:, 0] += np.einsum("ij,ij->i", tmp, d_x)
+        hess[:, 1] += h_xy
+        hess[:, 2] += h_xy
+        np.multiply(curv, d_y, out=tmp)
+        hess[:, 3] += np.einsum("ij,ij->i", tmp, d_y)
+        return BarrierValues(h=h, grad=grad, hess=hess.reshape(n, 2, 2))
+
+    def _buffers(self, n: int) -> dict[str, Array]:
+        """Scratch arrays for ``n`` rows, reused between calls (per thread, up to
+        :data:`SCRATCH_ROWS` rows). Allocating a megabyte of temporaries per call makes
+        the allocator hand memory back to the OS and fault it in again on the next call,
+        which tripled the time for 180 pairs on our VM."""
+        if n > SCRATCH_ROWS:
+            return _new_buffers(n)
+        local = self._scratch  # type: ignore[attr-defined]
+        cache: dict[str, Array] | None = getattr(local, "buffers", None)
+        if cache is None or len(cache["a1"]) < n:
+            cache = _new_buffers(max(n, 32))
+            local.buffers = cache
+        return {name: array[:n] for name, array in cache.items()}
+
+
+def _new_buffers(n: int) -> dict[str, Array]:
+    names = ("a1", "s1", "d1", "dd1", "a2", "s2", "d2", "dd2", "beta", "back", "curv", "tmp")
+    buffers = {name: np.empty((n, HIDDEN)) for name in names}
+    buffers["jacobian"] = np.empty((n, 2 * HIDDEN))
+    return buffers
 
 
 def _inputs(positions: Array, circles: Array) -> Array:
@@ -337,8 +450,7 @@ def _inputs(positions: Array, circles: Array) -> Array:
         raise ValueError(f"positions must have shape (n, 2), got {positions.shape}")
     if circles.shape != (len(positions), 3):
         raise ValueError(
-            f"circles must have shape ({len(positions)}, 3) to match positions, "
-            f"got {circles.shape}"
+            f"circles must have shape ({len(positions)}, 3) to match positions, got {circles.shape}"
         )
     return np.concatenate([positions, circles], axis=1)
 
@@ -354,4 +466,5 @@ __all__ = [
     "read_sidecar",
     "sha256_file",
     "silu_derivatives",
+    "write_safetensors",
 ]

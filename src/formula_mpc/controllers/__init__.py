@@ -26,6 +26,7 @@ CONTROLLERS: Mapping[str, str] = MappingProxyType(
         "apf": "formula_mpc.controllers.apf:build",
         "clf": "formula_mpc.controllers.clf_cbf_qp:build_unfiltered",
         "clf-cbf-qp": "formula_mpc.controllers.clf_cbf_qp:build",
+        "formula": "formula_mpc.controllers.formula:build",
         "mpc-clf": "formula_mpc.controllers.mpc_clf:build",
         "mpc-cbf": "formula_mpc.controllers.mpc_cbf:build",
     }

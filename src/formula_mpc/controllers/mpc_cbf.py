@@ -29,7 +29,6 @@ from formula_mpc.config import (
 )
 from formula_mpc.controllers.base import Observation, RobotSpec, StepInfo
 from formula_mpc.controllers.mpc_clf import MpcState, horizon_reference
-from formula_mpc.dynamics import Unicycle
 from formula_mpc.mpc import (
     HorizonSolver,
     circles_over_horizon,
@@ -37,6 +36,7 @@ from formula_mpc.mpc import (
     make_solver,
     solve_cbf,
 )
+from formula_mpc.mpc.solution import saturate
 
 Array = NDArray[np.float64]
 
@@ -87,7 +87,7 @@ class MpcCbf:
             dt,
             state.warm,
         )
-        u = Unicycle(self.robot).saturate(obs.state, sol.u, dt)
+        u = saturate(obs.state, sol.u, self.robot, dt)
         extra = sol.summary()
         extra["cbf_slack_first_step"] = float(sol.evaluation.cbf_slack[0].max(initial=0.0))
         info = StepInfo(u_nominal=sol.u, plan=sol.states, extra=extra)

@@ -34,7 +34,6 @@ from formula_mpc.config import (
     config_to_dict,
 )
 from formula_mpc.controllers.base import Observation, RobotSpec, StepInfo
-from formula_mpc.dynamics import Unicycle
 from formula_mpc.formation import circular_mean
 from formula_mpc.mpc import (
     HorizonSolver,
@@ -45,6 +44,7 @@ from formula_mpc.mpc import (
     solve_clf,
     source_trajectories,
 )
+from formula_mpc.mpc.solution import saturate
 from formula_mpc.reference import leader_reference_trajectory
 
 Array = NDArray[np.float64]
@@ -105,7 +105,7 @@ class MpcClf:
         dt = self.sim.dt
         x_hat = horizon_reference(state.spec, obs, self.mpc.horizon_steps, dt, self.leader)
         sol = solve_clf(self.solver, obs.state, x_hat, self.robot, self.mpc, dt, state.warm)
-        u = Unicycle(self.robot).saturate(obs.state, sol.u, dt)
+        u = saturate(obs.state, sol.u, self.robot, dt)
         info = StepInfo(u_nominal=sol.u, plan=sol.states, extra=sol.summary())
         return u, MpcState(spec=state.spec, warm=sol.warm_start), info
 

@@ -13,13 +13,14 @@ and the RK4 stages evaluate ``v cos(theta)`` at the start, the middle (twice, th
 
 with ``c = cos`` (``sin`` for ``py``), ``theta_{k+1/2} = theta_k + omega_k dt / 2`` and
 ``v_{k+1/2} = v_k + a_k dt / 2``. This makes the whole rollout and the condensed
-sensitivities ``d x_k / d u_j`` a few vectorised cumulative sums, with no loop over the
-horizon. Headings are not wrapped here (the horizon problem wants them continuous).
+sensitivities ``d x_k / d u_j`` a few products with constant matrices, with no loop over
+the horizon. Headings are not wrapped here (the horizon problem wants them continuous).
 """
 
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -30,40 +31,89 @@ _accumulate = np.add.accumulate
 """Cumulative sum without ``np.cumsum``'s Python wrapper (a few microseconds a call)."""
 
 
-def _grid(x0: Array, inputs: Array, dt: float) -> tuple[Array, Array]:
-    """Speed and heading at the RK4 stage times, and the velocity there as complex numbers.
+class _Operators(NamedTuple):
+    """Constant linear maps of one horizon (memoised by :func:`_operators`, read-only).
 
-    Speed and heading are piecewise linear in time, so on the half-step grid
-    ``t = 0, dt/2, dt, ..`` they are cumulative sums of ``u dt / 2``.
+    With ``N = 2 H + 1`` points on the half-step grid ``t_r = r dt / 2``:
+
+    Attributes:
+        to_grid: ``T``, shape ``(N, H)``: speed and heading on the grid are
+            ``(v_0, theta_0) + T @ u`` (``T[r, j]`` is the time input ``j`` has acted by
+            ``t_r``: ``dt`` for ``j < r // 2``, ``dt / 2`` for ``j = (r - 1) / 2``).
+        simpson: ``C`` stacked over ``D``, shape ``(2 H + 1, N)``. ``C`` (first ``H + 1``
+            rows) sums Simpson's rule ``dt/6 (y_{2m} + 4 y_{2m+1} + y_{2m+2})`` over the
+            steps ``m < k``, so ``C @ z`` is ``p_k - p_0``; ``D`` (last ``H`` rows) is
+            ``dt^2/6 (2 y_{2j+1} + y_{2j+2})``, the direct effect of ``u_j`` on ``dp_j``.
+        sens_template: The sensitivity tensor with its heading and speed rows
+            ``d theta_k / d omega_j = d v_k / d a_j = dt [j < k]``, shape
+            ``(H + 1, 4, H, 2)``.
+        lower: ``[j < k]``, shape ``(H + 1, H, 2)``.
+        chain_factor: ``(dt, i dt)``, the chain terms' factors for ``(a, omega)``.
+        direct_factor: ``(1, i)``, the direct terms' factors for ``(a, omega)``.
+    """
+
+    to_grid: Array
+    simpson: Array
+    sens_template: Array
+    lower: Array
+    chain_factor: Array
+    direct_factor: Array
+
+
+@functools.lru_cache(maxsize=16)
+def _operators(n: int, dt: float) -> _Operators:
+    """The :class:`_Operators` of a horizon of ``n`` steps of ``dt``."""
+    points = 2 * n + 1
+    rows = np.arange(points)[:, None]
+    to_grid = np.clip(rows * (0.5 * dt) - np.arange(n) * dt, 0.0, dt)
+    simpson = np.zeros((2 * n + 1, points))
+    for k in range(1, n + 1):
+        simpson[k] = simpson[k - 1]
+        simpson[k, 2 * k - 2 : 2 * k + 1] += (dt / 6.0) * np.array([1.0, 4.0, 1.0])
+    for j in range(n):
+        simpson[n + 1 + j, 2 * j + 1 : 2 * j + 3] = (dt * dt / 6.0) * np.array([2.0, 1.0])
+    lower = np.tri(n + 1, n, -1)
+    template = np.zeros((n + 1, 4, n, 2))
+    template[:, 2, :, 1] = dt * lower
+    template[:, 3, :, 0] = dt * lower
+    ops = _Operators(
+        to_grid=to_grid,
+        simpson=simpson,
+        sens_template=template,
+        lower=np.repeat(lower[:, :, None], 2, axis=2),
+        chain_factor=np.array([dt, 1j * dt]),
+        direct_factor=np.array([1.0, 1j]),
+    )
+    for array in ops:
+        array.flags.writeable = False
+    return ops
+
+
+def _grid(x0: Array, inputs: Array, ops: _Operators) -> tuple[Array, Array]:
+    """Speed and heading on the half-step grid, and ``exp(i theta)``, ``v exp(i theta)``.
+
+    Speed and heading are piecewise linear in time, so on the grid ``t = 0, dt/2, dt, ..``
+    they are linear in the inputs (``ops.to_grid``).
 
     Returns:
-        ``(fine, Y)``: ``fine[2k] = (v_k, theta_k)`` and ``fine[2k + 1] = (v_{k+1/2},
-        theta_{k+1/2})``, shape ``(2 H + 1, 2)``; ``Y[0] = v exp(i theta)`` (the planar
-        velocity) and ``Y[1] = exp(i theta)`` on that grid, shape ``(2, 2 H + 1)``.
+        ``(fine, grid)``: ``fine[2k] = (v_k, theta_k)`` and ``fine[2k + 1] = (v_{k+1/2},
+        theta_{k+1/2})``, shape ``(2 H + 1, 2)``; ``grid`` of shape ``(2 H + 1, 4)`` holds
+        ``(cos theta, sin theta, v cos theta, v sin theta)`` on that grid: viewed as
+        complex, ``exp(i theta)`` and ``v exp(i theta)`` (the planar velocity).
     """
-    fine = np.empty((2 * len(inputs) + 1, 2))
-    fine[0] = x0[3], x0[2]
-    _accumulate(np.repeat(inputs * (0.5 * dt), 2, axis=0), axis=0, out=fine[1:])
-    fine[1:] += fine[0]
-    grid = np.empty((2, len(fine)), dtype=complex)
-    np.exp(1j * fine[:, 1], out=grid[1])
-    np.multiply(fine[:, 0], grid[1], out=grid[0])
+    fine = ops.to_grid @ inputs
+    fine += x0[3:1:-1]
+    grid = np.empty((len(fine), 4))
+    np.cos(fine[:, 1], out=grid[:, 0])
+    np.sin(fine[:, 1], out=grid[:, 1])
+    np.multiply(fine[:, :1], grid[:, :2], out=grid[:, 2:])
     return fine, grid
 
 
-def _simpson(grid: Array, dt: float) -> Array:
-    """``dt/6 (y_k + 4 y_{k+1/2} + y_{k+1})`` per step: RK4's position update, shape ``(2, H)``."""
-    return (dt / 6.0) * (grid[:, 0:-1:2] + 4.0 * grid[:, 1::2] + grid[:, 2::2])
-
-
-def _states(x0: Array, fine: Array, increments: Array) -> Array:
-    """Stack positions (cumulated complex increments), headings and speeds, ``(H + 1, 4)``."""
-    n = len(increments)
-    states = np.empty((n + 1, 4))
-    states[0, :2] = x0[:2]
-    positions = _accumulate(increments)
-    positions += complex(x0[0], x0[1])
-    states[1:, :2] = positions.view(float).reshape(n, 2)
+def _states(x0: Array, fine: Array, displacement: Array) -> Array:
+    """Stack positions ``p_0 + displacement`` (shape ``(H + 1, 2)``), headings and speeds."""
+    states = np.empty((len(displacement), 4))
+    np.add(displacement, x0[:2], out=states[:, :2])
     states[:, 2:] = fine[::2, ::-1]
     return states
 
@@ -79,8 +129,12 @@ def rollout(x0: Array, inputs: Array, dt: float) -> Array:
     Returns:
         States ``x_0 .. x_H``, shape ``(H + 1, 4)``; headings continuous (not wrapped).
     """
-    fine, grid = _grid(x0, inputs, dt)
-    return _states(x0, fine, _simpson(grid[:1], dt)[0])
+    n = len(inputs)
+    ops = _operators(n, dt)
+    fine, grid = _grid(x0, inputs, ops)
+    # The same product as rollout_with_sensitivities, so that both give the same bits.
+    sums = ops.simpson @ grid
+    return _states(x0, fine, sums[: n + 1, 2:])
 
 
 def rollout_with_sensitivities(x0: Array, inputs: Array, dt: float) -> tuple[Array, Array]:
@@ -97,7 +151,8 @@ def rollout_with_sensitivities(x0: Array, inputs: Array, dt: float) -> tuple[Arr
     with ``d dp_m / d v_m = dt/6 (e_m + 4 e_{m+1/2} + e_{m+1})``,
     ``d dp_m / d a_m = dt^2/6 (2 e_{m+1/2} + e_{m+1})`` and
     ``d dp_m / d omega_m = i dt^2/6 (2 z_{m+1/2} + z_{m+1})``, where ``e = exp(i theta)``
-    and ``z = v e``.
+    and ``z = v e``. The sums over steps are the rows of one constant matrix (Simpson's
+    rule accumulated, ``_Operators.simpson``) applied to ``(e, z)`` on the grid.
 
     Args:
         x0: Initial state, shape ``(4,)``.
@@ -110,41 +165,20 @@ def rollout_with_sensitivities(x0: Array, inputs: Array, dt: float) -> tuple[Arr
         component ``i`` of ``u_j`` (the order of ``inputs.reshape(-1)``).
     """
     n = len(inputs)
-    fine, grid = _grid(x0, inputs, dt)
-    simpson = _simpson(grid, dt)  # [dp_m, d dp_m / d v_m]
-    states = _states(x0, fine, simpson[0])
-    template, lower, to_a_omega = _structure(n, dt)
-    # chain[c, i] = dt sum_{m < i} (d dp_m / d v_m for c = a; i dp_m for c = omega)
-    chain = np.zeros((2, n + 1), dtype=complex)
-    _accumulate(simpson[::-1] * to_a_omega[:, :1], axis=1, out=chain[:, 1:])
-    # direct[c, j] = d dp_j / d u_{j,c}: [dt^2/6 (2 e + e), i dt^2/6 (2 z + z)]
-    direct = (2.0 * grid[::-1, 1::2] + grid[::-1, 2::2]) * to_a_omega[:, 1:]
-    # grad[c, k, j] = d p_k / d u_{j,c} = (chain[c, k] - chain[c, j + 1] + direct[c, j]) [j < k]
-    grad = (chain[:, :, None] - (chain[:, 1:] - direct)[:, None, :]) * lower
-    sens = template.copy()
-    sens[:, :2] = grad.view(float).reshape(2, n + 1, n, 2).transpose(1, 3, 2, 0)
+    ops = _operators(n, dt)
+    fine, grid = _grid(x0, inputs, ops)
+    # sums[:H+1] = (sum_{m<k} d dp_m / d v_m, p_k - p_0); sums[H+1:] = the direct terms.
+    sums = ops.simpson @ grid
+    states = _states(x0, fine, sums[: n + 1, 2:])
+    sums = sums.view(complex)
+    # chain[i, c] = dt sum_{m < i} (d dp_m / d v_m for c = a; i dp_m for c = omega)
+    chain = sums[: n + 1] * ops.chain_factor
+    # d p_k / d u_{j,c} = (chain[k, c] - chain[j + 1, c] + direct[j, c]) [j < k]
+    grad = (chain[:, None, :] - (chain[1:] - sums[n + 1 :] * ops.direct_factor)) * ops.lower
+    sens = ops.sens_template.copy()
+    sens[:, 0] = grad.real
+    sens[:, 1] = grad.imag
     return states, sens.reshape(n + 1, 4, 2 * n)
-
-
-@functools.lru_cache(maxsize=16)
-def _structure(n: int, dt: float) -> tuple[Array, Array, Array]:
-    """Constant parts of the sensitivities (memoised, read-only).
-
-    Returns:
-        ``(template, lower, factors)``: the sensitivity tensor with its heading and speed
-        rows ``d theta_k / d omega_j = d v_k / d a_j = dt [j < k]`` filled in, shape
-        ``(H + 1, 4, H, 2)``; the mask ``lower[k, j] = [j < k]``, shape ``(H + 1, H)``; and
-        the complex factors ``[[dt, dt^2/6], [i dt, i dt^2/6]]`` of the chain and direct
-        terms for ``(a, omega)``, shape ``(2, 2)``.
-    """
-    lower = np.tri(n + 1, n, -1)
-    template = np.zeros((n + 1, 4, n, 2))
-    template[:, 2, :, 1] = dt * lower
-    template[:, 3, :, 0] = dt * lower
-    factors = np.array([[dt, dt * dt / 6.0], [1j * dt, 1j * dt * dt / 6.0]])
-    for array in (template, lower, factors):
-        array.flags.writeable = False
-    return template, lower, factors
 
 
 def project_inputs(
@@ -204,7 +238,15 @@ def speed_band(
     Returns:
         ``(v_lower, v_upper)``, each of shape ``(H,)`` [m/s].
     """
-    k = np.arange(1, n + 1) * dt
+    k = _step_times(n, dt)
     v_lower = np.minimum(v_min, v0 + a_max * k)
     v_upper = np.maximum(v_max, v0 + a_min * k)
     return v_lower, v_upper
+
+
+@functools.lru_cache(maxsize=16)
+def _step_times(n: int, dt: float) -> Array:
+    """``(1 .. n) dt``, shape ``(n,)`` (memoised, read-only) [s]."""
+    times = np.arange(1, n + 1) * dt
+    times.flags.writeable = False
+    return times

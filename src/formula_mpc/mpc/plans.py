@@ -11,13 +11,16 @@ The same plans, as moving circles, give the MPC-CBF baseline its neighbour barri
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
 from formula_mpc.dynamics import wrap_angle
-from formula_mpc.formation import nominal_state
 
 Array = NDArray[np.float64]
+
+_sum = np.add.reduce
 
 
 def constant_velocity_plan(state: Array, steps: int, dt: float) -> Array:
@@ -60,14 +63,15 @@ def shift_plan(plan: Array, dt: float, current: Array | None = None) -> Array:
     plan = np.asarray(plan, dtype=float)
     out = np.empty_like(plan)
     out[..., :-1, :] = plan[..., 1:, :]
-    last = plan[..., -1, :]
-    out[..., -1, :] = last
-    out[..., -1, 0] += dt * last[..., 3] * np.cos(last[..., 2])
-    out[..., -1, 1] += dt * last[..., 3] * np.sin(last[..., 2])
+    last = out[..., -1, :]
+    last[...] = plan[..., -1, :]
+    step = dt * last[..., 3]
+    last[..., 0] += step * np.cos(last[..., 2])
+    last[..., 1] += step * np.sin(last[..., 2])
     if current is not None:
         offset = np.asarray(current, dtype=float) - out[..., 0, :]
         offset[..., 2] = wrap_angle(offset[..., 2])
-        out = out + offset[..., None, :]
+        out += offset[..., None, :]
     return out
 
 
@@ -91,8 +95,8 @@ def source_trajectories(
     if source_plans is None or np.shape(source_plans)[-2] != steps + 1:
         return constant_velocity_plan(source_states, steps, dt)
     out = shift_plan(source_plans, dt, current=source_states)
-    usable = np.isfinite(out).all(axis=(-1, -2))
-    if not usable.all():
+    if not math.isfinite(_sum(out, axis=None)):
+        usable = np.isfinite(out).all(axis=(-1, -2))
         out[~usable] = constant_velocity_plan(source_states[~usable], steps, dt)
     return out
 
@@ -113,9 +117,10 @@ def frame_headings(frame_heading: float, frame_plan: Array | None, steps: int) -
     out = np.full(steps + 1, float(frame_heading))
     if frame_plan is not None and np.shape(frame_plan) == (steps + 1,):
         plan = np.asarray(frame_plan, dtype=float)
-        shifted = np.concatenate([plan[1:], plan[-1:]])
-        if np.isfinite(shifted).all():
-            out += shifted - shifted[0]
+        shift = plan[1:] - plan[1]  # the shifted plan, relative to its first heading
+        if math.isfinite(_sum(shift)):
+            out[:-1] += shift
+            out[-1] += shift[-1]
     return out
 
 
@@ -123,6 +128,10 @@ def nominal_trajectory(
     slot: Array, source_slots: Array, trajectories: Array, headings: Array | float
 ) -> Array:
     """Paper eq. (Eq.nominalstate) along the horizon.
+
+    The same equation as ``formation.nominal_state`` (which it matches to rounding),
+    arranged for a horizon: the mean of the rotated offsets is the rotated mean offset,
+    ``mean_j R(theta_t) (slot - slot_j) = R(theta_t) (slot - mean_j slot_j)``.
 
     Args:
         slot: The robot's slot in the leader's body frame, shape ``(2,)`` [m].
@@ -134,7 +143,19 @@ def nominal_trajectory(
     Returns:
         Nominal states ``x_hat_0 .. x_hat_H``, shape ``(H + 1, 4)``.
     """
-    return nominal_state(slot, source_slots, np.swapaxes(trajectories, 0, 1), headings)
+    trajectories = np.asarray(trajectories, dtype=float)
+    count = len(trajectories)
+    if count == 0:
+        raise ValueError("nominal_trajectory needs at least one source trajectory")
+    offset = np.asarray(slot, dtype=float) - _sum(np.asarray(source_slots, dtype=float), 0) / count
+    out = np.empty(trajectories.shape[1:])
+    np.divide(_sum(trajectories, 0), count, out=out)  # mean positions and speeds
+    frame = np.broadcast_to(np.asarray(headings, dtype=float), len(out))
+    rotated = np.exp(1j * frame) * complex(offset[0], offset[1])  # R(theta_t) offset
+    out[:, :2] += rotated.view(float).reshape(-1, 2)
+    headings_heard = trajectories[:, :, 2]
+    out[:, 2] = np.arctan2(_sum(np.sin(headings_heard), 0), _sum(np.cos(headings_heard), 0))
+    return out
 
 
 def circles_over_horizon(

@@ -37,7 +37,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formula_mpc.config import MPCCBFConfig, MPCConfig, RobotParams
-from formula_mpc.dynamics import wrap_angle
 from formula_mpc.mpc.model import rollout, speed_band
 
 Array = NDArray[np.float64]
@@ -46,18 +45,16 @@ Array = NDArray[np.float64]
 # that costs about a microsecond per call, and the solver makes dozens per solve.
 _sum = np.add.reduce
 _max = np.maximum.reduce
+_min = np.minimum.reduce
 
 
 def all_finite(*arrays: Array, extra: float = 0.0) -> bool:
     """Whether every entry of ``arrays`` (and ``extra``) is finite.
 
-    One sum per array: a sum is finite only if all its terms are (NaN and inf propagate,
-    and the solver's numbers are far too small to overflow).
+    One sum over all entries: a sum is finite only if all its terms are (NaN and inf
+    propagate, and the solver's numbers are far too small to overflow).
     """
-    total = extra
-    for array in arrays:
-        total += _sum(array, axis=None)
-    return bool(math.isfinite(total))
+    return bool(math.isfinite(_sum(np.concatenate(arrays, axis=None)) + extra))
 
 
 @dataclass(frozen=True)
@@ -100,6 +97,22 @@ class CbfRows:
         """Number of circles ``m``."""
         return int(self.radii.shape[1])
 
+    @functools.cached_property
+    def radii_squared(self) -> Array:
+        """``radii ** 2``, shape ``(H + 1, m)`` [m^2]."""
+        return self.radii * self.radii
+
+
+_SHAPED_FIELDS = (
+    "x0",
+    "x_ref",
+    "u_lower",
+    "u_upper",
+    "v_upper",
+    "input_weights",
+    "tracking_weights",
+)
+
 
 @dataclass(frozen=True)
 class HorizonProblem:
@@ -135,21 +148,23 @@ class HorizonProblem:
 
     def __post_init__(self) -> None:
         n = len(self.v_lower)
-        expected = {
-            "x0": (4,),
-            "x_ref": (n + 1, 4),
-            "u_lower": (2,),
-            "u_upper": (2,),
-            "v_upper": (n,),
-            "input_weights": (2,),
-            "tracking_weights": (n, 4),
-        }
-        for name, shape in expected.items():
-            if np.shape(getattr(self, name)) != shape:
-                raise ValueError(
-                    f"HorizonProblem.{name} must have shape {shape}, got "
-                    f"{np.shape(getattr(self, name))}"
-                )
+        got = tuple(np.shape(getattr(self, name)) for name in _SHAPED_FIELDS)
+        if got != ((4,), (n + 1, 4), (2,), (2,), (n,), (2,), (n, 4)):
+            expected = {
+                "x0": (4,),
+                "x_ref": (n + 1, 4),
+                "u_lower": (2,),
+                "u_upper": (2,),
+                "v_upper": (n,),
+                "input_weights": (2,),
+                "tracking_weights": (n, 4),
+            }
+            for name, shape in expected.items():
+                if np.shape(getattr(self, name)) != shape:
+                    raise ValueError(
+                        f"HorizonProblem.{name} must have shape {shape}, got "
+                        f"{np.shape(getattr(self, name))}"
+                    )
         if self.cbf is not None:
             m = self.cbf.n_circles
             if np.shape(self.cbf.centers) != (n + 1, m, 2) or np.shape(self.cbf.decay) != (m,):
@@ -167,12 +182,25 @@ class HorizonProblem:
     @functools.cached_property
     def effort_diagonal(self) -> Array:
         """Hessian diagonal ``2 R dt`` of the effort over ``u.reshape(-1)``, ``(2 H,)``."""
-        return np.tile(self.input_weights, self.horizon_steps) * (2.0 * self.dt)
+        out = np.empty((self.horizon_steps, 2))
+        out[:] = self.input_weights
+        out *= 2.0 * self.dt
+        return out.reshape(-1)
 
     @functools.cached_property
     def has_tracking(self) -> bool:
         """Whether the tracking cost is present (any ``tracking_weights`` non-zero)."""
         return bool(self.tracking_weights.any())
+
+    @functools.cached_property
+    def tracking_root(self) -> Array:
+        """``sqrt(tracking_weights)``, shape ``(H, 4)``."""
+        return np.sqrt(self.tracking_weights)
+
+    @functools.cached_property
+    def cbf_candidates(self) -> Array:
+        """CBF rows that may bind, shape ``(H, m)`` (bool); see :func:`cbf_rows_that_may_bind`."""
+        return cbf_rows_that_may_bind(self)
 
     def is_finite(self) -> bool:
         """Whether every number of the problem is finite (checked before any QP call)."""
@@ -245,8 +273,67 @@ def cbf_excess(problem: HorizonProblem, states: Array) -> Array:
     """``decay_j h_j(p_k) - h_j(p_{k+1})`` for every step and circle, shape ``(H, m)``."""
     assert problem.cbf is not None
     diff = states[:, None, :2] - problem.cbf.centers
-    barrier = (diff * diff).sum(-1) - problem.cbf.radii**2
+    barrier = _sum(diff * diff, axis=-1) - problem.cbf.radii_squared
     return problem.cbf.decay * barrier[:-1] - barrier[1:]
+
+
+def cbf_rows_that_may_bind(problem: HorizonProblem) -> Array:
+    """The CBF rows that some input sequence meeting the hard bounds could violate.
+
+    Every other row holds with zero slack for *every* input sequence inside the input box
+    and the speed band, so dropping it from the problem changes neither the optimum nor
+    any feasible point's cost: a sound pruning, not a heuristic.
+
+    The bound: with speeds bounded by ``v_bar = max(|v_0|, |v_lower|, |v_upper|)`` the
+    robot moves at most ``s = v_bar dt`` per step (RK4's position update is a weighted
+    mean of ``v exp(i theta)`` over the step), so its distance to circle ``j`` at step
+    ``k``, ``d_k = |p_k - c_jk|``, satisfies ``d_k >= l_k = |p_0 - c_jk| - k s`` and
+    ``|d_{k+1} - d_k| <= delta_k = s + |c_j,k+1 - c_jk|`` (the centre's own motion is
+    known). Row ``k`` reads ``d_{k+1}^2 - r_{k+1}^2 - (1 - gamma)(d_k^2 - r_k^2) >= 0``;
+    its left side is at least ``g(d_k) = gamma d_k^2 - 2 delta_k d_k + delta_k^2 -
+    r_{k+1}^2 + (1 - gamma) r_k^2``, which increases for ``d_k >= delta_k / gamma``. So
+    the row cannot bind when ``l_k >= delta_k / gamma`` and ``g(l_k) >= 0``. (Far circles
+    are not simply redundant: the decay rows limit how fast ``h`` may fall even far away,
+    which this test accounts for.)
+
+    Args:
+        problem: A problem with CBF rows.
+
+    Returns:
+        ``may_bind[k, j]`` for row ``k`` (steps ``k -> k + 1``) of circle ``j``, shape
+        ``(H, m)``; all true where the data are not finite.
+    """
+    cbf = problem.cbf
+    assert cbf is not None
+    n, dt = problem.horizon_steps, problem.dt
+    v_bar = max(
+        abs(float(problem.x0[3])),
+        -float(_min(problem.v_lower)),
+        float(_max(problem.v_upper)),
+        float(_max(problem.v_lower)),
+        -float(_min(problem.v_upper)),
+    )
+    gamma = 1.0 - cbf.decay  # (m,)
+    centers = cbf.centers
+    step = v_bar * dt
+    away = centers[:-1] - problem.x0[:2]
+    reach = np.hypot(away[..., 0], away[..., 1])  # |p_0 - c_jk|, (H, m)
+    reach -= _step_counts(n) * step  # l_k
+    moved = centers[1:] - centers[:-1]
+    delta = np.hypot(moved[..., 0], moved[..., 1])
+    delta += step  # delta_k, (H, m)
+    squared = cbf.radii_squared
+    g = (gamma * reach - 2.0 * delta) * reach + delta * delta
+    g -= squared[1:] - cbf.decay * squared[:-1]
+    return ~((reach * gamma >= delta) & (g >= 0.0))
+
+
+@functools.lru_cache(maxsize=16)
+def _step_counts(n: int) -> Array:
+    """``0 .. n - 1`` as a column, shape ``(n, 1)`` (memoised, read-only)."""
+    counts = np.arange(n, dtype=float)[:, None]
+    counts.flags.writeable = False
+    return counts
 
 
 class CostParts(NamedTuple):
@@ -267,28 +354,38 @@ class CostParts(NamedTuple):
 def cost_parts(problem: HorizonProblem, inputs: Array, states: Array) -> CostParts:
     """Objective terms and optimal slacks of ``inputs`` (shape ``(H, 2)``) with their
     rollout ``states`` (shape ``(H + 1, 4)``)."""
-    n = problem.horizon_steps
     effort = problem.dt * float(_sum(inputs * inputs, 0) @ problem.input_weights)
     tracking = 0.0
     if problem.has_tracking:
         err = states[1:] - problem.x_ref[1:]
         tracking = float(_sum(err * err * problem.tracking_weights, axis=None))
     slack_cost = 0.0
-    clf_slack = np.zeros(n)
-    cbf_slack = np.zeros((n, 0))
-    if problem.clf is not None:
+    clf, cbf = problem.clf, problem.cbf
+    if clf is not None:
         clf_slack = np.maximum(clf_excess(problem, states), 0.0)
         slack_cost += float(
-            problem.clf.slack_weight * _sum(clf_slack)
-            + problem.clf.slack_quadratic_weight * (clf_slack @ clf_slack)
+            clf.slack_weight * _sum(clf_slack)
+            + clf.slack_quadratic_weight * (clf_slack @ clf_slack)
         )
-    if problem.cbf is not None and problem.cbf.n_circles:
+    else:
+        clf_slack = _zeros(problem.horizon_steps, None)
+    if cbf is not None and cbf.n_circles:
         cbf_slack = np.maximum(cbf_excess(problem, states), 0.0)
         slack_cost += float(
-            problem.cbf.slack_weight * _sum(cbf_slack, axis=None)
-            + problem.cbf.slack_quadratic_weight * _sum(cbf_slack * cbf_slack, axis=None)
+            cbf.slack_weight * _sum(cbf_slack, axis=None)
+            + cbf.slack_quadratic_weight * _sum(cbf_slack * cbf_slack, axis=None)
         )
+    else:
+        cbf_slack = _zeros(problem.horizon_steps, 0)
     return CostParts(effort, tracking, slack_cost, clf_slack, cbf_slack)
+
+
+@functools.lru_cache(maxsize=16)
+def _zeros(n: int, columns: int | None) -> Array:
+    """Zeros of shape ``(n,)`` or ``(n, columns)`` (memoised, read-only): absent slacks."""
+    zeros = np.zeros(n if columns is None else (n, columns))
+    zeros.flags.writeable = False
+    return zeros
 
 
 def merit(problem: HorizonProblem, inputs: Array, states: Array) -> float:
@@ -355,7 +452,13 @@ def unwrap_reference(x_ref: Array, headings: Array) -> Array:
         ``x_ref`` with ``theta_ref_k = headings_k - wrap(headings_k - theta_ref_k)``.
     """
     out = np.array(x_ref, dtype=float)
-    out[:, 2] = headings - wrap_angle(headings - out[:, 2])
+    # headings - wrap_angle(headings - theta_ref), with wrap_angle's arithmetic in place.
+    offset = headings - out[:, 2]
+    offset += np.pi
+    np.mod(offset, 2.0 * np.pi, out=offset)
+    offset -= np.pi
+    offset[offset == -np.pi] = np.pi
+    np.subtract(headings, offset, out=out[:, 2])
     return out
 
 
@@ -363,16 +466,38 @@ def predicted_headings(x0: Array, inputs: Array | None, n: int, dt: float) -> Ar
     """Headings ``theta_0 .. theta_H`` of an input sequence (constant without one) [rad]."""
     headings = np.full(n + 1, float(x0[2]))
     if inputs is not None:
-        headings[1:] += dt * np.cumsum(np.asarray(inputs, dtype=float)[:, 1])
+        headings[1:] += dt * np.add.accumulate(np.asarray(inputs, dtype=float)[:, 1])
     return headings
 
 
+@functools.lru_cache(maxsize=16)
+def _tracking_weights(
+    stage: tuple[float, float, float, float], terminal: float, n: int, dt: float
+) -> Array:
+    """``Q_k dt`` for ``k = 1..H``, the last times ``terminal``; shape ``(n, 4)``
+    (memoised, read-only)."""
+    weights = np.tile(stage, (n, 1)) * dt
+    weights[-1] *= terminal
+    weights.flags.writeable = False
+    return weights
+
+
+@functools.lru_cache(maxsize=16)
+def _no_tracking(n: int) -> Array:
+    """Zero tracking weights, shape ``(n, 4)`` (memoised, read-only)."""
+    zeros = np.zeros((n, 4))
+    zeros.flags.writeable = False
+    return zeros
+
+
 def _bounds(x0: Array, robot: RobotParams, n: int, dt: float) -> dict[str, Array]:
-    v0 = float(x0[3]) if np.isfinite(x0[3]) else 0.0
+    v0 = float(x0[3])
+    if not math.isfinite(v0):
+        v0 = 0.0
     v_lower, v_upper = speed_band(v0, n, robot.v_min, robot.v_max, robot.a_min, robot.a_max, dt)
     return {
-        "u_lower": np.array([robot.a_min, robot.omega_min]),
-        "u_upper": np.array([robot.a_max, robot.omega_max]),
+        "u_lower": np.array((robot.a_min, robot.omega_min)),
+        "u_upper": np.array((robot.a_max, robot.omega_max)),
         "v_lower": v_lower,
         "v_upper": v_upper,
     }
@@ -416,10 +541,10 @@ def clf_problem(
         x0=x0,
         x_ref=unwrap_reference(x_hat, headings),
         dt=float(dt),
-        input_weights=np.asarray(cfg.input_weights, dtype=float),
-        tracking_weights=np.zeros((n, 4)),
+        input_weights=np.array(cfg.input_weights, dtype=float),
+        tracking_weights=_no_tracking(n),
         clf=ClfRows(
-            error_weights=np.asarray(cfg.error_weights, dtype=float),
+            error_weights=np.array(cfg.error_weights, dtype=float),
             decay=1.0 - cfg.beta * dt,
             slack_weight=cfg.slack_weight,
             slack_quadratic_weight=cfg.slack_quadratic_weight,
@@ -467,14 +592,12 @@ def cbf_problem(
             f"centers must have shape (H + 1, m, 2) and radii (H + 1, m) with H = {n}, got "
             f"{centers.shape} and {radii.shape}"
         )
-    weights = (
-        np.tile(
-            [cfg.position_weight, cfg.position_weight, cfg.heading_weight, cfg.speed_weight],
-            (n, 1),
-        )
-        * dt
+    weights = _tracking_weights(
+        (cfg.position_weight, cfg.position_weight, cfg.heading_weight, cfg.speed_weight),
+        cfg.terminal_weight,
+        n,
+        float(dt),
     )
-    weights[-1] *= cfg.terminal_weight
     headings = predicted_headings(x0, warm_inputs, n, dt)
     return HorizonProblem(
         x0=x0,

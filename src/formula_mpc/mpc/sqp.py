@@ -20,6 +20,11 @@ decrease. ``max_iterations = 1`` is the real-time iteration from the shifted pre
 plan, with up to ``transient_iterations`` more while a step still cuts the cost by
 ``transient_decrease`` or more; larger ``max_iterations`` converge the SQP.
 
+Soft rows enter the QP scaled by their linear slack price (``_row_scale``) and daqp runs
+with a tight dual tolerance (``_DUAL_TOL``), so that its tolerances are tolerances on the
+cost; CBF rows that provably cannot bind (``problem.cbf_rows_that_may_bind``) stay out
+of the QP, their multipliers carried as zeros in the full layout.
+
 Inputs are checked for NaN and inf before the QP is built or called (some QP solvers
 silently ignore NaN rows); a failed or skipped solve returns the fallback plan of
 ``solution.py``, never NaN.
@@ -27,8 +32,10 @@ silently ignore NaN rows); a failed or skipped solve returns the fallback plan o
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import functools
+from dataclasses import dataclass
 from time import perf_counter
+from typing import NamedTuple
 
 import daqp
 import numpy as np
@@ -37,19 +44,27 @@ from numpy.typing import NDArray
 from formula_mpc.config import MPCCBFConfig, MPCConfig
 from formula_mpc.mpc import terms
 from formula_mpc.mpc.model import project_inputs, rollout
-from formula_mpc.mpc.problem import HorizonProblem, all_finite, cost_parts, evaluate
+from formula_mpc.mpc.problem import HorizonProblem, _max, _zeros, all_finite, cost_parts, evaluate
 from formula_mpc.mpc.solution import (
     MPCSolution,
     SolveStatus,
     WarmStart,
     fallback_solution,
-    shift,
 )
 
 Array = NDArray[np.float64]
 
+_NO_MULTIPLIERS = functools.partial(_zeros, columns=None)
+"""Zero CLF multipliers of a solve without them, shape ``(H,)`` (read-only)."""
+
 _INF = 1.0e30
 """daqp's infinite bound."""
+
+_DUAL_TOL = 1.0e-15
+"""daqp's dual feasibility tolerance. Its default, ``1e-12``, is absolute and too loose for
+these QPs: in steady state the objective's gradient is ``1e-9`` to ``1e-6`` and daqp then
+stops at ``du = 0`` where a descent step exists (the plan keeps a CLF slack that a small
+input would remove; in closed loop that cost ``paper-4`` 40 % in formation error)."""
 
 COST_FLOOR = 1.0e-4
 """Absolute floor of relative cost changes: the cost of a 0.01 m/s^2 input held over a
@@ -101,8 +116,7 @@ class SQPOptions:
         )
 
 
-@dataclass(frozen=True)
-class CondensedQP:
+class CondensedQP(NamedTuple):
     """The stacked QP in daqp's layout (simple bounds first in ``lower``/``upper``).
 
     Soft rows carry their slack penalty ``w1 s + w2 s^2`` as daqp soft constraints (linear
@@ -120,6 +134,8 @@ class CondensedQP:
         soft_rho: Reciprocal quadratic slack weight of each constraint, shape ``(n + r,)``.
         clf_rows: Slice of the CLF rows in ``A``'s rows.
         has_soft_rows: Whether any row is soft.
+        full_index: Position of each constraint in the full layout (every CBF row),
+            shape ``(n + r,)``, or ``None`` when no row was pruned.
     """
 
     P: Array
@@ -132,6 +148,8 @@ class CondensedQP:
     soft_rho: Array
     clf_rows: slice
     has_soft_rows: bool
+    full_index: NDArray[np.intp] | None = None
+    clf_scale: float = 1.0
 
     def is_finite(self) -> bool:
         """Whether every entry is finite (bounds may be daqp's +-1e30)."""
@@ -142,6 +160,93 @@ _SOFT = 8
 """daqp's sense flag of a soft constraint."""
 
 
+class _Layout(NamedTuple):
+    """Constant data of one QP structure (memoised by :func:`_layout`; never mutated).
+
+    Attributes:
+        sense: daqp constraint types, shape ``(n + r,)``.
+        soft_linear: Linear slack weights, shape ``(n + r,)``.
+        soft_rho: Reciprocal quadratic slack weights, shape ``(n + r,)``.
+        lower: Lower bounds with the soft rows' ``-inf`` filled in, shape ``(n + r,)``.
+        dual_shift: Index that shifts the QP multipliers one horizon step (block by
+            block, the last step repeated), shape ``(n + r,)``.
+    """
+
+    sense: NDArray[np.int32]
+    soft_linear: Array
+    soft_rho: Array
+    lower: Array
+    dual_shift: NDArray[np.intp]
+    clf_scale: float
+    cbf_scale: float
+
+
+def _row_scale(w1: float) -> float:
+    """Factor on a soft row family in the QP (see :func:`build_qp`)."""
+    return w1 if w1 > 0 else 1.0
+
+
+def _step_shift(n: int, width: int, start: int) -> list[int]:
+    """Indices that shift a block of ``n`` steps of ``width`` entries by one step."""
+    return [start + min(i + width, n * width - width + i % width) for i in range(n * width)]
+
+
+@functools.lru_cache(maxsize=64)
+def _layout(
+    n: int,
+    n_clf: int,
+    n_cbf: int,
+    clf_weights: tuple[float, float],
+    cbf_weights: tuple[float, float],
+) -> _Layout:
+    """The constant arrays of a QP with ``n`` steps, ``n_clf`` CLF rows and ``n_cbf`` CBF
+    rows (``(w1, w2)`` slack weights of each family); bounds, CLF, CBF, speed rows."""
+    nu = 2 * n
+    size = nu + n_clf + n_cbf + n
+    sense = np.zeros(size, dtype=np.int32)
+    soft_linear = np.zeros(size)
+    soft_rho = np.ones(size)
+    lower = np.empty(size)
+    start = nu
+    for count, (w1, w2) in ((n_clf, clf_weights), (n_cbf, cbf_weights)):
+        # Rows scaled by sigma: the slack sigma s costs (w1 / sigma) + (w2 / sigma^2).
+        rows, scale = slice(start, start + count), _row_scale(w1)
+        sense[rows] = _SOFT
+        soft_linear[rows] = w1 / scale
+        soft_rho[rows] = 0.5 * scale * scale / w2 if count else 1.0
+        lower[rows] = -_INF
+        start += count
+    shift = _step_shift(n, 2, 0)
+    start = nu
+    for count in (n_clf, n_cbf, n):
+        if count:
+            shift += _step_shift(n, count // n, start)
+        start += count
+    return _Layout(
+        sense,
+        soft_linear,
+        soft_rho,
+        lower,
+        np.array(shift, dtype=np.intp),
+        _row_scale(clf_weights[0]),
+        _row_scale(cbf_weights[0]),
+    )
+
+
+def _layout_of(problem: HorizonProblem, n_cbf: int | None = None) -> _Layout:
+    """The layout of ``problem``'s QP: all its CBF rows, or ``n_cbf`` of them."""
+    n = problem.horizon_steps
+    clf, cbf = problem.clf, problem.cbf
+    m = cbf.n_circles if cbf is not None else 0
+    return _layout(
+        n,
+        n if clf is not None else 0,
+        n * m if n_cbf is None else n_cbf,
+        (clf.slack_weight, clf.slack_quadratic_weight) if clf is not None else (0.0, 1.0),
+        (cbf.slack_weight, cbf.slack_quadratic_weight) if m else (0.0, 1.0),  # type: ignore[union-attr]
+    )
+
+
 def build_qp(
     problem: HorizonProblem,
     lin: terms.Linearization,
@@ -149,6 +254,10 @@ def build_qp(
     clf_curvature: str,
 ) -> CondensedQP:
     """Stack the linearised terms into one dense QP in the input step ``du``.
+
+    CBF rows that cannot bind (``problem.cbf_candidates``, a sound test) are left out;
+    ``CondensedQP.full_index`` then maps the QP's constraints to the full layout (bounds,
+    CLF rows, all ``H m`` CBF rows, speed rows) in which multipliers are carried.
 
     Args:
         problem: The horizon problem.
@@ -164,8 +273,14 @@ def build_qp(
     clf, cbf = problem.clf, problem.cbf
     m = cbf.n_circles if cbf is not None else 0
     n_clf = n if clf is not None else 0
-    n_rows = n_clf + n * m + n
-    size = nu + n_rows
+    keep = None
+    n_cbf = n * m
+    if m:
+        candidates = problem.cbf_candidates.reshape(-1)
+        n_cbf = int(np.count_nonzero(candidates))
+        if n_cbf < n * m:
+            keep = np.flatnonzero(candidates)
+    layout = _layout_of(problem, n_cbf)
 
     effort_diag, q = terms.effort_objective(problem, lin)
     if clf is not None and clf_curvature != "none" and multipliers is not None:
@@ -176,44 +291,40 @@ def build_qp(
     if problem.has_tracking:
         p_track, q_track = terms.tracking_objective(problem, lin)
         P += p_track
-        q = q + q_track
-    A = np.empty((n_rows, nu))
-    lower = np.empty(size)
-    upper = np.empty(size)
+        q += q_track
+    A = np.empty((n_clf + n_cbf + n, nu))
+    lower = layout.lower.copy()
+    upper = np.empty(len(lower))
     lower[:nu], upper[:nu] = terms.input_box(problem, lin)
-    sense = np.zeros(size, dtype=np.int32)
-    soft_linear = np.zeros(size)
-    soft_rho = np.ones(size)
     row = 0
     if clf is not None:
-        A[:n], upper[nu : nu + n] = terms.clf_rows(problem, lin)
-        lower[nu : nu + n] = -_INF
-        sense[nu : nu + n] = _SOFT
-        soft_linear[nu : nu + n] = clf.slack_weight
-        soft_rho[nu : nu + n] = 0.5 / clf.slack_quadratic_weight
+        jac, rhs = terms.clf_rows(problem, lin)
+        np.multiply(jac, layout.clf_scale, out=A[:n])
+        np.multiply(rhs, layout.clf_scale, out=upper[nu : nu + n])
         row = n
-    if m:
-        assert cbf is not None
-        rows = slice(row, row + n * m)
-        cons = slice(nu + row, nu + row + n * m)
-        A[rows], upper[cons] = terms.cbf_rows(problem, lin)
-        lower[cons] = -_INF
-        sense[cons] = _SOFT
-        soft_linear[cons] = cbf.slack_weight
-        soft_rho[cons] = 0.5 / cbf.slack_quadratic_weight
-        row += n * m
+    if n_cbf:
+        jac, rhs = terms.cbf_rows(problem, lin, keep)
+        np.multiply(jac, layout.cbf_scale, out=A[row : row + n_cbf])
+        np.multiply(rhs, layout.cbf_scale, out=upper[nu + row : nu + row + n_cbf])
+        row += n_cbf
     A[row:], lower[nu + row :], upper[nu + row :] = terms.speed_rows(problem, lin)
+    full_index = None
+    if keep is not None:
+        base = nu + n_clf
+        full_index = np.concatenate([np.arange(base), base + keep, base + n * m + np.arange(n)])
     return CondensedQP(
         P=P,
         q=q,
         A=A,
         lower=lower,
         upper=upper,
-        sense=sense,
-        soft_linear=soft_linear,
-        soft_rho=soft_rho,
+        sense=layout.sense,
+        soft_linear=layout.soft_linear,
+        soft_rho=layout.soft_rho,
         clf_rows=slice(0, n_clf),
         has_soft_rows=row > 0,
+        full_index=full_index,
+        clf_scale=layout.clf_scale,
     )
 
 
@@ -234,15 +345,17 @@ def solve_qp(
         soft rows relaxed, negative on failure) and its iteration count.
     """
     model = daqp.Model()
-    model.settings = {"primal_tol": tolerance}
+    model.settings = {"primal_tol": tolerance, "dual_tol": _DUAL_TOL}
+    # daqp wants writable buffers; the layout's constant arrays are passed as copies.
+    sense = qp.sense.copy()
     if duals is not None and len(duals) == len(qp.upper):
-        flag = model.setup(qp.P, qp.q, qp.A, qp.upper, qp.lower, qp.sense, dual_start=duals)
+        flag = model.setup(qp.P, qp.q, qp.A, qp.upper, qp.lower, sense, dual_start=duals)
     else:
-        flag = model.setup(qp.P, qp.q, qp.A, qp.upper, qp.lower, qp.sense)
+        flag = model.setup(qp.P, qp.q, qp.A, qp.upper, qp.lower, sense)
     if flag[0] < 0:
         return np.full(len(qp.q), np.nan), np.zeros(len(qp.upper)), -100, 0
     if qp.has_soft_rows:
-        model.soft_weights(rho_u=qp.soft_rho, w_u=qp.soft_linear)
+        model.soft_weights(rho_u=qp.soft_rho.copy(), w_u=qp.soft_linear.copy())
     z, _, exitflag, info = model.solve()
     return np.asarray(z), np.asarray(info["lam"]), int(exitflag), int(info["iterations"])
 
@@ -259,17 +372,7 @@ def shift_duals(problem: HorizonProblem, duals: Array | None) -> Array | None:
     """
     if duals is None:
         return None
-    n = problem.horizon_steps
-    m = problem.cbf.n_circles if problem.cbf is not None else 0
-    per_step = [2, *([1] if problem.clf is not None else []), *([m] if m else []), 1]
-    out = np.empty_like(duals)
-    start = 0
-    for width in per_step:
-        block = duals[start : start + n * width]
-        out[start : start + n * width - width] = block[width:]
-        out[start + n * width - width : start + n * width] = block[n * width - width :]
-        start += n * width
-    return out
+    return duals[_layout_of(problem).dual_shift]
 
 
 def solve_sqp(problem: HorizonProblem, warm: WarmStart | None, options: SQPOptions) -> MPCSolution:
@@ -293,25 +396,18 @@ def solve_sqp(problem: HorizonProblem, warm: WarmStart | None, options: SQPOptio
         return fallback_solution(problem, None, SolveStatus.INVALID_INPUT, started, perf_counter())
 
     guess = np.zeros((n, 2)) if warm is None else np.asarray(warm.inputs, dtype=float)
-    inputs = project_inputs(
-        problem.x0,
-        guess,
-        problem.u_lower,
-        problem.u_upper,
-        problem.v_lower,
-        problem.v_upper,
-        problem.dt,
-    )
+    lo, hi = problem.u_lower, problem.u_upper
+    inputs = project_inputs(problem.x0, guess, lo, hi, problem.v_lower, problem.v_upper, problem.dt)
     multipliers = None
     if problem.clf is not None:
-        multipliers = np.zeros(n)
+        multipliers = _NO_MULTIPLIERS(n)
         if warm is not None and warm.multipliers is not None and len(warm.multipliers) == n:
             multipliers = np.asarray(warm.multipliers, dtype=float)
     budget = options.cold_start_iterations if warm is None else options.max_iterations
     limit = budget + (0 if warm is None else options.transient_iterations)
     duals = None if warm is None else warm.qp_duals
 
-    lo, hi = problem.u_lower, problem.u_upper
+    full_size = len(_layout_of(problem).sense)
     lin = terms.linearize(problem, inputs)
     states = lin.states
     parts = cost_parts(problem, inputs, states)
@@ -324,7 +420,10 @@ def solve_sqp(problem: HorizonProblem, warm: WarmStart | None, options: SQPOptio
             return fallback_solution(
                 problem, warm, SolveStatus.SOLVER_FAILED, started, perf_counter(), iterations
             )
-        z, lam, exitflag, qp_iters = solve_qp(qp, options.qp_tolerance, duals)
+        qp_duals = duals
+        if qp.full_index is not None and duals is not None and len(duals) == full_size:
+            qp_duals = duals[qp.full_index]
+        z, lam, exitflag, qp_iters = solve_qp(qp, options.qp_tolerance, qp_duals)
         iterations += 1
         qp_iterations += qp_iters
         if exitflag < 1 or not all_finite(z):
@@ -333,10 +432,15 @@ def solve_sqp(problem: HorizonProblem, warm: WarmStart | None, options: SQPOptio
                     problem, warm, SolveStatus.SOLVER_FAILED, started, perf_counter(), iterations
                 )
             break
-        step = z[: 2 * n].reshape(n, 2)
-        if problem.clf is not None:
-            multipliers = np.maximum(lam[len(qp.q) : len(qp.q) + qp.clf_rows.stop], 0.0)
-        duals = lam
+        step = z.reshape(n, 2)
+        if problem.clf is not None:  # the CLF rows' own multipliers: unscale
+            multipliers = np.maximum(lam[2 * n : 2 * n + qp.clf_rows.stop], 0.0)
+            multipliers *= qp.clf_scale
+        if qp.full_index is not None:
+            duals = np.zeros(full_size)
+            duals[qp.full_index] = lam
+        else:
+            duals = lam
 
         # Backtracking on the merit: accept the first of 1, 1/2, 1/4, .. that decreases it.
         alpha = 1.0
@@ -365,7 +469,7 @@ def solve_sqp(problem: HorizonProblem, warm: WarmStart | None, options: SQPOptio
         rejected = 0
         decrease = (cost - trial_cost) / (abs(trial_cost) + COST_FLOOR)
         inputs, states, parts, cost = trial_inputs, trial_states, trial_parts, trial_cost
-        if alpha * float(np.abs(step).max(initial=0.0)) <= options.step_tolerance:
+        if alpha * float(_max(np.abs(step), axis=None)) <= options.step_tolerance:
             status = SolveStatus.CONVERGED
             break
         if iteration + 1 >= budget and decrease < options.transient_decrease:
@@ -374,6 +478,8 @@ def solve_sqp(problem: HorizonProblem, warm: WarmStart | None, options: SQPOptio
             lin = terms.linearize(problem, inputs)
 
     current = evaluate(problem, inputs, states, parts)
+    layout = _layout_of(problem)
+    step_shift = layout.dual_shift[: 2 * n]
     return MPCSolution(
         u=inputs[0].copy(),
         inputs=inputs,
@@ -382,6 +488,10 @@ def solve_sqp(problem: HorizonProblem, warm: WarmStart | None, options: SQPOptio
         evaluation=current,
         iterations=iterations,
         solve_time=perf_counter() - started,
-        warm_start=replace(shift(inputs, multipliers), qp_duals=shift_duals(problem, duals)),
+        warm_start=WarmStart(
+            inputs=inputs.reshape(-1)[step_shift].reshape(n, 2),
+            multipliers=None if multipliers is None else multipliers[step_shift[1::2] // 2],
+            qp_duals=None if duals is None else duals[layout.dual_shift],
+        ),
         info={"qp_iterations": float(qp_iterations), "backtracks": float(backtracks)},
     )

@@ -8,7 +8,7 @@ into one dense QP; nothing here knows the solver.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -19,8 +19,7 @@ from formula_mpc.mpc.problem import HorizonProblem
 Array = NDArray[np.float64]
 
 
-@dataclass(frozen=True)
-class Linearization:
+class Linearization(NamedTuple):
     """Rollout of ``u`` and its sensitivities.
 
     Attributes:
@@ -54,7 +53,7 @@ def tracking_objective(problem: HorizonProblem, lin: Linearization) -> tuple[Arr
     Returns:
         ``(P, q)`` of shapes ``(2 H, 2 H)`` and ``(2 H,)``.
     """
-    root = np.sqrt(problem.tracking_weights)  # (H, 4)
+    root = problem.tracking_root  # sqrt(Q_k), (H, 4)
     weighted = (lin.sens[1:] * root[:, :, None]).reshape(-1, lin.sens.shape[-1])
     residual = (lin.err[1:] * root).reshape(-1)
     return 2.0 * weighted.T @ weighted, 2.0 * weighted.T @ residual
@@ -72,9 +71,10 @@ def clf_rows(problem: HorizonProblem, lin: Linearization) -> tuple[Array, Array]
     assert clf is not None
     we = lin.err * clf.error_weights  # (H + 1, 4)
     lyap = np.add.reduce(we * lin.err, axis=1)
-    grad = 2.0 * (we[:, None, :] @ lin.sens)[:, 0]  # d V_k / d u, (H + 1, 2 H)
+    grad = (we[:, None, :] @ lin.sens)[:, 0]  # d V_k / d u / 2, (H + 1, 2 H)
     jac = grad[1:] - clf.decay * grad[:-1]
-    return jac, -(lyap[1:] - clf.decay * lyap[:-1])
+    jac *= 2.0
+    return jac, clf.decay * lyap[:-1] - lyap[1:]
 
 
 def clf_curvature(
@@ -105,34 +105,45 @@ def clf_curvature(
     assert clf is not None
     mu = np.maximum(multipliers, 0.0)
     if mode == "lagrangian":
-        coefficient = mu.copy()
-        coefficient[:-1] -= clf.decay * mu[1:]
-        mu = np.maximum(coefficient, 0.0)
+        mu[:-1] -= clf.decay * mu[1:]
+        np.maximum(mu, 0.0, out=mu)
     elif mode != "rows":
         raise ValueError(f"unknown CLF curvature mode {mode!r}")
-    root = np.sqrt(2.0 * mu[:, None] * clf.error_weights)  # (H, 4), rows m = 1..H
+    root = np.sqrt(np.multiply.outer(2.0 * mu, clf.error_weights))  # (H, 4), rows m = 1..H
     weighted = (lin.sens[1:] * root[:, :, None]).reshape(-1, lin.sens.shape[-1])
     return weighted.T @ weighted
 
 
-def cbf_rows(problem: HorizonProblem, lin: Linearization) -> tuple[Array, Array]:
+def cbf_rows(
+    problem: HorizonProblem, lin: Linearization, rows: Array | None = None
+) -> tuple[Array, Array]:
     """Linearised discrete CBF rows: ``J_kj du - sigma_kj <= h_j(p_{k+1}) - decay_j h_j(p_k)``.
 
     With ``h_j(p) = ||p - c_j||^2 - r_j^2`` and ``grad h_j = 2 (p - c_j)``,
     ``J_kj = -(grad h_j(p_{k+1}) S^p_{k+1} - decay_j grad h_j(p_k) S^p_k)``. Rows are ordered
     step-major (row ``k m + j``).
 
+    Args:
+        problem: The horizon problem (with CBF rows).
+        lin: Linearisation.
+        rows: Indices ``k m + j`` of the rows wanted (``problem.cbf_candidates``
+            flattened), or ``None`` for all ``H m``.
+
     Returns:
-        ``(J, b)``: row Jacobians ``(H m, 2 H)`` and right-hand sides ``(H m,)``.
+        ``(J, b)``: row Jacobians ``(r, 2 H)`` and right-hand sides ``(r,)``.
     """
     cbf = problem.cbf
     assert cbf is not None
     diff = lin.states[:, None, :2] - cbf.centers  # (H + 1, m, 2)
-    barrier = (diff * diff).sum(-1) - cbf.radii**2  # (H + 1, m)
-    grad = 2.0 * np.einsum("kmi,kij->kmj", diff, lin.sens[:, :2])  # (H + 1, m, 2 H)
-    jac = -(grad[1:] - cbf.decay[:, None] * grad[:-1])
+    barrier = np.add.reduce(diff * diff, axis=-1) - cbf.radii_squared  # (H + 1, m)
+    grad = diff @ lin.sens[:, :2]  # grad h / 2 along the horizon, (H + 1, m, 2 H)
+    jac = cbf.decay[:, None] * grad[:-1] - grad[1:]
+    jac *= 2.0
     rhs = barrier[1:] - cbf.decay * barrier[:-1]
-    return jac.reshape(-1, jac.shape[-1]), rhs.reshape(-1)
+    jac, rhs = jac.reshape(-1, jac.shape[-1]), rhs.reshape(-1)
+    if rows is None:
+        return jac, rhs
+    return jac[rows], rhs[rows]
 
 
 def speed_rows(problem: HorizonProblem, lin: Linearization) -> tuple[Array, Array, Array]:
@@ -147,7 +158,4 @@ def speed_rows(problem: HorizonProblem, lin: Linearization) -> tuple[Array, Arra
 
 def input_box(problem: HorizonProblem, lin: Linearization) -> tuple[Array, Array]:
     """Simple bounds of the step: ``u_lower - u <= du <= u_upper - u``, each ``(2 H,)``."""
-    return (
-        (problem.u_lower - lin.inputs).reshape(-1),
-        (problem.u_upper - lin.inputs).reshape(-1),
-    )
+    return (problem.u_lower - lin.inputs).reshape(-1), (problem.u_upper - lin.inputs).reshape(-1)

@@ -29,6 +29,7 @@ from types import MappingProxyType
 import numpy as np
 from numpy.typing import NDArray
 
+from formula_mpc.dynamics import wrap_angle
 from formula_mpc.formation import rotation
 from formula_mpc.scenarios.schema import (
     Layout,
@@ -218,21 +219,85 @@ def corridor_clutter(scenario: Scenario, layout: Layout, seed: int) -> Array:
     return np.array(placed[n_given:], dtype=float).reshape(-1, 3)
 
 
+PERTURBATION_STREAM = 1
+"""Second entry of the seed sequence of :func:`perturb_starts_goals`, so that the
+perturbation of a scenario with a layout never shares random numbers with the layout."""
+
+
+def perturb_starts_goals(
+    scenario: Scenario, position: float, heading: float, seed: int
+) -> Scenario:
+    """Small seeded offsets of every start and goal (perturbed variants of a scenario).
+
+    Each robot's start position moves by an offset drawn uniformly from the disc of radius
+    ``position``, its start heading by an angle drawn uniformly from ``[-heading,
+    heading]``, and each leader's goal by an independent offset from the same disc.
+    Offsets are rounded to 1 mm and 1e-4 rad. Seed 0 returns the scenario unchanged: the
+    exactly symmetric original. The random numbers come from
+    ``numpy.random.default_rng([seed, PERTURBATION_STREAM])``, so a layout generated with
+    the same seed is unaffected.
+
+    Args:
+        scenario: A scenario (starts may be implicit; they are made explicit).
+        position: Largest start and goal offset [m].
+        heading: Largest start heading offset [rad].
+        seed: Non-negative seed; 0 means no perturbation.
+
+    Returns:
+        The perturbed scenario, validated again.
+
+    Raises:
+        ScenarioError: for negative amplitudes, or when an offset makes the scenario
+            invalid (for example two starts overlapping).
+    """
+    if not (position >= 0 and heading >= 0):
+        raise ScenarioError(
+            f"{scenario.name}: perturbation amplitudes must be >= 0, got position {position} m, "
+            f"heading {heading} rad"
+        )
+    starts = scenario.start_states()
+    document = scenario.model_dump(
+        mode="json", exclude_none=True, exclude={"layout", "perturbation"}
+    )
+    if seed != 0:
+        rng = np.random.default_rng([seed, PERTURBATION_STREAM])
+
+        def disc() -> Array:
+            radius = position * np.sqrt(rng.random())
+            angle = 2.0 * np.pi * rng.random()
+            return np.round(radius * np.array([np.cos(angle), np.sin(angle)]), _DECIMALS)
+
+        for i, robot in enumerate(scenario.robots):
+            starts[i, :2] += disc()
+            starts[i, 2] = float(
+                wrap_angle(starts[i, 2] + round(rng.uniform(-heading, heading), 4))
+            )
+            if robot.goal is not None:
+                goal = np.asarray(robot.goal, dtype=float) + disc()
+                document["robots"][i]["goal"] = [float(v) for v in goal]
+    for entry, state in zip(document["robots"], starts, strict=True):
+        entry["start"] = [float(v) for v in state]
+    document["seed"] = seed
+    return scenario_from_dict(document, source=f"{scenario.name} (perturbation, seed {seed})")
+
+
 LAYOUTS: Mapping[str, LayoutGenerator] = MappingProxyType({"corridor-clutter": corridor_clutter})
 """Layout ``kind`` -> generator."""
 
 
 def resolve_scenario(scenario: Scenario, seed: int | None = None) -> Scenario:
-    """Generate the layout's obstacles and make every start explicit.
+    """Generate the layout's obstacles, apply the perturbation, make every start explicit.
 
     Args:
-        scenario: A validated scenario, possibly with a ``layout``.
-        seed: Layout seed (default :data:`DEFAULT_SEED` when there is a layout, the
-            scenario's own recorded seed when there is none); recorded in the result.
+        scenario: A validated scenario, possibly with a ``layout`` and a ``perturbation``.
+        seed: Layout and perturbation seed (default :data:`DEFAULT_SEED` when there is
+            either, the scenario's own recorded seed when there is neither); recorded in
+            the result.
 
     Returns:
         A scenario with explicit ``[px, py, theta, v]`` starts, the generated obstacles
-        appended, ``layout = None`` and ``seed`` set; validated again as a whole.
+        appended, starts and goals perturbed (:func:`perturb_starts_goals`),
+        ``layout = perturbation = None`` and ``seed`` set; validated again as a whole.
 
     Raises:
         ScenarioError: if generation fails or the result is invalid.
@@ -240,15 +305,25 @@ def resolve_scenario(scenario: Scenario, seed: int | None = None) -> Scenario:
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
         raise ScenarioError(f"{scenario.name}: seed must be a non-negative integer, got {seed!r}")
     obstacles = scenario.obstacle_array()
-    if seed is None and scenario.layout is None:
+    generated_by_seed = scenario.layout is not None or scenario.perturbation is not None
+    if seed is None and not generated_by_seed:
         seed = scenario.seed  # a resolved file (a run's scenario.yaml) keeps its seed
-    if scenario.layout is not None:
+    if generated_by_seed:
         seed = DEFAULT_SEED if seed is None else seed
+    if scenario.layout is not None:
+        assert seed is not None
         generated = LAYOUTS[scenario.layout.kind](scenario, scenario.layout, seed)
         obstacles = np.concatenate([obstacles, generated])
-    document = scenario.model_dump(mode="json", exclude_none=True, exclude={"layout"})
+    document = scenario.model_dump(
+        mode="json", exclude_none=True, exclude={"layout", "perturbation"}
+    )
     for entry, state in zip(document["robots"], scenario.start_states(), strict=True):
         entry["start"] = [float(v) for v in state]
     document["obstacles"] = [{"x": float(x), "y": float(y), "r": float(r)} for x, y, r in obstacles]
     document["seed"] = seed
-    return scenario_from_dict(document, source=scenario.name)
+    resolved = scenario_from_dict(document, source=scenario.name)
+    if scenario.perturbation is not None:
+        assert seed is not None
+        perturbation = scenario.perturbation
+        resolved = perturb_starts_goals(resolved, perturbation.position, perturbation.heading, seed)
+    return resolved

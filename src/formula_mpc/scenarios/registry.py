@@ -143,6 +143,13 @@ SCENARIOS: Mapping[str, ScenarioEntry] = MappingProxyType(
             "intersection.yaml",
             "Four robots swap sides through the origin: the symmetric deadlock case.",
         ),
+        "head-on": ScenarioEntry(
+            "head-on.yaml",
+            "Two robots swap places on one line, face to face: the two-robot deadlock.",
+        ),
+        "narrow-passage": ScenarioEntry(
+            "narrow-passage.yaml", "Leader and 2 followers pass a wall through one gap 0.5 m wide."
+        ),
     }
 )
 """Registered scenario name -> file and description."""

@@ -1,12 +1,13 @@
 """The scenario data model and its cross-field validation (SPEC part 8).
 
 A scenario is plain data: the workspace, simulation settings, robot limits, the team
-(roles, starts, goals, formation slots and the communication graph), circular obstacles
-and optionally a seeded ``layout`` that generates more obstacles
-(:mod:`formula_mpc.scenarios.generators`). Every model is a frozen pydantic model that
-rejects unknown keys; every number must be finite. Defaults of the simulation settings and
-robot limits come from :class:`formula_mpc.config.SimConfig` and
-:class:`formula_mpc.config.RobotParams`, so a file states only what it changes.
+(roles, starts, goals, formation slots and the communication graph), circular obstacles,
+optionally a seeded ``layout`` that generates more obstacles and a seeded
+``perturbation`` of starts and goals (:mod:`formula_mpc.scenarios.generators`). Every
+model is a frozen pydantic model that rejects unknown keys; every number must be finite.
+Defaults of the simulation settings and robot limits come from
+:class:`formula_mpc.config.SimConfig` and :class:`formula_mpc.config.RobotParams`, so a
+file states only what it changes.
 
 Errors never escape as multi-line pydantic reports: :func:`scenario_from_dict` raises
 :class:`ScenarioError` with a one-line message that names the file, the field and the
@@ -241,6 +242,21 @@ Layout = CorridorClutterLayout
 """Every layout kind (a discriminated union on ``kind`` once there are several)."""
 
 
+class StartGoalPerturbation(_Frozen):
+    """Seeded small offsets of every start and goal: the perturbed variants of a scenario.
+
+    See :func:`formula_mpc.scenarios.generators.perturb_starts_goals`. Seed 0 leaves the
+    scenario exactly as written (for example exactly symmetric).
+    """
+
+    kind: Literal["start-goal"]
+    """Perturbation name."""
+    position: NonNegative = 0.05
+    """Largest offset of a start or goal position (uniform in a disc) [m]."""
+    heading: NonNegative = 0.05235987755982988
+    """Largest offset of a start heading (uniform; 3 degrees) [rad]."""
+
+
 class Scenario(_Frozen):
     """A complete scenario: world, team, obstacles and settings.
 
@@ -273,8 +289,11 @@ class Scenario(_Frozen):
     """Circular obstacles (generated ones are appended by the layout)."""
     layout: Layout | None = None
     """Optional seeded obstacle generator; ``None`` once resolved."""
+    perturbation: StartGoalPerturbation | None = None
+    """Optional seeded offsets of starts and goals; ``None`` once resolved."""
     seed: Annotated[int, Field(strict=True, ge=0)] | None = None
-    """Seed the layout was generated with (recorded, ignored without a layout)."""
+    """Seed the layout and the perturbation were generated with (recorded, ignored
+    without either)."""
     controller: ControllerChoice | None = None
     """The method and parameters of a recorded run; ``formula run`` uses it when no
     ``--controller`` is given, so a run folder's ``scenario.yaml`` replays the run."""
@@ -359,12 +378,15 @@ class Scenario(_Frozen):
         Raises:
             ScenarioError: if the layout has not been generated yet (use ``load_scenario``).
         """
-        if self.layout is not None:
-            raise ScenarioError(
-                f"{self.name}: layout {self.layout.kind!r} is not resolved; build the scenario "
-                "with load_scenario(..., seed=...) before writing it"
-            )
-        document = self.model_dump(mode="json", exclude_none=True, exclude={"layout"})
+        for what, section in (("layout", self.layout), ("perturbation", self.perturbation)):
+            if section is not None:
+                raise ScenarioError(
+                    f"{self.name}: {what} {section.kind!r} is not resolved; build the scenario "
+                    "with load_scenario(..., seed=...) before writing it"
+                )
+        document = self.model_dump(
+            mode="json", exclude_none=True, exclude={"layout", "perturbation"}
+        )
         starts = self.start_states()
         for entry, start in zip(document["robots"], starts, strict=True):
             entry["start"] = [float(v) for v in start]

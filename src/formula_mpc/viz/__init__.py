@@ -1,5 +1,11 @@
-"""Figures: trajectories (paper Fig. 7a), formation error over time (Fig. 7b)."""
+"""Figures: trajectories (paper Fig. 7a), formation error over time (Fig. 7b), speeds with
+the deadlock resolver's active intervals (Fig. 8)."""
 
-from formula_mpc.viz.run_plots import plot_formation_error, plot_trajectory, save_run_plots
+from formula_mpc.viz.run_plots import (
+    plot_formation_error,
+    plot_speeds,
+    plot_trajectory,
+    save_run_plots,
+)
 
-__all__ = ["plot_formation_error", "plot_trajectory", "save_run_plots"]
+__all__ = ["plot_formation_error", "plot_speeds", "plot_trajectory", "save_run_plots"]

@@ -16,7 +16,7 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
 
-from formula_mpc.metrics import formation_errors
+from formula_mpc.metrics import deadlock_flags, formation_errors
 from formula_mpc.run_output import write_atomic
 
 if TYPE_CHECKING:
@@ -131,6 +131,34 @@ def plot_formation_error(
     return fig
 
 
+def plot_speeds(trajectory: Trajectory, scenario: Scenario, ax: Axes | None = None) -> Figure:
+    """Every robot's speed over time, with the intervals in which the deadlock detector
+    (replayed from the recorded data) holds a robot shaded in its colour (Fig. 8, right)."""
+    if ax is None:
+        fig, ax = plt.subplots(figsize=(8, 3.2))
+    fig = ax.figure
+    flags = deadlock_flags(trajectory, scenario)
+    names = scenario.names()
+    dt = scenario.sim_config().dt
+    follower_rank = 0
+    for i, role in enumerate(scenario.roles()):
+        colour = _colour(i, role, follower_rank)
+        follower_rank += role == "follower"
+        ax.plot(trajectory.times, trajectory.states[:, i, 3], color=colour, label=names[i])
+        active = flags[:, i]
+        starts = np.flatnonzero(active & ~np.concatenate([[False], active[:-1]]))
+        ends = np.flatnonzero(active & ~np.concatenate([active[1:], [False]]))
+        for k0, k1 in zip(starts, ends, strict=True):
+            ax.axvspan(k0 * dt, (k1 + 1) * dt, color=colour, alpha=0.15, linewidth=0)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("speed [m/s]")
+    ax.set_title("shaded: deadlock detector active (resolver perturbing the nominal state)",
+                 fontsize=8)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=5)
+    return fig
+
+
 def _save(fig: Figure, path: Path) -> None:
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=120, bbox_inches="tight")
@@ -141,16 +169,18 @@ def _save(fig: Figure, path: Path) -> None:
 def save_run_plots(
     trajectory: Trajectory, scenario: Scenario, out_dir: Path, title: str = ""
 ) -> dict[str, Path]:
-    """Write ``trajectory.png`` and ``formation_error.png`` into ``out_dir``."""
+    """Write ``trajectory.png``, ``formation_error.png`` and ``speed.png`` into ``out_dir``."""
     out_dir = Path(out_dir)
     fig = plot_trajectory(trajectory, scenario)
     fig.axes[0].set_title(title)
     paths = {
         "trajectory.png": out_dir / "trajectory.png",
         "formation_error.png": out_dir / "formation_error.png",
+        "speed.png": out_dir / "speed.png",
     }
     _save(fig, paths["trajectory.png"])
     fig = plot_formation_error(trajectory, scenario)
     fig.axes[0].set_title(title)
     _save(fig, paths["formation_error.png"])
+    _save(plot_speeds(trajectory, scenario), paths["speed.png"])
     return paths

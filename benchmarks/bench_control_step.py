@@ -1,0 +1,235 @@
+"""Benchmark the whole control step of a team: every robot of ``paper-8``, one step.
+
+Run on demand (not a test)::
+
+    python benchmarks/bench_control_step.py                # paper-8, every 5th step
+    python benchmarks/bench_control_step.py --every 1 --repeats 5
+
+A control step is what every robot computes between two simulator steps: its nominal
+trajectory from the plans its sources broadcast (``mpc_clf.horizon_reference``), its
+MPC-CLF solve (``formula_mpc.mpc``), the saturation, and the QP safety filter on the MPC's
+input (``SafetyFilter.certify`` with the analytic distance barrier of ``clf-cbf-qp``; the
+neural barrier of FORMULA plugs into the same filter). The observations and controller
+states come from a real closed loop of that stack on ``paper-8`` (seed 0), recorded once;
+each recorded step is then replayed for every robot, so every variant sees exactly the
+same inputs:
+
+* ``MPC-CLF fast + filter``: the default fast solver (the target: median <= 4 ms);
+* ``MPC-CLF reference + filter``: the same step with the CasADi + IPOPT reference solver
+  (``mpc.solver = "reference"``), started from the recorded plan (primal only: the
+  recorded warm start carries no IPOPT multipliers), timed once per step (needs CasADi);
+* ``CLF+CBF-QP``: the ``clf-cbf-qp`` baseline's step on the same observations.
+
+Variants are interleaved step by step (each step timed ``--repeats`` times, median kept)
+so that all of them see the same machine load. Times are per whole step (all robots), as
+wall-clock and as process CPU time; on a shared machine the CPU time is the better
+estimate of the unloaded wall-clock time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from formula_mpc.barriers import DistanceBarrier
+from formula_mpc.config import BarrierFilterConfig
+from formula_mpc.controllers import make_controller
+from formula_mpc.controllers.base import Observation, StepInfo
+from formula_mpc.dynamics import Unicycle
+from formula_mpc.safety_filter import SafetyFilter
+from formula_mpc.scenarios import Scenario, load_scenario
+from formula_mpc.simulate import simulate
+
+TARGET_MS = 4.0
+
+
+@dataclass(frozen=True)
+class FilteredMpc:
+    """MPC-CLF followed by the QP safety filter (the shape of FORMULA's control step)."""
+
+    mpc: Any
+    safety: SafetyFilter
+    name: str = "mpc-clf+filter"
+
+    def init(self, spec: Any) -> Any:
+        return self.mpc.init(spec)
+
+    def act(self, obs: Observation, state: Any) -> tuple[np.ndarray, Any, StepInfo]:
+        u, state, info = self.mpc.act(obs, state)
+        result = self.safety.certify(obs.state, u, obs.obstacles, obs.others, obs.others_radius)
+        return (
+            result.u,
+            state,
+            StepInfo(u_nominal=u, filter_status=result.status, plan=info.plan, extra=info.extra),
+        )
+
+    def parameters(self) -> dict[str, Any]:
+        return self.mpc.parameters()
+
+
+def filtered(scenario: Scenario, params: dict[str, Any]) -> FilteredMpc:
+    """MPC-CLF (with ``params``) and the analytic-barrier filter for ``scenario``."""
+    sim, robot = scenario.sim_config(), scenario.robot_params()
+    cfg = BarrierFilterConfig()
+    barrier = DistanceBarrier(robot_radius=robot.radius, clearance=sim.safety_distance + cfg.margin)
+    return FilteredMpc(
+        mpc=make_controller("mpc-clf", robot, sim, params),
+        safety=SafetyFilter(barrier, Unicycle(robot), cfg, sim.dt),
+    )
+
+
+@dataclass
+class Recorder:
+    """Wraps a controller and keeps every ``(obs, state)`` it is called with, per step."""
+
+    inner: Any
+    n_robots: int
+    steps: list[list[tuple[Observation, Any]]]
+
+    @property
+    def name(self) -> str:
+        return self.inner.name
+
+    def init(self, spec: Any) -> Any:
+        return self.inner.init(spec)
+
+    def act(self, obs: Observation, state: Any) -> tuple[np.ndarray, Any, StepInfo]:
+        if not self.steps or len(self.steps[-1]) == self.n_robots:
+            self.steps.append([])
+        self.steps[-1].append((obs, state))
+        return self.inner.act(obs, state)
+
+    def parameters(self) -> dict[str, Any]:
+        return self.inner.parameters()
+
+
+Step = Callable[[list[tuple[Observation, Any]]], None]
+
+
+def step_of(controller: Any) -> Step:
+    """Replay one recorded step: every robot's ``act`` on its recorded observation."""
+
+    def run(step: list[tuple[Observation, Any]]) -> None:
+        for obs, state in step:
+            controller.act(obs, state)
+
+    return run
+
+
+def clf_cbf_qp_step(controller: Any, specs: list[Any]) -> Step:
+    """The CLF+CBF-QP baseline on the same observations (its state is only the spec)."""
+    states = [controller.init(spec) for spec in specs]
+
+    def run(step: list[tuple[Observation, Any]]) -> None:
+        for (obs, _), state in zip(step, states, strict=True):
+            controller.act(obs, state)
+
+    return run
+
+
+def timed(step: Step, recorded: list[tuple[Observation, Any]], repeats: int) -> tuple[float, float]:
+    """Median wall-clock and CPU time of ``repeats`` replays of one step [s]."""
+    walls, cpus = [], []
+    for _ in range(repeats):
+        wall, cpu = time.perf_counter(), time.process_time()
+        step(recorded)
+        cpus.append(time.process_time() - cpu)
+        walls.append(time.perf_counter() - wall)
+    return float(np.median(walls)), float(np.median(cpus))
+
+
+def machine() -> str:
+    cpu = platform.processor() or "unknown"
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if "model name" in line)
+    except (OSError, StopIteration):
+        pass
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    return (
+        f"{datetime.date.today()}  {cpu}, nproc {os.cpu_count()}, load average "
+        f"{load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; Python {platform.python_version()}, "
+        f"numpy {np.__version__}"
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--scenario", default="paper-8")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--every", type=int, default=5, help="replay every k-th recorded step")
+    parser.add_argument("--repeats", type=int, default=3, help="timed replays per step")
+    parser.add_argument("--no-reference", action="store_true", help="skip the IPOPT variant")
+    args = parser.parse_args()
+
+    print(machine())
+    scenario = load_scenario(args.scenario, seed=args.seed)
+    fast = filtered(scenario, {})
+    recorder = Recorder(fast, scenario.n_robots, [])
+    started = time.perf_counter()
+    trajectory = simulate(scenario, recorder)
+    recorded = [s for s in recorder.steps[1:] if len(s) == scenario.n_robots]  # not the cold start
+    recorded = recorded[:: args.every]
+    print(
+        f"recorded {trajectory.n_steps} closed-loop steps of {scenario.name} (seed {args.seed}, "
+        f"{scenario.n_robots} robots) in {time.perf_counter() - started:.1f} s; replaying "
+        f"{len(recorded)} steps x {args.repeats}"
+    )
+
+    variants: dict[str, Step] = {"MPC-CLF fast + filter": step_of(fast)}
+    if not args.no_reference:
+        try:
+            variants["MPC-CLF reference + filter"] = step_of(
+                filtered(scenario, {"mpc": {"solver": "reference"}})
+            )
+        except ImportError as exc:
+            print(f"(reference variant skipped: {exc})")
+    specs = [state.spec for _, state in recorded[0]]
+    baseline = make_controller("clf-cbf-qp", scenario.robot_params(), scenario.sim_config())
+    variants["CLF+CBF-QP"] = clf_cbf_qp_step(baseline, specs)
+
+    for step in variants.values():  # warm-up: first calls compile and allocate
+        for recorded_step in recorded[:3]:
+            step(recorded_step)
+    times: dict[str, list[tuple[float, float]]] = {name: [] for name in variants}
+    for recorded_step in recorded:
+        for name, step in variants.items():
+            repeats = 1 if "reference" in name else args.repeats  # IPOPT: ~100x slower
+            times[name].append(timed(step, recorded_step, repeats))
+
+    fast_wall = np.median([w for w, _ in times["MPC-CLF fast + filter"]])
+    fast_cpu = np.median([c for _, c in times["MPC-CLF fast + filter"]])
+    print(
+        f"\nwhole control step, {scenario.n_robots} robots (ms; ratio = variant / fast, "
+        f"median over steps)"
+    )
+    print(
+        f"{'variant':<30}{'wall med':>10}{'wall p95':>10}{'cpu med':>10}{'cpu p95':>10}"
+        f"{'ratio wall':>12}{'ratio cpu':>11}"
+    )
+    for name, rows in times.items():
+        wall = np.array([w for w, _ in rows]) * 1e3
+        cpu = np.array([c for _, c in rows]) * 1e3
+        print(
+            f"{name:<30}{np.median(wall):>10.2f}{np.percentile(wall, 95):>10.2f}"
+            f"{np.median(cpu):>10.2f}{np.percentile(cpu, 95):>10.2f}"
+            f"{np.median(wall) / (fast_wall * 1e3):>12.2f}"
+            f"{np.median(cpu) / (fast_cpu * 1e3):>11.2f}"
+        )
+    verdict = "meets" if min(fast_wall, fast_cpu) * 1e3 <= TARGET_MS else "misses"
+    print(
+        f"\ntarget: fast step median <= {TARGET_MS} ms: {verdict} it "
+        f"(wall {fast_wall * 1e3:.2f} ms, cpu {fast_cpu * 1e3:.2f} ms)"
+    )
+
+
+if __name__ == "__main__":
+    main()

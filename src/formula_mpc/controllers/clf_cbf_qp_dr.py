@@ -1,0 +1,144 @@
+"""CLF+CBF-QP with the event-triggered deadlock resolver (paper III-C on the analytic baseline).
+
+The same nominal-state -> nominal-input -> safety-filter pipeline as
+:mod:`formula_mpc.controllers.clf_cbf_qp`, with the resolver of :mod:`formula_mpc.deadlock`
+between the nominal state and the nominal input. Each step:
+
+1. the nominal state ``x_hat`` and its velocity ``p_hat_dot`` from local information;
+2. if the detector was active after the previous step (and ``deadlock.enabled``):
+   ``x_tilde = perturb_nominal(x, x_hat)`` and ``R(-phi) p_hat_dot`` replace them;
+3. the CLF nominal input from them, then the unchanged analytic CBF filter;
+4. :func:`formula_mpc.deadlock.resolver_step` with the speed, the nominal and filtered
+   inputs and the distance to the *unperturbed* slot (follower) or goal (leader).
+
+The filter is the same object with the same rows whether the resolver is active or not:
+safety is never relaxed. ``extra["resolver_active"]`` records the flag applied at each
+step. This module shows the integration point the FORMULA controller uses; it is not a
+paper baseline.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formula_mpc.barriers import DistanceBarrier
+from formula_mpc.config import (
+    BarrierFilterConfig,
+    ClfConfig,
+    DeadlockConfig,
+    LeaderConfig,
+    RobotParams,
+    SimConfig,
+    config_from_dict,
+    config_to_dict,
+)
+from formula_mpc.controllers.base import Observation, RobotSpec, StepInfo
+from formula_mpc.controllers.clf_cbf_qp import clf_input, nominal_target
+from formula_mpc.deadlock import DeadlockState, perturb_nominal, perturb_velocity, resolver_step
+from formula_mpc.dynamics import Unicycle
+from formula_mpc.safety_filter import SafetyFilter
+
+Array = NDArray[np.float64]
+
+
+def target_distance(spec: RobotSpec, state: Array, x_hat: Array) -> float:
+    """Distance to the goal (a leader) or to the unperturbed nominal position [m]."""
+    target = spec.goal if spec.role == "leader" and spec.goal is not None else x_hat[:2]
+    return float(np.linalg.norm(np.asarray(state, dtype=float)[:2] - target))
+
+
+@dataclass(frozen=True)
+class ResolvingState:
+    """Per-robot state: the static spec and the detector state."""
+
+    spec: RobotSpec
+    deadlock: DeadlockState
+
+
+@dataclass(frozen=True)
+class ClfCbfQpDr:
+    """The CLF+CBF-QP baseline with the deadlock resolver on its nominal state."""
+
+    robot: RobotParams
+    sim: SimConfig
+    clf: ClfConfig
+    leader: LeaderConfig
+    safety: BarrierFilterConfig
+    deadlock: DeadlockConfig
+    name: str = "clf-cbf-qp-dr"
+
+    def init(self, spec: RobotSpec) -> ResolvingState:
+        """Initial state: the spec and an inactive detector."""
+        return ResolvingState(spec=spec, deadlock=DeadlockState())
+
+    def act(
+        self, obs: Observation, state: ResolvingState
+    ) -> tuple[Array, ResolvingState, StepInfo]:
+        """Nominal state (perturbed while resolving), CLF input, analytic CBF filter."""
+        x_hat, p_hat_dot = nominal_target(state.spec, obs, self.leader)
+        resolving = self.deadlock.enabled and state.deadlock.active
+        x_ref, v_ref = x_hat, p_hat_dot
+        if resolving:
+            x_ref = perturb_nominal(self.deadlock, obs.state, x_hat)
+            v_ref = perturb_velocity(self.deadlock, p_hat_dot)
+        u_nominal, V, delta = clf_input(obs.state, x_ref, v_ref, self.robot, self.clf)
+        dynamics = Unicycle(self.robot)
+        barrier = DistanceBarrier(
+            robot_radius=self.robot.radius,
+            clearance=self.sim.safety_distance + self.safety.margin,
+        )
+        result = SafetyFilter(barrier, dynamics, self.safety, self.sim.dt).certify(
+            obs.state, u_nominal, obs.obstacles, obs.others, obs.others_radius
+        )
+        _, detector = resolver_step(
+            self.deadlock,
+            state.deadlock,
+            speed=float(obs.state[3]),
+            u_nominal=u_nominal,
+            u_safe=result.u,
+            bounds=dynamics.input_bounds(obs.state, self.sim.dt),
+            target_distance=target_distance(state.spec, obs.state, x_hat),
+            dt=self.sim.dt,
+        )
+        extra = {
+            "clf_value": V,
+            "clf_slack": delta,
+            "filter_violation": result.max_violation,
+            "resolver_active": float(resolving),
+            "deadlock_detected": float(state.deadlock.active),
+        }
+        info = StepInfo(u_nominal=u_nominal, filter_status=result.status, extra=extra)
+        return result.u, ResolvingState(spec=state.spec, deadlock=detector), info
+
+    def parameters(self) -> dict[str, Any]:
+        """Every parameter of the method, for ``scenario.yaml``."""
+        return {
+            "clf": config_to_dict(self.clf),
+            "leader": config_to_dict(self.leader),
+            "safety": config_to_dict(self.safety),
+            "deadlock": config_to_dict(self.deadlock),
+        }
+
+
+def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> ClfCbfQpDr:
+    """Build the method (a registry entry such as ``clf-cbf-qp-dr``; registered by the lead).
+
+    Raises:
+        ValueError: for an unknown parameter group or field.
+    """
+    allowed = {"clf", "leader", "safety", "deadlock"}
+    unknown = sorted(set(params) - allowed)
+    if unknown:
+        raise ValueError(f"unknown parameter group(s) {unknown}; known: {sorted(allowed)}")
+    return ClfCbfQpDr(
+        robot=robot,
+        sim=sim,
+        clf=config_from_dict(ClfConfig, params.get("clf")),
+        leader=config_from_dict(LeaderConfig, params.get("leader")),
+        safety=config_from_dict(BarrierFilterConfig, params.get("safety")),
+        deadlock=config_from_dict(DeadlockConfig, params.get("deadlock")),
+    )

@@ -1,0 +1,179 @@
+"""FORMULA (paper III): MPC-CLF nominal input, neural-CBF safety filter, deadlock resolver.
+
+Each step, for each robot, from local information only:
+
+1. the nominal trajectory ``x_hat_0 .. x_hat_H`` from the sources' broadcast plans (a
+   follower) or the straight path (a leader), exactly as ``mpc-clf``
+   (:func:`formula_mpc.controllers.mpc_clf.horizon_reference`);
+2. while the deadlock resolver is active, every nominal state of the horizon is replaced by
+   ``x_tilde = T (x_hat - x) + x`` (:func:`formula_mpc.deadlock.perturb_nominal`,
+   paper eq. x_tilde);
+3. the MPC-CLF (paper eq. 3) gives ``u_hat`` and the plan to broadcast;
+4. the safety filter projects ``u_hat`` onto the second-order barrier rows of the learned
+   barrier for every perceived obstacle and robot (paper IV-C, made sound for the
+   unicycle's relative degree two: :mod:`formula_mpc.safety_filter`); the rows are the same
+   whether the resolver is active or not, so safety is never relaxed;
+5. the detector (:func:`formula_mpc.deadlock.resolver_step`) decides whether the resolver
+   is active at the next step.
+
+``barrier.kind = "analytic"`` swaps the learned barrier for the analytic distance barrier
+(an ablation); ``deadlock.enabled = false`` runs without the resolver (``--no-deadlock``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formula_mpc.barriers import Barrier, DistanceBarrier
+from formula_mpc.config import (
+    BarrierChoice,
+    BarrierFilterConfig,
+    DeadlockConfig,
+    LeaderConfig,
+    MPCConfig,
+    RobotParams,
+    SimConfig,
+    config_from_dict,
+    config_to_dict,
+)
+from formula_mpc.controllers.base import Observation, RobotSpec, StepInfo
+from formula_mpc.controllers.mpc_clf import horizon_reference
+from formula_mpc.deadlock import DeadlockState, perturb_nominal, resolver_step
+from formula_mpc.dynamics import Unicycle
+from formula_mpc.mpc import HorizonSolver, WarmStart, make_solver, solve_clf
+from formula_mpc.safety_filter import SafetyFilter
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class FormulaState:
+    """Per-robot state: spec, the MPC warm start and the deadlock detector."""
+
+    spec: RobotSpec
+    warm: WarmStart | None = None
+    deadlock: DeadlockState = field(default_factory=DeadlockState)
+
+
+def target_distance(spec: RobotSpec, state: Array, x_hat: Array) -> float:
+    """Distance to the goal (a leader) or to the unperturbed nominal position [m]."""
+    target = spec.goal if spec.role == "leader" and spec.goal is not None else x_hat[:2]
+    return float(np.linalg.norm(state[:2] - target))
+
+
+@dataclass(frozen=True)
+class Formula:
+    """The FORMULA method (registered as ``formula``)."""
+
+    robot: RobotParams
+    sim: SimConfig
+    mpc: MPCConfig
+    leader: LeaderConfig
+    safety: BarrierFilterConfig
+    deadlock: DeadlockConfig
+    barrier_choice: BarrierChoice
+    barrier: Barrier = field(compare=False, repr=False)
+    solver: HorizonSolver = field(compare=False, repr=False)
+    name: str = "formula"
+
+    def init(self, spec: RobotSpec) -> FormulaState:
+        """Initial state: no plan yet, detector inactive."""
+        return FormulaState(spec=spec)
+
+    def act(self, obs: Observation, state: FormulaState) -> tuple[Array, FormulaState, StepInfo]:
+        """One FORMULA step (module docstring)."""
+        dt = self.sim.dt
+        dynamics = Unicycle(self.robot)
+        x_hat = horizon_reference(state.spec, obs, self.mpc.horizon_steps, dt, self.leader)
+        resolving = self.deadlock.enabled and state.deadlock.active
+        x_ref = perturb_nominal(self.deadlock, obs.state, x_hat) if resolving else x_hat
+        sol = solve_clf(self.solver, obs.state, x_ref, self.robot, self.mpc, dt, state.warm)
+        safety_filter = SafetyFilter(self.barrier, dynamics, self.safety, dt)
+        result = safety_filter.certify(
+            obs.state, sol.u, obs.obstacles, obs.others, obs.others_radius
+        )
+        _, detector = resolver_step(
+            self.deadlock,
+            state.deadlock,
+            speed=float(obs.state[3]),
+            u_nominal=sol.u,
+            u_safe=result.u,
+            bounds=dynamics.input_bounds(obs.state, dt),
+            target_distance=target_distance(state.spec, obs.state, x_hat[0]),
+            dt=dt,
+        )
+        extra = {
+            **sol.summary(),
+            "filter_violation": result.max_violation,
+            "resolver_active": float(resolving),
+        }
+        info = StepInfo(
+            u_nominal=sol.u, filter_status=result.status, plan=sol.states, extra=extra
+        )
+        new_state = FormulaState(spec=state.spec, warm=sol.warm_start, deadlock=detector)
+        return result.u, new_state, info
+
+    def parameters(self) -> dict[str, Any]:
+        """Every parameter of the method, for ``scenario.yaml``."""
+        return {
+            "mpc": config_to_dict(self.mpc),
+            "leader": config_to_dict(self.leader),
+            "safety": config_to_dict(self.safety),
+            "deadlock": config_to_dict(self.deadlock),
+            "barrier": config_to_dict(self.barrier_choice),
+        }
+
+
+def make_barrier(choice: BarrierChoice, robot: RobotParams, sim: SimConfig,
+                 safety: BarrierFilterConfig) -> Barrier:
+    """The barrier FORMULA filters with: the learned one (default) or the analytic one.
+
+    Raises:
+        ValueError: for an unknown kind, or (``WeightsError``) an unusable weights file.
+    """
+    if choice.kind == "analytic":
+        return DistanceBarrier(robot.radius, sim.safety_distance + safety.margin)
+    if choice.kind != "neural":
+        raise ValueError(f"barrier.kind must be 'neural' or 'analytic', got {choice.kind!r}")
+    from formula_mpc.barriers.neural import NeuralBarrier
+
+    barrier = NeuralBarrier.load(choice.weights)
+    if abs(barrier.robot_radius - robot.radius) > 1e-9:
+        raise ValueError(
+            f"the neural barrier {barrier.source} was trained for robot radius "
+            f"{barrier.robot_radius} m, the scenario's robots have {robot.radius} m; "
+            "retrain it (formula train) or use barrier.kind = analytic"
+        )
+    if barrier.clearance + 1e-9 < sim.safety_distance:
+        raise ValueError(
+            f"the neural barrier {barrier.source} keeps {barrier.clearance} m clearance, "
+            f"less than the scenario's safety distance {sim.safety_distance} m"
+        )
+    return barrier
+
+
+def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> Formula:
+    """Registry entry ``formula``: groups ``mpc``, ``leader``, ``safety``, ``deadlock``,
+    ``barrier``."""
+    allowed = {"mpc", "leader", "safety", "deadlock", "barrier"}
+    unknown = sorted(set(params) - allowed)
+    if unknown:
+        raise ValueError(f"unknown parameter group(s) {unknown}; known: {sorted(allowed)}")
+    mpc = config_from_dict(MPCConfig, params.get("mpc"), base=MPCConfig.formula())
+    safety = config_from_dict(BarrierFilterConfig, params.get("safety"))
+    choice = config_from_dict(BarrierChoice, params.get("barrier"))
+    return Formula(
+        robot=robot,
+        sim=sim,
+        mpc=mpc,
+        leader=config_from_dict(LeaderConfig, params.get("leader")),
+        safety=safety,
+        deadlock=config_from_dict(DeadlockConfig, params.get("deadlock")),
+        barrier_choice=choice,
+        barrier=make_barrier(choice, robot, sim, safety),
+        solver=make_solver(mpc),
+    )

@@ -1,0 +1,50 @@
+"""The FORMULA controller: safe in closed loop, and its switches do what they say."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from formula_mpc.barriers import DistanceBarrier
+from formula_mpc.barriers.neural import NeuralBarrier
+from formula_mpc.config import RobotParams, SimConfig
+from formula_mpc.controllers import make_controller
+from formula_mpc.run import run
+
+SEEDS = range(3)  # the 20-seed figures are in docs/formula.md (scripts/formula_eval.py)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", ["paper-2", "paper-4", "paper-8"])
+def test_formula_never_collides_and_is_safe_at_every_feasible_step(scenario: str) -> None:
+    for seed in SEEDS:
+        metrics = run(scenario, "formula", seed=seed).metrics
+        assert metrics["collisions"] == 0, (scenario, seed)
+        assert metrics["unsafe_feasible_steps"] == 0, (scenario, seed, metrics["min_distance"])
+        assert metrics["min_distance"] >= 0.05 - 1e-9
+
+
+def test_formula_filters_with_the_shipped_neural_barrier_by_default() -> None:
+    method = make_controller("formula", RobotParams(), SimConfig())
+    assert isinstance(method.barrier, NeuralBarrier)
+    assert method.parameters()["barrier"] == {"kind": "neural", "weights": None}
+    analytic = make_controller(
+        "formula", RobotParams(), SimConfig(), {"barrier": {"kind": "analytic"}}
+    )
+    assert isinstance(analytic.barrier, DistanceBarrier)
+
+
+def test_formula_refuses_weights_trained_for_another_robot_radius() -> None:
+    with pytest.raises(ValueError, match="robot radius"):
+        make_controller("formula", RobotParams(radius=0.2), SimConfig())
+
+
+def test_formula_input_is_bounded_and_the_filter_changes_it_near_obstacles() -> None:
+    result = run("paper-4", "formula", seed=0)
+    trajectory = result.trajectory
+    p = result.scenario.robot_params()
+    assert np.all(np.isfinite(trajectory.inputs))
+    assert np.all(np.abs(trajectory.inputs[..., 1]) <= p.omega_max + 1e-12)
+    assert result.metrics["filter_active_fraction"] > 0.0
+    changed = np.linalg.norm(trajectory.inputs - trajectory.nominal_inputs, axis=-1) > 1e-9
+    assert changed.any() and not changed.all()
