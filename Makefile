@@ -1,5 +1,6 @@
 # formula-mpc: the two set-up commands of the README, and a few helpers.
-#   make demo   create .venv, install, run the main job (writes runs/demo)
+#   make demo   create .venv, install, run the main job: the paper's experiment, quick preset
+#               (writes runs/quick: results.csv, table1.md, deadlock.md, figures/)
 #   make test   create .venv, install with the dev and train extras (torch 2.13.0 CPU first),
 #               run ruff and the whole test suite
 PYTHON ?= python3
@@ -14,8 +15,8 @@ $(BIN)/python:
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
 demo: $(BIN)/python
-	$(BIN)/pip install --quiet -e .
-	$(BIN)/formula run --scenario paper-4 --controller clf-cbf-qp --seed 0 --out runs/demo
+	$(BIN)/pip install --quiet -e ".[dist]"
+	$(BIN)/formula reproduce --preset quick --out runs/quick
 
 test: $(BIN)/python
 	$(BIN)/pip install --quiet $(TORCH)

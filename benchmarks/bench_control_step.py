@@ -18,7 +18,10 @@ same inputs:
 * ``MPC-CLF reference + filter``: the same step with the CasADi + IPOPT reference solver
   (``mpc.solver = "reference"``), started from the recorded plan (primal only: the
   recorded warm start carries no IPOPT multipliers), timed once per step (needs CasADi);
-* ``CLF+CBF-QP``: the ``clf-cbf-qp`` baseline's step on the same observations.
+* ``CLF+CBF-QP``: the ``clf-cbf-qp`` baseline's step on the same observations;
+* for the break-down: the fast step without the filter (nominal trajectories and MPC
+  only), and with the pure real-time iteration (``transient_iterations = 0``: one SQP
+  iteration per solve).
 
 Variants are interleaved step by step (each step timed ``--repeats`` times, median kept)
 so that all of them see the same machine load. Times are per whole step (all robots), as
@@ -184,7 +187,13 @@ def main() -> None:
         f"{len(recorded)} steps x {args.repeats}"
     )
 
-    variants: dict[str, Step] = {"MPC-CLF fast + filter": step_of(fast)}
+    variants: dict[str, Step] = {
+        "MPC-CLF fast + filter": step_of(fast),
+        "  of which MPC-CLF (no filter)": step_of(fast.mpc),
+        "MPC-CLF pure RTI + filter": step_of(
+            filtered(scenario, {"mpc": {"transient_iterations": 0}})
+        ),
+    }
     if not args.no_reference:
         try:
             variants["MPC-CLF reference + filter"] = step_of(

@@ -3,7 +3,7 @@
 Run on demand (not a test)::
 
     python benchmarks/bench_mpc.py         # solver tables and closed loop, ~7 min
-    python benchmarks/bench_mpc.py --closed-loop-seeds 0 --paper-weight-seeds 0  # ~1 min
+    python benchmarks/bench_mpc.py --closed-loop-seeds 0 --formula-weight-seeds 0  # ~1 min
 
 Instances. ``paper-4`` (seed 0) is simulated with the ``mpc-clf`` controller (fast solver);
 a thin wrapper around the controller records, at every robot-step, what the solver was
@@ -36,8 +36,8 @@ CBF rows hold by construction with the slacks the plan reports).
 
 Closed loop (``--closed-loop-seeds``): ``paper-4`` with ``mpc-clf``, fast against
 ``{"mpc": {"solver": "reference"}}``, average formation error per seed and over seeds
-(target: within 2 %); again with the paper's ``V = e^T e`` (``--paper-weight-seeds``),
-since the default's heading weight 0.1 makes the start-up NLP multimodal (docs/mpc.md).
+(target: within 2 %); again with the error weights of ``MPCConfig.formula()`` (heading
+0.1, ``--formula-weight-seeds``), which make the start-up NLP multimodal (docs/mpc.md).
 """
 
 from __future__ import annotations
@@ -353,10 +353,10 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="timed solves per instance")
     parser.add_argument("--closed-loop-seeds", type=int, default=10)
     parser.add_argument(
-        "--paper-weight-seeds",
+        "--formula-weight-seeds",
         type=int,
         default=2,
-        help="closed loop again with error_weights = (1, 1, 1, 1), the paper's V = e^T e",
+        help="closed loop again with MPCConfig.formula()'s error weights (heading 0.1)",
     )
     args = parser.parse_args()
 
@@ -409,9 +409,9 @@ def main() -> None:
 
     if args.closed_loop_seeds:
         print(closed_loop(args.closed_loop_seeds, {}, "(default MPCConfig)"))
-    if args.paper_weight_seeds:
-        paper = {"error_weights": [1.0, 1.0, 1.0, 1.0]}
-        print(closed_loop(args.paper_weight_seeds, paper, "with the paper's V = e^T e"))
+    if args.formula_weight_seeds:
+        weights = {"error_weights": list(MPCConfig.formula().error_weights)}
+        print(closed_loop(args.formula_weight_seeds, weights, "with MPCConfig.formula()'s V"))
     print(f"\n(total {time.perf_counter() - started:.0f} s)")
 
 

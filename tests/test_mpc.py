@@ -43,10 +43,10 @@ from formula_mpc.mpc.sqp import SQPOptions, build_qp, shift_duals, solve_qp
 ROBOT = RobotParams()
 DT = 0.05
 PAPER_V = (1.0, 1.0, 1.0, 1.0)
-"""The paper's ``V = e^T e``. ``MPCConfig``'s default weighs the heading error 0.1, which
-makes the start-up NLP multimodal: the fast SQP/RTI and IPOPT then settle in different
-local minima (``docs/mpc.md``, "Measured"), so the solver-accuracy tests below, which
-compare the two, use the paper's weights; ``test_default_weights_*`` check the default."""
+"""The paper's ``V = e^T e`` (``MPCConfig``'s default), pinned in the tests that compare
+the fast solver with IPOPT. ``MPCConfig.formula()`` weighs the heading error 0.1, which
+makes the start-up NLP multimodal: there the two settle in different local minima
+(``docs/mpc.md``, "Measured") and these tests fail."""
 
 CONVERGED = MPCConfig(max_iterations=100, cold_start_iterations=100, error_weights=PAPER_V)
 

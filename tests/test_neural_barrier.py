@@ -22,7 +22,7 @@ from formula_mpc.barriers.neural import (
     silu_derivatives,
     write_safetensors,
 )
-from formula_mpc.config import BarrierFilterConfig, RobotParams
+from formula_mpc.config import BarrierFilterConfig, RobotParams, TrainConfig
 from formula_mpc.controllers.base import FilterStatus
 from formula_mpc.dynamics import Unicycle
 from formula_mpc.safety_filter import SafetyFilter
@@ -92,7 +92,6 @@ def test_run_time_path_does_not_import_torch() -> None:
 @pytest.mark.parametrize("source", ["default", "random"])
 def test_matches_torch_autograd_float64(source: str) -> None:
     torch = pytest.importorskip("torch")
-    from formula_mpc.config import TrainConfig
     from formula_mpc.training.loss import barrier_derivatives
     from formula_mpc.training.model import NeuralCBF
 
@@ -316,5 +315,9 @@ def test_shipped_sidecar_matches_and_records_the_training() -> None:
     info = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
     assert info["sha256"] == sha256_file(DEFAULT_WEIGHTS)
     assert info["validation"]["grid"]["false_safe"] == 0
-    assert info["train_config"]["seed"] == 0
     assert {"stage1", "stage2"} <= set(info["timings_s"])
+    # The shipped weights come from the current default config: changing a default of
+    # TrainConfig means retraining (docs/neural_cbf.md, "Retraining the default").
+    assert TrainConfig.from_dict(info["train_config"]) == TrainConfig()
+    barrier = NeuralBarrier.load()
+    assert barrier.clearance == pytest.approx(TrainConfig().clearance)

@@ -97,6 +97,11 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         f"{len(result.rows)} runs ({result.ran} run now, {result.reused} reused, "
         f"{result.errors} with errors) on {result.workers} worker(s) in {result.elapsed_s:.1f} s"
     )
+    table1 = result.paths.get("table1.md")
+    if table1 is not None:
+        rows = [line for line in Path(table1).read_text().split("## ", 2)[0].splitlines()
+                if line.startswith("|")]
+        print("\n".join(rows))
     tables = [str(p) for name, p in result.paths.items() if not name.startswith("figures/")]
     n_figures = sum(name.startswith("figures/") for name in result.paths)
     print(f"wrote {', '.join(tables)} and {n_figures} figures in {Path(args.out) / 'figures'}")

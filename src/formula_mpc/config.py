@@ -479,8 +479,9 @@ class TrainConfig:
     """Uniform held-out samples (separate seed) for the validation report [1]."""
     grid_spacing: float = 0.02
     """Spacing of the validation grid over the workspace [m]."""
-    grid_radii: tuple[float, ...] = (0.15, 0.25, 0.35)
-    """Obstacle radii of the validation grid and the level-set figure [m]."""
+    grid_radii: tuple[float, ...] = (0.1, 0.15, 0.25, 0.35)
+    """Circle radii of the validation grid and the level-set figure: a neighbour (the robot
+    radius) and the generators' smallest, middle and largest obstacles [m]."""
     grid_centres: tuple[tuple[float, float], ...] = ((5.0, 2.25), (1.0, 1.0), (9.2, 3.8))
     """Obstacle centres of the validation grid (middle, near a corner, near a wall) [m]."""
     threads: int = 1

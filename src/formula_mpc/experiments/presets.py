@@ -69,7 +69,7 @@ class Preset:
     """A named experiment: which scenarios, methods and seeds run, and how long.
 
     Every method sees exactly the same layouts: the layout of seed ``k`` is a function of
-    the scenario and ``k`` only. A scenario without a seeded layout is deterministic, so it
+    the scenario and ``k`` only. A scenario without a seeded layout or perturbation is deterministic, so it
     runs once (seed ``first_seed``) whatever ``seeds`` says.
 
     Attributes:
@@ -79,7 +79,8 @@ class Preset:
         methods: Methods run on every team scenario.
         deadlock_scenarios: Scenarios of the deadlock table and Fig. 8.
         deadlock_methods: Methods run on every deadlock scenario.
-        deadlock_seeds: Seeds per deadlock cell (for deadlock scenarios with a layout).
+        deadlock_seeds: Seeds per deadlock cell (for deadlock scenarios with a seeded layout
+            or perturbation; seed 0 is the exactly symmetric case).
         first_seed: The first layout seed.
         duration: Overrides every scenario's simulated time when set (short test sweeps)
             [s].

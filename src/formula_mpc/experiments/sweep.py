@@ -156,7 +156,8 @@ def plan(preset: Preset) -> Plan:
                 skipped.append(f"scenario {name!r} skipped: {exc}")
                 continue
             followers = scenario.roles().count("follower")
-            count = n_seeds if scenario.layout is not None else 1
+            seeded = scenario.layout is not None or scenario.perturbation is not None
+            count = n_seeds if seeded else 1
             seeds = range(preset.first_seed, preset.first_seed + count)
             for m in methods:
                 if m.label in missing_methods:

@@ -242,7 +242,7 @@ def render_deadlock_table(
         "# Deadlock scenarios",
         "",
         f"Preset `{preset.name}`: mean ± 95% CI half-width (Student t) over n runs; "
-        "`(n=1)` for a single run. A scenario without a seeded layout runs once.",
+        "`(n=1)` for a single run. A scenario without a seeded layout or perturbation runs once.",
         "",
         _md_row(header),
         _md_row(["---"] * len(header)),
