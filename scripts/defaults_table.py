@@ -10,6 +10,7 @@ import ast
 import dataclasses
 import inspect
 import sys
+from itertools import pairwise
 
 from formula_mpc import config
 
@@ -19,7 +20,7 @@ def field_docs(cls: type) -> dict[str, str]:
     tree = ast.parse(inspect.getsource(cls))
     body = tree.body[0].body  # type: ignore[attr-defined]
     docs: dict[str, str] = {}
-    for node, following in zip(body, body[1:], strict=False):
+    for node, following in pairwise(body):
         if (
             isinstance(node, ast.AnnAssign)
             and isinstance(node.target, ast.Name)
@@ -48,7 +49,8 @@ def main() -> int:
     classes.sort(key=lambda c: inspect.getsourcelines(c)[1])
     for cls in classes:
         doc = (inspect.getdoc(cls) or "").splitlines()[0]
-        lines += [f"## `{cls.__name__}`", "", doc, "", "| field | default | meaning |", "|---|---|---|"]
+        lines += [f"## `{cls.__name__}`", "", doc, ""]
+        lines += ["| field | default | meaning |", "|---|---|---|"]
         docs = field_docs(cls)
         instance = cls()
         for field in dataclasses.fields(cls):

@@ -69,8 +69,8 @@ class Preset:
     """A named experiment: which scenarios, methods and seeds run, and how long.
 
     Every method sees exactly the same layouts: the layout of seed ``k`` is a function of
-    the scenario and ``k`` only. A scenario without a seeded layout or perturbation is deterministic, so it
-    runs once (seed ``first_seed``) whatever ``seeds`` says.
+    the scenario and ``k`` only. A scenario without a seeded layout or perturbation is
+    deterministic, so it runs once (seed ``first_seed``) whatever ``seeds`` says.
 
     Attributes:
         name: Preset name.
