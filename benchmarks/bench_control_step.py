@@ -21,7 +21,10 @@ same inputs:
 * ``CLF+CBF-QP``: the ``clf-cbf-qp`` baseline's step on the same observations;
 * for the break-down: the fast step without the filter (nominal trajectories and MPC
   only), and with the pure real-time iteration (``transient_iterations = 0``: one SQP
-  iteration per solve).
+  iteration per solve);
+* ``FORMULA``: the registered ``formula`` controller (MPC-CLF with its own configuration,
+  the neural-barrier filter, the deadlock resolver), replayed on its own recorded closed
+  loop of the same scenario (so on other observations than the rows above).
 
 Variants are interleaved step by step (each step timed ``--repeats`` times, median kept)
 so that all of them see the same machine load. Times are per whole step (all robots), as
@@ -205,14 +208,29 @@ def main() -> None:
     baseline = make_controller("clf-cbf-qp", scenario.robot_params(), scenario.sim_config())
     variants["CLF+CBF-QP"] = clf_cbf_qp_step(baseline, specs)
 
+    own = {}  # variants replayed on their own closed loop
+    try:
+        formula = make_controller("formula", scenario.robot_params(), scenario.sim_config())
+        formula_recorder = Recorder(formula, scenario.n_robots, [])
+        simulate(scenario, formula_recorder)
+        own["FORMULA (`formula`, own loop)"] = (
+            step_of(formula),
+            [s for s in formula_recorder.steps[1:] if len(s) == scenario.n_robots][:: args.every],
+        )
+    except (ImportError, ValueError, OSError) as exc:  # not registered, or no weights
+        print(f"(FORMULA variant skipped: {exc})")
+
     for step in variants.values():  # warm-up: first calls compile and allocate
         for recorded_step in recorded[:3]:
             step(recorded_step)
-    times: dict[str, list[tuple[float, float]]] = {name: [] for name in variants}
-    for recorded_step in recorded:
+    times: dict[str, list[tuple[float, float]]] = {name: [] for name in [*variants, *own]}
+    for k, recorded_step in enumerate(recorded):
         for name, step in variants.items():
             repeats = 1 if "reference" in name else args.repeats  # IPOPT: ~100x slower
             times[name].append(timed(step, recorded_step, repeats))
+        for name, (step, steps) in own.items():
+            if k < len(steps):
+                times[name].append(timed(step, steps[k], args.repeats))
 
     fast_wall = np.median([w for w, _ in times["MPC-CLF fast + filter"]])
     fast_cpu = np.median([c for _, c in times["MPC-CLF fast + filter"]])

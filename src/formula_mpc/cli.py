@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 from formula_mpc._version import __version__
@@ -108,6 +109,27 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    try:
+        from formula_mpc.training import train
+    except ImportError as exc:
+        raise ValueError(
+            f"training needs the train extra ({exc.name} is missing): "
+            "pip install torch==2.13.0 && pip install -e '.[train]'"
+        ) from exc
+    from formula_mpc.config import TrainConfig
+
+    config = TrainConfig.small() if args.preset == "small" else TrainConfig()
+    if args.seed is not None:
+        config = replace(config, seed=args.seed)
+    report = train(config, Path(args.out), progress=not args.quiet)
+    validation = report.validation
+    print(f"wrote {report.weights} (sha256 {report.sha256[:16]}...), {report.sidecar}, "
+          f"{report.figure}")
+    print(json.dumps(validation, indent=2)[:2000])
+    return 0
+
+
 def _cmd_scenarios(args: argparse.Namespace) -> int:
     from formula_mpc.scenarios import scenario_descriptions
 
@@ -183,6 +205,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p_rep.add_argument("--quiet", action="store_true", help="no progress bar")
     p_rep.set_defaults(func=_cmd_reproduce)
+
+    p_train = sub.add_parser(
+        "train", help="train the neural CBF (two stages) and write weights + validation report"
+    )
+    p_train.add_argument("--out", default="weights", help="output folder")
+    p_train.add_argument("--preset", choices=("default", "small"), default="default",
+                         help="default: the shipped weights' config; small: a quick check")
+    p_train.add_argument("--seed", type=int, default=None, help="override the training seed")
+    p_train.add_argument("--quiet", action="store_true", help="no progress bars")
+    p_train.set_defaults(func=_cmd_train)
 
     p_scen = sub.add_parser("scenarios", help="list the registered scenarios")
     p_scen.set_defaults(func=_cmd_scenarios)
