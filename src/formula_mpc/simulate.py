@@ -193,7 +193,9 @@ def simulate(
             status[k, i] = int(info.filter_status)
             new_plans[i] = info.plan
             for key, value in info.extra.items():
-                extras.setdefault(key, np.full((n_steps, n), np.nan))[k, i] = value
+                if key not in extras:
+                    extras[key] = np.full((n_steps, n), np.nan)
+                extras[key][k, i] = value
         inputs[k] = dynamics.saturate(x, inputs[k], sim.dt)
         states[k + 1] = dynamics.step(x, inputs[k], sim.dt)
         plans = new_plans
