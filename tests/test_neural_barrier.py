@@ -54,12 +54,8 @@ METADATA = {
 
 
 def _write(tmp_path: Path, tensors: dict[str, np.ndarray], metadata=METADATA) -> Path:
-    from safetensors.numpy import save_file
-
     path = tmp_path / "w.safetensors"
-    save_file(
-        {k: np.ascontiguousarray(v) for k, v in tensors.items()}, str(path), metadata=metadata
-    )
+    write_safetensors(path, tensors, metadata)
     path.with_suffix(".json").write_text(json.dumps({"sha256": sha256_file(path)}))
     return path
 
@@ -215,6 +211,7 @@ def test_empty_and_malformed_inputs() -> None:
 
 
 def test_reader_agrees_with_safetensors_library(tmp_path: Path) -> None:
+    pytest.importorskip("safetensors")
     from safetensors.numpy import load_file
 
     path = _write(tmp_path, _random_tensors())
@@ -228,6 +225,7 @@ def test_reader_agrees_with_safetensors_library(tmp_path: Path) -> None:
 
 
 def test_writer_is_deterministic_and_library_compatible(tmp_path: Path) -> None:
+    pytest.importorskip("safetensors")
     from safetensors import safe_open
     from safetensors.numpy import load_file
 

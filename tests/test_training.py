@@ -35,10 +35,11 @@ from formula_mpc.training.trainer import _tensors, deterministic_torch  # noqa: 
 
 SMALL = TrainConfig.small()
 
-# Stated bounds for the small() retrain (measured 2026-12 on the 2-core CI machine:
-# see docs/neural_cbf.md); the shipped default is far better.
-SMALL_GRID_ACCURACY = 0.99
-SMALL_HELDOUT_ACCURACY = 0.95
+# Stated bounds for the small() retrain. Measured on the 2-core development VM
+# (2026-12-12): grid accuracy 99.988%, held-out accuracy in the operating domain 99.54%,
+# grid false-safe 0 with the smallest clearance called safe 7.7 cm (docs/neural_cbf.md).
+SMALL_GRID_ACCURACY = 0.995
+SMALL_HELDOUT_ACCURACY = 0.98
 
 
 def _batch(config: TrainConfig, n: int = 64, seed: int = 0) -> Batch:
@@ -169,10 +170,10 @@ def test_hinge_terms_vanish_for_a_margin_classifier() -> None:
 
     batch = _batch(SMALL, 512)
     terms = loss_terms(Exact(), batch, SMALL)  # type: ignore[arg-type]
-    assert float(terms["regression"]) < 1e-10
+    assert float(terms["regression"].detach()) < 1e-10
     # Only samples with |h_true| < gamma contribute to the hinge terms.
     near = float((batch.h_true.abs() < SMALL.gamma).double().mean())
-    assert float(terms["safe"] + terms["unsafe"]) <= SMALL.gamma * near + 1e-12
+    assert float((terms["safe"] + terms["unsafe"]).detach()) <= SMALL.gamma * near + 1e-12
 
 
 def test_uniform_pairs_are_seeded_and_labelled() -> None:

@@ -81,6 +81,8 @@ TENSOR_SHAPES: dict[str, tuple[int, ...]] = {
 METADATA_KEYS = ("format", "version", "robot_radius", "clearance")
 """Metadata entries a weights file must carry (``robot_radius``, ``clearance`` in m)."""
 
+GEMM_ROWS = 32
+"""Row block of the hidden-layer matrix products in :meth:`NeuralBarrier.evaluate`."""
 SCRATCH_ROWS = 4096
 """Largest batch whose scratch arrays :meth:`NeuralBarrier.evaluate` keeps between calls."""
 
@@ -398,15 +400,15 @@ class NeuralBarrier:
         np.matmul(x, self._w1t, out=a1)  # type: ignore[attr-defined]
         a1 += self.b1
         _silu_derivatives_into(a1, s1, d1, dd1, tmp)
-        np.matmul(s1, self._w2t, out=a2)  # type: ignore[attr-defined]
+        _matmul_rows(s1, self._w2t, a2)  # type: ignore[attr-defined]
         a2 += self.b2
         _silu_derivatives_into(a2, s2, d2, dd2, tmp)
         h = s2 @ self.w3 + self.b3
         # D_x, D_y = d a2 / d px, d a2 / d py, each (n, 64), from one matmul.
-        np.matmul(d1, self._w2_jac, out=jacobian)  # type: ignore[attr-defined]
+        _matmul_rows(d1, self._w2_jac, jacobian)  # type: ignore[attr-defined]
         d_x, d_y = jacobian[:, :HIDDEN], jacobian[:, HIDDEN:]
         np.multiply(d2, self.w3, out=beta)
-        np.matmul(beta, self.w2, out=back)  # W2^T (w3' * silu'(a2)), the layer-1 adjoint
+        _matmul_rows(beta, self.w2, back)  # W2^T (w3' * silu'(a2)), the layer-1 adjoint
         np.multiply(back, d1, out=tmp)
         grad = tmp @ self._jac  # type: ignore[attr-defined]
         np.multiply(dd2, self.w3, out=curv)
@@ -434,6 +436,19 @@ class NeuralBarrier:
             cache = _new_buffers(max(n, 32))
             local.buffers = cache
         return {name: array[:n] for name, array in cache.items()}
+
+
+def _matmul_rows(a: Array, b: Array, out: Array) -> None:
+    """``out = a @ b`` in blocks of :data:`GEMM_ROWS` rows.
+
+    OpenBLAS runs a matrix product on several threads above a size threshold. On a busy
+    2-core machine the helper thread waits for a core: a (180 x 64) @ (64 x 128) product
+    took 8 ms instead of 0.09 ms. Blocks of 32 rows stay below the threshold and cost the
+    same as one single-threaded product.
+    """
+    for start in range(0, len(a), GEMM_ROWS):
+        stop = start + GEMM_ROWS
+        np.matmul(a[start:stop], b, out=out[start:stop])
 
 
 def _new_buffers(n: int) -> dict[str, Array]:
