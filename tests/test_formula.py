@@ -11,7 +11,7 @@ from formula_mpc.config import RobotParams, SimConfig
 from formula_mpc.controllers import make_controller
 from formula_mpc.run import run
 
-SEEDS = range(3)  # the 20-seed figures are in docs/formula.md (scripts/formula_eval.py)
+SEEDS = range(3)  # the 20-seed figures are in docs/results.md (formula reproduce)
 
 
 @pytest.mark.slow

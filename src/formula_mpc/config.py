@@ -290,7 +290,7 @@ class MPCConfig:
         without raising ``V``, so behind a safety filter the followers settle 0.03-0.24 m
         off their slots (paper-4, seed 1). A heading weight of 0.1 lets them turn and
         settle: the average formation error over seeds 0-4 drops from 0.129 m (CLF+CBF-QP)
-        to 0.090 m on paper-4 (docs/formula.md).
+        to 0.090 m on paper-4 (seeds 0-4; 20-seed results in docs/results.md).
         """
         return cls(error_weights=(1.0, 1.0, 0.1, 1.0))
 
