@@ -65,6 +65,18 @@ class RobotSpec:
     safety_distance: float
 
 
+def target_distance(spec: RobotSpec, state: Array, x_hat: Array) -> float:
+    """Distance to the goal (a leader) or to the unperturbed nominal position [m].
+
+    Args:
+        spec: The robot's static facts (role and goal).
+        state: Its state, shape ``(4,)``.
+        x_hat: Its nominal state, shape ``(4,)`` (ignored for a leader with a goal).
+    """
+    target = spec.goal if spec.role == "leader" and spec.goal is not None else x_hat[:2]
+    return float(np.linalg.norm(np.asarray(state, dtype=float)[:2] - target))
+
+
 @dataclass(frozen=True)
 class Observation:
     """What robot ``index`` knows at time ``t``; nothing global.

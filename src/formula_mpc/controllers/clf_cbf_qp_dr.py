@@ -36,19 +36,13 @@ from formula_mpc.config import (
     config_from_dict,
     config_to_dict,
 )
-from formula_mpc.controllers.base import Observation, RobotSpec, StepInfo
+from formula_mpc.controllers.base import Observation, RobotSpec, StepInfo, target_distance
 from formula_mpc.controllers.clf_cbf_qp import clf_input, nominal_target
 from formula_mpc.deadlock import DeadlockState, perturb_nominal, perturb_velocity, resolver_step
 from formula_mpc.dynamics import Unicycle
 from formula_mpc.safety_filter import SafetyFilter
 
 Array = NDArray[np.float64]
-
-
-def target_distance(spec: RobotSpec, state: Array, x_hat: Array) -> float:
-    """Distance to the goal (a leader) or to the unperturbed nominal position [m]."""
-    target = spec.goal if spec.role == "leader" and spec.goal is not None else x_hat[:2]
-    return float(np.linalg.norm(np.asarray(state, dtype=float)[:2] - target))
 
 
 @dataclass(frozen=True)

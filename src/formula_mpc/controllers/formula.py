@@ -40,7 +40,7 @@ from formula_mpc.config import (
     config_from_dict,
     config_to_dict,
 )
-from formula_mpc.controllers.base import Observation, RobotSpec, StepInfo
+from formula_mpc.controllers.base import Observation, RobotSpec, StepInfo, target_distance
 from formula_mpc.controllers.mpc_clf import horizon_reference
 from formula_mpc.deadlock import DeadlockState, perturb_nominal, resolver_step
 from formula_mpc.dynamics import Unicycle
@@ -57,12 +57,6 @@ class FormulaState:
     spec: RobotSpec
     warm: WarmStart | None = None
     deadlock: DeadlockState = field(default_factory=DeadlockState)
-
-
-def target_distance(spec: RobotSpec, state: Array, x_hat: Array) -> float:
-    """Distance to the goal (a leader) or to the unperturbed nominal position [m]."""
-    target = spec.goal if spec.role == "leader" and spec.goal is not None else x_hat[:2]
-    return float(np.linalg.norm(state[:2] - target))
 
 
 @dataclass(frozen=True)
