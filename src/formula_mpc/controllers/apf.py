@@ -28,7 +28,7 @@ from formula_mpc.config import (
     config_from_dict,
     config_to_dict,
 )
-from formula_mpc.controllers.base import Observation, StepInfo
+from formula_mpc.controllers.base import Observation, StepInfo, check_param_groups
 from formula_mpc.controllers.clf_cbf_qp import ClfState, clf_input, nominal_target
 from formula_mpc.dynamics import Unicycle
 
@@ -95,9 +95,7 @@ class APF:
 
 def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> APF:
     """Registry entry ``apf``."""
-    unknown = sorted(set(params) - {"apf", "clf", "leader"})
-    if unknown:
-        raise ValueError(f"unknown parameter group(s) {unknown}; known: ['apf', 'clf', 'leader']")
+    check_param_groups(params, {"apf", "clf", "leader"})
     return APF(
         robot=robot,
         sim=sim,

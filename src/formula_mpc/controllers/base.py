@@ -65,6 +65,17 @@ class RobotSpec:
     safety_distance: float
 
 
+def check_param_groups(params: dict[str, Any], allowed: set[str]) -> None:
+    """Reject parameter groups a method does not have, naming the known ones.
+
+    Raises:
+        ValueError: for any key of ``params`` outside ``allowed``.
+    """
+    unknown = sorted(set(params) - allowed)
+    if unknown:
+        raise ValueError(f"unknown parameter group(s) {unknown}; known: {sorted(allowed)}")
+
+
 def target_distance(spec: RobotSpec, state: Array, x_hat: Array) -> float:
     """Distance to the goal (a leader) or to the unperturbed nominal position [m].
 

@@ -37,7 +37,7 @@ from formula_mpc.config import (
     config_from_dict,
     config_to_dict,
 )
-from formula_mpc.controllers.base import Observation, RobotSpec, StepInfo
+from formula_mpc.controllers.base import Observation, RobotSpec, StepInfo, check_param_groups
 from formula_mpc.dynamics import Unicycle, wrap_angle
 from formula_mpc.formation import nominal_state
 from formula_mpc.reference import leader_nominal
@@ -179,9 +179,7 @@ class ClfCbfQp:
 
 def _build(robot: RobotParams, sim: SimConfig, params: dict[str, Any], filtered: bool) -> ClfCbfQp:
     allowed = {"clf", "leader", "safety"} if filtered else {"clf", "leader"}
-    unknown = sorted(set(params) - allowed)
-    if unknown:
-        raise ValueError(f"unknown parameter group(s) {unknown}; known: {sorted(allowed)}")
+    check_param_groups(params, allowed)
     return ClfCbfQp(
         robot=robot,
         sim=sim,

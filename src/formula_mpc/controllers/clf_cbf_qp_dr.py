@@ -36,7 +36,13 @@ from formula_mpc.config import (
     config_from_dict,
     config_to_dict,
 )
-from formula_mpc.controllers.base import Observation, RobotSpec, StepInfo, target_distance
+from formula_mpc.controllers.base import (
+    Observation,
+    RobotSpec,
+    StepInfo,
+    check_param_groups,
+    target_distance,
+)
 from formula_mpc.controllers.clf_cbf_qp import clf_input, nominal_target
 from formula_mpc.deadlock import DeadlockState, perturb_nominal, perturb_velocity, resolver_step
 from formula_mpc.dynamics import Unicycle
@@ -125,9 +131,7 @@ def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> ClfCbfQ
         ValueError: for an unknown parameter group or field.
     """
     allowed = {"clf", "leader", "safety", "deadlock"}
-    unknown = sorted(set(params) - allowed)
-    if unknown:
-        raise ValueError(f"unknown parameter group(s) {unknown}; known: {sorted(allowed)}")
+    check_param_groups(params, allowed)
     return ClfCbfQpDr(
         robot=robot,
         sim=sim,

@@ -40,7 +40,13 @@ from formula_mpc.config import (
     config_from_dict,
     config_to_dict,
 )
-from formula_mpc.controllers.base import Observation, RobotSpec, StepInfo, target_distance
+from formula_mpc.controllers.base import (
+    Observation,
+    RobotSpec,
+    StepInfo,
+    check_param_groups,
+    target_distance,
+)
 from formula_mpc.controllers.mpc_clf import horizon_reference
 from formula_mpc.deadlock import DeadlockState, perturb_nominal, resolver_step
 from formula_mpc.dynamics import Unicycle
@@ -154,9 +160,7 @@ def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> Formula
     """Registry entry ``formula``: groups ``mpc``, ``leader``, ``safety``, ``deadlock``,
     ``barrier``."""
     allowed = {"mpc", "leader", "safety", "deadlock", "barrier"}
-    unknown = sorted(set(params) - allowed)
-    if unknown:
-        raise ValueError(f"unknown parameter group(s) {unknown}; known: {sorted(allowed)}")
+    check_param_groups(params, allowed)
     mpc = config_from_dict(MPCConfig, params.get("mpc"), base=MPCConfig.formula())
     safety = config_from_dict(BarrierFilterConfig, params.get("safety"))
     choice = config_from_dict(BarrierChoice, params.get("barrier"))

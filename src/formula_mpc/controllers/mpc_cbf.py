@@ -27,7 +27,7 @@ from formula_mpc.config import (
     config_from_dict,
     config_to_dict,
 )
-from formula_mpc.controllers.base import Observation, RobotSpec, StepInfo
+from formula_mpc.controllers.base import Observation, RobotSpec, StepInfo, check_param_groups
 from formula_mpc.controllers.mpc_clf import MpcState, horizon_reference
 from formula_mpc.mpc import (
     HorizonSolver,
@@ -100,9 +100,7 @@ class MpcCbf:
 
 def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> MpcCbf:
     """Registry entry ``mpc-cbf``: parameter groups ``mpc`` (``MPCCBFConfig``), ``leader``."""
-    unknown = sorted(set(params) - {"mpc", "leader"})
-    if unknown:
-        raise ValueError(f"unknown parameter group(s) {unknown}; known: ['leader', 'mpc']")
+    check_param_groups(params, {"mpc", "leader"})
     mpc = config_from_dict(MPCCBFConfig, params.get("mpc"))
     return MpcCbf(
         robot=robot,

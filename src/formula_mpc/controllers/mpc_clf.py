@@ -33,7 +33,7 @@ from formula_mpc.config import (
     config_from_dict,
     config_to_dict,
 )
-from formula_mpc.controllers.base import Observation, RobotSpec, StepInfo
+from formula_mpc.controllers.base import Observation, RobotSpec, StepInfo, check_param_groups
 from formula_mpc.formation import circular_mean
 from formula_mpc.mpc import (
     HorizonSolver,
@@ -116,9 +116,7 @@ class MpcClf:
 
 def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> MpcClf:
     """Registry entry ``mpc-clf``: parameter groups ``mpc`` (``MPCConfig``) and ``leader``."""
-    unknown = sorted(set(params) - {"mpc", "leader"})
-    if unknown:
-        raise ValueError(f"unknown parameter group(s) {unknown}; known: ['leader', 'mpc']")
+    check_param_groups(params, {"mpc", "leader"})
     mpc = config_from_dict(MPCConfig, params.get("mpc"))
     return MpcClf(
         robot=robot,
