@@ -16,6 +16,7 @@ from formula_mpc.deadlock import (
     DeadlockSignals,
     DeadlockState,
     activations,
+    choose_turn,
     filter_change,
     perturb_nominal,
     perturb_velocity,
@@ -225,6 +226,51 @@ def test_one_turning_convention_sends_face_to_face_robots_to_opposite_sides():
     assert west_target[1] < -1.0 and east_target[1] > 1.0
 
 
+def test_left_turn_is_the_mirror_image_of_the_right_turn_and_as_bounded():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        x = np.append(rng.uniform(-2, 2, 3), 0.2)
+        x_hat = np.append(rng.uniform(-2, 2, 3), 0.3)
+        right = perturb_nominal(CFG, x, x_hat, turn=1)
+        left = perturb_nominal(CFG, x, x_hat, turn=-1)
+        d_hat, d_right, d_left = x_hat[:2] - x[:2], right[:2] - x[:2], left[:2] - x[:2]
+        assert np.linalg.norm(d_left) == pytest.approx(np.linalg.norm(d_hat), abs=1e-12)
+        cross = lambda a, b: a[0] * b[1] - a[1] * b[0]  # noqa: E731
+        if np.linalg.norm(d_hat) > 1e-6:
+            assert cross(d_hat, d_right) < 0 < cross(d_hat, d_left)  # right, then left
+        assert wrap_angle(left[2] - x_hat[2]) == pytest.approx(CFG.turn_angle, abs=1e-12)
+    with pytest.raises(ValueError, match="turn must be"):
+        perturb_nominal(CFG, x, x_hat, turn=0)
+
+
+def test_follower_stalled_by_obstacles_alone_turns_towards_the_robots_it_follows():
+    x = np.array([3.5, 1.75, 0.0, 0.0])  # at a wall, facing it
+    x_hat = np.array([5.5, 1.75, 0.0, 0.3])  # its slot lies behind the wall
+    leader_left, leader_right = np.array([6.0, 2.25]), np.array([6.0, 1.25])
+    nobody = np.zeros((0, 4))
+    assert choose_turn(CFG, x, x_hat, nobody, leader_left) == -1
+    assert choose_turn(CFG, x, x_hat, nobody, leader_right) == 1
+    # A leader, or a robot outside any formation, keeps right.
+    assert choose_turn(CFG, x, x_hat, nobody, None) == 1
+    # A robot-robot conflict keeps one convention for everyone.
+    teammate = np.array([[3.6, 2.1, 0.0, 0.0]])
+    assert choose_turn(CFG, x, x_hat, teammate, leader_left) == 1
+    far_teammate = np.array([[2.0, 3.0, 0.0, 0.0]])
+    assert choose_turn(CFG, x, x_hat, far_teammate, leader_left) == -1
+    assert choose_turn(replace(CFG, follow_sources=False), x, x_hat, nobody, leader_left) == 1
+
+
+def test_an_event_keeps_the_side_it_fired_with():
+    state = DeadlockState()
+    window = round(CFG.stall_window / DT)
+    for _ in range(window):
+        _, state = update(CFG, state, STALLED, DT, turn=-1)
+    assert state.active and state.turn == -1
+    for _ in range(5):
+        _, state = update(CFG, state, STALLED, DT, turn=1)
+    assert state.active and state.turn == -1
+
+
 def test_config_rejects_unphysical_settings():
     with pytest.raises(ValueError, match="turn_angle"):
         DeadlockConfig(turn_angle=0.0)
@@ -232,6 +278,8 @@ def test_config_rejects_unphysical_settings():
         DeadlockConfig(release_speed=0.01)
     with pytest.raises(ValueError, match="min_active_time"):
         DeadlockConfig(min_active_time=10.0, max_active_time=5.0)
+    with pytest.raises(ValueError, match="crowd_radius"):
+        DeadlockConfig(crowd_radius=0.0)
 
 
 # -- integration point: the resolver changes the nominal, never the filter --------------

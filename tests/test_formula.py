@@ -48,3 +48,13 @@ def test_formula_input_is_bounded_and_the_filter_changes_it_near_obstacles() -> 
     assert result.metrics["filter_active_fraction"] > 0.0
     changed = np.linalg.norm(trajectory.inputs - trajectory.nominal_inputs, axis=-1) > 1e-9
     assert changed.any() and not changed.all()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", ["intersection", "head-on", "narrow-passage"])
+def test_formula_with_its_resolver_completes_the_deadlock_scenarios_safely(scenario: str) -> None:
+    for seed in range(2):  # seed 0 is the exactly symmetric case; 100 seeds: docs/results.md
+        metrics = run(scenario, "formula", seed=seed).metrics
+        assert metrics["success"] is True, (scenario, seed, metrics["time_to_goal_s"])
+        assert metrics["collisions"] == 0 and metrics["unsafe_feasible_steps"] == 0
+        assert metrics["workspace_exits"] == 0

@@ -587,9 +587,10 @@ class DeadlockConfig:
     ``distance_threshold`` from its slot (follower) or goal (leader). The detector fires
     once a stall has lasted ``stall_window``. While it is active, a controller with
     ``enabled`` rotates the position part of ``x_hat - x`` clockwise (to the robot's right)
-    by ``turn_angle``. It releases after at least ``min_active_time`` once the robot has
-    moved at ``release_speed`` or more for ``release_window`` (or is near its target), and
-    in any case after ``max_active_time``.
+    by ``turn_angle``, or counter-clockwise for a follower stalled by obstacles alone whose
+    sources lie to its left (``follow_sources``). It releases after at least
+    ``min_active_time`` once the robot has moved at ``release_speed`` or more for
+    ``release_window`` (or is near its target), and in any case after ``max_active_time``.
     """
 
     enabled: bool = True
@@ -628,9 +629,19 @@ class DeadlockConfig:
     max_active_time: float = 8.0
     """The resolver releases after this long even if the conflict persists; a new stall
     window must then pass before it fires again [s]."""
+    follow_sources: bool = True
+    """A follower stalled by obstacles alone (no other robot within ``crowd_radius``)
+    turns towards the side of the robots it follows instead of to its right: their path
+    is free, e.g. through a doorway it was pushed away from. ``False``: every robot always
+    keeps right."""
+    crowd_radius: float = 0.6
+    """A robot with another robot's centre closer than this is in a robot-robot conflict
+    and keeps right whatever ``follow_sources`` says (about two robot diameters plus both
+    safety distances and margins, 0.54 m for the default robot) [m]."""
 
     def __post_init__(self) -> None:
         positive = (
+            "crowd_radius",
             "speed_threshold",
             "stall_window",
             "accel_cut_threshold",

@@ -93,6 +93,8 @@ class DeadlockState:
         active_time: How long the detector has been active [s].
         clear_time: How long the conflict has been clear without a break (active) [s].
         events: Number of times the detector has fired.
+        turn: The side the resolver turns to while active, chosen when it fired and kept
+            for the whole event: ``+1`` clockwise (right), ``-1`` counter-clockwise.
     """
 
     active: bool = False
@@ -100,6 +102,7 @@ class DeadlockState:
     active_time: float = 0.0
     clear_time: float = 0.0
     events: int = 0
+    turn: int = 1
 
 
 def filter_change(u_nominal: Array, u_safe: Array, lower: Array, upper: Array) -> Array:
@@ -148,7 +151,11 @@ def cleared(cfg: DeadlockConfig, signals: DeadlockSignals) -> bool:
 
 
 def update(
-    cfg: DeadlockConfig, state: DeadlockState, signals: DeadlockSignals, dt: float
+    cfg: DeadlockConfig,
+    state: DeadlockState,
+    signals: DeadlockSignals,
+    dt: float,
+    turn: int = 1,
 ) -> tuple[bool, DeadlockState]:
     """Advance the detector by one step of length ``dt`` [s].
 
@@ -157,6 +164,8 @@ def update(
         state: Detector state before this step.
         signals: This step's speed, filter changes and target distance.
         dt: Control step [s].
+        turn: The side to turn to if the detector fires at this step (:func:`choose_turn`);
+            an active event keeps the side it fired with.
 
     Returns:
         ``(active, new_state)``: whether the resolver is active from the next step on.
@@ -164,7 +173,7 @@ def update(
     if not state.active:
         stall_time = state.stall_time + dt if stalled(cfg, signals) else 0.0
         if stall_time >= cfg.stall_window - _TIME_TOL:
-            return True, DeadlockState(active=True, events=state.events + 1)
+            return True, DeadlockState(active=True, events=state.events + 1, turn=turn)
         return False, replace(state, stall_time=stall_time)
     active_time = state.active_time + dt
     clear_time = state.clear_time + dt if cleared(cfg, signals) else 0.0
@@ -187,11 +196,13 @@ def resolver_step(
     bounds: tuple[Array, Array],
     target_distance: float,
     dt: float,
+    turn: int = 1,
 ) -> tuple[bool, DeadlockState]:
     """The call a controller makes once per step, after its safety filter.
 
     Use the returned flag at the *next* step: if it is true (and ``cfg.enabled``), pass
-    the nominal state through :func:`perturb_nominal` before computing the nominal input.
+    the nominal state through :func:`perturb_nominal` with ``new_state.turn`` before
+    computing the nominal input.
 
     Args:
         cfg: Detector and resolver settings.
@@ -204,6 +215,7 @@ def resolver_step(
             (``Unicycle.input_bounds(x, dt)``).
         target_distance: Distance to the (unperturbed) slot or, for a leader, the goal [m].
         dt: Control step [s].
+        turn: The side to turn to if the detector fires now (:func:`choose_turn`).
 
     Returns:
         ``(active, new_state)``.
@@ -215,23 +227,69 @@ def resolver_step(
         turn_change=float(turn_change),
         target_distance=float(target_distance),
     )
-    return update(cfg, state, signals, dt)
+    return update(cfg, state, signals, dt, turn)
 
 
-def rotation_clockwise(cfg: DeadlockConfig) -> Array:
-    """``R(-phi)``: the planar rotation by ``turn_angle`` to the right, shape ``(2, 2)``."""
-    c, s = np.cos(cfg.turn_angle), np.sin(cfg.turn_angle)
+def choose_turn(
+    cfg: DeadlockConfig,
+    x: Array,
+    x_hat: Array,
+    others: Array,
+    guide: Array | None,
+) -> int:
+    """The side a robot turns to when its detector fires: ``+1`` right, ``-1`` left.
+
+    Robot-robot conflicts keep one convention for everyone (right), so that neighbours do
+    not mirror each other into a new stalemate. A follower stalled by obstacles alone
+    (``follow_sources``, no other robot's centre within ``crowd_radius``) turns towards
+    the side of ``guide``, the robots it follows: they got past, so their side is open
+    (a follower pushed along a wall away from a doorway turns back towards it).
+
+    Args:
+        cfg: ``follow_sources`` and ``crowd_radius``.
+        x: Own state ``[px, py, theta, v]``, shape ``(4,)``.
+        x_hat: Unperturbed nominal state, shape ``(4,)`` (``x_hat[0]`` of a horizon).
+        others: Perceived robots' states, shape ``(q, 4)`` (positions used).
+        guide: Mean position of the robots it follows, shape ``(2,)``; ``None`` for a
+            leader or a robot outside any formation.
+
+    Returns:
+        ``+1`` (clockwise) or ``-1`` (counter-clockwise); ``+1`` when the guide lies on
+        the line to the nominal.
+    """
+    if not cfg.follow_sources or guide is None:
+        return 1
+    p = np.asarray(x, dtype=float)[:2]
+    others = np.asarray(others, dtype=float).reshape(-1, 4)
+    if others.size and np.min(np.hypot(*(others[:, :2] - p).T)) < cfg.crowd_radius:
+        return 1
+    to_nominal = np.asarray(x_hat, dtype=float)[:2] - p
+    to_guide = np.asarray(guide, dtype=float) - p
+    cross = to_nominal[0] * to_guide[1] - to_nominal[1] * to_guide[0]
+    return -1 if cross > 0 else 1
+
+
+def _check_turn(turn: int) -> None:
+    if turn not in (1, -1):
+        raise ValueError(f"turn must be +1 (clockwise) or -1 (counter-clockwise), got {turn}")
+
+
+def rotation_clockwise(cfg: DeadlockConfig, turn: int = 1) -> Array:
+    """``R(-turn * phi)``: the planar rotation by ``turn_angle`` to the right (``turn =
+    +1``) or to the left (``-1``), shape ``(2, 2)``."""
+    _check_turn(turn)
+    c, s = np.cos(cfg.turn_angle), turn * np.sin(cfg.turn_angle)
     return np.array([[c, s], [-s, c]])
 
 
-def transformation(cfg: DeadlockConfig) -> Array:
-    """The paper's ``T = blockdiag(R(-phi), 1, 1)``, shape ``(4, 4)``."""
+def transformation(cfg: DeadlockConfig, turn: int = 1) -> Array:
+    """The paper's ``T = blockdiag(R(-turn * phi), 1, 1)``, shape ``(4, 4)``."""
     T = np.eye(4)
-    T[:2, :2] = rotation_clockwise(cfg)
+    T[:2, :2] = rotation_clockwise(cfg, turn)
     return T
 
 
-def perturb_nominal(cfg: DeadlockConfig, x: Array, x_hat: Array) -> Array:
+def perturb_nominal(cfg: DeadlockConfig, x: Array, x_hat: Array, turn: int = 1) -> Array:
     """Paper eq. (x_tilde): ``x_tilde = T (x_hat - x) + x`` (module docstring).
 
     Args:
@@ -239,6 +297,8 @@ def perturb_nominal(cfg: DeadlockConfig, x: Array, x_hat: Array) -> Array:
         x: The robot's current state, shape ``(4,)`` (or broadcastable to ``x_hat``).
         x_hat: Nominal state ``(4,)`` or a nominal trajectory ``(..., 4)``, e.g. the
             MPC's ``(H + 1, 4)``; every row is rotated about the same current position.
+        turn: ``+1`` turns to the right (clockwise, the default), ``-1`` to the left
+            (``DeadlockState.turn``, :func:`choose_turn`).
 
     Returns:
         ``x_tilde`` of the shape of ``x_hat``, heading wrapped to (-pi, pi].
@@ -251,13 +311,13 @@ def perturb_nominal(cfg: DeadlockConfig, x: Array, x_hat: Array) -> Array:
         )
     x = np.broadcast_to(x, x_hat.shape)
     out = x_hat.copy()
-    out[..., :2] = x[..., :2] + (x_hat[..., :2] - x[..., :2]) @ rotation_clockwise(cfg).T
+    out[..., :2] = x[..., :2] + (x_hat[..., :2] - x[..., :2]) @ rotation_clockwise(cfg, turn).T
     if cfg.rotate_heading:
-        out[..., 2] = wrap_angle(x_hat[..., 2] - cfg.turn_angle)
+        out[..., 2] = wrap_angle(x_hat[..., 2] - turn * cfg.turn_angle)
     return out
 
 
-def perturb_velocity(cfg: DeadlockConfig, velocity: Array) -> Array:
+def perturb_velocity(cfg: DeadlockConfig, velocity: Array, turn: int = 1) -> Array:
     """The nominal planar velocity under the same rotation, ``R(-phi) p_hat_dot``.
 
     This is the time derivative of ``p_tilde`` with the pivot ``x`` held over the step (as
@@ -267,11 +327,12 @@ def perturb_velocity(cfg: DeadlockConfig, velocity: Array) -> Array:
     Args:
         cfg: ``turn_angle``.
         velocity: Planar velocities, shape ``(..., 2)`` [m/s].
+        turn: ``+1`` to the right, ``-1`` to the left (as :func:`perturb_nominal`).
 
     Returns:
         Rotated velocities, shape ``(..., 2)`` [m/s].
     """
-    return np.asarray(velocity, dtype=float) @ rotation_clockwise(cfg).T
+    return np.asarray(velocity, dtype=float) @ rotation_clockwise(cfg, turn).T
 
 
 def replay(
@@ -335,6 +396,7 @@ __all__ = [
     "DeadlockSignals",
     "DeadlockState",
     "activations",
+    "choose_turn",
     "cleared",
     "filter_change",
     "intervenes",

@@ -119,6 +119,15 @@ class Observation:
     frame_plan: Array | None = None
 
 
+def guide(spec: RobotSpec, obs: Observation) -> Array | None:
+    """Mean position of the robots a follower follows (its sources), shape ``(2,)`` [m];
+    ``None`` for a leader or a robot outside any formation (the deadlock resolver's turn,
+    :func:`formula_mpc.deadlock.choose_turn`)."""
+    if spec.role == "leader" or not spec.sources or len(obs.source_states) == 0:
+        return None
+    return np.mean(np.asarray(obs.source_states, dtype=float)[:, :2], axis=0)
+
+
 @dataclass(frozen=True)
 class StepInfo:
     """Diagnostics of one ``act`` call.

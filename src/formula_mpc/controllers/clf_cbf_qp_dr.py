@@ -41,10 +41,17 @@ from formula_mpc.controllers.base import (
     RobotSpec,
     StepInfo,
     check_param_groups,
+    guide,
     target_distance,
 )
 from formula_mpc.controllers.clf_cbf_qp import clf_input, nominal_target
-from formula_mpc.deadlock import DeadlockState, perturb_nominal, perturb_velocity, resolver_step
+from formula_mpc.deadlock import (
+    DeadlockState,
+    choose_turn,
+    perturb_nominal,
+    perturb_velocity,
+    resolver_step,
+)
 from formula_mpc.dynamics import Unicycle
 from formula_mpc.safety_filter import SafetyFilter
 
@@ -83,8 +90,8 @@ class ClfCbfQpDr:
         resolving = self.deadlock.enabled and state.deadlock.active
         x_ref, v_ref = x_hat, p_hat_dot
         if resolving:
-            x_ref = perturb_nominal(self.deadlock, obs.state, x_hat)
-            v_ref = perturb_velocity(self.deadlock, p_hat_dot)
+            x_ref = perturb_nominal(self.deadlock, obs.state, x_hat, state.deadlock.turn)
+            v_ref = perturb_velocity(self.deadlock, p_hat_dot, state.deadlock.turn)
         u_nominal, V, delta = clf_input(obs.state, x_ref, v_ref, self.robot, self.clf)
         dynamics = Unicycle(self.robot)
         barrier = DistanceBarrier(
@@ -103,6 +110,7 @@ class ClfCbfQpDr:
             bounds=dynamics.input_bounds(obs.state, self.sim.dt),
             target_distance=target_distance(state.spec, obs.state, x_hat),
             dt=self.sim.dt,
+            turn=choose_turn(self.deadlock, obs.state, x_hat, obs.others, guide(state.spec, obs)),
         )
         extra = {
             "clf_value": V,

@@ -7,7 +7,8 @@ Each step, for each robot, from local information only:
    (:func:`formula_mpc.controllers.mpc_clf.horizon_reference`);
 2. while the deadlock resolver is active, every nominal state of the horizon is replaced by
    ``x_tilde = T (x_hat - x) + x`` (:func:`formula_mpc.deadlock.perturb_nominal`,
-   paper eq. x_tilde);
+   paper eq. x_tilde), turning right, or towards the robots it follows for a follower
+   stalled by obstacles alone (:func:`formula_mpc.deadlock.choose_turn`);
 3. the MPC-CLF (paper eq. 3) gives ``u_hat`` and the plan to broadcast;
 4. the safety filter projects ``u_hat`` onto the second-order barrier rows of the learned
    barrier for every perceived obstacle and robot (paper IV-C, made sound for the
@@ -45,10 +46,11 @@ from formula_mpc.controllers.base import (
     RobotSpec,
     StepInfo,
     check_param_groups,
+    guide,
     target_distance,
 )
 from formula_mpc.controllers.mpc_clf import horizon_reference
-from formula_mpc.deadlock import DeadlockState, perturb_nominal, resolver_step
+from formula_mpc.deadlock import DeadlockState, choose_turn, perturb_nominal, resolver_step
 from formula_mpc.dynamics import Unicycle
 from formula_mpc.mpc import HorizonSolver, WarmStart, make_solver, solve_clf
 from formula_mpc.safety_filter import SafetyFilter
@@ -90,7 +92,10 @@ class Formula:
         dynamics = Unicycle(self.robot)
         x_hat = horizon_reference(state.spec, obs, self.mpc.horizon_steps, dt, self.leader)
         resolving = self.deadlock.enabled and state.deadlock.active
-        x_ref = perturb_nominal(self.deadlock, obs.state, x_hat) if resolving else x_hat
+        if resolving:
+            x_ref = perturb_nominal(self.deadlock, obs.state, x_hat, state.deadlock.turn)
+        else:
+            x_ref = x_hat
         sol = solve_clf(self.solver, obs.state, x_ref, self.robot, self.mpc, dt, state.warm)
         safety_filter = SafetyFilter(self.barrier, dynamics, self.safety, dt)
         result = safety_filter.certify(
@@ -105,6 +110,9 @@ class Formula:
             bounds=dynamics.input_bounds(obs.state, dt),
             target_distance=target_distance(state.spec, obs.state, x_hat[0]),
             dt=dt,
+            turn=choose_turn(
+                self.deadlock, obs.state, x_hat[0], obs.others, guide(state.spec, obs)
+            ),
         )
         extra = {
             **sol.summary(),

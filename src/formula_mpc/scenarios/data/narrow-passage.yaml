@@ -5,9 +5,12 @@
 # 2 (R + s + margin) = 0.34 m, two abreast 0.61 m, so the followers must compress and pass
 # one after the other. The wall ends 0.2 m beyond the workspace's long walls, so going
 # round it means leaving the workspace (counted in workspace_exits, and not a success).
+# The leader's unobstructed trip takes 20 s; the time limit is three times that, because the
+# follower that yields at the doorway has to back off along the wall and come back.
 name: narrow-passage
 description: "Leader and 2 followers pass a wall through one gap 0.5 m wide."
 workspace: {x_min: 0.0, x_max: 8.0, y_min: 0.0, y_max: 4.5}
+duration: 60.0
 robots:
   - {name: L, role: leader, start: [1.0, 2.25, 0.0], goal: [7.0, 2.25]}
   - {name: F1, role: follower, slot: [-0.5, 0.5], hears_leader: true, neighbors: [F2]}
