@@ -160,8 +160,13 @@ def test_deadlock_table_shows_the_resolver_metrics_that_exist() -> None:
     base = {"scenario": "intersection", "group": "deadlock", "seed": 0, "status": "ok",
             "goal_reached": True, "min_distance": 0.1, "collisions": 0}  # fmt: skip
     rows = [
-        {**base, "method": "formula", "success": True, "time_to_goal_s": 12.5},
-        {**base, "method": "formula-no-deadlock", "success": False, "time_to_goal_s": None},
+        {**base, "method": "formula", "success": True, "time_to_goal_s": [12.5, 11.0, 9.0, 8.0]},
+        {
+            **base,
+            "method": "formula-no-deadlock",
+            "success": False,
+            "time_to_goal_s": [12.0, None, 9.0, 8.0],
+        },
     ]
     preset = Preset(
         name="d",
@@ -174,8 +179,9 @@ def test_deadlock_table_shows_the_resolver_metrics_that_exist() -> None:
     assert text is not None
     assert "| Success |" in text and "| Time to goal [s] |" in text
     assert "Deadlock events" not in text  # no run reports it
-    assert "| intersection | formula | 1 | 1 of 1 | 1 of 1 | 12.50 (n=1) |" in text
-    assert "| intersection | formula-no-deadlock | 1 | 0 of 1 | 1 of 1 | n/a |" in text
+    # Time to goal: when the last robot arrived; unobstructed: 4 m at 0.3 m/s.
+    assert "| intersection | formula | 1 | 1 of 1 | 1 of 1 | 12.50 (n=1) | 13.3 |" in text
+    assert "| intersection | formula-no-deadlock | 1 | 0 of 1 | 1 of 1 | n/a | 13.3 |" in text
     assert render_deadlock_table(rows[:0], preset) is None
 
 

@@ -9,9 +9,11 @@ half-width (Student t, ``n - 1`` degrees of freedom; :func:`~.results.mean_ci`) 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
+from formula_mpc.config import LeaderConfig
 from formula_mpc.experiments.presets import MethodSpec, Preset
 from formula_mpc.experiments.results import cell_rows, mean_ci, median, total, values
 from formula_mpc.scenarios import ScenarioError, read_scenario
@@ -214,12 +216,37 @@ DEADLOCK_COLUMNS = (
     ("success", "Success", 0),
     ("goal_reached", "Goal reached", 0),
     ("time_to_goal_s", "Time to goal [s]", 2),
+    ("unobstructed_s", "Unobstructed [s]", 1),
     ("deadlock_events", "Deadlock events", 2),
     ("time_in_deadlock_s", "Time in deadlock [s]", 2),
     ("min_distance", "Min. distance [m]", 3),
     ("collisions", "Collisions [states]", 2),
 )
 """Metric key, header and digits of the deadlock table; absent metrics are left out."""
+
+
+def mission_time(row: dict[str, Any]) -> float | None:
+    """When the last robot of a run arrived, from its ``time_to_goal_s`` list [s];
+    ``None`` if one never did (or the run has no such metric)."""
+    times = row.get("time_to_goal_s")
+    if isinstance(times, int | float):
+        return float(times)
+    if not isinstance(times, list) or not times or any(t is None for t in times):
+        return None
+    return float(max(times))
+
+
+def unobstructed_time(scenario: str) -> float | None:
+    """The mission's unobstructed straight-line time: the longest start-goal distance of a
+    robot with a goal over the leaders' default cruise speed (``LeaderConfig``) [s];
+    ``None`` for an unreadable scenario or one without goals."""
+    try:
+        robots = read_scenario(scenario).robots
+    except ScenarioError:
+        return None
+    speed = LeaderConfig().cruise_speed
+    lengths = [math.dist(r.start[:2], r.goal) for r in robots if r.start is not None and r.goal]
+    return max(lengths) / speed if lengths else None
 
 
 def render_deadlock_table(
@@ -230,13 +257,19 @@ def render_deadlock_table(
     Columns are the deadlock metrics that at least one run reports (``success``,
     ``time_to_goal_s``, ``deadlock_events``, ``time_in_deadlock_s`` come from the
     resolver's metrics; ``goal_reached``, ``min_distance`` and ``collisions`` always
-    exist). Success and goal reached are counts of runs; every other cell is a mean ±
-    95% CI half-width, time to goal over the runs that succeeded.
+    exist), and the unobstructed straight-line time (:func:`unobstructed_time`). Success
+    and goal reached are counts of runs; every other cell is a mean ± 95% CI half-width;
+    time to goal is when the last robot arrived (:func:`mission_time`), over the runs
+    that succeeded.
     """
     mine = [r for r in rows if r.get("group") == "deadlock"]
     if not mine:
         return None
-    present = [c for c in DEADLOCK_COLUMNS if any(r.get(c[0]) is not None for r in mine)]
+    present = [
+        c
+        for c in DEADLOCK_COLUMNS
+        if c[0] == "unobstructed_s" or any(r.get(c[0]) is not None for r in mine)
+    ]
     header = ["Scenario", "Method", "n", *(title for _, title, _ in present)]
     lines = [
         "# Deadlock scenarios",
@@ -264,10 +297,16 @@ def render_deadlock_table(
                     hits = sum(1 for r in ok if r.get(key))
                     row.append(f"{hits} of {len(ok)}")
                     continue
-                sample = ok
+                if key == "unobstructed_s":
+                    straight = unobstructed_time(scenario)
+                    row.append("n/a" if straight is None else f"{straight:.{digits}f}")
+                    continue
                 if key == "time_to_goal_s":
-                    sample = [r for r in ok if r.get("success", r.get("goal_reached"))]
-                row.append(mean_ci(values(sample, key)).format(digits))
+                    arrived = [r for r in ok if r.get("success", r.get("goal_reached"))]
+                    times = [mission_time(r) for r in arrived]
+                    row.append(mean_ci(times).format(digits))
+                    continue
+                row.append(mean_ci(values(ok, key)).format(digits))
             lines.append(_md_row(row))
     return "\n".join(lines) + "\n"
 
