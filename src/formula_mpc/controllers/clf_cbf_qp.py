@@ -21,7 +21,7 @@ unfiltered formation controller, used to show that the scenarios are not trivial
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -141,6 +141,8 @@ class ClfCbfQp:
     leader: LeaderConfig
     safety: BarrierFilterConfig | None
     name: str = "clf-cbf-qp"
+    safety_filter: SafetyFilter | None = field(default=None, compare=False, repr=False)
+    """The analytic-barrier filter built from ``safety`` (:func:`analytic_filter`)."""
 
     def init(self, spec: RobotSpec) -> ClfState:
         """Initial state: remember the spec."""
@@ -150,16 +152,11 @@ class ClfCbfQp:
         """Nominal CLF input, then the analytic CBF filter."""
         x_hat, p_hat_dot = nominal_target(state.spec, obs, self.leader)
         u_nominal, V, delta = clf_input(obs.state, x_hat, p_hat_dot, self.robot, self.clf)
-        dynamics = Unicycle(self.robot)
         extra = {"clf_value": V, "clf_slack": delta}
-        if self.safety is None:
-            u = dynamics.saturate(obs.state, u_nominal, self.sim.dt)
+        if self.safety_filter is None:
+            u = Unicycle(self.robot).saturate(obs.state, u_nominal, self.sim.dt)
             return u, state, StepInfo(u_nominal=u_nominal, extra=extra)
-        barrier = DistanceBarrier(
-            robot_radius=self.robot.radius,
-            clearance=self.sim.safety_distance + self.safety.margin,
-        )
-        result = SafetyFilter(barrier, dynamics, self.safety, self.sim.dt).certify(
+        result = self.safety_filter.certify(
             obs.state, u_nominal, obs.obstacles, obs.others, obs.others_radius
         )
         extra["filter_violation"] = result.max_violation
@@ -177,16 +174,29 @@ class ClfCbfQp:
         return out
 
 
+def analytic_filter(
+    robot: RobotParams, sim: SimConfig, safety: BarrierFilterConfig
+) -> SafetyFilter:
+    """The baseline's filter: the analytic distance barrier keeping ``safety_distance +
+    margin`` of clearance, in the second-order CBF filter (:mod:`formula_mpc.safety_filter`)."""
+    barrier = DistanceBarrier(
+        robot_radius=robot.radius, clearance=sim.safety_distance + safety.margin
+    )
+    return SafetyFilter(barrier, Unicycle(robot), safety, sim.dt)
+
+
 def _build(robot: RobotParams, sim: SimConfig, params: dict[str, Any], filtered: bool) -> ClfCbfQp:
     allowed = {"clf", "leader", "safety"} if filtered else {"clf", "leader"}
     check_param_groups(params, allowed)
+    safety = config_from_dict(BarrierFilterConfig, params.get("safety")) if filtered else None
     return ClfCbfQp(
         robot=robot,
         sim=sim,
         clf=config_from_dict(ClfConfig, params.get("clf")),
         leader=config_from_dict(LeaderConfig, params.get("leader")),
-        safety=config_from_dict(BarrierFilterConfig, params.get("safety")) if filtered else None,
+        safety=safety,
         name="clf-cbf-qp" if filtered else "clf",
+        safety_filter=None if safety is None else analytic_filter(robot, sim, safety),
     )
 
 

@@ -19,13 +19,12 @@ paper baseline.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from formula_mpc.barriers import DistanceBarrier
 from formula_mpc.config import (
     BarrierFilterConfig,
     ClfConfig,
@@ -44,7 +43,7 @@ from formula_mpc.controllers.base import (
     guide,
     target_distance,
 )
-from formula_mpc.controllers.clf_cbf_qp import clf_input, nominal_target
+from formula_mpc.controllers.clf_cbf_qp import analytic_filter, clf_input, nominal_target
 from formula_mpc.deadlock import (
     DeadlockState,
     choose_turn,
@@ -52,7 +51,6 @@ from formula_mpc.deadlock import (
     perturb_velocity,
     resolver_step,
 )
-from formula_mpc.dynamics import Unicycle
 from formula_mpc.safety_filter import SafetyFilter
 
 Array = NDArray[np.float64]
@@ -76,6 +74,7 @@ class ClfCbfQpDr:
     leader: LeaderConfig
     safety: BarrierFilterConfig
     deadlock: DeadlockConfig
+    safety_filter: SafetyFilter = field(compare=False, repr=False)
     name: str = "clf-cbf-qp-dr"
 
     def init(self, spec: RobotSpec) -> ResolvingState:
@@ -93,12 +92,7 @@ class ClfCbfQpDr:
             x_ref = perturb_nominal(self.deadlock, obs.state, x_hat, state.deadlock.turn)
             v_ref = perturb_velocity(self.deadlock, p_hat_dot, state.deadlock.turn)
         u_nominal, V, delta = clf_input(obs.state, x_ref, v_ref, self.robot, self.clf)
-        dynamics = Unicycle(self.robot)
-        barrier = DistanceBarrier(
-            robot_radius=self.robot.radius,
-            clearance=self.sim.safety_distance + self.safety.margin,
-        )
-        result = SafetyFilter(barrier, dynamics, self.safety, self.sim.dt).certify(
+        result = self.safety_filter.certify(
             obs.state, u_nominal, obs.obstacles, obs.others, obs.others_radius
         )
         _, detector = resolver_step(
@@ -107,7 +101,7 @@ class ClfCbfQpDr:
             speed=float(obs.state[3]),
             u_nominal=u_nominal,
             u_safe=result.u,
-            bounds=dynamics.input_bounds(obs.state, self.sim.dt),
+            bounds=self.safety_filter.dynamics.input_bounds(obs.state, self.sim.dt),
             target_distance=target_distance(state.spec, obs.state, x_hat),
             dt=self.sim.dt,
             turn=choose_turn(self.deadlock, obs.state, x_hat, obs.others, guide(state.spec, obs)),
@@ -140,11 +134,13 @@ def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> ClfCbfQ
     """
     allowed = {"clf", "leader", "safety", "deadlock"}
     check_param_groups(params, allowed)
+    safety = config_from_dict(BarrierFilterConfig, params.get("safety"))
     return ClfCbfQpDr(
         robot=robot,
         sim=sim,
         clf=config_from_dict(ClfConfig, params.get("clf")),
         leader=config_from_dict(LeaderConfig, params.get("leader")),
-        safety=config_from_dict(BarrierFilterConfig, params.get("safety")),
+        safety=safety,
         deadlock=config_from_dict(DeadlockConfig, params.get("deadlock")),
+        safety_filter=analytic_filter(robot, sim, safety),
     )

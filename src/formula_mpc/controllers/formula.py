@@ -80,6 +80,7 @@ class Formula:
     barrier_choice: BarrierChoice
     barrier: Barrier = field(compare=False, repr=False)
     solver: HorizonSolver = field(compare=False, repr=False)
+    safety_filter: SafetyFilter = field(compare=False, repr=False)
     name: str = "formula"
 
     def init(self, spec: RobotSpec) -> FormulaState:
@@ -89,7 +90,6 @@ class Formula:
     def act(self, obs: Observation, state: FormulaState) -> tuple[Array, FormulaState, StepInfo]:
         """One FORMULA step (module docstring)."""
         dt = self.sim.dt
-        dynamics = Unicycle(self.robot)
         x_hat = horizon_reference(state.spec, obs, self.mpc.horizon_steps, dt, self.leader)
         resolving = self.deadlock.enabled and state.deadlock.active
         if resolving:
@@ -97,8 +97,7 @@ class Formula:
         else:
             x_ref = x_hat
         sol = solve_clf(self.solver, obs.state, x_ref, self.robot, self.mpc, dt, state.warm)
-        safety_filter = SafetyFilter(self.barrier, dynamics, self.safety, dt)
-        result = safety_filter.certify(
+        result = self.safety_filter.certify(
             obs.state, sol.u, obs.obstacles, obs.others, obs.others_radius
         )
         _, detector = resolver_step(
@@ -107,7 +106,7 @@ class Formula:
             speed=float(obs.state[3]),
             u_nominal=sol.u,
             u_safe=result.u,
-            bounds=dynamics.input_bounds(obs.state, dt),
+            bounds=self.safety_filter.dynamics.input_bounds(obs.state, dt),
             target_distance=target_distance(state.spec, obs.state, x_hat[0]),
             dt=dt,
             turn=choose_turn(
@@ -119,9 +118,7 @@ class Formula:
             "filter_violation": result.max_violation,
             "resolver_active": float(resolving),
         }
-        info = StepInfo(
-            u_nominal=sol.u, filter_status=result.status, plan=sol.states, extra=extra
-        )
+        info = StepInfo(u_nominal=sol.u, filter_status=result.status, plan=sol.states, extra=extra)
         new_state = FormulaState(spec=state.spec, warm=sol.warm_start, deadlock=detector)
         return result.u, new_state, info
 
@@ -136,8 +133,9 @@ class Formula:
         }
 
 
-def make_barrier(choice: BarrierChoice, robot: RobotParams, sim: SimConfig,
-                 safety: BarrierFilterConfig) -> Barrier:
+def make_barrier(
+    choice: BarrierChoice, robot: RobotParams, sim: SimConfig, safety: BarrierFilterConfig
+) -> Barrier:
     """The barrier FORMULA filters with: the learned one (default) or the analytic one.
 
     Raises:
@@ -172,6 +170,7 @@ def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> Formula
     mpc = config_from_dict(MPCConfig, params.get("mpc"), base=MPCConfig.formula())
     safety = config_from_dict(BarrierFilterConfig, params.get("safety"))
     choice = config_from_dict(BarrierChoice, params.get("barrier"))
+    barrier = make_barrier(choice, robot, sim, safety)
     return Formula(
         robot=robot,
         sim=sim,
@@ -180,6 +179,7 @@ def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> Formula
         safety=safety,
         deadlock=config_from_dict(DeadlockConfig, params.get("deadlock")),
         barrier_choice=choice,
-        barrier=make_barrier(choice, robot, sim, safety),
+        barrier=barrier,
         solver=make_solver(mpc),
+        safety_filter=SafetyFilter(barrier, Unicycle(robot), safety, sim.dt),
     )
