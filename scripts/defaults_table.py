@@ -44,9 +44,12 @@ def main() -> int:
     classes = [
         obj
         for _, obj in inspect.getmembers(config, inspect.isclass)
-        if dataclasses.is_dataclass(obj) and obj.__module__ == config.__name__
+        if dataclasses.is_dataclass(obj) and obj.__module__.startswith(f"{config.__name__}.")
     ]
-    classes.sort(key=lambda c: inspect.getsourcelines(c)[1])
+    modules = ["core", "mpc", "training", "deadlock"]  # the order of the old single module
+    classes.sort(
+        key=lambda c: (modules.index(c.__module__.rsplit(".", 1)[1]), inspect.getsourcelines(c)[1])
+    )
     for cls in classes:
         doc = (inspect.getdoc(cls) or "").splitlines()[0]
         lines += [f"## `{cls.__name__}`", "", doc, ""]

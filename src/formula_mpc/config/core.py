@@ -1,0 +1,165 @@
+"""Robot, simulation, leader, safety-filter and baseline settings, and the dict helpers."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class RobotParams:
+    """Geometry and actuation limits of one unicycle robot (SPEC part 1)."""
+
+    radius: float = 0.1
+    """Footprint radius [m]."""
+    v_min: float = 0.0
+    """Lowest forward speed; 0 means the robot does not reverse [m/s]."""
+    v_max: float = 0.5
+    """Highest forward speed [m/s]."""
+    a_min: float = -1.0
+    """Strongest braking acceleration [m/s^2]."""
+    a_max: float = 1.0
+    """Strongest forward acceleration [m/s^2]."""
+    omega_min: float = -2.0
+    """Fastest clockwise turn rate [rad/s]."""
+    omega_max: float = 2.0
+    """Fastest counter-clockwise turn rate [rad/s]."""
+
+    def __post_init__(self) -> None:
+        if not self.radius > 0:
+            raise ValueError(f"radius must be positive, got {self.radius}")
+        for lo, hi in (("v_min", "v_max"), ("a_min", "a_max"), ("omega_min", "omega_max")):
+            if not getattr(self, lo) < getattr(self, hi):
+                raise ValueError(f"{lo} must be below {hi}")
+        if not self.a_min < 0 < self.a_max:
+            raise ValueError("a_min < 0 < a_max is required (the robot must be able to brake)")
+        if not self.omega_min < 0 < self.omega_max:
+            raise ValueError("omega_min < 0 < omega_max is required")
+        if not self.v_min <= 0 < self.v_max:
+            raise ValueError("v_min <= 0 < v_max is required (the robot must be able to stop)")
+
+
+@dataclass(frozen=True)
+class BarrierFilterConfig:
+    """Safety filter: second-order (exponential) CBF rows in a small QP (SPEC part 5).
+
+    For a position barrier h(p) the filter enforces
+    ``h_ddot + (alpha1 + alpha2) h_dot + alpha1 alpha2 h >= 0``, which keeps
+    ``psi1 = h_dot + alpha1 h >= 0`` and so ``h >= 0`` forward invariant.
+    """
+
+    alpha1: float = 2.0
+    """Rate of the first barrier layer, psi1 = h_dot + alpha1 h [1/s]."""
+    alpha2: float = 4.0
+    """Rate of the second barrier layer [1/s]."""
+    margin: float = 0.02
+    """Extra clearance the filter keeps beyond the safety distance s, absorbing the
+    error of applying a continuous-time condition with a zero-order hold [m]."""
+    slack_weight: float = 1.0e4
+    """Penalty on each barrier row's slack when the hard QP is infeasible [1]."""
+    input_weight_omega: float = 0.001
+    """Weight of the turn-rate deviation relative to the acceleration deviation in
+    ``||u - u_ref||^2``; much cheaper than braking, so the filter steers around an
+    obstacle while the robot still has speed to turn with, instead of stopping [m^2/s^2]."""
+
+
+@dataclass(frozen=True)
+class BarrierChoice:
+    """Which position barrier FORMULA's safety filter uses."""
+
+    kind: str = "neural"
+    """``"neural"`` (the learned barrier, paper III-B) or ``"analytic"`` (ablation)."""
+    weights: str | None = None
+    """Weights file of the neural barrier; ``None`` is the shipped default."""
+
+
+@dataclass(frozen=True)
+class ClfConfig:
+    """CLF formation controller of the CLF+CBF-QP baseline (paper IV-B iii)."""
+
+    position_gain: float = 1.0
+    """Desired planar velocity = slot velocity + position_gain * position error [1/s]."""
+    heading_weight: float = 1.0
+    """Weight of the squared heading error in V relative to the squared speed error
+    [m^2/s^2/rad^2]."""
+    beta: float = 4.0
+    """Exponential decrease rate of V in the CLF condition V_dot + beta V <= delta [1/s]."""
+    slack_weight: float = 10.0
+    """Penalty on the CLF slack delta relative to ||u||^2 [1]."""
+    omega_weight: float = 0.1
+    """Weight of omega^2 relative to a^2 in the CLF-QP cost [m^2/s^2]."""
+    turnaround_distance: float = 0.3
+    """A robot less than this far past its slot stops instead of turning around [m]."""
+    min_planar_speed: float = 0.05
+    """Below this desired planar speed the desired heading blends into the nominal heading [m/s]."""
+
+
+@dataclass(frozen=True)
+class APFConfig:
+    """Artificial potential field baseline (paper IV-B i); no safety filter."""
+
+    influence_distance: float = 0.5
+    """Obstacles and robots repel only when their clearance beyond s is below this [m]."""
+    repulsion_gain: float = 0.05
+    """Repulsive velocity = gain (1/rho - 1/rho_0) away from the circle, rho the clearance
+    beyond s [m^2/s]."""
+    min_clearance: float = 1e-3
+    """Clearance used in place of smaller (or negative) ones, keeping the field finite [m]."""
+
+
+@dataclass(frozen=True)
+class LeaderConfig:
+    """Reference the leader tracks: a carrot on its straight path from start to goal."""
+
+    cruise_speed: float = 0.3
+    """Speed of the leader's reference along its path [m/s]."""
+    lookahead: float = 0.4
+    """Distance of the carrot ahead of the leader's projection onto its path [m]."""
+    slow_radius: float = 0.6
+    """The reference speed ramps down linearly inside this distance to the goal [m]."""
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Simulation settings that every scenario can override."""
+
+    dt: float = 0.05
+    """Control and integration step [s]."""
+    duration: float = 40.0
+    """Simulated time [s]."""
+    goal_tolerance: float = 0.15
+    """A robot has reached its goal within this distance [m]."""
+    safety_distance: float = 0.05
+    """Minimum surface-to-surface clearance s between robots and obstacles [m]."""
+    sensing_radius: float = 1.5
+    """Obstacles and robots whose surface is within this distance are perceived [m]."""
+
+
+def config_to_dict(cfg: Any) -> dict[str, Any]:
+    """Return a dataclass config as a plain dict (for YAML output)."""
+    return asdict(cfg)
+
+
+def config_from_dict(cls: type[T], data: dict[str, Any] | None, base: T | None = None) -> T:
+    """Build a config dataclass from a dict, rejecting unknown keys with a clear message.
+
+    Args:
+        cls: The config class.
+        data: Field overrides.
+        base: A preset to override instead of the class defaults.
+
+    Raises:
+        ValueError: if ``data`` names a field that ``cls`` does not have.
+    """
+    data = dict(data or {})
+    known = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(
+            f"unknown {cls.__name__} field(s) {unknown}; known fields: {sorted(known)}"
+        )
+    if base is not None:
+        return replace(base, **data)  # type: ignore[type-var]
+    return cls(**data)
