@@ -100,8 +100,11 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     )
     table1 = result.paths.get("table1.md")
     if table1 is not None:
-        rows = [line for line in Path(table1).read_text().split("## ", 2)[0].splitlines()
-                if line.startswith("|")]
+        rows = [
+            line
+            for line in Path(table1).read_text().split("## ", 2)[0].splitlines()
+            if line.startswith("|")
+        ]
         print("\n".join(rows))
     tables = [str(p) for name, p in result.paths.items() if not name.startswith("figures/")]
     n_figures = sum(name.startswith("figures/") for name in result.paths)
@@ -124,8 +127,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
         config = replace(config, seed=args.seed)
     report = train(config, Path(args.out), progress=not args.quiet)
     validation = report.validation
-    print(f"wrote {report.weights} (sha256 {report.sha256[:16]}...), {report.sidecar}, "
-          f"{report.figure}")
+    print(
+        f"wrote {report.weights} (sha256 {report.sha256[:16]}...), {report.sidecar}, "
+        f"{report.figure}"
+    )
     print(json.dumps(validation, indent=2)[:2000])
     return 0
 
@@ -174,8 +179,11 @@ def build_parser() -> argparse.ArgumentParser:
     p_run.add_argument(
         "--params", default=None, help="JSON object of method parameter overrides by group"
     )
-    p_run.add_argument("--no-deadlock", action="store_true",
-                       help="run FORMULA without its deadlock resolver (ablation)")
+    p_run.add_argument(
+        "--no-deadlock",
+        action="store_true",
+        help="run FORMULA without its deadlock resolver (ablation)",
+    )
     p_run.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p_run.add_argument("--quiet", action="store_true", help="no progress bar")
     p_run.set_defaults(func=_cmd_run)
@@ -210,8 +218,12 @@ def build_parser() -> argparse.ArgumentParser:
         "train", help="train the neural CBF (two stages) and write weights + validation report"
     )
     p_train.add_argument("--out", default="weights", help="output folder")
-    p_train.add_argument("--preset", choices=("default", "small"), default="default",
-                         help="default: the shipped weights' config; small: a quick check")
+    p_train.add_argument(
+        "--preset",
+        choices=("default", "small"),
+        default="default",
+        help="default: the shipped weights' config; small: a quick check",
+    )
     p_train.add_argument("--seed", type=int, default=None, help="override the training seed")
     p_train.add_argument("--quiet", action="store_true", help="no progress bars")
     p_train.set_defaults(func=_cmd_train)

@@ -26,6 +26,8 @@ it never returns NaN and never leaves the box.
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 
 import daqp
@@ -33,7 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formula_mpc.barriers.base import Barrier
-from formula_mpc.config import BarrierFilterConfig
+from formula_mpc.config import BarrierFilterConfig, RobotParams
 from formula_mpc.controllers.base import FilterStatus
 from formula_mpc.dynamics import Unicycle
 
@@ -44,6 +46,8 @@ NEIGHBOUR_SHARE = 0.5
 
 _ROW_TOL = 1e-7  # accepted violation of a row by a QP answer, relative to the row scale
 _DAQP_OPTIMAL = (1, 2)  # daqp exit flags: optimal, optimal with soft constraints
+_sum = np.add.reduce  # ufunc reductions without the ndarray-method wrappers
+_min = np.minimum.reduce
 
 
 @dataclass(frozen=True)
@@ -90,14 +94,24 @@ def cbf_rows(
     Returns:
         ``A`` of shape ``(m, 2)`` and ``b`` of shape ``(m,)``.
     """
-    theta, v = state[2], state[3]
-    heading = np.array([np.cos(theta), np.sin(theta)])
-    normal = np.array([-np.sin(theta), np.cos(theta)])
-    rel_velocity = v * heading - other_velocity  # (m, 2)
-    h_dot = np.einsum("mi,mi->m", grad, rel_velocity)
-    curvature = np.einsum("mi,mij,mj->m", rel_velocity, hess, rel_velocity)
-    A = np.stack([grad @ heading, v * (grad @ normal)], axis=-1)
-    b = -share * (curvature + (alpha1 + alpha2) * h_dot + alpha1 * alpha2 * h)
+    theta, v = float(state[2]), float(state[3])
+    cos, sin = math.cos(theta), math.sin(theta)
+    # rel = v c - other_velocity, (m, 2); written element-wise, a few ufunc calls in all.
+    rel = np.negative(other_velocity)
+    rel += (v * cos, v * sin)
+    gx, gy = grad[:, 0], grad[:, 1]
+    rx, ry = rel[:, 0], rel[:, 1]
+    h_dot = gx * rx + gy * ry
+    # rel^T H rel, summed in einsum's order ((r_i H_ij) r_j over i, then j).
+    hr = hess @ rel[:, :, None]  # (m, 2, 1)
+    curvature = rx * hr[:, 0, 0] + ry * hr[:, 1, 0]
+    A = np.empty((len(h), 2))
+    np.add(gx * cos, gy * sin, out=A[:, 0])
+    np.multiply(gy * cos - gx * sin, v, out=A[:, 1])
+    b = (alpha1 + alpha2) * h_dot
+    b += curvature
+    b += (alpha1 * alpha2) * h
+    b *= -share
     return A, b
 
 
@@ -128,31 +142,50 @@ def project(
         ``(u, status, max_violation)`` with ``u`` always finite and inside the box.
     """
     braking = np.clip(np.array([lower[0], 0.0]), lower, upper)
-    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(b)) and np.all(np.isfinite(u_ref))):
+    # One sum: finite only if every entry is (NaN and inf propagate).
+    if not math.isfinite(_sum(A, axis=None) + _sum(b) + float(u_ref[0]) + float(u_ref[1])):
         return braking, FilterStatus.INFEASIBLE, float("inf")
-    u_box = np.clip(u_ref, lower, upper)
-    scale = 1.0 + np.abs(b) + np.abs(A).sum(axis=1)
-    if len(b) == 0 or np.all(A @ u_box - b >= -_ROW_TOL * scale):
-        status = FilterStatus.INACTIVE if np.allclose(u_box, u_ref) else FilterStatus.ACTIVE
-        return u_box, status, _violation(A, b, u_box)
+    u_box = np.minimum(np.maximum(u_ref, lower), upper)  # np.clip's result, without its wrapper
+    if len(b) == 0:
+        return u_box, _reference_status(u_box, u_ref), -np.inf
+    scale = np.abs(b)
+    scale += 1.0
+    scale += _sum(np.abs(A), axis=1)
+    scale *= -_ROW_TOL
+    residual = A @ u_box - b
+    if _min(residual - scale) >= 0.0:  # every row within its tolerance
+        return u_box, _reference_status(u_box, u_ref), float(-_min(residual))
     H = 2.0 * np.diag(weights)
     f = -2.0 * weights * u_ref
     blower = np.concatenate([lower, b])
     bupper = np.concatenate([upper, np.full(len(b), np.inf)])
     u, _, flag, _ = daqp.solve(H, f, A, bupper, blower)
     u = np.asarray(u, dtype=float)
-    if (
-        flag in _DAQP_OPTIMAL
-        and np.all(np.isfinite(u))
-        and np.all(A @ u - b >= -_ROW_TOL * scale)
-        and np.all(u >= lower - 1e-9)
-        and np.all(u <= upper + 1e-9)
-    ):
-        return np.clip(u, lower, upper), FilterStatus.ACTIVE, _violation(A, b, u)
+    if flag in _DAQP_OPTIMAL and math.isfinite(float(u[0]) + float(u[1])):
+        residual = A @ u - b
+        if (
+            _min(residual - scale) >= 0.0
+            and float(u[0]) >= float(lower[0]) - 1e-9
+            and float(u[1]) >= float(lower[1]) - 1e-9
+            and float(u[0]) <= float(upper[0]) + 1e-9
+            and float(u[1]) <= float(upper[1]) + 1e-9
+        ):
+            return np.clip(u, lower, upper), FilterStatus.ACTIVE, float(-_min(residual))
     u = _project_with_slack(u_ref, A, b, lower, upper, weights, slack_weight)
     if u is None:
         return braking, FilterStatus.INFEASIBLE, _violation(A, b, braking)
     return u, FilterStatus.INFEASIBLE, _violation(A, b, u)
+
+
+def _reference_status(u_box: Array, u_ref: Array) -> FilterStatus:
+    """``INACTIVE`` where ``u_box`` is ``np.allclose`` to ``u_ref``, else ``ACTIVE``.
+
+    ``np.allclose``'s test with its default tolerances, on the two floats.
+    """
+    for got, want in ((float(u_box[0]), float(u_ref[0])), (float(u_box[1]), float(u_ref[1]))):
+        if not abs(got - want) <= 1e-8 + 1e-5 * abs(want):  # np.allclose's default tolerances
+            return FilterStatus.ACTIVE
+    return FilterStatus.INACTIVE
 
 
 def _project_with_slack(
@@ -181,6 +214,24 @@ def _violation(A: Array, b: Array, u: Array) -> float:
     return float(np.max(b - A @ u)) if len(b) else -np.inf
 
 
+def input_box(state: Array, robot: RobotParams, dt: float) -> tuple[Array, Array]:
+    """``Unicycle(robot).input_bounds(state, dt)`` for one state, in Python floats.
+
+    The same arithmetic (``solution.saturate`` does the same), at a fraction of the
+    cost; a non-finite speed or step goes through ``Unicycle.input_bounds`` itself.
+
+    Returns:
+        ``(lower, upper)``, each of shape ``(2,)`` [m/s^2, rad/s].
+    """
+    v = float(state[3])
+    if not (math.isfinite(v) and dt > 0):
+        return Unicycle(robot).input_bounds(state, dt)
+    a_lo = min(max(robot.a_min, (robot.v_min - v) / dt), robot.a_max)
+    a_hi = min(robot.a_max, (robot.v_max - v) / dt)
+    a_hi = max(a_hi, max(a_lo, robot.a_min))
+    return np.array((a_lo, float(robot.omega_min))), np.array((a_hi, float(robot.omega_max)))
+
+
 @dataclass(frozen=True)
 class SafetyFilter:
     """Certifies one robot's input against the circles it perceives.
@@ -200,20 +251,30 @@ class SafetyFilter:
     def rows(
         self, state: Array, obstacles: Array, others: Array, others_radius: Array
     ) -> tuple[Array, Array]:
-        """Barrier rows for obstacles ``(m, 3)`` and robots ``(q, 4)`` of radii ``(q,)``."""
+        """Barrier rows for obstacles ``(m, 3)`` and robots ``(q, 4)`` of radii ``(q,)``.
+
+        Returns:
+            ``A`` of shape ``(m + q, 2)`` and ``b`` of shape ``(m + q,)``: obstacles
+            first, then robots (see :func:`cbf_rows`).
+        """
         obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
         others = np.asarray(others, dtype=float).reshape(-1, 4)
-        robot_circles = np.column_stack([others[:, :2], np.asarray(others_radius, dtype=float)])
-        circles = np.vstack([obstacles, robot_circles])
-        if len(circles) == 0:
+        m, count = len(obstacles), len(obstacles) + len(others)
+        if count == 0:
             return np.zeros((0, 2)), np.zeros(0)
-        values = self.barrier.evaluate(np.broadcast_to(state[:2], (len(circles), 2)), circles)
-        other_velocity = np.zeros((len(circles), 2))
-        other_velocity[len(obstacles) :] = others[:, 3:4] * np.column_stack(
-            [np.cos(others[:, 2]), np.sin(others[:, 2])]
-        )
-        share = np.ones(len(circles))
-        share[len(obstacles) :] = NEIGHBOUR_SHARE
+        # circles: obstacles, then the robots as circles of their radii; written in place.
+        circles = np.empty((count, 3))
+        circles[:m] = obstacles
+        circles[m:, :2] = others[:, :2]
+        circles[m:, 2] = others_radius
+        values = self.barrier.evaluate(np.broadcast_to(state[:2], (count, 2)), circles)
+        other_velocity = np.zeros((count, 2))
+        if count > m:
+            np.cos(others[:, 2], out=other_velocity[m:, 0])
+            np.sin(others[:, 2], out=other_velocity[m:, 1])
+            other_velocity[m:] *= others[:, 3:4]
+        share = np.ones(count)
+        share[m:] = NEIGHBOUR_SHARE
         return cbf_rows(
             state,
             values.h,
@@ -247,9 +308,21 @@ class SafetyFilter:
         """
         state = np.asarray(state, dtype=float)
         A, b = self.rows(state, obstacles, others, others_radius)
-        lower, upper = self.dynamics.input_bounds(state, self.dt)
-        weights = np.array([1.0, self.config.input_weight_omega])
+        lower, upper = input_box(state, self.dynamics.params, self.dt)
         u, status, violation = project(
-            np.asarray(u_ref, dtype=float), A, b, lower, upper, weights, self.config.slack_weight
+            np.asarray(u_ref, dtype=float),
+            A,
+            b,
+            lower,
+            upper,
+            self._weights,
+            self.config.slack_weight,
         )
         return FilterResult(u=u, status=status, max_violation=violation, n_rows=len(b))
+
+    @functools.cached_property
+    def _weights(self) -> Array:
+        """Diagonal of the input weight ``W``, ``(1, input_weight_omega)``, shape ``(2,)``."""
+        weights = np.array([1.0, self.config.input_weight_omega])
+        weights.flags.writeable = False
+        return weights

@@ -14,6 +14,10 @@ from formula_mpc.barriers.base import BarrierValues
 
 Array = NDArray[np.float64]
 
+_TWO_I = 2.0 * np.eye(2)[None]
+"""The barrier's Hessian ``2 I``, shape ``(1, 2, 2)`` (repeated per pair, never mutated)."""
+_TWO_I.flags.writeable = False
+
 
 @dataclass(frozen=True)
 class DistanceBarrier:
@@ -33,7 +37,12 @@ class DistanceBarrier:
         positions = np.asarray(positions, dtype=float).reshape(-1, 2)
         circles = np.asarray(circles, dtype=float).reshape(-1, 3)
         diff = positions - circles[:, :2]
-        reach = self.robot_radius + circles[:, 2] + self.clearance
-        h = np.einsum("ni,ni->n", diff, diff) - reach**2
-        hess = np.broadcast_to(2.0 * np.eye(2), (len(h), 2, 2)).copy()
-        return BarrierValues(h=h, grad=2.0 * diff, hess=hess)
+        reach = self.robot_radius + circles[:, 2]
+        reach += self.clearance
+        reach *= reach
+        dx, dy = diff[:, 0], diff[:, 1]
+        h = dx * dx
+        h += dy * dy
+        h -= reach
+        diff *= 2.0
+        return BarrierValues(h=h, grad=diff, hess=np.repeat(_TWO_I, len(h), axis=0))

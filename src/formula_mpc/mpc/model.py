@@ -47,7 +47,8 @@ class _Operators(NamedTuple):
         sens_template: The sensitivity tensor with its heading and speed rows
             ``d theta_k / d omega_j = d v_k / d a_j = dt [j < k]``, shape
             ``(H + 1, 4, H, 2)``.
-        lower: ``[j < k]``, shape ``(H + 1, H, 2)``.
+        lower: ``[j < k]``, shape ``(H + 1, H, 2)``, complex (a multiplication by it is
+            then a plain complex product, with no cast of a real operand per call).
         chain_factor: ``(dt, i dt)``, the chain terms' factors for ``(a, omega)``.
         direct_factor: ``(1, i)``, the direct terms' factors for ``(a, omega)``.
     """
@@ -80,7 +81,7 @@ def _operators(n: int, dt: float) -> _Operators:
         to_grid=to_grid,
         simpson=simpson,
         sens_template=template,
-        lower=np.repeat(lower[:, :, None], 2, axis=2),
+        lower=np.repeat(lower[:, :, None], 2, axis=2).astype(complex),
         chain_factor=np.array([dt, 1j * dt]),
         direct_factor=np.array([1.0, 1j]),
     )
@@ -129,12 +130,47 @@ def rollout(x0: Array, inputs: Array, dt: float) -> Array:
     Returns:
         States ``x_0 .. x_H``, shape ``(H + 1, 4)``; headings continuous (not wrapped).
     """
+    return rollout_sums(x0, inputs, dt)[0]
+
+
+def rollout_sums(x0: Array, inputs: Array, dt: float) -> tuple[Array, Array]:
+    """:func:`rollout`, and the Simpson sums that :func:`sensitivities` completes.
+
+    Returns:
+        ``(states, sums)``: states of shape ``(H + 1, 4)``; ``sums = simpson @ grid`` of
+        shape ``(2 H + 1, 4)`` (see :func:`rollout_with_sensitivities`).
+    """
     n = len(inputs)
     ops = _operators(n, dt)
     fine, grid = _grid(x0, inputs, ops)
-    # The same product as rollout_with_sensitivities, so that both give the same bits.
+    # One product for the rollout and the sensitivities, so that both give the same bits.
     sums = ops.simpson @ grid
-    return _states(x0, fine, sums[: n + 1, 2:])
+    return _states(x0, fine, sums[: n + 1, 2:]), sums
+
+
+def sensitivities(sums: Array, n: int, dt: float) -> Array:
+    """The condensed Jacobian ``S`` from the Simpson sums of :func:`rollout_sums`.
+
+    Args:
+        sums: ``simpson @ grid``, shape ``(2 H + 1, 4)``.
+        n: Horizon ``H``.
+        dt: Step length [s].
+
+    Returns:
+        ``S``, shape ``(H + 1, 4, 2 H)`` (see :func:`rollout_with_sensitivities`).
+    """
+    ops = _operators(n, dt)
+    # sums[:H+1] = (sum_{m<k} d dp_m / d v_m, p_k - p_0); sums[H+1:] = the direct terms.
+    csum = sums.view(complex)
+    # chain[i, c] = dt sum_{m < i} (d dp_m / d v_m for c = a; i dp_m for c = omega)
+    chain = csum[: n + 1] * ops.chain_factor
+    # d p_k / d u_{j,c} = (chain[k, c] - chain[j + 1, c] + direct[j, c]) [j < k]
+    grad = chain[:, None, :] - (chain[1:] - csum[n + 1 :] * ops.direct_factor)
+    grad *= ops.lower
+    sens = ops.sens_template.copy()
+    sens[:, 0] = grad.real
+    sens[:, 1] = grad.imag
+    return sens.reshape(n + 1, 4, 2 * n)
 
 
 def rollout_with_sensitivities(x0: Array, inputs: Array, dt: float) -> tuple[Array, Array]:
@@ -164,21 +200,8 @@ def rollout_with_sensitivities(x0: Array, inputs: Array, dt: float) -> tuple[Arr
         shape ``(H + 1, 4, 2 H)`` whose column ``2 j + i`` is the derivative with respect to
         component ``i`` of ``u_j`` (the order of ``inputs.reshape(-1)``).
     """
-    n = len(inputs)
-    ops = _operators(n, dt)
-    fine, grid = _grid(x0, inputs, ops)
-    # sums[:H+1] = (sum_{m<k} d dp_m / d v_m, p_k - p_0); sums[H+1:] = the direct terms.
-    sums = ops.simpson @ grid
-    states = _states(x0, fine, sums[: n + 1, 2:])
-    sums = sums.view(complex)
-    # chain[i, c] = dt sum_{m < i} (d dp_m / d v_m for c = a; i dp_m for c = omega)
-    chain = sums[: n + 1] * ops.chain_factor
-    # d p_k / d u_{j,c} = (chain[k, c] - chain[j + 1, c] + direct[j, c]) [j < k]
-    grad = (chain[:, None, :] - (chain[1:] - sums[n + 1 :] * ops.direct_factor)) * ops.lower
-    sens = ops.sens_template.copy()
-    sens[:, 0] = grad.real
-    sens[:, 1] = grad.imag
-    return states, sens.reshape(n + 1, 4, 2 * n)
+    states, sums = rollout_sums(x0, inputs, dt)
+    return states, sensitivities(sums, len(inputs), dt)
 
 
 def project_inputs(

@@ -202,9 +202,11 @@ class HorizonProblem:
         """CBF rows that may bind, shape ``(H, m)`` (bool); see :func:`cbf_rows_that_may_bind`."""
         return cbf_rows_that_may_bind(self)
 
-    def is_finite(self) -> bool:
-        """Whether every number of the problem is finite (checked before any QP call)."""
+    def is_finite(self, extra: tuple[Array, ...] = ()) -> bool:
+        """Whether every number of the problem (and of ``extra``, a warm start's arrays)
+        is finite (checked before any QP call); one sum over all of them."""
         arrays = [
+            *extra,
             self.x0,
             self.x_ref,
             self.u_lower,

@@ -51,10 +51,13 @@ class WarmStart:
     qp_duals: Array | None = None
     reference: dict[str, Any] | None = None
 
+    def arrays(self) -> tuple[Array, ...]:
+        """The guess's numbers: inputs, and multipliers and QP duals where present."""
+        return tuple(a for a in (self.inputs, self.multipliers, self.qp_duals) if a is not None)
+
     def is_finite(self) -> bool:
         """Whether the guess holds only finite numbers."""
-        extras = [a for a in (self.multipliers, self.qp_duals) if a is not None]
-        return all_finite(self.inputs, *extras)
+        return all_finite(*self.arrays())
 
 
 @dataclass(frozen=True)

@@ -33,6 +33,7 @@ silently ignore NaN rows); a failed or skipped solve returns the fallback plan o
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 from time import perf_counter
 from typing import NamedTuple
@@ -43,8 +44,16 @@ from numpy.typing import NDArray
 
 from formula_mpc.config import MPCCBFConfig, MPCConfig
 from formula_mpc.mpc import terms
-from formula_mpc.mpc.model import project_inputs, rollout
-from formula_mpc.mpc.problem import HorizonProblem, _max, _zeros, all_finite, cost_parts, evaluate
+from formula_mpc.mpc.model import project_inputs, rollout_sums
+from formula_mpc.mpc.problem import (
+    HorizonProblem,
+    _max,
+    _sum,
+    _zeros,
+    all_finite,
+    cost_parts,
+    evaluate,
+)
 from formula_mpc.mpc.solution import (
     MPCSolution,
     SolveStatus,
@@ -136,6 +145,9 @@ class CondensedQP(NamedTuple):
         has_soft_rows: Whether any row is soft.
         full_index: Position of each constraint in the full layout (every CBF row),
             shape ``(n + r,)``, or ``None`` when no row was pruned.
+        clf_scale: Factor on the CLF rows (``_row_scale``).
+        buffer: The one array that ``P``, ``q``, ``A``, ``lower`` and ``upper`` are views
+            of (``build_qp``), or ``None``.
     """
 
     P: Array
@@ -150,9 +162,12 @@ class CondensedQP(NamedTuple):
     has_soft_rows: bool
     full_index: NDArray[np.intp] | None = None
     clf_scale: float = 1.0
+    buffer: Array | None = None
 
     def is_finite(self) -> bool:
         """Whether every entry is finite (bounds may be daqp's +-1e30)."""
+        if self.buffer is not None:  # P, q, A, lower, upper are views of it (build_qp)
+            return math.isfinite(_sum(self.buffer))
         return all_finite(self.P, self.q, self.A, self.lower, self.upper)
 
 
@@ -259,6 +274,11 @@ def build_qp(
     ``CondensedQP.full_index`` then maps the QP's constraints to the full layout (bounds,
     CLF rows, all ``H m`` CBF rows, speed rows) in which multipliers are carried.
 
+    The arithmetic is that of the functions of ``terms.py`` (the CLF rows' factor ``2``
+    and the row scale applied as one product, which is exact: ``2 x`` is), written into
+    one buffer that holds ``P``, ``q``, ``A`` and the bounds, so that one sum checks
+    them all for NaN and inf (:meth:`CondensedQP.is_finite`).
+
     Args:
         problem: The horizon problem.
         lin: Linearisation at the current inputs.
@@ -281,33 +301,59 @@ def build_qp(
         if n_cbf < n * m:
             keep = np.flatnonzero(candidates)
     layout = _layout_of(problem, n_cbf)
+    rows = n_clf + n_cbf + n
+    size = nu + rows
 
-    effort_diag, q = terms.effort_objective(problem, lin)
+    # One buffer: P (nu, nu), q (nu,), A (rows, nu), lower and upper (size,).
+    buffer = np.empty(nu * nu + nu + rows * nu + 2 * size)
+    P = buffer[: nu * nu].reshape(nu, nu)
+    at = nu * nu
+    q = buffer[at : at + nu]
+    at += nu
+    A = buffer[at : at + rows * nu].reshape(rows, nu)
+    at += rows * nu
+    lower, upper = buffer[at : at + size], buffer[at + size :]
+
+    sens = lin.sens
     if clf is not None and clf_curvature != "none" and multipliers is not None:
-        P = terms.clf_curvature(problem, lin, multipliers, clf_curvature)
+        _clf_curvature_into(P, problem, sens, multipliers, clf_curvature)
     else:
-        P = np.zeros((nu, nu))
+        P[...] = 0.0
+    effort_diag = problem.effort_diagonal
     P.ravel()[:: nu + 1] += effort_diag
+    np.multiply(effort_diag, lin.inputs.reshape(-1), out=q)
     if problem.has_tracking:
         p_track, q_track = terms.tracking_objective(problem, lin)
         P += p_track
         q += q_track
-    A = np.empty((n_clf + n_cbf + n, nu))
-    lower = layout.lower.copy()
-    upper = np.empty(len(lower))
-    lower[:nu], upper[:nu] = terms.input_box(problem, lin)
+    lower[nu:] = layout.lower[nu:]
+    np.subtract(problem.u_lower, lin.inputs, out=lower[:nu].reshape(n, 2))
+    np.subtract(problem.u_upper, lin.inputs, out=upper[:nu].reshape(n, 2))
     row = 0
     if clf is not None:
-        jac, rhs = terms.clf_rows(problem, lin)
-        np.multiply(jac, layout.clf_scale, out=A[:n])
-        np.multiply(rhs, layout.clf_scale, out=upper[nu : nu + n])
+        # terms.clf_rows, scaled: J = 2 (grad V_{k+1} - decay grad V_k), b = decay V_k - V_{k+1}.
+        we = lin.err * clf.error_weights  # (H + 1, 4)
+        lyap = _sum(we * lin.err, axis=1)
+        grad = (we[:, None, :] @ sens)[:, 0]  # d V_k / d u / 2, (H + 1, 2 H)
+        jac = A[:n]
+        np.multiply(grad[:-1], clf.decay, out=jac)
+        np.subtract(grad[1:], jac, out=jac)
+        jac *= 2.0 * layout.clf_scale
+        rhs = upper[nu : nu + n]
+        np.multiply(lyap[:-1], clf.decay, out=rhs)
+        rhs -= lyap[1:]
+        rhs *= layout.clf_scale
         row = n
     if n_cbf:
         jac, rhs = terms.cbf_rows(problem, lin, keep)
         np.multiply(jac, layout.cbf_scale, out=A[row : row + n_cbf])
         np.multiply(rhs, layout.cbf_scale, out=upper[nu + row : nu + row + n_cbf])
         row += n_cbf
-    A[row:], lower[nu + row :], upper[nu + row :] = terms.speed_rows(problem, lin)
+    # terms.speed_rows: v_lower - v_k <= S^v_k du <= v_upper - v_k.
+    A[row:] = sens[1:, 3]
+    speed = lin.states[1:, 3]
+    np.subtract(problem.v_lower, speed, out=lower[nu + row :])
+    np.subtract(problem.v_upper, speed, out=upper[nu + row :])
     full_index = None
     if keep is not None:
         base = nu + n_clf
@@ -325,7 +371,28 @@ def build_qp(
         has_soft_rows=row > 0,
         full_index=full_index,
         clf_scale=layout.clf_scale,
+        buffer=buffer,
     )
+
+
+def _clf_curvature_into(
+    out: Array, problem: HorizonProblem, sens: Array, multipliers: Array, mode: str
+) -> None:
+    """:func:`terms.clf_curvature` (the same arithmetic), written into ``out`` (2 H, 2 H)."""
+    clf = problem.clf
+    assert clf is not None
+    mu = np.maximum(multipliers, 0.0)
+    if mode == "lagrangian":
+        mu[:-1] -= clf.decay * mu[1:]
+        np.maximum(mu, 0.0, out=mu)
+    elif mode != "rows":
+        raise ValueError(f"unknown CLF curvature mode {mode!r}")
+    mu *= 2.0
+    root = np.sqrt(np.multiply.outer(mu, clf.error_weights))  # (H, 4), rows m = 1..H
+    root = root[:, :, None]
+    weighted = sens[1:] * root
+    weighted = weighted.reshape(-1, sens.shape[-1])
+    np.matmul(weighted.T, weighted, out=out)
 
 
 def solve_qp(
@@ -392,7 +459,7 @@ def solve_sqp(problem: HorizonProblem, warm: WarmStart | None, options: SQPOptio
     n = problem.horizon_steps
     if warm is not None and np.shape(warm.inputs) != (n, 2):
         raise ValueError(f"warm start inputs must have shape ({n}, 2), got {np.shape(warm.inputs)}")
-    if not problem.is_finite() or (warm is not None and not warm.is_finite()):
+    if not problem.is_finite(() if warm is None else warm.arrays()):
         return fallback_solution(problem, None, SolveStatus.INVALID_INPUT, started, perf_counter())
 
     guess = np.zeros((n, 2)) if warm is None else np.asarray(warm.inputs, dtype=float)
@@ -407,7 +474,8 @@ def solve_sqp(problem: HorizonProblem, warm: WarmStart | None, options: SQPOptio
     limit = budget + (0 if warm is None else options.transient_iterations)
     duals = None if warm is None else warm.qp_duals
 
-    full_size = len(_layout_of(problem).sense)
+    layout = _layout_of(problem)
+    full_size = len(layout.sense)
     lin = terms.linearize(problem, inputs)
     states = lin.states
     parts = cost_parts(problem, inputs, states)
@@ -444,8 +512,10 @@ def solve_sqp(problem: HorizonProblem, warm: WarmStart | None, options: SQPOptio
 
         # Backtracking on the merit: accept the first of 1, 1/2, 1/4, .. that decreases it.
         alpha = 1.0
-        trial_inputs = np.minimum(np.maximum(inputs + step, lo), hi)
-        trial_states = rollout(problem.x0, trial_inputs, problem.dt)
+        trial_inputs = inputs + step
+        np.maximum(trial_inputs, lo, out=trial_inputs)
+        np.minimum(trial_inputs, hi, out=trial_inputs)
+        trial_states, trial_sums = rollout_sums(problem.x0, trial_inputs, problem.dt)
         trial_parts = cost_parts(problem, trial_inputs, trial_states)
         trial_cost = trial_parts.total
         if options.line_search:
@@ -454,8 +524,11 @@ def solve_sqp(problem: HorizonProblem, warm: WarmStart | None, options: SQPOptio
             while trial_cost > threshold and halvings < options.max_backtracks:
                 alpha *= 0.5
                 halvings += 1
-                trial_inputs = np.minimum(np.maximum(inputs + alpha * step, lo), hi)
-                trial_states = rollout(problem.x0, trial_inputs, problem.dt)
+                trial_inputs = alpha * step
+                trial_inputs += inputs
+                np.maximum(trial_inputs, lo, out=trial_inputs)
+                np.minimum(trial_inputs, hi, out=trial_inputs)
+                trial_states, trial_sums = rollout_sums(problem.x0, trial_inputs, problem.dt)
                 trial_parts = cost_parts(problem, trial_inputs, trial_states)
                 trial_cost = trial_parts.total
             backtracks += halvings
@@ -469,16 +542,16 @@ def solve_sqp(problem: HorizonProblem, warm: WarmStart | None, options: SQPOptio
         rejected = 0
         decrease = (cost - trial_cost) / (abs(trial_cost) + COST_FLOOR)
         inputs, states, parts, cost = trial_inputs, trial_states, trial_parts, trial_cost
+        sums = trial_sums
         if alpha * float(_max(np.abs(step), axis=None)) <= options.step_tolerance:
             status = SolveStatus.CONVERGED
             break
         if iteration + 1 >= budget and decrease < options.transient_decrease:
             break  # the budget is spent and the iterate no longer moves much
         if iteration + 1 < limit:
-            lin = terms.linearize(problem, inputs)
+            lin = terms.linearize(problem, inputs, (states, sums))
 
     current = evaluate(problem, inputs, states, parts)
-    layout = _layout_of(problem)
     step_shift = layout.dual_shift[: 2 * n]
     return MPCSolution(
         u=inputs[0].copy(),

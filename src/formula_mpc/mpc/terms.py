@@ -13,7 +13,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from formula_mpc.mpc.model import rollout_with_sensitivities
+from formula_mpc.mpc.model import rollout_sums, sensitivities
 from formula_mpc.mpc.problem import HorizonProblem
 
 Array = NDArray[np.float64]
@@ -35,9 +35,21 @@ class Linearization(NamedTuple):
     err: Array
 
 
-def linearize(problem: HorizonProblem, inputs: Array) -> Linearization:
-    """Roll ``inputs`` out and differentiate (analytic RK4 sensitivities)."""
-    states, sens = rollout_with_sensitivities(problem.x0, inputs, problem.dt)
+def linearize(
+    problem: HorizonProblem, inputs: Array, rolled: tuple[Array, Array] | None = None
+) -> Linearization:
+    """Roll ``inputs`` out and differentiate (analytic RK4 sensitivities).
+
+    Args:
+        problem: The horizon problem.
+        inputs: The linearisation point, shape ``(H, 2)``.
+        rolled: ``model.rollout_sums(x0, inputs, dt)`` if already computed (the line
+            search's accepted trial): the rollout is then not repeated.
+    """
+    if rolled is None:
+        rolled = rollout_sums(problem.x0, inputs, problem.dt)
+    states, sums = rolled
+    sens = sensitivities(sums, len(inputs), problem.dt)
     return Linearization(inputs=inputs, states=states, sens=sens, err=states - problem.x_ref)
 
 

@@ -58,9 +58,7 @@ def _check_structure(data: Any, source: str) -> None:
         depth[key] = 1 + max((depth[id(c)] for c in children), default=0)
         size[key] = 1 + len(node) + sum(size[id(c)] for c in children)
         if depth[key] > MAX_NESTING_DEPTH:
-            raise ScenarioError(
-                f"{source}: nesting is deeper than {MAX_NESTING_DEPTH} levels"
-            )
+            raise ScenarioError(f"{source}: nesting is deeper than {MAX_NESTING_DEPTH} levels")
         if size[key] > MAX_EXPANDED_NODES:
             raise ScenarioError(
                 f"{source}: expands to more than {MAX_EXPANDED_NODES} entries (YAML aliases?)"
@@ -177,9 +175,7 @@ def read_registered(name: str) -> Scenario:
         ScenarioError: for an unknown name or an invalid file.
     """
     if name not in SCENARIOS:
-        raise ScenarioError(
-            f"unknown scenario {name!r}; registered: {', '.join(SCENARIOS)}"
-        )
+        raise ScenarioError(f"unknown scenario {name!r}; registered: {', '.join(SCENARIOS)}")
     file = SCENARIOS[name].file
     with data_dir().joinpath(file).open("rb") as stream:
         raw = stream.read(MAX_FILE_BYTES + 1)

@@ -152,8 +152,9 @@ def plot_speeds(trajectory: Trajectory, scenario: Scenario, ax: Axes | None = No
             ax.axvspan(k0 * dt, (k1 + 1) * dt, color=colour, alpha=0.15, linewidth=0)
     ax.set_xlabel("t [s]")
     ax.set_ylabel("speed [m/s]")
-    ax.set_title("shaded: deadlock detector active (resolver perturbing the nominal state)",
-                 fontsize=8)
+    ax.set_title(
+        "shaded: deadlock detector active (resolver perturbing the nominal state)", fontsize=8
+    )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=5)
     return fig

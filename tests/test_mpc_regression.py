@@ -1,0 +1,238 @@
+"""The fast solver, the MPC-CLF controller and the safety filter keep their recorded answers.
+
+``tests/data/mpc_regression.npz`` holds instances recorded from real closed loops and the
+answers the code gave when they were recorded (``scripts/make_regression_data.py``):
+speed work on these paths must not change the numerics beyond round-off. Checked: planned
+inputs within ``1e-9``, the same SQP, daqp and line-search counts and status; the
+controller's nominal trajectory, input and plan; the filter's input and status.
+"""
+
+from __future__ import annotations
+
+import json
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from formula_mpc.barriers import DistanceBarrier
+from formula_mpc.config import (
+    BarrierFilterConfig,
+    LeaderConfig,
+    MPCCBFConfig,
+    MPCConfig,
+    RobotParams,
+    SimConfig,
+)
+from formula_mpc.controllers.base import Observation, RobotSpec
+from formula_mpc.controllers.mpc_clf import MpcClf, MpcState, horizon_reference
+from formula_mpc.dynamics import Unicycle
+from formula_mpc.mpc import CbfRows, ClfRows, HorizonProblem, WarmStart, make_solver
+from formula_mpc.safety_filter import SafetyFilter
+
+DATA = Path(__file__).parent / "data" / "mpc_regression.npz"
+INPUT_TOL = 1e-9
+"""Largest allowed difference of a planned input [m/s^2, rad/s]."""
+STATE_TOL = 1e-9
+"""Largest allowed difference of a planned state or nominal trajectory entry."""
+
+
+@cache
+def data() -> dict[str, np.ndarray]:
+    with np.load(DATA, allow_pickle=False) as npz:
+        return {key: npz[key] for key in npz.files}
+
+
+@cache
+def meta() -> dict[str, Any]:
+    return json.loads(str(data()["meta.json"]))
+
+
+def _tuples(config: dict[str, Any]) -> dict[str, Any]:
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in config.items()}
+
+
+def count(family: str) -> int:
+    return int(data()[f"{family}.count"])
+
+
+def get(family: str, i: int, name: str) -> np.ndarray | None:
+    """Instance ``i``'s array ``name`` (unpadded), or ``None`` where it has none."""
+    key = f"{family}.{name}"
+    if key not in data():
+        return None
+    shape = data()[f"{key}.shape"][i]
+    if (shape < 0).any():
+        return None
+    return data()[key][(i, *(slice(0, int(s)) for s in shape))]
+
+
+def need(family: str, i: int, name: str) -> np.ndarray:
+    value = get(family, i, name)
+    assert value is not None, f"{family}{i}.{name} missing"
+    return value
+
+
+def problem(family: str, i: int) -> HorizonProblem:
+    def field(name: str) -> np.ndarray:
+        return need(family, i, name)
+
+    clf = cbf = None
+    if get(family, i, "clf_scalars") is not None:
+        decay, w1, w2 = field("clf_scalars")
+        clf = ClfRows(field("clf_error_weights"), float(decay), float(w1), float(w2))
+    if get(family, i, "cbf_scalars") is not None:
+        w1, w2 = field("cbf_scalars")
+        cbf = CbfRows(
+            field("cbf_centers"), field("cbf_radii"), field("cbf_decay"), float(w1), float(w2)
+        )
+    return HorizonProblem(
+        x0=field("x0"),
+        x_ref=field("x_ref"),
+        dt=float(field("dt")),
+        u_lower=field("u_lower"),
+        u_upper=field("u_upper"),
+        v_lower=field("v_lower"),
+        v_upper=field("v_upper"),
+        input_weights=field("input_weights"),
+        tracking_weights=field("tracking_weights"),
+        clf=clf,
+        cbf=cbf,
+    )
+
+
+def warm(family: str, i: int, prefix: str = "") -> WarmStart | None:
+    inputs = get(family, i, f"{prefix}warm_inputs")
+    if inputs is None:
+        return None
+    return WarmStart(
+        inputs=inputs,
+        multipliers=get(family, i, f"{prefix}warm_multipliers"),
+        qp_duals=get(family, i, f"{prefix}warm_qp_duals"),
+    )
+
+
+def check_solution(family: str, i: int, name: str, sol: Any) -> None:
+    where = f"{family}{i} {name}"
+    counts = need(family, i, f"{name}.counts")
+    got = [
+        sol.iterations,
+        int(sol.info.get("qp_iterations", -1)),
+        int(sol.info.get("backtracks", -1)),
+        int(sol.status),
+    ]
+    assert got == counts.tolist(), f"{where}: (iterations, qp, backtracks, status)"
+    np.testing.assert_allclose(
+        sol.inputs, need(family, i, f"{name}.inputs"), rtol=0, atol=INPUT_TOL, err_msg=where
+    )
+    states = get(family, i, f"{name}.states")
+    if states is not None:
+        np.testing.assert_allclose(sol.states, states, rtol=0, atol=STATE_TOL, err_msg=where)
+    cost = float(need(family, i, f"{name}.cost"))
+    assert sol.cost == pytest.approx(cost, rel=1e-9, abs=1e-12), where
+    expected = warm(family, i, f"{name}.next.")
+    assert expected is not None
+    np.testing.assert_allclose(sol.warm_start.inputs, expected.inputs, rtol=0, atol=INPUT_TOL)
+    for got_array, want in (
+        (sol.warm_start.multipliers, expected.multipliers),
+        (sol.warm_start.qp_duals, expected.qp_duals),
+    ):
+        assert (got_array is None) == (want is None), where
+        if want is not None:
+            # Multipliers scale with the slack price (1e3-1e4): a relative tolerance.
+            np.testing.assert_allclose(got_array, want, rtol=1e-6, atol=1e-6, err_msg=where)
+
+
+@pytest.mark.parametrize("name", ["default", "rti", "converged", "gauss_newton", "rows"])
+def test_fast_clf_solver_keeps_its_recorded_answers(name: str) -> None:
+    solver = make_solver(MPCConfig(**_tuples(meta()["clf_configs"][name])))
+    for i in range(count("clf")):
+        check_solution("clf", i, name, solver.solve(problem("clf", i), warm("clf", i)))
+
+
+@pytest.mark.parametrize("name", ["default", "converged"])
+def test_fast_cbf_solver_keeps_its_recorded_answers(name: str) -> None:
+    solver = make_solver(MPCCBFConfig(**_tuples(meta()["cbf_configs"][name])))
+    for i in range(count("cbf")):
+        check_solution("cbf", i, name, solver.solve(problem("cbf", i), warm("cbf", i)))
+
+
+def _spec(i: int) -> RobotSpec:
+    radius, dt, safety = need("step", i, "spec_scalars")
+    return RobotSpec(
+        index=int(need("step", i, "spec_index")),
+        role="leader" if bool(need("step", i, "spec_leader")) else "follower",
+        slot=need("step", i, "spec_slot"),
+        sources=tuple(int(s) for s in need("step", i, "spec_sources")),
+        source_slots=need("step", i, "spec_source_slots"),
+        start=need("step", i, "spec_start"),
+        goal=get("step", i, "spec_goal"),
+        radius=float(radius),
+        dt=float(dt),
+        safety_distance=float(safety),
+    )
+
+
+def _observation(i: int) -> Observation:
+    heading = get("step", i, "frame_heading")
+    return Observation(
+        t=float(need("step", i, "t")),
+        state=need("step", i, "state"),
+        source_states=need("step", i, "source_states"),
+        source_plans=get("step", i, "source_plans"),
+        obstacles=need("step", i, "obstacles"),
+        others=need("step", i, "others"),
+        others_radius=need("step", i, "others_radius"),
+        frame_heading=None if heading is None else float(heading),
+        frame_plan=get("step", i, "frame_plan"),
+    )
+
+
+def _stack() -> tuple[MpcClf, SafetyFilter]:
+    m = meta()
+    robot = RobotParams(**m["robot"])
+    sim = SimConfig(**m["sim"])
+    mpc = MPCConfig(**_tuples(m["mpc"]))
+    controller = MpcClf(
+        robot=robot, sim=sim, mpc=mpc, leader=LeaderConfig(**m["leader"]), solver=make_solver(mpc)
+    )
+    barrier = DistanceBarrier(robot_radius=m["barrier"][0], clearance=m["barrier"][1])
+    config = BarrierFilterConfig(**_tuples(m["filter"]))
+    return controller, SafetyFilter(barrier, Unicycle(robot), config, sim.dt)
+
+
+def test_mpc_clf_control_step_keeps_its_recorded_answers() -> None:
+    controller, safety = _stack()
+    for i in range(count("step")):
+        obs, spec = _observation(i), _spec(i)
+        state = MpcState(spec=spec, warm=warm("step", i))
+        x_hat = horizon_reference(
+            spec, obs, controller.mpc.horizon_steps, controller.sim.dt, controller.leader
+        )
+        np.testing.assert_allclose(x_hat, need("step", i, "x_hat"), rtol=0, atol=STATE_TOL)
+        u, _, info = controller.act(obs, state)
+        assert int(info.extra["iterations"]) == int(need("step", i, "iterations")), i
+        np.testing.assert_allclose(u, need("step", i, "u_mpc"), rtol=0, atol=INPUT_TOL)
+        np.testing.assert_allclose(info.plan, need("step", i, "plan"), rtol=0, atol=STATE_TOL)
+        result = safety.certify(obs.state, u, obs.obstacles, obs.others, obs.others_radius)
+        np.testing.assert_allclose(result.u, need("step", i, "u_filter"), rtol=0, atol=INPUT_TOL)
+        status, _, n_rows = need("step", i, "filter")
+        assert (int(result.status), result.n_rows) == (int(status), int(n_rows)), i
+
+
+def test_safety_filter_keeps_its_recorded_answers() -> None:
+    _, safety = _stack()
+    for i in range(count("filter")):
+        result = safety.certify(
+            need("filter", i, "state"),
+            need("filter", i, "u_ref"),
+            need("filter", i, "obstacles"),
+            need("filter", i, "others"),
+            need("filter", i, "others_radius"),
+        )
+        status, violation, n_rows = need("filter", i, "result")
+        np.testing.assert_allclose(result.u, need("filter", i, "u"), rtol=0, atol=INPUT_TOL)
+        assert (int(result.status), result.n_rows) == (int(status), int(n_rows)), i
+        assert result.max_violation == pytest.approx(float(violation), rel=1e-9, abs=1e-9), i
