@@ -162,6 +162,24 @@ def test_cli_reports_a_bad_scenario_in_one_line_with_exit_code_2(
     assert main(["run", "--controller", "no-such", "--out", str(tmp_path / "o")]) == 2
 
 
+def test_cli_reports_bad_parameters_as_input_but_a_library_bug_with_its_traceback(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = str(tmp_path / "o")
+    bad_value = '{"safety": {"alpha1": -1.0}}'
+    args = ["run", "--scenario", "head-on", "--controller", "clf-cbf-qp", "--out", out]
+    assert main([*args, "--params", bad_value, "--quiet"]) == 2
+    assert "clf-cbf-qp:" in capsys.readouterr().err
+    assert main([*args, "--params", "[1]", "--quiet"]) == 2
+
+    def broken_simulate(*_: object, **__: object) -> None:
+        raise ValueError("an internal inconsistency")
+
+    monkeypatch.setattr("formula_mpc.run.simulate", broken_simulate)
+    with pytest.raises(ValueError, match="internal inconsistency"):
+        main([*args, "--quiet"])
+
+
 def test_cli_lists_scenarios_and_controllers(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["scenarios"]) == 0
     listed = capsys.readouterr().out

@@ -10,6 +10,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from formula_mpc._version import __version__
+from formula_mpc.errors import InputError
 
 EXIT_BAD_INPUT = 2
 
@@ -47,9 +48,9 @@ def _parse_params(text: str | None) -> dict[str, object]:
     try:
         params = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise ValueError(f"--params is not valid JSON: {exc.msg} at column {exc.colno}") from exc
+        raise InputError(f"--params is not valid JSON: {exc.msg} at column {exc.colno}") from exc
     if not isinstance(params, dict):
-        raise ValueError('--params must be a JSON object, e.g. \'{"safety": {"alpha1": 1.5}}\'')
+        raise InputError('--params must be a JSON object, e.g. \'{"safety": {"alpha1": 1.5}}\'')
     return params
 
 
@@ -116,7 +117,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     try:
         from formula_mpc.training import train
     except ImportError as exc:
-        raise ValueError(
+        raise InputError(
             f"training needs the train extra ({exc.name} is missing): "
             "pip install torch==2.13.0 && pip install -e '.[train]'"
         ) from exc
@@ -124,7 +125,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     config = TrainConfig.small() if args.preset == "small" else TrainConfig()
     if args.seed is not None:
-        config = replace(config, seed=args.seed)
+        try:
+            config = replace(config, seed=args.seed)
+        except ValueError as exc:
+            raise InputError(f"--seed: {exc}") from exc
     report = train(config, Path(args.out), progress=not args.quiet)
     validation = report.validation
     print(
@@ -236,13 +240,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the process exit code (2 for bad input, never a traceback)."""
-    from formula_mpc.scenarios import ScenarioError
-
+    """Entry point; returns the process exit code: 2 for bad input (:class:`InputError`,
+    a missing file), reported in one line; any other exception is a bug and keeps its
+    traceback."""
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except (ScenarioError, ValueError, FileNotFoundError) as exc:
+    except (InputError, FileNotFoundError) as exc:
         print(f"formula: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
 

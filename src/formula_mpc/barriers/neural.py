@@ -49,6 +49,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formula_mpc.barriers.base import BarrierValues
+from formula_mpc.errors import InputError
 
 Array = NDArray[np.float64]
 
@@ -90,7 +91,7 @@ _DTYPES = {"F64": np.dtype("<f8"), "F32": np.dtype("<f4")}
 _MAX_HEADER = 1 << 20
 
 
-class WeightsError(ValueError):
+class WeightsError(InputError):
     """A weights file or its sidecar is missing, truncated or does not match; one line."""
 
     def __init__(self, message: str) -> None:

@@ -2,10 +2,26 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, TypeVar
 
 T = TypeVar("T")
+
+
+def check_signs(cfg: Any, non_negative: tuple[str, ...] = ()) -> None:
+    """Require every field of ``cfg`` to be finite and positive, or finite and >= 0 for
+    the fields named in ``non_negative``.
+
+    Raises:
+        ValueError: naming the class, the field and the value.
+    """
+    for f in fields(cfg):
+        value = getattr(cfg, f.name)
+        ok = math.isfinite(value) and (value >= 0 if f.name in non_negative else value > 0)
+        if not ok:
+            need = "finite and >= 0" if f.name in non_negative else "finite and positive"
+            raise ValueError(f"{type(cfg).__name__}.{f.name} must be {need}, got {value}")
 
 
 @dataclass(frozen=True)
@@ -64,6 +80,9 @@ class BarrierFilterConfig:
     ``||u - u_ref||^2``; much cheaper than braking, so the filter steers around an
     obstacle while the robot still has speed to turn with, instead of stopping [m^2/s^2]."""
 
+    def __post_init__(self) -> None:
+        check_signs(self, non_negative=("margin",))
+
 
 @dataclass(frozen=True)
 class BarrierChoice:
@@ -95,6 +114,9 @@ class ClfConfig:
     min_planar_speed: float = 0.05
     """Below this desired planar speed the desired heading blends into the nominal heading [m/s]."""
 
+    def __post_init__(self) -> None:
+        check_signs(self, non_negative=("turnaround_distance", "min_planar_speed"))
+
 
 @dataclass(frozen=True)
 class APFConfig:
@@ -108,6 +130,9 @@ class APFConfig:
     min_clearance: float = 1e-3
     """Clearance used in place of smaller (or negative) ones, keeping the field finite [m]."""
 
+    def __post_init__(self) -> None:
+        check_signs(self)
+
 
 @dataclass(frozen=True)
 class LeaderConfig:
@@ -119,6 +144,9 @@ class LeaderConfig:
     """Distance of the carrot ahead of the leader's projection onto its path [m]."""
     slow_radius: float = 0.6
     """The reference speed ramps down linearly inside this distance to the goal [m]."""
+
+    def __post_init__(self) -> None:
+        check_signs(self)
 
 
 @dataclass(frozen=True)
@@ -135,6 +163,9 @@ class SimConfig:
     """Minimum surface-to-surface clearance s between robots and obstacles [m]."""
     sensing_radius: float = 1.5
     """Obstacles and robots whose surface is within this distance are perceived [m]."""
+
+    def __post_init__(self) -> None:
+        check_signs(self, non_negative=("safety_distance",))
 
 
 def config_to_dict(cfg: Any) -> dict[str, Any]:

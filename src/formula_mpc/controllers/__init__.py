@@ -20,6 +20,7 @@ from formula_mpc.controllers.base import (
     RobotSpec,
     StepInfo,
 )
+from formula_mpc.errors import InputError
 
 CONTROLLERS: Mapping[str, str] = MappingProxyType(
     {
@@ -54,13 +55,19 @@ def make_controller(
         params: Overrides of the method's configuration fields.
 
     Raises:
-        ValueError: for an unknown name or an unknown parameter.
+        InputError: for an unknown name, an unknown parameter or a value the method's
+            configuration rejects.
     """
     if name not in CONTROLLERS:
-        raise ValueError(f"unknown controller {name!r}; choose one of {sorted(CONTROLLERS)}")
+        raise InputError(f"unknown controller {name!r}; choose one of {sorted(CONTROLLERS)}")
     module_name, function_name = CONTROLLERS[name].split(":")
     build = getattr(importlib.import_module(module_name), function_name)
-    return build(robot, sim, dict(params or {}))
+    try:
+        return build(robot, sim, dict(params or {}))
+    except InputError:
+        raise
+    except ValueError as exc:  # the configuration's own checks of the user's parameters
+        raise InputError(f"{name}: {exc}") from exc
 
 
 __all__ = [

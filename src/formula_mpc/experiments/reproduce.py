@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from formula_mpc._version import __version__
+from formula_mpc.errors import InputError
 from formula_mpc.experiments.presets import Preset
 from formula_mpc.experiments.results import write_results_csv
 from formula_mpc.experiments.sweep import Plan, SweepError, default_workers, run_sweep
@@ -119,13 +120,16 @@ def reproduce(
         What ran and what was written.
 
     Raises:
-        ValueError: for an unknown preset name or invalid seeds/workers.
+        InputError: for an unknown preset name or invalid seeds/workers.
     """
     tic = time.perf_counter()
-    if isinstance(preset, str):
-        preset = Preset.named(preset)
-    if seeds is not None:
-        preset = preset.with_seeds(seeds)
+    try:
+        if isinstance(preset, str):
+            preset = Preset.named(preset)
+        if seeds is not None:
+            preset = preset.with_seeds(seeds)
+    except ValueError as exc:
+        raise InputError(str(exc)) from exc
     n_workers = default_workers() if workers is None else workers
     if n_workers < 1:
         raise SweepError(f"workers must be >= 1, got {n_workers}")

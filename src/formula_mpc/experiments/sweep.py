@@ -39,6 +39,7 @@ from tqdm import tqdm
 
 from formula_mpc import controllers
 from formula_mpc._version import __version__
+from formula_mpc.errors import InputError
 from formula_mpc.experiments.presets import MethodSpec, Preset
 from formula_mpc.run_output import write_atomic
 from formula_mpc.scenarios import Scenario, ScenarioError, load_scenario, read_scenario
@@ -53,7 +54,7 @@ DEADLOCK = "deadlock"
 """Task group of the deadlock scenarios."""
 
 
-class SweepError(ValueError):
+class SweepError(InputError):
     """A sweep that cannot start (bad workers, Dask missing); the message is one line."""
 
 

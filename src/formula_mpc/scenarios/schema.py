@@ -24,6 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError, 
 from pydantic_core import PydanticCustomError
 
 from formula_mpc.config import RobotParams, SimConfig
+from formula_mpc.errors import InputError
 from formula_mpc.formation import Formation, rotation
 
 Array = NDArray[np.float64]
@@ -50,7 +51,7 @@ Count = Annotated[int, Field(strict=True, ge=0, le=MAX_OBSTACLES)]
 """A non-negative count."""
 
 
-class ScenarioError(ValueError):
+class ScenarioError(InputError):
     """An invalid scenario file or definition; the message is one line."""
 
     def __init__(self, message: str) -> None:

@@ -1,0 +1,54 @@
+"""Configuration: every default in one package, and values that make no physical sense
+rejected where they are built."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from formula_mpc import config
+from formula_mpc.config import (
+    APFConfig,
+    BarrierFilterConfig,
+    ClfConfig,
+    LeaderConfig,
+    SimConfig,
+    config_from_dict,
+)
+
+
+@pytest.mark.parametrize(
+    ("cls", "field", "value"),
+    [
+        (BarrierFilterConfig, "alpha1", -1.0),
+        (BarrierFilterConfig, "margin", -0.01),
+        (ClfConfig, "beta", 0.0),
+        (APFConfig, "influence_distance", float("nan")),
+        (LeaderConfig, "cruise_speed", 0.0),
+        (SimConfig, "dt", float("inf")),
+        (SimConfig, "safety_distance", -0.05),
+    ],
+)
+def test_unphysical_values_are_rejected_with_the_field_named(
+    cls: type, field: str, value: float
+) -> None:
+    with pytest.raises(ValueError, match=rf"{cls.__name__}\.{field} must be"):
+        cls(**{field: value})
+
+
+def test_zero_margins_are_allowed_where_zero_means_none() -> None:
+    assert BarrierFilterConfig(margin=0.0).margin == 0.0
+    assert SimConfig(safety_distance=0.0).safety_distance == 0.0
+
+
+def test_every_exported_config_builds_with_its_defaults_and_round_trips() -> None:
+    classes = [getattr(config, name) for name in config.__all__]
+    dataclasses_ = [c for c in classes if dataclasses.is_dataclass(c)]
+    assert len(dataclasses_) == 11
+    for cls in dataclasses_:
+        default = cls()
+        data = config.config_to_dict(default)
+        # Nested configs (TrainConfig's robot and filter) need the class's own reader.
+        rebuilt = cls.from_dict(data) if hasattr(cls, "from_dict") else config_from_dict(cls, data)
+        assert rebuilt == default
