@@ -58,3 +58,15 @@ def test_formula_with_its_resolver_completes_the_deadlock_scenarios_safely(scena
         assert metrics["success"] is True, (scenario, seed, metrics["time_to_goal_s"])
         assert metrics["collisions"] == 0 and metrics["unsafe_feasible_steps"] == 0
         assert metrics["workspace_exits"] == 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", ["intersection", "head-on", "narrow-passage"])
+def test_formula_without_its_resolver_stalls_on_the_symmetric_deadlock_scenarios(
+    scenario: str,
+) -> None:
+    result = run(scenario, "formula", seed=0, params={"deadlock": {"enabled": False}})
+    metrics = result.metrics
+    assert metrics["success"] is False and None in metrics["time_to_goal_s"]
+    assert metrics["collisions"] == 0 and metrics["deadlock_events"] >= 1
+    assert not result.trajectory.extras["resolver_active"].any()
