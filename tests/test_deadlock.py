@@ -10,7 +10,7 @@ import pytest
 
 from formula_mpc.barriers import DistanceBarrier
 from formula_mpc.config import DeadlockConfig
-from formula_mpc.controllers.base import Observation
+from formula_mpc.controllers.base import Observation, yielding_teammates
 from formula_mpc.controllers.clf_cbf_qp_dr import build
 from formula_mpc.deadlock import (
     DeadlockSignals,
@@ -240,7 +240,7 @@ def test_left_turn_is_the_mirror_image_of_the_right_turn_and_as_bounded():
             assert cross(d_hat, d_right) < 0 < cross(d_hat, d_left)  # right, then left
         assert wrap_angle(left[2] - x_hat[2]) == pytest.approx(CFG.turn_angle, abs=1e-12)
     with pytest.raises(ValueError, match="turn must be"):
-        perturb_nominal(CFG, x, x_hat, turn=0)
+        perturb_nominal(CFG, x, x_hat, turn=2)
 
 
 def test_follower_stalled_by_obstacles_alone_turns_towards_the_robots_it_follows():
@@ -258,6 +258,41 @@ def test_follower_stalled_by_obstacles_alone_turns_towards_the_robots_it_follows
     far_teammate = np.array([[2.0, 3.0, 0.0, 0.0]])
     assert choose_turn(CFG, x, x_hat, far_teammate, leader_left) == -1
     assert choose_turn(replace(CFG, follow_sources=False), x, x_hat, nobody, leader_left) == 1
+
+
+def test_a_robot_whose_only_close_robots_yield_to_it_holds_its_nominal():
+    x = np.array([3.75, 2.39, -0.5, 0.0])  # the first follower, wedged in a doorway
+    x_hat = np.array([5.5, 2.75, 0.0, 0.3])
+    second = np.array([[3.75, 2.11, 0.5, 0.0]])  # the second follower, beside it
+    leader = np.array([6.0, 2.25])
+    assert choose_turn(CFG, x, x_hat, second, leader, yielding=second) == 0
+    # The second follower does not hold: the first does not yield to it.
+    assert choose_turn(CFG, second[0], x_hat, x[None], leader, yielding=np.zeros((0, 4))) == 1
+    # Anyone else close by: back to the common rule.
+    stranger = np.array([[3.4, 2.6, 0.0, 0.0]])
+    both = np.vstack([second, stranger])
+    assert choose_turn(CFG, x, x_hat, both, leader, yielding=second) == 1
+    no_priority = replace(CFG, teammate_priority=False)
+    assert choose_turn(no_priority, x, x_hat, second, leader, yielding=second) == 1
+    # Holding is no perturbation at all.
+    np.testing.assert_allclose(perturb_nominal(CFG, x, x_hat, turn=0), x_hat, atol=1e-12)
+
+
+def test_teammates_that_yield_are_the_sources_with_a_higher_index():
+    spec = robot_specs(load_scenario("narrow-passage"))[1]  # F1: hears L (0) and F2 (2)
+    states = np.array([[0.0, 0.0, 0.0, 0.0], [2.0, 0.0, 0.0, 0.0]])
+    obs = Observation(
+        t=0.0,
+        state=np.zeros(4),
+        source_states=states[: len(spec.sources)],
+        source_plans=None,
+        obstacles=np.zeros((0, 3)),
+        others=np.zeros((0, 4)),
+        others_radius=np.zeros(0),
+    )
+    expected = [k for k, j in enumerate(spec.sources) if j > spec.index]
+    assert sorted(spec.sources) == [0, 2] and len(expected) == 1
+    np.testing.assert_array_equal(yielding_teammates(spec, obs), states[expected])
 
 
 def test_an_event_keeps_the_side_it_fired_with():

@@ -94,7 +94,8 @@ class DeadlockState:
         clear_time: How long the conflict has been clear without a break (active) [s].
         events: Number of times the detector has fired.
         turn: The side the resolver turns to while active, chosen when it fired and kept
-            for the whole event: ``+1`` clockwise (right), ``-1`` counter-clockwise.
+            for the whole event: ``+1`` clockwise (right), ``-1`` counter-clockwise,
+            ``0`` none (a teammate yields to this robot).
     """
 
     active: bool = False
@@ -236,32 +237,44 @@ def choose_turn(
     x_hat: Array,
     others: Array,
     guide: Array | None,
+    yielding: Array | None = None,
 ) -> int:
-    """The side a robot turns to when its detector fires: ``+1`` right, ``-1`` left.
+    """How a robot turns when its detector fires: ``+1`` right, ``-1`` left, ``0`` not.
 
     Robot-robot conflicts keep one convention for everyone (right), so that neighbours do
-    not mirror each other into a new stalemate. A follower stalled by obstacles alone
-    (``follow_sources``, no other robot's centre within ``crowd_radius``) turns towards
-    the side of ``guide``, the robots it follows: they got past, so their side is open
-    (a follower pushed along a wall away from a doorway turns back towards it).
+    not mirror each other into a new stalemate, with one exception between teammates
+    (``teammate_priority``): a robot whose only robots within ``crowd_radius`` are
+    teammates of lower priority (``yielding``: higher index) holds its nominal, ``0``,
+    because they yield to it; two followers wedged side by side in a doorway then pass one
+    after the other instead of both backing off. A follower stalled by obstacles alone
+    (``follow_sources``, no other robot's centre within ``crowd_radius``) turns towards the
+    side of ``guide``, the robots it follows: they got past, so their side is open (a
+    follower pushed along a wall away from a doorway turns back towards it).
 
     Args:
-        cfg: ``follow_sources`` and ``crowd_radius``.
+        cfg: ``follow_sources``, ``teammate_priority`` and ``crowd_radius``.
         x: Own state ``[px, py, theta, v]``, shape ``(4,)``.
         x_hat: Unperturbed nominal state, shape ``(4,)`` (``x_hat[0]`` of a horizon).
         others: Perceived robots' states, shape ``(q, 4)`` (positions used).
         guide: Mean position of the robots it follows, shape ``(2,)``; ``None`` for a
             leader or a robot outside any formation.
+        yielding: States of the teammates it hears that yield to it (a higher index),
+            shape ``(k, 4)``; ``None`` or empty if none.
 
     Returns:
-        ``+1`` (clockwise) or ``-1`` (counter-clockwise); ``+1`` when the guide lies on
-        the line to the nominal.
+        ``+1`` (clockwise), ``-1`` (counter-clockwise) or ``0`` (hold the nominal); ``+1``
+        when the guide lies on the line to the nominal.
     """
-    if not cfg.follow_sources or guide is None:
-        return 1
     p = np.asarray(x, dtype=float)[:2]
     others = np.asarray(others, dtype=float).reshape(-1, 4)
-    if others.size and np.min(np.hypot(*(others[:, :2] - p).T)) < cfg.crowd_radius:
+    n_near = int(np.sum(np.hypot(*(others[:, :2] - p).T) < cfg.crowd_radius))
+    if n_near:
+        if cfg.teammate_priority and yielding is not None and len(yielding):
+            mates = np.asarray(yielding, dtype=float).reshape(-1, 4)
+            if int(np.sum(np.hypot(*(mates[:, :2] - p).T) < cfg.crowd_radius)) >= n_near:
+                return 0
+        return 1
+    if not cfg.follow_sources or guide is None:
         return 1
     to_nominal = np.asarray(x_hat, dtype=float)[:2] - p
     to_guide = np.asarray(guide, dtype=float) - p
@@ -270,15 +283,17 @@ def choose_turn(
 
 
 def _check_turn(turn: int) -> None:
-    if turn not in (1, -1):
-        raise ValueError(f"turn must be +1 (clockwise) or -1 (counter-clockwise), got {turn}")
+    if turn not in (1, 0, -1):
+        raise ValueError(
+            f"turn must be +1 (clockwise), -1 (counter-clockwise) or 0 (none), got {turn}"
+        )
 
 
 def rotation_clockwise(cfg: DeadlockConfig, turn: int = 1) -> Array:
     """``R(-turn * phi)``: the planar rotation by ``turn_angle`` to the right (``turn =
-    +1``) or to the left (``-1``), shape ``(2, 2)``."""
+    +1``), to the left (``-1``) or none (``0``, the identity), shape ``(2, 2)``."""
     _check_turn(turn)
-    c, s = np.cos(cfg.turn_angle), turn * np.sin(cfg.turn_angle)
+    c, s = np.cos(turn * cfg.turn_angle), np.sin(turn * cfg.turn_angle)
     return np.array([[c, s], [-s, c]])
 
 

@@ -63,6 +63,11 @@ class DeadlockConfig:
     turns towards the side of the robots it follows instead of to its right: their path
     is free, e.g. through a doorway it was pushed away from. ``False``: every robot always
     keeps right."""
+    teammate_priority: bool = True
+    """In a robot-robot conflict, a robot whose only nearby robots are teammates it hears
+    with a higher index holds its nominal while they keep right and yield to it (one of two
+    followers wedged in a doorway goes first). ``False``: everyone in a conflict keeps
+    right."""
     crowd_radius: float = 0.6
     """A robot with another robot's centre closer than this is in a robot-robot conflict
     and keeps right whatever ``follow_sources`` says (about two robot diameters plus both

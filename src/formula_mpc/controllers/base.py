@@ -128,6 +128,15 @@ def guide(spec: RobotSpec, obs: Observation) -> Array | None:
     return np.mean(np.asarray(obs.source_states, dtype=float)[:, :2], axis=0)
 
 
+def yielding_teammates(spec: RobotSpec, obs: Observation) -> Array:
+    """States of the robots it hears that yield to it in a deadlock (its sources with a
+    higher index: lower priority), shape ``(k, 4)``
+    (:func:`formula_mpc.deadlock.choose_turn`)."""
+    states = np.asarray(obs.source_states, dtype=float).reshape(-1, 4)
+    lower = [k for k, j in enumerate(spec.sources) if j > spec.index]
+    return states[lower]
+
+
 @dataclass(frozen=True)
 class StepInfo:
     """Diagnostics of one ``act`` call.

@@ -42,6 +42,7 @@ from formula_mpc.controllers.base import (
     check_param_groups,
     guide,
     target_distance,
+    yielding_teammates,
 )
 from formula_mpc.controllers.clf_cbf_qp import analytic_filter, clf_input, nominal_target
 from formula_mpc.deadlock import (
@@ -104,7 +105,14 @@ class ClfCbfQpDr:
             bounds=self.safety_filter.dynamics.input_bounds(obs.state, self.sim.dt),
             target_distance=target_distance(state.spec, obs.state, x_hat),
             dt=self.sim.dt,
-            turn=choose_turn(self.deadlock, obs.state, x_hat, obs.others, guide(state.spec, obs)),
+            turn=choose_turn(
+                self.deadlock,
+                obs.state,
+                x_hat,
+                obs.others,
+                guide(state.spec, obs),
+                yielding_teammates(state.spec, obs),
+            ),
         )
         extra = {
             "clf_value": V,

@@ -48,6 +48,7 @@ from formula_mpc.controllers.base import (
     check_param_groups,
     guide,
     target_distance,
+    yielding_teammates,
 )
 from formula_mpc.controllers.mpc_clf import horizon_reference
 from formula_mpc.deadlock import DeadlockState, choose_turn, perturb_nominal, resolver_step
@@ -110,7 +111,12 @@ class Formula:
             target_distance=target_distance(state.spec, obs.state, x_hat[0]),
             dt=dt,
             turn=choose_turn(
-                self.deadlock, obs.state, x_hat[0], obs.others, guide(state.spec, obs)
+                self.deadlock,
+                obs.state,
+                x_hat[0],
+                obs.others,
+                guide(state.spec, obs),
+                yielding_teammates(state.spec, obs),
             ),
         )
         extra = {
