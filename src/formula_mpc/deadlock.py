@@ -30,10 +30,14 @@ While the detector is active the resolver replaces the nominal state by paper eq
     x_tilde = T (x_hat - x) + x (+ [0, 0, -phi, 0] with rotate_heading),
     T = blockdiag(R(-phi), 1, 1),
 
-``R(-phi)`` the clockwise planar rotation by ``phi = turn_angle``. Every robot turns the
-same way, to its right, like a traffic rule: two robots that face each other swerve to
-opposite sides of the line between them and pass, instead of mirroring each other into a
-new stalemate, and four robots at a crossing circulate like a roundabout. With
+``R(-phi)`` the clockwise planar rotation by ``phi = turn_angle``. In a robot-robot
+conflict every robot turns the same way, to its right, like a traffic rule: two robots
+that face each other swerve to opposite sides of the line between them and pass, instead
+of mirroring each other into a new stalemate, and four robots at a crossing circulate
+like a roundabout. Two exceptions (:func:`choose_turn`, decided when the detector fires
+and kept for the event): a robot whose only close robots are lower-priority teammates
+holds its nominal (``T = I``) while they yield, and a follower stalled by obstacles alone
+turns towards the robots it follows (``R(+phi)``). With
 ``rotate_heading`` the nominal heading turns by ``-phi`` too, so a nominal trajectory
 ``(H + 1, 4)`` is rotated rigidly about the robot (its velocity rotates with it). The
 perturbation is **bounded**: ``||p_tilde - p|| = ||p_hat - p||`` exactly (a rotation),

@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formula_mpc.config import MPCCBFConfig, MPCConfig, RobotParams
+from formula_mpc.mpc.builders import cbf_problem, clf_problem
 from formula_mpc.mpc.plans import (
     circles_over_horizon,
     constant_velocity_plan,
@@ -34,8 +35,6 @@ from formula_mpc.mpc.problem import (
     ClfRows,
     Evaluation,
     HorizonProblem,
-    cbf_problem,
-    clf_problem,
     evaluate,
 )
 from formula_mpc.mpc.solution import MPCSolution, SolveStatus, WarmStart
