@@ -28,7 +28,7 @@ class DeadlockConfig:
     speed_threshold: float = 0.08
     """A robot slower than this may be stalled (about a quarter of the leader's cruise
     speed) [m/s]."""
-    stall_window: float = 1.0
+    stall_window: float = 0.5
     """How long the stall condition must hold before the detector fires [s]."""
     accel_cut_threshold: float = 0.1
     """The filter materially changes the nominal input when it cuts the commanded
