@@ -316,7 +316,7 @@ def build_qp(
 
     sens = lin.sens
     if clf is not None and clf_curvature != "none" and multipliers is not None:
-        _clf_curvature_into(P, problem, sens, multipliers, clf_curvature)
+        terms.clf_curvature_into(P, problem, sens, multipliers, clf_curvature)
     else:
         P[...] = 0.0
     effort_diag = problem.effort_diagonal
@@ -373,26 +373,6 @@ def build_qp(
         clf_scale=layout.clf_scale,
         buffer=buffer,
     )
-
-
-def _clf_curvature_into(
-    out: Array, problem: HorizonProblem, sens: Array, multipliers: Array, mode: str
-) -> None:
-    """:func:`terms.clf_curvature` (the same arithmetic), written into ``out`` (2 H, 2 H)."""
-    clf = problem.clf
-    assert clf is not None
-    mu = np.maximum(multipliers, 0.0)
-    if mode == "lagrangian":
-        mu[:-1] -= clf.decay * mu[1:]
-        np.maximum(mu, 0.0, out=mu)
-    elif mode != "rows":
-        raise ValueError(f"unknown CLF curvature mode {mode!r}")
-    mu *= 2.0
-    root = np.sqrt(np.multiply.outer(mu, clf.error_weights))  # (H, 4), rows m = 1..H
-    root = root[:, :, None]
-    weighted = sens[1:] * root
-    weighted = weighted.reshape(-1, sens.shape[-1])
-    np.matmul(weighted.T, weighted, out=out)
 
 
 def solve_qp(

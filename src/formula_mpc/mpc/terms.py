@@ -113,6 +113,17 @@ def clf_curvature(
         multipliers: CLF-row multipliers ``mu_0 .. mu_{H-1}``, shape ``(H,)``.
         mode: ``"lagrangian"`` or ``"rows"``.
     """
+    n_u = lin.sens.shape[-1]
+    out = np.empty((n_u, n_u))
+    clf_curvature_into(out, problem, lin.sens, multipliers, mode)
+    return out
+
+
+def clf_curvature_into(
+    out: Array, problem: HorizonProblem, sens: Array, multipliers: Array, mode: str
+) -> None:
+    """:func:`clf_curvature` written into ``out`` (``(2 H, 2 H)``, e.g. a view of the QP's
+    buffer); ``sens`` is the linearisation's ``(H + 1, 4, 2 H)`` sensitivity tensor."""
     clf = problem.clf
     assert clf is not None
     mu = np.maximum(multipliers, 0.0)
@@ -121,9 +132,10 @@ def clf_curvature(
         np.maximum(mu, 0.0, out=mu)
     elif mode != "rows":
         raise ValueError(f"unknown CLF curvature mode {mode!r}")
-    root = np.sqrt(np.multiply.outer(2.0 * mu, clf.error_weights))  # (H, 4), rows m = 1..H
-    weighted = (lin.sens[1:] * root[:, :, None]).reshape(-1, lin.sens.shape[-1])
-    return weighted.T @ weighted
+    mu *= 2.0
+    root = np.sqrt(np.multiply.outer(mu, clf.error_weights))  # (H, 4), rows m = 1..H
+    weighted = (sens[1:] * root[:, :, None]).reshape(-1, sens.shape[-1])
+    np.matmul(weighted.T, weighted, out=out)
 
 
 def cbf_rows(
