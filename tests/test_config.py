@@ -52,3 +52,25 @@ def test_every_exported_config_builds_with_its_defaults_and_round_trips() -> Non
         # Nested configs (TrainConfig's robot and filter) need the class's own reader.
         rebuilt = cls.from_dict(data) if hasattr(cls, "from_dict") else config_from_dict(cls, data)
         assert rebuilt == default
+
+
+@pytest.mark.parametrize(
+    ("cls", "data", "message"),
+    [
+        (BarrierFilterConfig, 1, "must be a mapping"),
+        (BarrierFilterConfig, {"alpha1": "2"}, r"BarrierFilterConfig\.alpha1 must be a number"),
+        (LeaderConfig, {"cruise_speed": True}, r"cruise_speed must be a number"),
+        (SimConfig, {"dt": None}, r"SimConfig\.dt must be a number"),
+        (config.DeadlockConfig, {"enabled": 1}, r"enabled must be true or false"),
+        (config.BarrierChoice, {"weights": 3}, r"weights must be a string or null"),
+    ],
+)
+def test_overrides_of_the_wrong_type_are_rejected_with_the_field_named(
+    cls: type, data: object, message: str
+) -> None:
+    with pytest.raises(ValueError, match=message):
+        config_from_dict(cls, data)  # type: ignore[arg-type]
+
+
+def test_integer_overrides_of_real_fields_are_accepted() -> None:
+    assert config_from_dict(BarrierFilterConfig, {"alpha1": 3}).alpha1 == 3

@@ -290,9 +290,9 @@ def test_teammates_that_yield_are_the_sources_with_a_higher_index():
         others=np.zeros((0, 4)),
         others_radius=np.zeros(0),
     )
-    expected = [k for k, j in enumerate(spec.sources) if j > spec.index]
-    assert sorted(spec.sources) == [0, 2] and len(expected) == 1
-    np.testing.assert_array_equal(yielding_teammates(spec, obs), states[expected])
+    assert spec.index == 1 and sorted(spec.sources) == [0, 2]
+    f2 = states[list(spec.sources).index(2)]  # only F2 (index 2) yields to F1
+    np.testing.assert_array_equal(yielding_teammates(spec, obs), f2[None])
 
 
 def test_an_event_keeps_the_side_it_fired_with():

@@ -153,6 +153,15 @@ def test_table1_puts_the_paper_beside_ours() -> None:
     assert PAPER_TABLE_I[8]["Proposed"].safety_rate == 0.716
 
 
+def test_mission_time_is_the_last_robots_arrival_and_undefined_if_one_never_arrived() -> None:
+    from formula_mpc.experiments.table1 import mission_time
+
+    assert mission_time({"time_to_goal_s": [11.0, 12.5, 9.0]}) == 12.5
+    assert mission_time({"time_to_goal_s": [11.0, None, 9.0]}) is None
+    assert mission_time({"time_to_goal_s": []}) is None
+    assert mission_time({}) is None
+
+
 def test_deadlock_table_shows_the_resolver_metrics_that_exist() -> None:
     from formula_mpc.experiments import FORMULA, FORMULA_NO_DEADLOCK
     from formula_mpc.experiments.table1 import render_deadlock_table
@@ -160,7 +169,7 @@ def test_deadlock_table_shows_the_resolver_metrics_that_exist() -> None:
     base = {"scenario": "intersection", "group": "deadlock", "seed": 0, "status": "ok",
             "goal_reached": True, "min_distance": 0.1, "collisions": 0}  # fmt: skip
     rows = [
-        {**base, "method": "formula", "success": True, "time_to_goal_s": [12.5, 11.0, 9.0, 8.0]},
+        {**base, "method": "formula", "success": True, "time_to_goal_s": [11.0, 12.5, 9.0, 8.0]},
         {
             **base,
             "method": "formula-no-deadlock",

@@ -55,7 +55,11 @@ def _tuples(config: dict[str, Any]) -> dict[str, Any]:
 
 
 def count(family: str) -> int:
-    return int(data()[f"{family}.count"])
+    """How many recorded instances of ``family`` the file holds (at least one, or the
+    replay below would check nothing)."""
+    n = int(data()[f"{family}.count"])
+    assert n > 0, f"tests/data/mpc_regression.npz holds no {family!r} instances"
+    return n
 
 
 def get(family: str, i: int, name: str) -> np.ndarray | None:

@@ -171,6 +171,12 @@ def test_cli_reports_bad_parameters_as_input_but_a_library_bug_with_its_tracebac
     assert main([*args, "--params", bad_value, "--quiet"]) == 2
     assert "clf-cbf-qp:" in capsys.readouterr().err
     assert main([*args, "--params", "[1]", "--quiet"]) == 2
+    for wrong_type in (
+        '{"safety": 1}',
+        '{"safety": {"alpha1": "2"}}',
+        '{"leader": {"cruise_speed": true}}',
+    ):
+        assert main([*args, "--params", wrong_type, "--quiet"]) == 2
 
     def broken_simulate(*_: object, **__: object) -> None:
         raise ValueError("an internal inconsistency")

@@ -273,6 +273,9 @@ def choose_turn(
     others = np.asarray(others, dtype=float).reshape(-1, 4)
     n_near = int(np.sum(np.hypot(*(others[:, :2] - p).T) < cfg.crowd_radius))
     if n_near:
+        # Counting is enough: the teammates it hears are also sensed robots (the sensing
+        # radius, 1.5 m by default, is far larger than crowd_radius), so as many close
+        # yielding teammates as close robots means that every close robot yields.
         if cfg.teammate_priority and yielding is not None and len(yielding):
             mates = np.asarray(yielding, dtype=float).reshape(-1, 4)
             if int(np.sum(np.hypot(*(mates[:, :2] - p).T) < cfg.crowd_radius)) >= n_near:
@@ -316,8 +319,8 @@ def perturb_nominal(cfg: DeadlockConfig, x: Array, x_hat: Array, turn: int = 1) 
         x: The robot's current state, shape ``(4,)`` (or broadcastable to ``x_hat``).
         x_hat: Nominal state ``(4,)`` or a nominal trajectory ``(..., 4)``, e.g. the
             MPC's ``(H + 1, 4)``; every row is rotated about the same current position.
-        turn: ``+1`` turns to the right (clockwise, the default), ``-1`` to the left
-            (``DeadlockState.turn``, :func:`choose_turn`).
+        turn: ``+1`` turns to the right (clockwise, the default), ``-1`` to the left,
+            ``0`` not at all (``DeadlockState.turn``, :func:`choose_turn`).
 
     Returns:
         ``x_tilde`` of the shape of ``x_hat``, heading wrapped to (-pi, pi].
@@ -346,7 +349,8 @@ def perturb_velocity(cfg: DeadlockConfig, velocity: Array, turn: int = 1) -> Arr
     Args:
         cfg: ``turn_angle``.
         velocity: Planar velocities, shape ``(..., 2)`` [m/s].
-        turn: ``+1`` to the right, ``-1`` to the left (as :func:`perturb_nominal`).
+        turn: ``+1`` to the right, ``-1`` to the left, ``0`` none (as
+            :func:`perturb_nominal`).
 
     Returns:
         Rotated velocities, shape ``(..., 2)`` [m/s].

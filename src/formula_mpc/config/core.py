@@ -182,8 +182,15 @@ def config_from_dict(cls: type[T], data: dict[str, Any] | None, base: T | None =
         base: A preset to override instead of the class defaults.
 
     Raises:
-        ValueError: if ``data`` names a field that ``cls`` does not have.
+        ValueError: if ``data`` is not a mapping, names a field that ``cls`` does not have,
+            or gives a field a value of the wrong type (a number for a flag, a string or
+            ``null`` for a number, ``true`` for a number).
     """
+    if data is not None and not isinstance(data, dict):
+        raise ValueError(
+            f"{cls.__name__} settings must be a mapping of field names to values, "
+            f"got {type(data).__name__} {data!r}"
+        )
     data = dict(data or {})
     known = {f.name for f in fields(cls)}  # type: ignore[arg-type]
     unknown = sorted(set(data) - known)
@@ -191,6 +198,28 @@ def config_from_dict(cls: type[T], data: dict[str, Any] | None, base: T | None =
         raise ValueError(
             f"unknown {cls.__name__} field(s) {unknown}; known fields: {sorted(known)}"
         )
+    reference = base if base is not None else cls()
+    for name, value in data.items():
+        _check_type(cls.__name__, name, value, getattr(reference, name))
     if base is not None:
         return replace(base, **data)  # type: ignore[type-var]
     return cls(**data)
+
+
+def _check_type(owner: str, name: str, value: Any, default: Any) -> None:
+    """Reject a value whose type does not fit the field's default (bool, int, float, str;
+    a field that defaults to ``None`` takes a string or ``None``)."""
+    if isinstance(default, bool):
+        ok, want = isinstance(value, bool), "true or false"
+    elif isinstance(default, int):
+        ok, want = isinstance(value, int) and not isinstance(value, bool), "an integer"
+    elif isinstance(default, float):
+        ok, want = isinstance(value, int | float) and not isinstance(value, bool), "a number"
+    elif isinstance(default, str):
+        ok, want = isinstance(value, str), "a string"
+    elif default is None:
+        ok, want = value is None or isinstance(value, str), "a string or null"
+    else:
+        return
+    if not ok:
+        raise ValueError(f"{owner}.{name} must be {want}, got {value!r}")

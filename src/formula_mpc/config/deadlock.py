@@ -17,7 +17,9 @@ class DeadlockConfig:
     once a stall has lasted ``stall_window``. While it is active, a controller with
     ``enabled`` rotates the position part of ``x_hat - x`` clockwise (to the robot's right)
     by ``turn_angle``, or counter-clockwise for a follower stalled by obstacles alone whose
-    sources lie to its left (``follow_sources``). It releases after at least
+    sources lie to its left (``follow_sources``), or not at all for a robot whose only
+    close robots are lower-priority teammates that yield to it (``teammate_priority``).
+    It releases after at least
     ``min_active_time`` once the robot has moved at ``release_speed`` or more for
     ``release_window`` (or is near its target), and in any case after ``max_active_time``.
     """
