@@ -62,7 +62,8 @@ def test_every_exported_config_builds_with_its_defaults_and_round_trips() -> Non
         (LeaderConfig, {"cruise_speed": True}, r"cruise_speed must be a number"),
         (SimConfig, {"dt": None}, r"SimConfig\.dt must be a number"),
         (config.DeadlockConfig, {"enabled": 1}, r"enabled must be true or false"),
-        (config.BarrierChoice, {"weights": 3}, r"weights must be a string or null"),
+        (config.BarrierChoice, {"weights": 3}, r"weights must be a string"),
+        (config.TrainConfig, {"max_duration": "long"}, r"max_duration must be a number"),
     ],
 )
 def test_overrides_of_the_wrong_type_are_rejected_with_the_field_named(
@@ -72,5 +73,8 @@ def test_overrides_of_the_wrong_type_are_rejected_with_the_field_named(
         config_from_dict(cls, data)  # type: ignore[arg-type]
 
 
-def test_integer_overrides_of_real_fields_are_accepted() -> None:
+def test_integer_overrides_of_real_fields_and_optional_values_are_accepted() -> None:
     assert config_from_dict(BarrierFilterConfig, {"alpha1": 3}).alpha1 == 3
+    assert config_from_dict(config.TrainConfig, {"max_duration": 6.0}).max_duration == 6.0
+    assert config_from_dict(config.TrainConfig, {"max_duration": None}).max_duration is None
+    assert config_from_dict(config.BarrierChoice, {"weights": "w.safetensors"}).weights

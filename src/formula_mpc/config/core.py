@@ -199,16 +199,27 @@ def config_from_dict(cls: type[T], data: dict[str, Any] | None, base: T | None =
             f"unknown {cls.__name__} field(s) {unknown}; known fields: {sorted(known)}"
         )
     reference = base if base is not None else cls()
+    annotations = {f.name: str(f.type) for f in fields(cls)}  # type: ignore[arg-type]
     for name, value in data.items():
-        _check_type(cls.__name__, name, value, getattr(reference, name))
+        _check_type(cls.__name__, name, value, getattr(reference, name), annotations[name])
     if base is not None:
         return replace(base, **data)  # type: ignore[type-var]
     return cls(**data)
 
 
-def _check_type(owner: str, name: str, value: Any, default: Any) -> None:
-    """Reject a value whose type does not fit the field's default (bool, int, float, str;
-    a field that defaults to ``None`` takes a string or ``None``)."""
+def _check_type(owner: str, name: str, value: Any, default: Any, annotation: str) -> None:
+    """Reject a value whose type does not fit the field's default (bool, int, float, str);
+    a field that defaults to ``None`` takes ``None`` or what its annotation names (a
+    number for ``float | None``, a string for ``str | None``)."""
+    if default is None:
+        if value is None:
+            return
+        if "float" in annotation or "int" in annotation:
+            default = 0.0 if "float" in annotation else 0
+        elif "str" in annotation:
+            default = ""
+        else:
+            return
     if isinstance(default, bool):
         ok, want = isinstance(value, bool), "true or false"
     elif isinstance(default, int):
@@ -217,8 +228,6 @@ def _check_type(owner: str, name: str, value: Any, default: Any) -> None:
         ok, want = isinstance(value, int | float) and not isinstance(value, bool), "a number"
     elif isinstance(default, str):
         ok, want = isinstance(value, str), "a string"
-    elif default is None:
-        ok, want = value is None or isinstance(value, str), "a string or null"
     else:
         return
     if not ok:
