@@ -11,12 +11,15 @@ sensing radius.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import IntEnum
 from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
+
+from formula_mpc.config import DeadlockConfig
+from formula_mpc.deadlock import DeadlockState, choose_turn, resolver_step
 
 Array = NDArray[np.float64]
 
@@ -135,6 +138,54 @@ def yielding_teammates(spec: RobotSpec, obs: Observation) -> Array:
     states = np.asarray(obs.source_states, dtype=float).reshape(-1, 4)
     lower = [k for k, j in enumerate(spec.sources) if j > spec.index]
     return states[lower]
+
+
+def advance_detector(
+    cfg: DeadlockConfig,
+    state: DeadlockState,
+    spec: RobotSpec,
+    obs: Observation,
+    x_hat: Array,
+    u_nominal: Array,
+    u_safe: Array,
+    bounds: tuple[Array, Array],
+) -> DeadlockState:
+    """The deadlock detector's step for a controller, after its safety filter.
+
+    :func:`formula_mpc.deadlock.resolver_step` with this step's signals; when the detector
+    fires, the side of the new event comes from :func:`formula_mpc.deadlock.choose_turn`
+    (only then: the choice is kept for the whole event).
+
+    Args:
+        cfg: Detector and resolver settings.
+        state: Detector state before this step.
+        spec: The robot's static facts.
+        obs: This step's observation.
+        x_hat: The unperturbed nominal state now, shape ``(4,)`` (``x_hat[0]`` of a
+            horizon).
+        u_nominal: The nominal input the filter was given, shape ``(2,)``.
+        u_safe: The filter's output, shape ``(2,)``.
+        bounds: The input box ``(lower, upper)`` the filter used.
+
+    Returns:
+        The detector state for the next step.
+    """
+    _, new = resolver_step(
+        cfg,
+        state,
+        speed=float(obs.state[3]),
+        u_nominal=u_nominal,
+        u_safe=u_safe,
+        bounds=bounds,
+        target_distance=target_distance(spec, obs.state, x_hat),
+        dt=spec.dt,
+    )
+    if new.active and not state.active:
+        turn = choose_turn(
+            cfg, obs.state, x_hat, obs.others, guide(spec, obs), yielding_teammates(spec, obs)
+        )
+        new = replace(new, turn=turn)
+    return new
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,7 @@ between the nominal state and the nominal input. Each step:
 2. if the detector was active after the previous step (and ``deadlock.enabled``):
    ``x_tilde = perturb_nominal(x, x_hat)`` and ``R(-phi) p_hat_dot`` replace them;
 3. the CLF nominal input from them, then the unchanged analytic CBF filter;
-4. :func:`formula_mpc.deadlock.resolver_step` with the speed, the nominal and filtered
+4. :func:`formula_mpc.controllers.base.advance_detector` with the speed, the nominal and filtered
    inputs and the distance to the *unperturbed* slot (follower) or goal (leader).
 
 The filter is the same object with the same rows whether the resolver is active or not:
@@ -39,18 +39,14 @@ from formula_mpc.controllers.base import (
     Observation,
     RobotSpec,
     StepInfo,
+    advance_detector,
     check_param_groups,
-    guide,
-    target_distance,
-    yielding_teammates,
 )
 from formula_mpc.controllers.clf_cbf_qp import analytic_filter, clf_input, nominal_target
 from formula_mpc.deadlock import (
     DeadlockState,
-    choose_turn,
     perturb_nominal,
     perturb_velocity,
-    resolver_step,
 )
 from formula_mpc.safety_filter import SafetyFilter
 
@@ -96,23 +92,15 @@ class ClfCbfQpDr:
         result = self.safety_filter.certify(
             obs.state, u_nominal, obs.obstacles, obs.others, obs.others_radius
         )
-        _, detector = resolver_step(
+        detector = advance_detector(
             self.deadlock,
             state.deadlock,
-            speed=float(obs.state[3]),
-            u_nominal=u_nominal,
-            u_safe=result.u,
-            bounds=self.safety_filter.dynamics.input_bounds(obs.state, self.sim.dt),
-            target_distance=target_distance(state.spec, obs.state, x_hat),
-            dt=self.sim.dt,
-            turn=choose_turn(
-                self.deadlock,
-                obs.state,
-                x_hat,
-                obs.others,
-                guide(state.spec, obs),
-                yielding_teammates(state.spec, obs),
-            ),
+            state.spec,
+            obs,
+            x_hat,
+            u_nominal,
+            result.u,
+            self.safety_filter.dynamics.input_bounds(obs.state, self.sim.dt),
         )
         extra = {
             "clf_value": V,

@@ -14,7 +14,7 @@ Each step, for each robot, from local information only:
    barrier for every perceived obstacle and robot (paper IV-C, made sound for the
    unicycle's relative degree two: :mod:`formula_mpc.safety_filter`); the rows are the same
    whether the resolver is active or not, so safety is never relaxed;
-5. the detector (:func:`formula_mpc.deadlock.resolver_step`) decides whether the resolver
+5. the detector (:func:`formula_mpc.controllers.base.advance_detector`) decides whether the resolver
    is active at the next step.
 
 ``barrier.kind = "analytic"`` swaps the learned barrier for the analytic distance barrier
@@ -45,13 +45,11 @@ from formula_mpc.controllers.base import (
     Observation,
     RobotSpec,
     StepInfo,
+    advance_detector,
     check_param_groups,
-    guide,
-    target_distance,
-    yielding_teammates,
 )
 from formula_mpc.controllers.mpc_clf import horizon_reference
-from formula_mpc.deadlock import DeadlockState, choose_turn, perturb_nominal, resolver_step
+from formula_mpc.deadlock import DeadlockState, perturb_nominal
 from formula_mpc.dynamics import Unicycle
 from formula_mpc.mpc import HorizonSolver, WarmStart, make_solver, solve_clf
 from formula_mpc.safety_filter import SafetyFilter
@@ -101,23 +99,15 @@ class Formula:
         result = self.safety_filter.certify(
             obs.state, sol.u, obs.obstacles, obs.others, obs.others_radius
         )
-        _, detector = resolver_step(
+        detector = advance_detector(
             self.deadlock,
             state.deadlock,
-            speed=float(obs.state[3]),
-            u_nominal=sol.u,
-            u_safe=result.u,
-            bounds=self.safety_filter.dynamics.input_bounds(obs.state, dt),
-            target_distance=target_distance(state.spec, obs.state, x_hat[0]),
-            dt=dt,
-            turn=choose_turn(
-                self.deadlock,
-                obs.state,
-                x_hat[0],
-                obs.others,
-                guide(state.spec, obs),
-                yielding_teammates(state.spec, obs),
-            ),
+            state.spec,
+            obs,
+            x_hat[0],
+            sol.u,
+            result.u,
+            self.safety_filter.dynamics.input_bounds(obs.state, dt),
         )
         extra = {
             **sol.summary(),
