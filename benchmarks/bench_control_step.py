@@ -35,9 +35,6 @@ estimate of the unloaded wall-clock time.
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
-import platform
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -45,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from _machine import machine
 from formula_mpc.barriers import DistanceBarrier
 from formula_mpc.config import BarrierFilterConfig
 from formula_mpc.controllers import make_controller
@@ -150,21 +148,6 @@ def timed(step: Step, recorded: list[tuple[Observation, Any]], repeats: int) -> 
         cpus.append(time.process_time() - cpu)
         walls.append(time.perf_counter() - wall)
     return float(np.median(walls)), float(np.median(cpus))
-
-
-def machine() -> str:
-    cpu = platform.processor() or "unknown"
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if "model name" in line)
-    except (OSError, StopIteration):
-        pass
-    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
-    return (
-        f"{datetime.date.today()}  {cpu}, nproc {os.cpu_count()}, load average "
-        f"{load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; Python {platform.python_version()}, "
-        f"numpy {np.__version__}"
-    )
 
 
 def main() -> None:

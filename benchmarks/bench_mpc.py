@@ -44,9 +44,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
-import os
-import platform
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -54,6 +51,7 @@ from typing import Any
 
 import numpy as np
 
+from _machine import machine
 from formula_mpc.config import MPCCBFConfig, MPCConfig
 from formula_mpc.controllers import make_controller
 from formula_mpc.controllers.base import Observation, StepInfo
@@ -325,22 +323,11 @@ def closed_loop(seeds: int, params: dict[str, Any], label: str) -> str:
     return "\n".join(lines)
 
 
-def machine() -> str:
-    cpu = platform.processor() or "unknown"
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if "model name" in line)
-    except (OSError, StopIteration):
-        pass
+def machine_line() -> str:
     import casadi
     import daqp  # noqa: F401
 
-    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
-    return (
-        f"{datetime.date.today()}  {cpu}, nproc {os.cpu_count()}, load average "
-        f"{load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; Python {platform.python_version()}, "
-        f"numpy {np.__version__}, casadi {casadi.__version__}"
-    )
+    return machine(f"casadi {casadi.__version__}")
 
 
 def main() -> None:
@@ -360,7 +347,7 @@ def main() -> None:
     )
     args = parser.parse_args()
 
-    print(machine())
+    print(machine_line())
     started = time.perf_counter()
     recorded = record(args.scenario, "mpc-clf", args.seed)
     clf, primers = windows(recorded, args.windows, args.window_steps)
