@@ -60,12 +60,15 @@ class FilterResult:
         max_violation: Largest ``b - A u`` over the barrier rows (``<= 0`` when every
             row holds) [barrier units / s^2].
         n_rows: Number of barrier rows.
+        bounds: The input box ``(lower, upper)`` it certified against, each ``(2,)``
+            (``Unicycle.input_bounds`` at the state), e.g. for the deadlock detector.
     """
 
     u: Array
     status: FilterStatus
     max_violation: float
     n_rows: int
+    bounds: tuple[Array, Array]
 
 
 def cbf_rows(
@@ -318,7 +321,9 @@ class SafetyFilter:
             self._weights,
             self.config.slack_weight,
         )
-        return FilterResult(u=u, status=status, max_violation=violation, n_rows=len(b))
+        return FilterResult(
+            u=u, status=status, max_violation=violation, n_rows=len(b), bounds=(lower, upper)
+        )
 
     @functools.cached_property
     def _weights(self) -> Array:

@@ -100,7 +100,7 @@ class ClfCbfQpDr:
             x_hat,
             u_nominal,
             result.u,
-            self.safety_filter.dynamics.input_bounds(obs.state, self.sim.dt),
+            result.bounds,
         )
         extra = {
             "clf_value": V,

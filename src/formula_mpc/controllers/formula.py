@@ -107,7 +107,7 @@ class Formula:
             x_hat[0],
             sol.u,
             result.u,
-            self.safety_filter.dynamics.input_bounds(obs.state, dt),
+            result.bounds,
         )
         extra = {
             **sol.summary(),
