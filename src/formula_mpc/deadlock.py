@@ -201,13 +201,14 @@ def resolver_step(
     bounds: tuple[Array, Array],
     target_distance: float,
     dt: float,
-    turn: int = 1,
 ) -> tuple[bool, DeadlockState]:
     """The call a controller makes once per step, after its safety filter.
 
     Use the returned flag at the *next* step: if it is true (and ``cfg.enabled``), pass
     the nominal state through :func:`perturb_nominal` with ``new_state.turn`` before
-    computing the nominal input.
+    computing the nominal input. The side of a new event defaults to the right;
+    :func:`formula_mpc.controllers.base.advance_detector` sets it with
+    :func:`choose_turn` when the detector fires.
 
     Args:
         cfg: Detector and resolver settings.
@@ -220,7 +221,6 @@ def resolver_step(
             (``Unicycle.input_bounds(x, dt)``).
         target_distance: Distance to the (unperturbed) slot or, for a leader, the goal [m].
         dt: Control step [s].
-        turn: The side to turn to if the detector fires now (:func:`choose_turn`).
 
     Returns:
         ``(active, new_state)``.
@@ -232,7 +232,7 @@ def resolver_step(
         turn_change=float(turn_change),
         target_distance=float(target_distance),
     )
-    return update(cfg, state, signals, dt, turn)
+    return update(cfg, state, signals, dt)
 
 
 def choose_turn(
