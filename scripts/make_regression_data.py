@@ -24,6 +24,7 @@ import argparse
 import dataclasses
 import json
 import re
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -245,6 +246,7 @@ def main() -> None:
             put_solution(out, f"cbf{i}.{name}", solver.solve(problem, warm))
 
     # The control step of paper-8: MPC-CLF and the filter.
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
     import bench_control_step
 
     scenario = load_scenario("paper-8", seed=0)

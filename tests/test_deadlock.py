@@ -10,7 +10,7 @@ import pytest
 
 from formula_mpc.barriers import DistanceBarrier
 from formula_mpc.config import DeadlockConfig
-from formula_mpc.controllers.base import Observation, yielding_teammates
+from formula_mpc.controllers.base import Observation, advance_detector, yielding_teammates
 from formula_mpc.controllers.clf_cbf_qp_dr import build
 from formula_mpc.deadlock import (
     DeadlockSignals,
@@ -304,6 +304,53 @@ def test_an_event_keeps_the_side_it_fired_with():
     for _ in range(5):
         _, state = update(CFG, state, STALLED, DT, turn=1)
     assert state.active and state.turn == -1
+
+
+def test_a_released_event_records_whether_it_timed_out_and_its_side():
+    window = round(CFG.stall_window / DT)
+    state = DeadlockState()
+    for _ in range(window):
+        _, state = update(CFG, state, STALLED, DT, turn=0)
+    for _ in range(round(CFG.max_active_time / DT)):
+        _, state = update(CFG, state, STALLED, DT)
+    assert not state.active and state.timed_out and state.turn == 0 and state.events == 1
+    # An event whose conflict clears is not a time-out.
+    for _ in range(window):
+        _, state = update(CFG, state, STALLED, DT, turn=0)
+    assert state.active and not state.timed_out
+    for _ in range(round(CFG.min_active_time / DT)):
+        _, state = update(CFG, state, MOVING, DT)
+    assert not state.active and not state.timed_out and state.events == 2
+
+
+def test_a_robot_whose_hold_timed_out_keeps_right_next_time():
+    spec = robot_specs(load_scenario("narrow-passage"))[1]  # F1: F2 (index 2) yields to it
+    x = np.array([3.75, 2.39, -0.5, 0.0])  # wedged in the doorway, F2 beside it
+    f2 = np.array([3.75, 2.11, 0.5, 0.0])
+    leader = np.array([6.0, 2.25, 0.0, 0.3])
+    sources = np.array([leader if j == 0 else f2 for j in spec.sources])
+    obs = Observation(
+        t=0.0,
+        state=x,
+        source_states=sources,
+        source_plans=None,
+        obstacles=np.zeros((0, 3)),
+        others=f2[None],
+        others_radius=np.array([0.1]),
+    )
+    x_hat = np.array([5.5, 2.75, 0.0, 0.3])
+    bounds = (np.array([-1.0, -2.0]), np.array([1.0, 2.0]))
+    braked = (np.array([1.0, 0.0]), np.zeros(2))  # the filter cuts a = 1 to 0: stalled
+    about_to_fire = DeadlockState(stall_time=CFG.stall_window - DT, turn=0)
+
+    def side(before: DeadlockState) -> int:
+        new = advance_detector(CFG, before, spec, obs, x_hat, *braked, bounds)
+        assert new.active
+        return new.turn
+
+    assert side(about_to_fire) == 0  # it holds while F2 yields
+    assert side(replace(about_to_fire, timed_out=True)) == 1  # F2 did not: keep right
+    assert side(replace(about_to_fire, turn=1, timed_out=True)) == 0  # a right turn timed out
 
 
 def test_config_rejects_unphysical_settings():

@@ -99,7 +99,11 @@ class DeadlockState:
         events: Number of times the detector has fired.
         turn: The side the resolver turns to while active, chosen when it fired and kept
             for the whole event: ``+1`` clockwise (right), ``-1`` counter-clockwise,
-            ``0`` none (a teammate yields to this robot).
+            ``0`` none (a teammate yields to this robot). After a release it keeps the
+            side of the event that ended.
+        timed_out: The last event ended at ``max_active_time``, with the conflict not
+            cleared (a robot whose hold timed out keeps right next time:
+            :func:`formula_mpc.controllers.base.advance_detector`).
     """
 
     active: bool = False
@@ -108,6 +112,7 @@ class DeadlockState:
     clear_time: float = 0.0
     events: int = 0
     turn: int = 1
+    timed_out: bool = False
 
 
 def filter_change(u_nominal: Array, u_safe: Array, lower: Array, upper: Array) -> Array:
@@ -182,12 +187,14 @@ def update(
         return False, replace(state, stall_time=stall_time)
     active_time = state.active_time + dt
     clear_time = state.clear_time + dt if cleared(cfg, signals) else 0.0
-    release = (
+    clear = (
         active_time >= cfg.min_active_time - _TIME_TOL
         and clear_time >= cfg.release_window - _TIME_TOL
-    ) or active_time >= cfg.max_active_time - _TIME_TOL
-    if release:
-        return False, DeadlockState(active=False, events=state.events)
+    )
+    timed_out = active_time >= cfg.max_active_time - _TIME_TOL
+    if clear or timed_out:
+        released = DeadlockState(events=state.events, turn=state.turn, timed_out=not clear)
+        return False, released
     return True, replace(state, active_time=active_time, clear_time=clear_time)
 
 

@@ -4,6 +4,14 @@ The leader's nominal state is the point of its path nearest to it, with the path
 heading and a cruise speed that ramps down to zero at the goal. Followers take their
 nominal states from the formation (``formation.nominal_state``); the leader takes it from
 here, so every method treats leaders and followers alike.
+
+The MPC's horizon reference (:func:`leader_reference_trajectory`) adds a goal capture
+(``LeaderConfig.goal_capture``): inside ``slow_radius`` of the goal its heading is the
+bearing from the leader to the goal. A unicycle cannot slide sideways, so with the path's
+heading a leader pushed a little off its path near the goal (by a resolved deadlock, say)
+would park beside it: turning alone raises the CLF ``V`` and the MPC-CLF asks ``V`` to
+fall at every step. The CLF+CBF-QP baseline needs no capture (its desired velocity
+already points at the goal: ``ClfConfig.position_gain``).
 """
 
 from __future__ import annotations
@@ -14,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formula_mpc.config import LeaderConfig
+from formula_mpc.dynamics import wrap_angle
 
 Array = NDArray[np.float64]
 
@@ -88,5 +97,32 @@ def leader_reference_trajectory(
             path[k + 1] = min(length, path[k] + dt * float(reference_speed(path[k], length, cfg)))
         out[:, 3] = reference_speed(path, length, cfg)
         out[:, :2] = origin + path[:, None] * direction
-    out[:, 2] = np.arctan2(direction[1], direction[0])
+    out[:, 2] = capture_heading(position, goal, direction, cfg)
     return out
+
+
+def capture_heading(position: Array, goal: Array, direction: Array, cfg: LeaderConfig) -> float:
+    """Reference heading of the horizon: the path's, or the bearing to a near goal [rad].
+
+    Farther than ``slow_radius`` from the goal, or with ``goal_capture`` off, it is the
+    path's heading. Nearer, it is the bearing from ``position`` to ``goal``, blended back
+    into the path's heading between ``2 heading_hold_radius`` and ``heading_hold_radius``
+    (the bearing is undefined at the goal itself). A leader on its path, short of the
+    goal, gets the path's heading either way.
+
+    Args:
+        position: Leader position, shape ``(2,)`` [m].
+        goal: Its goal, shape ``(2,)`` [m].
+        direction: Unit direction of its path, shape ``(2,)``.
+        cfg: ``goal_capture``, ``slow_radius`` and ``heading_hold_radius``.
+    """
+    path_heading = float(np.arctan2(direction[1], direction[0]))
+    to_goal = np.asarray(goal, dtype=float)[:2] - np.asarray(position, dtype=float)[:2]
+    distance = math.hypot(to_goal[0], to_goal[1])
+    if not cfg.goal_capture or not distance < cfg.slow_radius:
+        return path_heading
+    hold = cfg.heading_hold_radius
+    weight = min(max((distance - hold) / hold, 0.0), 1.0)
+    bearing = math.atan2(to_goal[1], to_goal[0])
+    turn = math.remainder(bearing - path_heading, math.tau)
+    return float(wrap_angle(path_heading + weight * turn))

@@ -10,14 +10,16 @@ T = TypeVar("T")
 
 
 def check_signs(cfg: Any, non_negative: tuple[str, ...] = ()) -> None:
-    """Require every field of ``cfg`` to be finite and positive, or finite and >= 0 for
-    the fields named in ``non_negative``.
+    """Require every numeric field of ``cfg`` to be finite and positive, or finite and
+    >= 0 for the fields named in ``non_negative`` (switches, ``bool`` fields, are skipped).
 
     Raises:
         ValueError: naming the class, the field and the value.
     """
     for f in fields(cfg):
         value = getattr(cfg, f.name)
+        if isinstance(value, bool):
+            continue
         ok = math.isfinite(value) and (value >= 0 if f.name in non_negative else value > 0)
         if not ok:
             need = "finite and >= 0" if f.name in non_negative else "finite and positive"
@@ -136,14 +138,21 @@ class APFConfig:
 
 @dataclass(frozen=True)
 class LeaderConfig:
-    """Reference the leader tracks: a carrot on its straight path from start to goal."""
+    """Reference the leader tracks: its straight path from start to goal
+    (:mod:`formula_mpc.reference`)."""
 
     cruise_speed: float = 0.3
     """Speed of the leader's reference along its path [m/s]."""
-    lookahead: float = 0.4
-    """Distance of the carrot ahead of the leader's projection onto its path [m]."""
     slow_radius: float = 0.6
     """The reference speed ramps down linearly inside this distance to the goal [m]."""
+    goal_capture: bool = True
+    """Inside ``slow_radius`` of the goal, the MPC's horizon reference heads from the
+    leader to its goal instead of along the path, so a leader pushed off its path near
+    the goal drives to it instead of parking beside it (a unicycle cannot slide sideways)."""
+    heading_hold_radius: float = 0.05
+    """Within this distance of the goal the reference keeps the path's heading (the
+    bearing to the goal is undefined at the goal); it blends into the bearing over the
+    next ``heading_hold_radius`` [m]."""
 
     def __post_init__(self) -> None:
         check_signs(self)

@@ -154,7 +154,9 @@ def advance_detector(
 
     :func:`formula_mpc.deadlock.resolver_step` with this step's signals; when the detector
     fires, the side of the new event comes from :func:`formula_mpc.deadlock.choose_turn`
-    (only then: the choice is kept for the whole event).
+    (only then: the choice is kept for the whole event). A robot whose previous event was
+    a hold (``turn = 0``) that timed out keeps right instead of holding again: the
+    teammate it waited for did not yield.
 
     Args:
         cfg: Detector and resolver settings.
@@ -184,6 +186,8 @@ def advance_detector(
         turn = choose_turn(
             cfg, obs.state, x_hat, obs.others, guide(spec, obs), yielding_teammates(spec, obs)
         )
+        if turn == 0 and state.turn == 0 and state.timed_out:
+            turn = 1  # its last hold timed out: the teammate did not yield, so keep right
         new = replace(new, turn=turn)
     return new
 
