@@ -14,7 +14,10 @@ states come from a real closed loop of that stack on ``paper-8`` (seed 0), recor
 each recorded step is then replayed for every robot, so every variant sees exactly the
 same inputs:
 
-* ``MPC-CLF fast + filter``: the default fast solver (the target: median <= 4 ms);
+* ``MPC-CLF fast + filter``: the default fast solver, the step as the simulator runs it:
+  the team's MPCs in one batch (``MpcClf.act_team``, ``formula_mpc.mpc.team``: the same
+  answers as one by one), then each robot's filter (the target: median <= 4 ms);
+* ``MPC-CLF fast + filter, one by one``: the same, every robot's ``act`` in turn;
 * ``MPC-CLF reference + filter``: the same step with the CasADi + IPOPT reference solver
   (``mpc.solver = "reference"``), started from the recorded plan (primal only: the
   recorded warm start carries no IPOPT multipliers), timed once per step (needs CasADi);
@@ -24,7 +27,8 @@ same inputs:
   iteration per solve);
 * ``FORMULA``: the registered ``formula`` controller (MPC-CLF with its own configuration,
   the neural-barrier filter, the deadlock resolver), replayed on its own recorded closed
-  loop of the same scenario (so on other observations than the rows above).
+  loop of the same scenario (so on other observations than the rows above), as a team
+  step and one by one.
 
 Variants are interleaved step by step (each step timed ``--repeats`` times, median kept)
 so that all of them see the same machine load. Times are per whole step (all robots), as
@@ -53,6 +57,8 @@ from formula_mpc.scenarios import Scenario, load_scenario
 from formula_mpc.simulate import simulate
 
 TARGET_MS = 4.0
+TARGET = "MPC-CLF fast + filter"
+"""The variant the target is for: the team's step as the simulator runs it (``act_team``)."""
 
 
 @dataclass(frozen=True)
@@ -67,7 +73,16 @@ class FilteredMpc:
         return self.mpc.init(spec)
 
     def act(self, obs: Observation, state: Any) -> tuple[np.ndarray, Any, StepInfo]:
-        u, state, info = self.mpc.act(obs, state)
+        return self._filter(obs, *self.mpc.act(obs, state))
+
+    def act_team(self, observations: list[Observation], states: list[Any]) -> list[Any]:
+        """The team's MPCs in one batch (``MpcClf.act_team``), then each robot's filter."""
+        solved = self.mpc.act_team(observations, states)
+        return [self._filter(obs, *out) for obs, out in zip(observations, solved, strict=True)]
+
+    def _filter(
+        self, obs: Observation, u: np.ndarray, state: Any, info: StepInfo
+    ) -> tuple[np.ndarray, Any, StepInfo]:
         result = self.safety.certify(obs.state, u, obs.obstacles, obs.others, obs.others_radius)
         return (
             result.u,
@@ -128,6 +143,15 @@ def step_of(controller: Any) -> Step:
     return run
 
 
+def team_step_of(controller: Any) -> Step:
+    """Replay one recorded step as the simulator runs it: ``act_team`` on every robot."""
+
+    def run(step: list[tuple[Observation, Any]]) -> None:
+        controller.act_team([obs for obs, _ in step], [state for _, state in step])
+
+    return run
+
+
 def clf_cbf_qp_step(controller: Any, specs: list[Any]) -> Step:
     """The CLF+CBF-QP baseline on the same observations (its state is only the spec)."""
     states = [controller.init(spec) for spec in specs]
@@ -173,12 +197,13 @@ def main() -> None:
         f"{len(recorded)} steps x {args.repeats}"
     )
 
+    rti = filtered(scenario, {"mpc": {"transient_iterations": 0}})
     variants: dict[str, Step] = {
-        "MPC-CLF fast + filter": step_of(fast),
-        "  of which MPC-CLF (no filter)": step_of(fast.mpc),
-        "MPC-CLF pure RTI + filter": step_of(
-            filtered(scenario, {"mpc": {"transient_iterations": 0}})
-        ),
+        TARGET: team_step_of(fast),
+        "  of which MPC-CLF": team_step_of(fast.mpc),
+        "MPC-CLF fast + filter, one by one": step_of(fast),
+        "  of which MPC-CLF, one by one": step_of(fast.mpc),
+        "MPC-CLF pure RTI + filter": team_step_of(rti),
     }
     if not args.no_reference:
         try:
@@ -196,10 +221,9 @@ def main() -> None:
         formula = make_controller("formula", scenario.robot_params(), scenario.sim_config())
         formula_recorder = Recorder(formula, scenario.n_robots, [])
         simulate(scenario, formula_recorder)
-        own["FORMULA (`formula`, own loop)"] = (
-            step_of(formula),
-            [s for s in formula_recorder.steps[1:] if len(s) == scenario.n_robots][:: args.every],
-        )
+        formula_steps = [s for s in formula_recorder.steps[1:] if len(s) == scenario.n_robots]
+        own["FORMULA (`formula`, own loop)"] = (team_step_of(formula), formula_steps[:: args.every])
+        own["FORMULA, one by one"] = (step_of(formula), formula_steps[:: args.every])
     except (ImportError, ValueError, OSError) as exc:  # not registered, or no weights
         print(f"(FORMULA variant skipped: {exc})")
 
@@ -215,21 +239,21 @@ def main() -> None:
             if k < len(steps):
                 times[name].append(timed(step, steps[k], args.repeats))
 
-    fast_wall = np.median([w for w, _ in times["MPC-CLF fast + filter"]])
-    fast_cpu = np.median([c for _, c in times["MPC-CLF fast + filter"]])
+    fast_wall = np.median([w for w, _ in times[TARGET]])
+    fast_cpu = np.median([c for _, c in times[TARGET]])
     print(
         f"\nwhole control step, {scenario.n_robots} robots (ms; ratio = variant / fast, "
         f"median over steps)"
     )
     print(
-        f"{'variant':<30}{'wall med':>10}{'wall p95':>10}{'cpu med':>10}{'cpu p95':>10}"
+        f"{'variant':<36}{'wall med':>10}{'wall p95':>10}{'cpu med':>10}{'cpu p95':>10}"
         f"{'ratio wall':>12}{'ratio cpu':>11}"
     )
     for name, rows in times.items():
         wall = np.array([w for w, _ in rows]) * 1e3
         cpu = np.array([c for _, c in rows]) * 1e3
         print(
-            f"{name:<30}{np.median(wall):>10.2f}{np.percentile(wall, 95):>10.2f}"
+            f"{name:<36}{np.median(wall):>10.2f}{np.percentile(wall, 95):>10.2f}"
             f"{np.median(cpu):>10.2f}{np.percentile(cpu, 95):>10.2f}"
             f"{np.median(wall) / (fast_wall * 1e3):>12.2f}"
             f"{np.median(cpu) / (fast_cpu * 1e3):>11.2f}"

@@ -36,7 +36,9 @@ class Trajectory:
         inputs: Applied inputs from ``t_k`` to ``t_k + dt``, shape ``(T, N, 2)``.
         nominal_inputs: Inputs before the safety filter, shape ``(T, N, 2)``.
         filter_status: :class:`FilterStatus` codes, shape ``(T, N)``.
-        control_time: Wall-clock time of each robot's ``act`` call, shape ``(T, N)`` [s].
+        control_time: Wall-clock time of each robot's ``act`` call, shape ``(T, N)`` [s];
+            for a controller that computes the team's step at once (``act_team``), the
+            step's time divided by the number of robots.
         extras: Per-step scalar diagnostics by name, each of shape ``(T, N)`` (NaN where
             a robot did not report it).
     """
@@ -159,35 +161,50 @@ def simulate(
     controller_states: list[Any] = [controller.init(spec) for spec in specs]
     plans: list[Array | None] = [None] * n
 
+    # Every robot's observation depends only on the states of step k and the plans of
+    # step k - 1, so a controller may compute the whole team's step at once (act_team:
+    # FORMULA and MPC-CLF batch their MPCs, with the answers of one-by-one calls).
+    team = getattr(controller, "act_team", None)
     steps = tqdm(range(n_steps), desc=f"{scenario.name} {controller.name}", disable=not progress)
     last = n_steps
     for k in steps:
         x = states[k]
-        new_plans: list[Array | None] = [None] * n
+        observations = []
         for i, spec in enumerate(specs):
             seen_obstacles, others, others_radius = perceive(
                 i, x, radius, obstacles, sim.sensing_radius
             )
             src = list(spec.sources)
             src_plans = [plans[j] for j in src]
-            obs = Observation(
-                t=k * sim.dt,
-                state=x[i].copy(),
-                source_states=x[src].copy(),
-                source_plans=None
-                if not src or any(p is None for p in src_plans)
-                else np.stack(src_plans),  # type: ignore[arg-type]
-                obstacles=seen_obstacles,
-                others=others,
-                others_radius=others_radius,
-                frame_heading=None if leader is None or i == leader else float(x[leader, 2]),
-                frame_plan=None
-                if leader is None or i == leader or plans[leader] is None
-                else plans[leader][:, 2].copy(),  # type: ignore[index]
+            observations.append(
+                Observation(
+                    t=k * sim.dt,
+                    state=x[i].copy(),
+                    source_states=x[src].copy(),
+                    source_plans=None
+                    if not src or any(p is None for p in src_plans)
+                    else np.stack(src_plans),  # type: ignore[arg-type]
+                    obstacles=seen_obstacles,
+                    others=others,
+                    others_radius=others_radius,
+                    frame_heading=None if leader is None or i == leader else float(x[leader, 2]),
+                    frame_plan=None
+                    if leader is None or i == leader or plans[leader] is None
+                    else plans[leader][:, 2].copy(),  # type: ignore[index]
+                )
             )
+        if team is not None:
             tic = time.perf_counter()
-            u, controller_states[i], info = controller.act(obs, controller_states[i])
-            control_time[k, i] = time.perf_counter() - tic
+            results = team(observations, controller_states)
+            control_time[k] = (time.perf_counter() - tic) / n
+        else:
+            results = []
+            for i, obs in enumerate(observations):
+                tic = time.perf_counter()
+                results.append(controller.act(obs, controller_states[i]))
+                control_time[k, i] = time.perf_counter() - tic
+        new_plans: list[Array | None] = [None] * n
+        for i, (u, controller_states[i], info) in enumerate(results):
             inputs[k, i] = u
             nominal[k, i] = info.u_nominal
             status[k, i] = int(info.filter_status)

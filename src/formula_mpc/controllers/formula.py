@@ -23,6 +23,7 @@ Each step, for each robot, from local information only:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -51,7 +52,15 @@ from formula_mpc.controllers.base import (
 from formula_mpc.controllers.mpc_clf import horizon_reference
 from formula_mpc.deadlock import DeadlockState, perturb_nominal
 from formula_mpc.dynamics import Unicycle
-from formula_mpc.mpc import HorizonSolver, WarmStart, make_solver, solve_clf
+from formula_mpc.mpc import (
+    HorizonProblem,
+    HorizonSolver,
+    MPCSolution,
+    WarmStart,
+    clf_problem,
+    make_solver,
+    solve_all,
+)
 from formula_mpc.safety_filter import SafetyFilter
 
 Array = NDArray[np.float64]
@@ -88,14 +97,36 @@ class Formula:
 
     def act(self, obs: Observation, state: FormulaState) -> tuple[Array, FormulaState, StepInfo]:
         """One FORMULA step (module docstring)."""
+        x_hat, problem = self._problem(obs, state)
+        return self._finish(obs, state, x_hat, self.solver.solve(problem, state.warm))
+
+    def act_team(
+        self, observations: Sequence[Observation], states: Sequence[FormulaState]
+    ) -> list[tuple[Array, FormulaState, StepInfo]]:
+        """:meth:`act` for every robot of a team, the MPCs solved in one batch (the same
+        answers: :func:`formula_mpc.mpc.solve_all`)."""
+        prepared = [self._problem(o, s) for o, s in zip(observations, states, strict=True)]
+        solutions = solve_all(self.solver, [p for _, p in prepared], [s.warm for s in states])
+        return [
+            self._finish(o, s, x_hat, sol)
+            for o, s, (x_hat, _), sol in zip(observations, states, prepared, solutions, strict=True)
+        ]
+
+    def _problem(self, obs: Observation, state: FormulaState) -> tuple[Array, HorizonProblem]:
+        """Steps 1-2: the nominal trajectory, perturbed while resolving, and its problem."""
         dt = self.sim.dt
         x_hat = horizon_reference(state.spec, obs, self.mpc.horizon_steps, dt, self.leader)
-        resolving = self.deadlock.enabled and state.deadlock.active
-        if resolving:
+        x_ref = x_hat
+        if self.deadlock.enabled and state.deadlock.active:
             x_ref = perturb_nominal(self.deadlock, obs.state, x_hat, state.deadlock.turn)
-        else:
-            x_ref = x_hat
-        sol = solve_clf(self.solver, obs.state, x_ref, self.robot, self.mpc, dt, state.warm)
+        warm = None if state.warm is None else state.warm.inputs
+        return x_hat, clf_problem(obs.state, x_ref, self.robot, self.mpc, dt, warm)
+
+    def _finish(
+        self, obs: Observation, state: FormulaState, x_hat: Array, sol: MPCSolution
+    ) -> tuple[Array, FormulaState, StepInfo]:
+        """Steps 4-5: the safety filter on the MPC's input, and the detector."""
+        resolving = self.deadlock.enabled and state.deadlock.active
         result = self.safety_filter.certify(
             obs.state, sol.u, obs.obstacles, obs.others, obs.others_radius
         )

@@ -19,6 +19,7 @@ barrier filter on top of its input.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -36,12 +37,15 @@ from formula_mpc.config import (
 from formula_mpc.controllers.base import Observation, RobotSpec, StepInfo, check_param_groups
 from formula_mpc.formation import circular_mean
 from formula_mpc.mpc import (
+    HorizonProblem,
     HorizonSolver,
+    MPCSolution,
     WarmStart,
+    clf_problem,
     frame_headings,
     make_solver,
     nominal_trajectory,
-    solve_clf,
+    solve_all,
     source_trajectories,
 )
 from formula_mpc.mpc.solution import saturate
@@ -102,10 +106,30 @@ class MpcClf:
 
     def act(self, obs: Observation, state: MpcState) -> tuple[Array, MpcState, StepInfo]:
         """Solve the horizon problem from the shifted previous plan; apply its first input."""
+        return self._finish(obs, state, self.solver.solve(self._problem(obs, state), state.warm))
+
+    def act_team(
+        self, observations: Sequence[Observation], states: Sequence[MpcState]
+    ) -> list[tuple[Array, MpcState, StepInfo]]:
+        """:meth:`act` for every robot of a team, the MPCs solved in one batch (the same
+        answers: :func:`formula_mpc.mpc.solve_all`)."""
+        problems = [self._problem(o, s) for o, s in zip(observations, states, strict=True)]
+        solutions = solve_all(self.solver, problems, [s.warm for s in states])
+        return [
+            self._finish(o, s, sol)
+            for o, s, sol in zip(observations, states, solutions, strict=True)
+        ]
+
+    def _problem(self, obs: Observation, state: MpcState) -> HorizonProblem:
         dt = self.sim.dt
         x_hat = horizon_reference(state.spec, obs, self.mpc.horizon_steps, dt, self.leader)
-        sol = solve_clf(self.solver, obs.state, x_hat, self.robot, self.mpc, dt, state.warm)
-        u = saturate(obs.state, sol.u, self.robot, dt)
+        warm = None if state.warm is None else state.warm.inputs
+        return clf_problem(obs.state, x_hat, self.robot, self.mpc, dt, warm)
+
+    def _finish(
+        self, obs: Observation, state: MpcState, sol: MPCSolution
+    ) -> tuple[Array, MpcState, StepInfo]:
+        u = saturate(obs.state, sol.u, self.robot, self.sim.dt)
         info = StepInfo(u_nominal=sol.u, plan=sol.states, extra=sol.summary())
         return u, MpcState(spec=state.spec, warm=sol.warm_start), info
 

@@ -9,11 +9,13 @@ Pure functions over arrays, with the solver state explicit::
 Layout: ``model`` (RK4 rollout and analytic sensitivities), ``problem`` (the NLP as
 data and its evaluation), ``terms`` (its linearisation as QP data), ``sqp`` (the fast
 solver), ``reference`` (CasADi + IPOPT, imported lazily), ``plans`` (communicated plans,
-nominal trajectories, moving circles), ``solution`` (results, warm starts, fallback).
+nominal trajectories, moving circles), ``solution`` (results, warm starts, fallback),
+``team`` (a team's MPC-CLF problems in one batch, the same answers as one by one).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -39,6 +41,7 @@ from formula_mpc.mpc.problem import (
 )
 from formula_mpc.mpc.solution import MPCSolution, SolveStatus, WarmStart
 from formula_mpc.mpc.sqp import SQPOptions, solve_sqp
+from formula_mpc.mpc.team import solve_sqp_team
 
 Array = NDArray[np.float64]
 
@@ -64,6 +67,26 @@ class FastSolver:
     def solve(self, problem: HorizonProblem, warm: WarmStart | None) -> MPCSolution:
         """Solve ``problem`` from ``warm`` (see :func:`~formula_mpc.mpc.sqp.solve_sqp`)."""
         return solve_sqp(problem, warm, self.options)
+
+    def solve_team(
+        self, problems: Sequence[HorizonProblem], warms: Sequence[WarmStart | None]
+    ) -> list[MPCSolution]:
+        """Every robot's problem in one batch, with the answers of :meth:`solve`
+        (:func:`~formula_mpc.mpc.team.solve_sqp_team`)."""
+        return solve_sqp_team(problems, warms, self.options)
+
+
+def solve_all(
+    solver: HorizonSolver,
+    problems: Sequence[HorizonProblem],
+    warms: Sequence[WarmStart | None],
+) -> list[MPCSolution]:
+    """Solve a team's problems: in one batch where the solver can (the fast solver's
+    ``solve_team``, the same answers), else one by one."""
+    team = getattr(solver, "solve_team", None)
+    if team is not None:
+        return list(team(problems, warms))
+    return [solver.solve(p, w) for p, w in zip(problems, warms, strict=True)]
 
 
 def make_solver(cfg: MPCConfig | MPCCBFConfig, solver: str | None = None) -> HorizonSolver:
@@ -171,8 +194,10 @@ __all__ = [
     "make_solver",
     "nominal_trajectory",
     "shift_plan",
+    "solve_all",
     "solve_cbf",
     "solve_clf",
     "solve_sqp",
+    "solve_sqp_team",
     "source_trajectories",
 ]

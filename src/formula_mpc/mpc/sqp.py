@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 from dataclasses import dataclass
 from time import perf_counter
 from typing import NamedTuple
@@ -375,6 +376,30 @@ def build_qp(
     )
 
 
+_ACTIVE, _LOWER = 1, 2
+"""daqp's sense flags of a constraint in the initial active set, and at its lower bound."""
+
+_models = threading.local()
+"""Per thread, one daqp model per QP size ``(n, n + r)``, reused through ``Model.update``
+(``Model.setup`` allocates a new workspace, about half the cost of a small QP)."""
+
+
+def _model(size: tuple[int, int], tolerance: float) -> tuple[daqp.Model, bool]:
+    """The thread's daqp model for QPs of ``size``, and whether it is new (not set up)."""
+    cache = getattr(_models, "by_size", None)
+    if cache is None:
+        cache = _models.by_size = {}
+    key = (*size, tolerance)
+    model = cache.get(key)
+    if model is not None:
+        return model, False
+    if len(cache) >= 64:  # MPC-CBF sizes vary with its rows: keep the cache small
+        cache.clear()
+    model = cache[key] = daqp.Model()
+    model.settings = {"primal_tol": tolerance, "dual_tol": _DUAL_TOL}
+    return model, True
+
+
 def solve_qp(
     qp: CondensedQP, tolerance: float, duals: Array | None = None
 ) -> tuple[Array, Array, int, int]:
@@ -384,22 +409,27 @@ def solve_qp(
         qp: The QP.
         tolerance: daqp's primal feasibility tolerance.
         duals: Multipliers of a similar QP, shape ``(n + r,)``, whose signs give daqp its
-            initial active set (a warm start: typically one iteration instead of ~40).
+            initial active set (a warm start: typically one iteration instead of ~40):
+            positive marks an active upper bound, negative an active lower one (what
+            ``daqp``'s ``dual_start`` does).
 
     Returns:
         ``(z, lam, exitflag, iterations)``: primal step ``(n,)``, multipliers ``(n + r,)``
         (positive for an active upper bound), daqp's exit flag (1 optimal, 2 optimal with
         soft rows relaxed, negative on failure) and its iteration count.
     """
-    model = daqp.Model()
-    model.settings = {"primal_tol": tolerance, "dual_tol": _DUAL_TOL}
     # daqp wants writable buffers; the layout's constant arrays are passed as copies.
     sense = qp.sense.copy()
     if duals is not None and len(duals) == len(qp.upper):
-        flag = model.setup(qp.P, qp.q, qp.A, qp.upper, qp.lower, sense, dual_start=duals)
+        sense[duals > 0] |= _ACTIVE
+        sense[duals < 0] |= _ACTIVE | _LOWER
+    model, new = _model((len(qp.q), len(qp.upper)), tolerance)
+    if new:
+        flag = model.setup(qp.P, qp.q, qp.A, qp.upper, qp.lower, sense)[0]
     else:
-        flag = model.setup(qp.P, qp.q, qp.A, qp.upper, qp.lower, sense)
-    if flag[0] < 0:
+        flag = model.update(qp.P, qp.q, qp.A, qp.upper, qp.lower, sense)
+    if flag < 0:
+        _models.by_size.clear()  # a failed set-up leaves the model unusable
         return np.full(len(qp.q), np.nan), np.zeros(len(qp.upper)), -100, 0
     if qp.has_soft_rows:
         model.soft_weights(rho_u=qp.soft_rho.copy(), w_u=qp.soft_linear.copy())
@@ -424,6 +454,9 @@ def shift_duals(problem: HorizonProblem, duals: Array | None) -> Array | None:
 
 def solve_sqp(problem: HorizonProblem, warm: WarmStart | None, options: SQPOptions) -> MPCSolution:
     """Solve the horizon problem by SQP (real-time iteration with ``max_iterations = 1``).
+
+    ``team._solve_batch`` runs this same iteration for a batch of robots: a change here
+    must be made there too (``tests/test_mpc_team.py`` compares the two bit for bit).
 
     Args:
         problem: The horizon problem.

@@ -3,11 +3,11 @@
 # symmetric, no obstacles: the worst case for deadlock. Each robot is a leader of itself.
 # --seed N > 0 perturbs starts and goals by up to 5 cm / 3 degrees; seed 0 is exactly symmetric.
 # Each robot's unobstructed trip (4 m at the 0.3 m/s cruise speed) takes 13.3 s; the time
-# limit is three times that, as for every deadlock scenario (docs/deadlock.md).
+# limit, the default 40 s, is three times that, as for every deadlock scenario
+# (docs/deadlock.md).
 name: intersection
 description: "Four robots swap sides through the origin: the symmetric deadlock case."
 workspace: {x_min: -3.0, x_max: 3.0, y_min: -3.0, y_max: 3.0}
-duration: 40.0
 robots:
   - {name: W, role: leader, start: [-2.0, 0.0, 0.0], goal: [2.0, 0.0]}
   - {name: E, role: leader, start: [2.0, 0.0, 3.141592653589793], goal: [-2.0, 0.0]}

@@ -1,0 +1,136 @@
+"""The team solve: every robot's MPC-CLF in one batch gives the one-by-one answers, bit for bit."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from formula_mpc.config import MPCCBFConfig, MPCConfig, RobotParams
+from formula_mpc.controllers import make_controller
+from formula_mpc.mpc import (
+    SolveStatus,
+    cbf_problem,
+    clf_problem,
+    make_solver,
+    solve_sqp,
+    solve_sqp_team,
+)
+from formula_mpc.scenarios import load_scenario
+from formula_mpc.simulate import simulate
+
+ROBOT, DT = RobotParams(), 0.05
+
+
+class OneByOne:
+    """A controller with its ``act_team`` hidden: the simulator calls ``act`` per robot."""
+
+    def __init__(self, inner):
+        self.inner, self.name = inner, inner.name
+
+    def init(self, spec):
+        return self.inner.init(spec)
+
+    def act(self, obs, state):
+        return self.inner.act(obs, state)
+
+    def parameters(self):
+        return self.inner.parameters()
+
+
+def short(name: str, seed: int, duration: float):
+    scenario = load_scenario(name, seed=seed)
+    return type(scenario).model_validate({**scenario.to_yaml_dict(), "duration": duration})
+
+
+@pytest.mark.parametrize(
+    ("name", "seed", "controller", "duration"),
+    [("paper-8", 0, "mpc-clf", 5.0), ("intersection", 0, "formula", 9.0)],
+)
+def test_team_step_gives_the_one_by_one_trajectory_bit_for_bit(
+    name: str, seed: int, controller: str, duration: float
+) -> None:
+    scenario = short(name, seed, duration)
+    method = make_controller(controller, scenario.robot_params(), scenario.sim_config())
+    assert hasattr(method, "act_team")
+    team = simulate(scenario, method)
+    alone = simulate(scenario, OneByOne(method))
+    np.testing.assert_array_equal(team.states, alone.states)
+    np.testing.assert_array_equal(team.inputs, alone.inputs)
+    np.testing.assert_array_equal(team.nominal_inputs, alone.nominal_inputs)
+    for key in ("iterations", "cost", "slack_total"):
+        np.testing.assert_array_equal(team.extras[key], alone.extras[key])
+    if controller == "formula":  # the symmetric crossing: the resolver ran in the batch
+        assert team.extras["resolver_active"].any()
+    else:  # paper-8's start-up: SQP transients, so robots stop after different counts
+        assert len(np.unique(team.extras["iterations"][1:])) > 1
+
+
+def _warm_problems(count: int, seed: int = 0):
+    """Robots 0.3-1 m off their nominal, each with a one-step-old plan as warm start."""
+    rng = np.random.default_rng(seed)
+    cfg = MPCConfig()
+    solver = make_solver(cfg)
+    problems, warms = [], []
+    for _ in range(count):
+        x0 = np.array([*rng.uniform(-1, 1, 2), rng.uniform(-np.pi, np.pi), rng.uniform(0, 0.4)])
+        x_hat = np.zeros((cfg.horizon_steps + 1, 4))
+        x_hat[:, 0] = 0.3 * DT * np.arange(cfg.horizon_steps + 1)
+        x_hat[:, 3] = 0.3
+        first = solver.solve(clf_problem(x0, x_hat, ROBOT, cfg, DT), None)
+        problems.append(clf_problem(x0, x_hat, ROBOT, cfg, DT, first.warm_start.inputs))
+        warms.append(first.warm_start)
+    return cfg, problems, warms
+
+
+def _assert_same(a, b) -> None:
+    np.testing.assert_array_equal(a.inputs, b.inputs)
+    np.testing.assert_array_equal(a.states, b.states)
+    assert a.status == b.status and a.iterations == b.iterations
+    np.testing.assert_array_equal(a.cost, b.cost)  # NaN for a non-finite problem
+    for x, y in zip(a.warm_start.arrays(), b.warm_start.arrays(), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_a_mixed_team_solves_what_it_cannot_batch_one_by_one() -> None:
+    cfg, problems, warms = _warm_problems(5)
+    options = make_solver(cfg).options
+    cold = clf_problem(problems[0].x0, problems[0].x_ref, ROBOT, cfg, DT)
+    circles = np.tile([0.5, 0.0], (cfg.horizon_steps + 1, 1, 1))
+    cbf = cbf_problem(
+        problems[1].x0,
+        problems[1].x_ref,
+        circles,
+        np.full((cfg.horizon_steps + 1, 1), 0.3),
+        np.array([0.2]),
+        ROBOT,
+        MPCCBFConfig(),
+        DT,
+    )
+    broken = replace(problems[2], x0=np.array([np.nan, 0.0, 0.0, 0.0]))
+    other_weights = clf_problem(
+        problems[3].x0,
+        problems[3].x_ref,
+        ROBOT,
+        replace(cfg, error_weights=(1.0, 1.0, 0.1, 1.0)),
+        DT,
+        warms[3].inputs,
+    )
+    team = [*problems, cold, cbf, broken, other_weights]
+    team_warms = [*warms, None, None, warms[2], warms[3]]
+    solved = solve_sqp_team(team, team_warms, options)
+    for problem, warm, solution in zip(team, team_warms, solved, strict=True):
+        _assert_same(solution, solve_sqp(problem, warm, options))
+    assert solved[7].status == SolveStatus.INVALID_INPUT
+    assert np.isfinite(solved[7].u).all()
+
+
+def test_team_of_one_and_of_none() -> None:
+    cfg, problems, warms = _warm_problems(1)
+    options = make_solver(cfg).options
+    (only,) = solve_sqp_team(problems, warms, options)
+    _assert_same(only, solve_sqp(problems[0], warms[0], options))
+    assert solve_sqp_team([], [], options) == []
+    with pytest.raises(ValueError, match="warm starts"):
+        solve_sqp_team(problems, [], options)
