@@ -54,8 +54,10 @@ def test_team_step_gives_the_one_by_one_trajectory_bit_for_bit(
     scenario = short(name, seed, duration)
     method = make_controller(controller, scenario.robot_params(), scenario.sim_config())
     assert hasattr(method, "act_team")
-    team = simulate(scenario, method)
-    alone = simulate(scenario, OneByOne(method))
+    team = simulate(scenario, method, team_step=True)
+    alone = simulate(scenario, OneByOne(method), team_step=True)
+    default = simulate(scenario, method)  # each robot's act timed on its own
+    np.testing.assert_array_equal(default.states, alone.states)
     np.testing.assert_array_equal(team.states, alone.states)
     np.testing.assert_array_equal(team.inputs, alone.inputs)
     np.testing.assert_array_equal(team.nominal_inputs, alone.nominal_inputs)
@@ -87,7 +89,7 @@ def _warm_problems(count: int, seed: int = 0):
 def _assert_same(a, b) -> None:
     np.testing.assert_array_equal(a.inputs, b.inputs)
     np.testing.assert_array_equal(a.states, b.states)
-    assert a.status == b.status and a.iterations == b.iterations
+    assert a.status == b.status and a.iterations == b.iterations and a.info == b.info
     np.testing.assert_array_equal(a.cost, b.cost)  # NaN for a non-finite problem
     for x, y in zip(a.warm_start.arrays(), b.warm_start.arrays(), strict=True):
         np.testing.assert_array_equal(x, y)

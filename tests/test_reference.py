@@ -47,17 +47,30 @@ def test_the_capture_works_only_inside_the_slow_radius() -> None:
     assert capture_heading(aside, GOAL, DIRECTION, CFG) == pytest.approx(PATH_HEADING, abs=1e-12)
 
 
-def test_the_heading_blends_back_into_the_path_heading_at_the_goal() -> None:
+def test_the_turn_grows_with_the_distance_from_the_path_line() -> None:
     hold = CFG.heading_hold_radius
-    side = NORMAL  # the bearing from a point beside the goal is -90 degrees off the path
 
-    def heading(distance: float) -> float:
-        return capture_heading(GOAL + distance * side, GOAL, DIRECTION, CFG)
+    def heading(aside: float) -> float:
+        # From beside the goal the bearing is 90 degrees to the right of the path.
+        return capture_heading(GOAL + aside * NORMAL, GOAL, DIRECTION, CFG)
 
     assert heading(0.5 * hold) == pytest.approx(PATH_HEADING, abs=1e-12)
     assert heading(1.5 * hold) == pytest.approx(PATH_HEADING - np.pi / 4, abs=1e-12)
     assert heading(2.5 * hold) == pytest.approx(PATH_HEADING - np.pi / 2, abs=1e-12)
-    assert heading(0.0) == pytest.approx(PATH_HEADING, abs=1e-12)  # at the goal: defined
+    assert capture_heading(GOAL, GOAL, DIRECTION, CFG) == PATH_HEADING  # at the goal
+
+
+@pytest.mark.parametrize("past", [0.075, 0.2, 0.4])
+def test_a_leader_past_its_goal_never_turns_around(past: float) -> None:
+    # Just past the goal the bearing points backwards and its side flips with the sign of
+    # a tiny sideways offset: near the path's line the path's heading holds.
+    for side in (-1e-9, 0.0, 1e-9, 0.04):
+        position = GOAL + past * DIRECTION + side * NORMAL
+        assert capture_heading(position, GOAL, DIRECTION, CFG) == PATH_HEADING
+    # Well aside, it turns back towards the line, at most 90 degrees off the path.
+    position = GOAL + past * DIRECTION + 0.18 * NORMAL
+    heading = capture_heading(position, GOAL, DIRECTION, CFG)
+    assert heading == pytest.approx(PATH_HEADING - np.pi / 2, abs=1e-12)
 
 
 def test_config_rejects_a_non_positive_hold_radius() -> None:

@@ -6,12 +6,12 @@ nominal states from the formation (``formation.nominal_state``); the leader take
 here, so every method treats leaders and followers alike.
 
 The MPC's horizon reference (:func:`leader_reference_trajectory`) adds a goal capture
-(``LeaderConfig.goal_capture``): inside ``slow_radius`` of the goal its heading is the
-bearing from the leader to the goal. A unicycle cannot slide sideways, so with the path's
-heading a leader pushed a little off its path near the goal (by a resolved deadlock, say)
-would park beside it: turning alone raises the CLF ``V`` and the MPC-CLF asks ``V`` to
-fall at every step. The CLF+CBF-QP baseline needs no capture (its desired velocity
-already points at the goal: ``ClfConfig.position_gain``).
+(``LeaderConfig.goal_capture``): inside ``slow_radius`` of the goal, a leader off its
+path's line heads for the goal (:func:`capture_heading`). A unicycle cannot slide
+sideways, so with the path's heading a leader pushed a little off its path near the goal
+(by a resolved deadlock, say) would park beside it: turning alone raises the CLF ``V``
+and the MPC-CLF asks ``V`` to fall at every step. The CLF+CBF-QP baseline needs no
+capture (its desired velocity already points at the goal: ``ClfConfig.position_gain``).
 """
 
 from __future__ import annotations
@@ -102,13 +102,15 @@ def leader_reference_trajectory(
 
 
 def capture_heading(position: Array, goal: Array, direction: Array, cfg: LeaderConfig) -> float:
-    """Reference heading of the horizon: the path's, or the bearing to a near goal [rad].
+    """Reference heading of the horizon: the path's, or turned towards a near goal [rad].
 
     Farther than ``slow_radius`` from the goal, or with ``goal_capture`` off, it is the
-    path's heading. Nearer, it is the bearing from ``position`` to ``goal``, blended back
-    into the path's heading between ``2 heading_hold_radius`` and ``heading_hold_radius``
-    (the bearing is undefined at the goal itself). A leader on its path, short of the
-    goal, gets the path's heading either way.
+    path's heading. Nearer, it turns from the path's heading towards the bearing from
+    ``position`` to ``goal``, by at most 90 degrees (a leader past its goal is sent back
+    towards the path's line, never into a U-turn), and by a weight that grows with the
+    leader's distance from the path's line: zero within ``heading_hold_radius``, one
+    beyond twice that. A leader on its path thus keeps the path's heading, and the
+    bearing, undefined at the goal and flipping sides just past it, never matters there.
 
     Args:
         position: Leader position, shape ``(2,)`` [m].
@@ -118,11 +120,13 @@ def capture_heading(position: Array, goal: Array, direction: Array, cfg: LeaderC
     """
     path_heading = float(np.arctan2(direction[1], direction[0]))
     to_goal = np.asarray(goal, dtype=float)[:2] - np.asarray(position, dtype=float)[:2]
-    distance = math.hypot(to_goal[0], to_goal[1])
-    if not cfg.goal_capture or not distance < cfg.slow_radius:
+    if not cfg.goal_capture or not math.hypot(to_goal[0], to_goal[1]) < cfg.slow_radius:
         return path_heading
+    aside = abs(direction[0] * to_goal[1] - direction[1] * to_goal[0])  # off the line [m]
     hold = cfg.heading_hold_radius
-    weight = min(max((distance - hold) / hold, 0.0), 1.0)
+    weight = min(max((aside - hold) / hold, 0.0), 1.0)
+    if weight == 0.0:
+        return path_heading
     bearing = math.atan2(to_goal[1], to_goal[0])
-    turn = math.remainder(bearing - path_heading, math.tau)
+    turn = min(max(math.remainder(bearing - path_heading, math.tau), -math.pi / 2), math.pi / 2)
     return float(wrap_angle(path_heading + weight * turn))

@@ -36,9 +36,9 @@ class Trajectory:
         inputs: Applied inputs from ``t_k`` to ``t_k + dt``, shape ``(T, N, 2)``.
         nominal_inputs: Inputs before the safety filter, shape ``(T, N, 2)``.
         filter_status: :class:`FilterStatus` codes, shape ``(T, N)``.
-        control_time: Wall-clock time of each robot's ``act`` call, shape ``(T, N)`` [s];
-            for a controller that computes the team's step at once (``act_team``), the
-            step's time divided by the number of robots.
+        control_time: Wall-clock time of each robot's ``act`` call, shape ``(T, N)`` [s]
+            (with ``simulate(..., team_step=True)``, the team's step time divided by the
+            number of robots).
         extras: Per-step scalar diagnostics by name, each of shape ``(T, N)`` (NaN where
             a robot did not report it).
     """
@@ -128,6 +128,7 @@ def simulate(
     *,
     progress: bool = False,
     stop_when_settled: bool = True,
+    team_step: bool = False,
 ) -> Trajectory:
     """Run ``controller`` on every robot of ``scenario``.
 
@@ -137,6 +138,11 @@ def simulate(
         progress: Show a progress bar over steps.
         stop_when_settled: End early once every goal is reached and every follower sits
             within the goal tolerance of its nominal position.
+        team_step: Compute every robot's step at once where the controller can
+            (``act_team``: FORMULA and MPC-CLF solve the team's MPCs in one batch, the
+            same trajectories bit for bit, faster). Each robot's ``control_time`` is then
+            the step's time divided by the number of robots; by default every robot's
+            ``act`` is timed on its own, as on its own computer.
 
     Returns:
         The recorded trajectory.
@@ -162,9 +168,8 @@ def simulate(
     plans: list[Array | None] = [None] * n
 
     # Every robot's observation depends only on the states of step k and the plans of
-    # step k - 1, so a controller may compute the whole team's step at once (act_team:
-    # FORMULA and MPC-CLF batch their MPCs, with the answers of one-by-one calls).
-    team = getattr(controller, "act_team", None)
+    # step k - 1, so a controller may compute the whole team's step at once (act_team).
+    team = getattr(controller, "act_team", None) if team_step else None
     steps = tqdm(range(n_steps), desc=f"{scenario.name} {controller.name}", disable=not progress)
     last = n_steps
     for k in steps:

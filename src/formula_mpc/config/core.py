@@ -146,13 +146,13 @@ class LeaderConfig:
     slow_radius: float = 0.6
     """The reference speed ramps down linearly inside this distance to the goal [m]."""
     goal_capture: bool = True
-    """Inside ``slow_radius`` of the goal, the MPC's horizon reference heads from the
-    leader to its goal instead of along the path, so a leader pushed off its path near
-    the goal drives to it instead of parking beside it (a unicycle cannot slide sideways)."""
+    """Inside ``slow_radius`` of the goal, the MPC's horizon reference turns a leader that
+    is off its path's line towards its goal (by at most 90 degrees), so a leader pushed
+    aside near the goal drives to it instead of parking beside it (a unicycle cannot
+    slide sideways; :func:`formula_mpc.reference.capture_heading`)."""
     heading_hold_radius: float = 0.05
-    """Within this distance of the goal the reference keeps the path's heading (the
-    bearing to the goal is undefined at the goal); it blends into the bearing over the
-    next ``heading_hold_radius`` [m]."""
+    """A leader closer than this to its path's line keeps the path's heading; the turn
+    towards the goal grows to its full size over the next ``heading_hold_radius`` [m]."""
 
     def __post_init__(self) -> None:
         check_signs(self)

@@ -379,12 +379,18 @@ def build_qp(
 _ACTIVE, _LOWER = 1, 2
 """daqp's sense flags of a constraint in the initial active set, and at its lower bound."""
 
+_DUAL_START = 1.0e-12
+"""A multiplier beyond this puts its constraint in the initial active set (the threshold
+of daqp's own ``dual_start``)."""
+
 _models = threading.local()
-"""Per thread, one daqp model per QP size ``(n, n + r)``, reused through ``Model.update``
-(``Model.setup`` allocates a new workspace, about half the cost of a small QP)."""
+"""Per thread, one daqp model per QP structure ``(n, n + r, soft rows)``, reused through
+``Model.update`` (``Model.setup`` allocates a new workspace on every call). The soft-row
+flag is part of the key: daqp 0.11 can corrupt its heap when a model set up without soft
+rows is updated with some."""
 
 
-def _model(size: tuple[int, int], tolerance: float) -> tuple[daqp.Model, bool]:
+def _model(size: tuple[int, int, bool], tolerance: float) -> tuple[daqp.Model, bool]:
     """The thread's daqp model for QPs of ``size``, and whether it is new (not set up)."""
     cache = getattr(_models, "by_size", None)
     if cache is None:
@@ -410,8 +416,8 @@ def solve_qp(
         tolerance: daqp's primal feasibility tolerance.
         duals: Multipliers of a similar QP, shape ``(n + r,)``, whose signs give daqp its
             initial active set (a warm start: typically one iteration instead of ~40):
-            positive marks an active upper bound, negative an active lower one (what
-            ``daqp``'s ``dual_start`` does).
+            above ``1e-12`` marks an active upper bound, below ``-1e-12`` an active lower
+            one (what daqp's ``dual_start`` does).
 
     Returns:
         ``(z, lam, exitflag, iterations)``: primal step ``(n,)``, multipliers ``(n + r,)``
@@ -421,9 +427,9 @@ def solve_qp(
     # daqp wants writable buffers; the layout's constant arrays are passed as copies.
     sense = qp.sense.copy()
     if duals is not None and len(duals) == len(qp.upper):
-        sense[duals > 0] |= _ACTIVE
-        sense[duals < 0] |= _ACTIVE | _LOWER
-    model, new = _model((len(qp.q), len(qp.upper)), tolerance)
+        sense[duals > _DUAL_START] |= _ACTIVE
+        sense[duals < -_DUAL_START] |= _ACTIVE | _LOWER
+    model, new = _model((len(qp.q), len(qp.upper), qp.has_soft_rows), tolerance)
     if new:
         flag = model.setup(qp.P, qp.q, qp.A, qp.upper, qp.lower, sense)[0]
     else:
