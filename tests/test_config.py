@@ -78,3 +78,13 @@ def test_integer_overrides_of_real_fields_and_optional_values_are_accepted() -> 
     assert config_from_dict(config.TrainConfig, {"max_duration": 6.0}).max_duration == 6.0
     assert config_from_dict(config.TrainConfig, {"max_duration": None}).max_duration is None
     assert config_from_dict(config.BarrierChoice, {"weights": "w.safetensors"}).weights
+
+
+def test_a_removed_field_of_an_old_run_is_dropped_with_a_warning() -> None:
+    from formula_mpc.config import LeaderConfig
+
+    with pytest.warns(UserWarning, match="lookahead"):
+        leader = config_from_dict(LeaderConfig, {"lookahead": 0.4, "cruise_speed": 0.2})
+    assert leader == LeaderConfig(cruise_speed=0.2)
+    with pytest.raises(ValueError, match="unknown LeaderConfig"):
+        config_from_dict(LeaderConfig, {"look_ahead": 0.4})

@@ -128,6 +128,52 @@ def test_a_mixed_team_solves_what_it_cannot_batch_one_by_one() -> None:
     assert np.isfinite(solved[7].u).all()
 
 
+@pytest.mark.parametrize(
+    "change",
+    [
+        {},
+        {"line_search": False},
+        {"clf_curvature": "rows"},
+        {"clf_curvature": "none"},
+        {"max_iterations": 3, "transient_iterations": 0},
+        {"transient_iterations": 6, "max_backtracks": 1},
+    ],
+)
+def test_team_matches_one_by_one_for_every_iteration_setting(change: dict) -> None:
+    cfg, problems, warms = _warm_problems(6, seed=3)
+    options = replace(make_solver(cfg).options, **change)
+    solved = solve_sqp_team(problems, warms, options)
+    for problem, warm, solution in zip(problems, warms, solved, strict=True):
+        _assert_same(solution, solve_sqp(problem, warm, options))
+
+
+def test_a_robot_whose_qp_fails_drops_out_of_the_batch_as_alone(monkeypatch) -> None:
+    """QPs fail by a rule on their data, so the same QPs fail in the batch and alone:
+    at the first iteration (the fallback plan) or later (the last good iterate)."""
+    from formula_mpc.mpc import sqp, team
+
+    real = sqp.solve_qp
+    failures = []
+
+    def flaky(qp, tolerance, duals=None):
+        if int(abs(qp.q[0]) * 1e6) % 3 == 0:  # about one QP in three
+            failures.append(1)
+            return np.full(len(qp.q), np.nan), np.zeros(len(qp.upper)), -1, 0
+        return real(qp, tolerance, duals)
+
+    monkeypatch.setattr(sqp, "solve_qp", flaky)
+    monkeypatch.setattr(team, "solve_qp", flaky)
+    cfg, problems, warms = _warm_problems(9, seed=5)
+    options = replace(make_solver(cfg).options, transient_iterations=6)
+    solved = solve_sqp_team(problems, warms, options)
+    assert failures
+    statuses = {s.status for s in solved}
+    assert SolveStatus.SOLVER_FAILED in statuses and len(statuses) > 1
+    for problem, warm, solution in zip(problems, warms, solved, strict=True):
+        _assert_same(solution, solve_sqp(problem, warm, options))
+        assert np.isfinite(solution.u).all()
+
+
 def test_team_of_one_and_of_none() -> None:
     cfg, problems, warms = _warm_problems(1)
     options = make_solver(cfg).options

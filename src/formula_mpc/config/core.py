@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import asdict, dataclass, fields, replace
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 T = TypeVar("T")
 
@@ -141,6 +142,11 @@ class LeaderConfig:
     """Reference the leader tracks: its straight path from start to goal
     (:mod:`formula_mpc.reference`)."""
 
+    REMOVED_FIELDS: ClassVar[dict[str, str]] = {
+        "lookahead": "it was never used (removed after 0.1.0)"
+    }
+    """Fields of earlier versions that ``config_from_dict`` drops with a warning."""
+
     cruise_speed: float = 0.3
     """Speed of the leader's reference along its path [m/s]."""
     slow_radius: float = 0.6
@@ -190,6 +196,9 @@ def config_from_dict(cls: type[T], data: dict[str, Any] | None, base: T | None =
         data: Field overrides.
         base: A preset to override instead of the class defaults.
 
+    A field the class lists in ``REMOVED_FIELDS`` (a field of an earlier version, as in a
+    recorded run's ``scenario.yaml``) is dropped with a ``UserWarning``.
+
     Raises:
         ValueError: if ``data`` is not a mapping, names a field that ``cls`` does not have,
             or gives a field a value of the wrong type (a number for a flag, a string or
@@ -201,6 +210,12 @@ def config_from_dict(cls: type[T], data: dict[str, Any] | None, base: T | None =
             f"got {type(data).__name__} {data!r}"
         )
     data = dict(data or {})
+    removed: dict[str, str] = getattr(cls, "REMOVED_FIELDS", {})
+    for name in sorted(set(data) & set(removed)):
+        warnings.warn(
+            f"{cls.__name__}.{name} is ignored: {removed[name]}", UserWarning, stacklevel=2
+        )
+        del data[name]
     known = {f.name for f in fields(cls)}  # type: ignore[arg-type]
     unknown = sorted(set(data) - known)
     if unknown:

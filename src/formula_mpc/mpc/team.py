@@ -45,6 +45,7 @@ from formula_mpc.mpc.sqp import (
 )
 
 Array = NDArray[np.float64]
+Index = NDArray[np.intp]
 
 
 def _rollout_sums(x0: Array, inputs: Array, dt: float) -> tuple[Array, Array]:
@@ -101,7 +102,7 @@ class _Team:
         self.v_lower = np.array([p.v_lower for p in problems])
         self.v_upper = np.array([p.v_upper for p in problems])
 
-    def costs(self, rows: Array, inputs: Array, states: Array) -> tuple[Array, Array, Array]:
+    def costs(self, rows: Index, inputs: Array, states: Array) -> tuple[Array, Array, Array]:
         """``problem.cost_parts`` of robots ``rows``: efforts ``(b,)``, slack costs ``(b,)``
         and CLF slacks ``(b, H)`` (the merit is ``effort + 0.0 + slack cost``)."""
         clf = self.clf
@@ -119,7 +120,7 @@ class _Team:
         return effort, slack_cost, slack
 
     def qps(
-        self, rows: Array, inputs: Array, states: Array, sens: Array, mult: Array, mode: str
+        self, rows: Index, inputs: Array, states: Array, sens: Array, mult: Array, mode: str
     ) -> tuple[Array, Array, Array, Array, Array]:
         """``sqp.build_qp`` for robots ``rows`` (CLF rows, speed rows, no CBF rows).
 
@@ -204,8 +205,9 @@ def solve_sqp_team(
         options: Iteration settings, shared by the team.
 
     Returns:
-        One :class:`~formula_mpc.mpc.solution.MPCSolution` per robot, in order; each
-        ``solve_time`` is the batch's time divided by its size.
+        One :class:`~formula_mpc.mpc.solution.MPCSolution` per robot, in order. A batched
+        robot's ``solve_time`` is the batch's time divided by its size (one whose QP
+        failed reports the time from the batch's start to its fallback).
     """
     if len(problems) != len(warms):
         raise ValueError(f"{len(problems)} problems but {len(warms)} warm starts")
