@@ -210,7 +210,12 @@ class StepInfo:
 
 
 class Controller(Protocol):
-    """A control method: pure configuration plus ``init``/``act``."""
+    """A control method: pure configuration plus ``init``/``act``.
+
+    A method may also offer ``act_team(observations, states) -> [(u, state, info), ...]``,
+    every robot's ``act`` at once with the same answers (FORMULA and MPC-CLF batch their
+    MPCs); ``simulate(..., team_step=True)`` uses it.
+    """
 
     name: str
 
