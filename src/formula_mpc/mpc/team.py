@@ -1,19 +1,20 @@
 """A team's MPC-CLF problems solved in one batch, with the answers of one-by-one solves.
 
 Every robot solves its own horizon problem (distributed MPC); when one computer runs a
-whole team, as the simulator does, most of a solve's time is Python and numpy overhead on
-small arrays (about 50 numpy calls of a few microseconds per SQP iteration), not
-arithmetic. :func:`solve_sqp_team` runs :func:`~formula_mpc.mpc.sqp.solve_sqp`'s iteration
-for ``B`` robots in lockstep: the rollouts, sensitivities, QP assembly and merit
+whole team (``simulate(..., team_step=True)``), most of a solve's time is Python and numpy
+overhead on small arrays (about 50 numpy calls of a few microseconds per SQP iteration),
+not arithmetic. :func:`solve_sqp_team` runs :func:`~formula_mpc.mpc.sqp.solve_sqp`'s
+iteration for ``B`` robots in lockstep: the rollouts, sensitivities, QP assembly and merit
 evaluations are each one numpy call over the batch, the QPs are solved one by one by
 daqp, and every robot keeps its own iteration count, line search and stopping rule.
 
 Each robot's plan is that of :func:`~formula_mpc.mpc.sqp.solve_sqp` on its own problem:
 the batched calls do, element by element, the arithmetic of the single ones
-(``tests/test_mpc_team.py`` checks the inputs bit for bit on recorded closed-loop
-instances). Problems the batch does not cover (a cold start, MPC-CBF rows, a tracking
-cost, non-finite data, or data that differ from the first problem's in their weights,
-bounds or horizon) are solved one by one with :func:`~formula_mpc.mpc.sqp.solve_sqp`.
+(``tests/test_mpc_team.py`` compares plans, warm starts and diagnostics bit for bit, in
+closed loop and on instances with every iteration setting and with failing QPs).
+Problems the batch does not cover (a cold start, MPC-CBF rows, a tracking cost,
+non-finite data, or data that differ from the first problem's in their weights, bounds
+or horizon) are solved one by one with :func:`~formula_mpc.mpc.sqp.solve_sqp`.
 """
 
 from __future__ import annotations
