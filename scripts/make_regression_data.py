@@ -222,28 +222,22 @@ def main() -> None:
     from formula_mpc.controllers import make_controller
 
     out: dict[str, Any] = {}
-    # MPC-CLF, paper-4.
-    scenario = load_scenario("paper-4", seed=0)
-    clf = make_controller("mpc-clf", scenario.robot_params(), scenario.sim_config())
-    steps = record("paper-4", clf)
-    instances = problems_of(clf, steps, chosen_steps(len(steps), 3, 3))
-    solvers = {name: make_solver(cfg) for name, cfg in CLF_CONFIGS.items()}
-    for i, (problem, warm) in enumerate(instances):
-        put_problem(out, f"clf{i}", problem)
-        put_warm(out, f"clf{i}", warm)
-        for name, solver in solvers.items():
-            put_solution(out, f"clf{i}.{name}", solver.solve(problem, warm))
 
-    # MPC-CBF, paper-4.
-    cbf = make_controller("mpc-cbf", scenario.robot_params(), scenario.sim_config())
-    steps = record("paper-4", cbf)
-    instances = problems_of(cbf, steps, chosen_steps(len(steps), 2, 3))
-    solvers = {name: make_solver(cfg) for name, cfg in CBF_CONFIGS.items()}
-    for i, (problem, warm) in enumerate(instances):
-        put_problem(out, f"cbf{i}", problem)
-        put_warm(out, f"cbf{i}", warm)
-        for name, solver in solvers.items():
-            put_solution(out, f"cbf{i}.{name}", solver.solve(problem, warm))
+    def record_family(family: str, method: str, configs: dict[str, Any], windows: int) -> None:
+        """Robot-steps of a paper-4 run of ``method``, each solved with every config."""
+        scenario = load_scenario("paper-4", seed=0)
+        controller = make_controller(method, scenario.robot_params(), scenario.sim_config())
+        steps = record("paper-4", controller)
+        instances = problems_of(controller, steps, chosen_steps(len(steps), windows, 3))
+        solvers = {name: make_solver(cfg) for name, cfg in configs.items()}
+        for i, (problem, warm) in enumerate(instances):
+            put_problem(out, f"{family}{i}", problem)
+            put_warm(out, f"{family}{i}", warm)
+            for name, solver in solvers.items():
+                put_solution(out, f"{family}{i}.{name}", solver.solve(problem, warm))
+
+    record_family("clf", "mpc-clf", CLF_CONFIGS, 3)
+    record_family("cbf", "mpc-cbf", CBF_CONFIGS, 2)
 
     # The control step of paper-8: MPC-CLF and the filter.
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
