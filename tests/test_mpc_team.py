@@ -152,17 +152,17 @@ def test_a_robot_whose_qp_fails_drops_out_of_the_batch_as_alone(monkeypatch) -> 
     at the first iteration (the fallback plan) or later (the last good iterate)."""
     from formula_mpc.mpc import sqp, team
 
-    real = sqp.solve_qp
+    real = sqp.solve_dense
     failures = []
 
-    def flaky(qp, tolerance, duals=None):
-        if int(abs(qp.q[0]) * 1e6) % 3 == 0:  # about one QP in three
+    def flaky(P, q, A, lower, upper, sense, soft, tolerance):
+        if int(abs(q[0]) * 1e6) % 3 == 0:  # about one QP in three
             failures.append(1)
-            return np.full(len(qp.q), np.nan), np.zeros(len(qp.upper)), -1, 0
-        return real(qp, tolerance, duals)
+            return np.full(len(q), np.nan), np.zeros(len(upper)), -1, 0
+        return real(P, q, A, lower, upper, sense, soft, tolerance)
 
-    monkeypatch.setattr(sqp, "solve_qp", flaky)
-    monkeypatch.setattr(team, "solve_qp", flaky)
+    monkeypatch.setattr(sqp, "solve_dense", flaky)
+    monkeypatch.setattr(team, "solve_dense", flaky)
     cfg, problems, warms = _warm_problems(9, seed=5)
     options = replace(make_solver(cfg).options, transient_iterations=6)
     solved = solve_sqp_team(problems, warms, options)

@@ -385,25 +385,94 @@ of daqp's own ``dual_start``)."""
 
 _models = threading.local()
 """Per thread, one daqp model per QP structure ``(n, n + r, soft rows)``, reused through
-``Model.update`` (``Model.setup`` allocates a new workspace on every call). The soft-row
-flag is part of the key: daqp 0.11 can corrupt its heap when a model set up without soft
-rows is updated with some."""
+``Model.update`` (``Model.setup`` allocates a new workspace on every call), with the soft
+weights it holds. The soft-row flag is part of the key: daqp 0.11 can corrupt its heap
+when a model set up without soft rows is updated with some."""
 
 
-def _model(size: tuple[int, int, bool], tolerance: float) -> tuple[daqp.Model, bool]:
-    """The thread's daqp model for QPs of ``size``, and whether it is new (not set up)."""
+class _Workspace:
+    """A daqp model and the soft-weight arrays last given to it (``Model.update`` keeps
+    them: set again only when a QP brings other ones)."""
+
+    __slots__ = ("model", "soft")
+
+    def __init__(self, tolerance: float) -> None:
+        self.model = daqp.Model()
+        self.model.settings = {"primal_tol": tolerance, "dual_tol": _DUAL_TOL}
+        self.soft: tuple[Array, Array] | None = None
+
+
+def _workspace(size: tuple[int, int, bool], tolerance: float) -> tuple[_Workspace, bool]:
+    """The thread's daqp workspace for QPs of ``size``, and whether it is new (not set up)."""
     cache = getattr(_models, "by_size", None)
     if cache is None:
         cache = _models.by_size = {}
     key = (*size, tolerance)
-    model = cache.get(key)
-    if model is not None:
-        return model, False
+    workspace = cache.get(key)
+    if workspace is not None:
+        return workspace, False
     if len(cache) >= 64:  # MPC-CBF sizes vary with its rows: keep the cache small
         cache.clear()
-    model = cache[key] = daqp.Model()
-    model.settings = {"primal_tol": tolerance, "dual_tol": _DUAL_TOL}
-    return model, True
+    workspace = cache[key] = _Workspace(tolerance)
+    return workspace, True
+
+
+def warm_sense(sense: Array, duals: Array | None) -> Array:
+    """daqp's sense flags with a warm-start active set: a copy of ``sense`` with the
+    constraints whose multiplier in ``duals`` exceeds ``1e-12`` marked active (at the
+    upper bound), and those below ``-1e-12`` active at the lower bound (what daqp's
+    ``dual_start`` does). ``duals`` of another length than ``sense`` are ignored."""
+    out = sense.copy()
+    if duals is not None and len(duals) == len(sense):
+        out[duals > _DUAL_START] |= _ACTIVE
+        out[duals < -_DUAL_START] |= _ACTIVE | _LOWER
+    return out
+
+
+def solve_dense(
+    P: Array,
+    q: Array,
+    A: Array,
+    lower: Array,
+    upper: Array,
+    sense: Array,
+    soft: tuple[Array, Array] | None,
+    tolerance: float,
+) -> tuple[Array, Array, int, int]:
+    """Solve ``min 1/2 z^T P z + q^T z`` s.t. ``lower <= [z; A z] <= upper`` with daqp.
+
+    Args:
+        P: Hessian, shape ``(n, n)``, positive definite.
+        q: Gradient, shape ``(n,)``.
+        A: Rows, shape ``(r, n)``.
+        lower: Lower bounds of ``[z; A z]``, shape ``(n + r,)``.
+        upper: Upper bounds, shape ``(n + r,)``.
+        sense: daqp's sense flags, shape ``(n + r,)`` (see :func:`warm_sense`); daqp may
+            write into it.
+        soft: ``(rho, linear)``, the soft rows' reciprocal quadratic and linear weights,
+            each ``(n + r,)`` (memoised arrays: compared by identity), or ``None``
+            without soft rows.
+        tolerance: daqp's primal feasibility tolerance.
+
+    Returns:
+        ``(z, lam, exitflag, iterations)`` as :func:`solve_qp`.
+    """
+    workspace, new = _workspace((len(q), len(upper), soft is not None), tolerance)
+    model = workspace.model
+    if new:
+        flag = model.setup(P, q, A, upper, lower, sense)[0]
+    else:
+        flag = model.update(P, q, A, upper, lower, sense)
+    if flag < 0:
+        _models.by_size.clear()  # a failed set-up leaves the model unusable
+        return np.full(len(q), np.nan), np.zeros(len(upper)), -100, 0
+    held = workspace.soft
+    if soft is not None and (held is None or held[0] is not soft[0] or held[1] is not soft[1]):
+        # daqp wants writable buffers; the layout's constant arrays are passed as copies.
+        model.soft_weights(rho_u=soft[0].copy(), w_u=soft[1].copy())
+        workspace.soft = soft
+    z, _, exitflag, info = model.solve()
+    return np.asarray(z), np.asarray(info["lam"]), int(exitflag), int(info["iterations"])
 
 
 def solve_qp(
@@ -424,23 +493,16 @@ def solve_qp(
         (positive for an active upper bound), daqp's exit flag (1 optimal, 2 optimal with
         soft rows relaxed, negative on failure) and its iteration count.
     """
-    # daqp wants writable buffers; the layout's constant arrays are passed as copies.
-    sense = qp.sense.copy()
-    if duals is not None and len(duals) == len(qp.upper):
-        sense[duals > _DUAL_START] |= _ACTIVE
-        sense[duals < -_DUAL_START] |= _ACTIVE | _LOWER
-    model, new = _model((len(qp.q), len(qp.upper), qp.has_soft_rows), tolerance)
-    if new:
-        flag = model.setup(qp.P, qp.q, qp.A, qp.upper, qp.lower, sense)[0]
-    else:
-        flag = model.update(qp.P, qp.q, qp.A, qp.upper, qp.lower, sense)
-    if flag < 0:
-        _models.by_size.clear()  # a failed set-up leaves the model unusable
-        return np.full(len(qp.q), np.nan), np.zeros(len(qp.upper)), -100, 0
-    if qp.has_soft_rows:
-        model.soft_weights(rho_u=qp.soft_rho.copy(), w_u=qp.soft_linear.copy())
-    z, _, exitflag, info = model.solve()
-    return np.asarray(z), np.asarray(info["lam"]), int(exitflag), int(info["iterations"])
+    return solve_dense(
+        qp.P,
+        qp.q,
+        qp.A,
+        qp.lower,
+        qp.upper,
+        warm_sense(qp.sense, duals),
+        (qp.soft_rho, qp.soft_linear) if qp.has_soft_rows else None,
+        tolerance,
+    )
 
 
 def shift_duals(problem: HorizonProblem, duals: Array | None) -> Array | None:

@@ -37,11 +37,13 @@ from formula_mpc.mpc.problem import (
 )
 from formula_mpc.mpc.solution import MPCSolution, SolveStatus, WarmStart, fallback_solution
 from formula_mpc.mpc.sqp import (
+    _ACTIVE,
+    _DUAL_START,
+    _LOWER,
     COST_FLOOR,
-    CondensedQP,
     SQPOptions,
     _layout_of,
-    solve_qp,
+    solve_dense,
     solve_sqp,
 )
 
@@ -74,15 +76,36 @@ def _sensitivities(sums: Array, n: int, dt: float) -> Array:
     """``model.sensitivities`` over a batch: ``sums`` ``(B, 2 H + 1, 4)`` to ``S`` of shape
     ``(B, H + 1, 4, 2 H)``."""
     ops = _operators(n, dt)
-    csum = sums.view(complex)  # (B, 2 H + 1, 2)
+    sens = np.empty((len(sums), *ops.sens_template.shape))
+    sens[:] = ops.sens_template
+    _position_sensitivities(sums, n, dt, sens)
+    return sens.reshape(len(sums), n + 1, 4, 2 * n)
+
+
+def _position_sensitivities(
+    sums: Array, n: int, dt: float, out: Array, rows: Index | None = None
+) -> None:
+    """Write the position rows of ``S`` (those that depend on the inputs) into ``out``.
+
+    Args:
+        sums: ``model.rollout_sums`` of the robots, shape ``(b, 2 H + 1, 4)``.
+        n: Horizon ``H``.
+        dt: Step [s].
+        out: Sensitivities, shape ``(B, H + 1, 4, H, 2)``; the heading and speed rows (the
+            template's constants) are left as they are.
+        rows: The robots' rows of ``out`` (``None``: all ``B = b`` of them).
+    """
+    ops = _operators(n, dt)
+    csum = sums.view(complex)  # (b, 2 H + 1, 2)
     chain = csum[:, : n + 1] * ops.chain_factor
     grad = chain[:, :, None, :] - (chain[:, 1:] - csum[:, n + 1 :] * ops.direct_factor)[:, None]
     grad *= ops.lower
-    sens = np.empty((len(sums), *ops.sens_template.shape))
-    sens[:] = ops.sens_template
-    sens[:, :, 0] = grad.real
-    sens[:, :, 1] = grad.imag
-    return sens.reshape(len(sums), n + 1, 4, 2 * n)
+    if rows is None:
+        out[:, :, 0] = grad.real
+        out[:, :, 1] = grad.imag
+    else:
+        out[rows, :, 0] = grad.real
+        out[rows, :, 1] = grad.imag
 
 
 class _Team:
@@ -95,6 +118,7 @@ class _Team:
         self.dt = first.dt
         self.clf = first.clf
         self.weights = first.input_weights
+        self.weights_column = first.input_weights[:, None]  # (2, 1), for stacked matmuls
         self.effort_diagonal = first.effort_diagonal
         self.u_lower, self.u_upper = first.u_lower, first.u_upper
         self.layout = _layout_of(first)
@@ -105,19 +129,21 @@ class _Team:
 
     def costs(self, rows: Index, inputs: Array, states: Array) -> tuple[Array, Array, Array]:
         """``problem.cost_parts`` of robots ``rows``: efforts ``(b,)``, slack costs ``(b,)``
-        and CLF slacks ``(b, H)`` (the merit is ``effort + 0.0 + slack cost``)."""
+        and CLF slacks ``(b, H)`` (the merit is ``effort + 0.0 + slack cost``).
+
+        The dot products of ``cost_parts`` are stacked ``matmul`` calls, which give each
+        robot's product bit for bit (a 2-vector or a horizon-long one)."""
         clf = self.clf
         err = states - self.x_ref[rows]
         lyap = (err * err) @ clf.error_weights  # (b, H + 1)
         slack = np.maximum(lyap[:, 1:] - clf.decay * lyap[:, :-1], 0.0)
         squares = _sum(inputs * inputs, 1)  # (b, 2)
         sums = _sum(slack, 1)
-        effort, slack_cost = np.empty(len(rows)), np.empty(len(rows))
-        for r in range(len(rows)):  # the dot products of cost_parts, robot by robot
-            effort[r] = self.dt * float(squares[r] @ self.weights)
-            slack_cost[r] = float(
-                clf.slack_weight * sums[r] + clf.slack_quadratic_weight * (slack[r] @ slack[r])
-            )
+        effort = (squares[:, None, :] @ self.weights_column)[:, 0, 0]
+        effort *= self.dt
+        quadratic = (slack[:, None, :] @ slack[:, :, None])[:, 0, 0]
+        slack_cost = clf.slack_weight * sums
+        slack_cost += clf.slack_quadratic_weight * quadratic
         return effort, slack_cost, slack
 
     def qps(
@@ -172,25 +198,51 @@ class _Team:
         return P, q, A, lower, upper
 
 
+def _shared_finite(problem: HorizonProblem) -> bool:
+    """Whether the data a batch shares with its first problem are finite."""
+    clf = problem.clf
+    assert clf is not None
+    return all_finite(
+        problem.u_lower,
+        problem.u_upper,
+        problem.input_weights,
+        problem.tracking_weights,
+        clf.error_weights,
+        extra=problem.dt + clf.decay,
+    )
+
+
+def _same(a: Array, b: Array) -> bool:
+    """``np.array_equal``, at the cost of an identity test for the builders' memoised arrays."""
+    return a is b or np.array_equal(a, b)
+
+
 def _batchable(problem: HorizonProblem, warm: WarmStart | None, first: HorizonProblem) -> bool:
-    """Whether ``problem`` can join a batch led by ``first`` (module docstring)."""
+    """Whether ``problem`` can join a batch led by ``first`` (module docstring), apart from
+    the finiteness of its own data (checked for the whole batch in :func:`solve_sqp_team`)."""
     clf, lead = problem.clf, first.clf
     n = problem.horizon_steps
-    if clf is None or lead is None or problem.cbf is not None or problem.has_tracking:
+    if clf is None or lead is None or problem.cbf is not None:
         return False
     if warm is None or np.shape(warm.inputs) != (n, 2) or n != first.horizon_steps:
         return False
-    same = (
+    if problem.tracking_weights is not first.tracking_weights and problem.has_tracking:
+        return False
+    return (
         problem.dt == first.dt
         and clf.decay == lead.decay
         and clf.slack_weight == lead.slack_weight
         and clf.slack_quadratic_weight == lead.slack_quadratic_weight
-        and np.array_equal(clf.error_weights, lead.error_weights)
-        and np.array_equal(problem.input_weights, first.input_weights)
-        and np.array_equal(problem.u_lower, first.u_lower)
-        and np.array_equal(problem.u_upper, first.u_upper)
+        and _same(clf.error_weights, lead.error_weights)
+        and _same(problem.input_weights, first.input_weights)
+        and _same(problem.u_lower, first.u_lower)
+        and _same(problem.u_upper, first.u_upper)
     )
-    return same and problem.is_finite(warm.arrays())
+
+
+def _own_arrays(problem: HorizonProblem, warm: WarmStart) -> list[Array]:
+    """The arrays of a batched problem and its warm start that are its own (not shared)."""
+    return [problem.x0, problem.x_ref, problem.v_lower, problem.v_upper, *warm.arrays()]
 
 
 def solve_sqp_team(
@@ -215,11 +267,21 @@ def solve_sqp_team(
     out: list[MPCSolution | None] = [None] * len(problems)
     members: list[int] = []
     for i, (problem, warm) in enumerate(zip(problems, warms, strict=True)):
-        lead = problems[members[0]] if members else problem
-        if _batchable(problem, warm, lead):
+        if members:
+            joins = _batchable(problem, warm, problems[members[0]])
+        else:  # the batch's first problem: its shared data decide for the others
+            joins = _batchable(problem, warm, problem) and _shared_finite(problem)
+        if joins:
             members.append(i)
         else:
             out[i] = solve_sqp(problem, warm, options)
+    own = [_own_arrays(problems[i], warms[i]) for i in members]  # type: ignore[arg-type]
+    if own and not all_finite(*(a for arrays in own for a in arrays)):  # rare: find which
+        finite = [all_finite(*arrays) for arrays in own]
+        for i, ok in zip(list(members), finite, strict=True):
+            if not ok:
+                members.remove(i)
+                out[i] = solve_sqp(problems[i], warms[i], options)
     if len(members) == 1:
         out[members[0]] = solve_sqp(problems[members[0]], warms[members[0]], options)
     elif members:
@@ -242,24 +304,32 @@ def _solve_batch(
     started = perf_counter()
     team = _Team(problems)
     n, dt, b = team.n, team.dt, len(problems)
+    nu = 2 * n
     lo, hi = team.u_lower, team.u_upper
     layout = team.layout
+    size = len(layout.sense)
+    soft = (layout.soft_rho, layout.soft_linear)
     inputs = np.empty((b, n, 2))
     mult = np.zeros((b, n))
-    duals: list[Array | None] = []
+    duals = np.zeros((b, size))  # the warm-start active sets (zero: none), then the QPs'
     for r, (p, warm) in enumerate(zip(problems, warms, strict=True)):
         assert warm is not None
         guess = np.asarray(warm.inputs, dtype=float)
         inputs[r] = project_inputs(p.x0, guess, lo, hi, p.v_lower, p.v_upper, dt)
         if warm.multipliers is not None and len(warm.multipliers) == n:
             mult[r] = warm.multipliers
-        duals.append(warm.qp_duals)
+        if warm.qp_duals is not None and len(warm.qp_duals) == size:
+            duals[r] = warm.qp_duals
     budget = options.max_iterations
     limit = budget + options.transient_iterations
 
+    ops = _operators(n, dt)
     everyone = np.arange(b)
     states, sums = _rollout_sums(team.x0, inputs, dt)
-    sens = _sensitivities(sums, n, dt)
+    sens5 = np.empty((b, *ops.sens_template.shape))  # (b, H + 1, 4, H, 2)
+    sens5[:] = ops.sens_template
+    _position_sensitivities(sums, n, dt, sens5)
+    sens = sens5.reshape(b, n + 1, 4, nu)
     effort, slack_cost, slack = team.costs(everyone, inputs, states)
     cost = _merit(effort, slack_cost)
     status = [SolveStatus.ITERATION_LIMIT] * b
@@ -280,10 +350,16 @@ def _solve_batch(
     for iteration in range(limit):
         if not active:
             break
-        rows = np.array(active, dtype=np.intp)
-        P, q, A, lower, upper = team.qps(
-            rows, inputs[rows], states[rows], sens[rows], mult[rows], options.clf_curvature
-        )
+        if len(active) == b:  # everyone: no copies
+            rows = everyone
+            P, q, A, lower, upper = team.qps(
+                rows, inputs, states, sens, mult, options.clf_curvature
+            )
+        else:
+            rows = np.array(active, dtype=np.intp)
+            P, q, A, lower, upper = team.qps(
+                rows, inputs[rows], states[rows], sens[rows], mult[rows], options.clf_curvature
+            )
         finite = np.isfinite(
             _sum(P.reshape(len(rows), -1), 1)
             + _sum(q, 1)
@@ -291,45 +367,42 @@ def _solve_batch(
             + _sum(lower, 1)
             + _sum(upper, 1)
         )
-        steps: dict[int, Array] = {}
+        start = duals[rows]  # sqp.warm_sense for every robot at once
+        sense = np.empty((len(rows), size), dtype=layout.sense.dtype)
+        sense[:] = layout.sense
+        sense[start > _DUAL_START] |= _ACTIVE
+        sense[start < -_DUAL_START] |= _ACTIVE | _LOWER
+        moving: list[int] = []  # robots with a step, and their steps and multipliers
+        steps = np.empty((len(rows), nu))
+        lams = np.empty((len(rows), size))
         for k, r in enumerate(active):
             if not finite[k]:
                 fail(r)
                 continue
-            qp = CondensedQP(
-                P=P[k],
-                q=q[k],
-                A=A[k],
-                lower=lower[k],
-                upper=upper[k],
-                sense=layout.sense,
-                soft_linear=layout.soft_linear,
-                soft_rho=layout.soft_rho,
-                clf_rows=slice(0, n),
-                has_soft_rows=True,
-                clf_scale=layout.clf_scale,
+            z, lam, exitflag, qp_iters = solve_dense(
+                P[k], q[k], A[k], lower[k], upper[k], sense[k], soft, options.qp_tolerance
             )
-            start = duals[r]
-            z, lam, exitflag, qp_iters = solve_qp(qp, options.qp_tolerance, start)
             iterations[r] += 1
             qp_iterations[r] += qp_iters
             if exitflag < 1 or not all_finite(z):
                 if iteration == 0:
                     fail(r)
                 continue  # a later iteration: keep the iterate (solve_sqp's break)
-            mult[r] = np.maximum(lam[2 * n : 3 * n], 0.0)
-            mult[r] *= layout.clf_scale
-            duals[r] = lam
-            steps[r] = z.reshape(n, 2)
-        if not steps:
+            steps[len(moving)] = z
+            lams[len(moving)] = lam
+            moving.append(r)
+        if not moving:
             break
+        idx = np.array(moving, dtype=np.intp)
+        lams = lams[: len(moving)]
+        new_mult = np.maximum(lams[:, nu : nu + n], 0.0)
+        new_mult *= layout.clf_scale
+        mult[idx] = new_mult
+        duals[idx] = lams
+        step = steps[: len(moving)].reshape(-1, n, 2)
 
         # Line search on the merit, batched over the robots that took a step.
-        moving = list(steps)
-        idx = np.array(moving, dtype=np.intp)
-        trial = np.empty((len(moving), n, 2))
-        for k, r in enumerate(moving):
-            np.add(inputs[r], steps[r], out=trial[k])
+        trial = inputs[idx] + step
         np.maximum(trial, lo, out=trial)
         np.minimum(trial, hi, out=trial)
         trial_states, trial_sums = _rollout_sums(team.x0[idx], trial, dt)
@@ -344,10 +417,8 @@ def _solve_batch(
                 break
             alpha[redo] *= 0.5
             halvings[redo] += 1
-            again = np.empty((len(redo), n, 2))
-            for j, k in enumerate(redo):
-                np.multiply(alpha[k], steps[moving[k]], out=again[j])
-                again[j] += inputs[moving[k]]
+            again = alpha[redo, None, None] * step[redo]
+            again += inputs[idx[redo]]
             np.maximum(again, lo, out=again)
             np.minimum(again, hi, out=again)
             sub = idx[redo]
@@ -358,7 +429,8 @@ def _solve_batch(
             trial_cost[redo] = _merit(a_effort, a_slack_cost)
 
         still: list[int] = []
-        moved: list[int] = []
+        moved: list[int] = []  # rows of the accepted steps in the trial arrays
+        largest = _max(np.abs(step).reshape(len(moving), -1), axis=1)
         for k, r in enumerate(moving):
             if options.line_search:
                 backtracks[r] += int(halvings[k])
@@ -371,23 +443,26 @@ def _solve_batch(
                     continue
             rejected[r] = 0
             decrease = (cost[r] - trial_cost[k]) / (abs(trial_cost[k]) + COST_FLOOR)
-            inputs[r], states[r], sums[r] = trial[k], trial_states[k], trial_sums[k]
-            effort[r], slack_cost[r], slack[r] = t_effort[k], t_slack_cost[k], t_slack[k]
-            cost[r] = trial_cost[k]
-            if alpha[k] * float(_max(np.abs(steps[r]), axis=None)) <= options.step_tolerance:
+            moved.append(k)
+            if alpha[k] * float(largest[k]) <= options.step_tolerance:
                 status[r] = SolveStatus.CONVERGED
                 continue
             if iteration + 1 >= budget and decrease < options.transient_decrease:
                 continue  # the budget is spent and the iterate no longer moves much
             still.append(r)
-            moved.append(r)
-        if iteration + 1 < limit and moved:
-            take = np.array(moved, dtype=np.intp)
-            sens[take] = _sensitivities(sums[take], n, dt)
+        if moved:
+            take = idx[moved]
+            inputs[take], states[take] = trial[moved], trial_states[moved]
+            sums[take] = trial_sums[moved]
+            effort[take], slack_cost[take] = t_effort[moved], t_slack_cost[moved]
+            slack[take], cost[take] = t_slack[moved], trial_cost[moved]
+            going = [k for k in moved if moving[k] in still]  # accepted and iterating on
+            if iteration + 1 < limit and going:
+                _position_sensitivities(trial_sums[going], n, dt, sens5, idx[going])
         active = sorted(still)
 
     elapsed = (perf_counter() - started) / b
-    step_shift = layout.dual_shift[: 2 * n]
+    step_shift = layout.dual_shift[:nu]
     solutions = []
     for r, problem in enumerate(problems):
         if r in failed:
@@ -398,7 +473,6 @@ def _solve_batch(
             float(effort[r]), 0.0, float(slack_cost[r]), slack[r].copy(), _zeros(n, 0)
         )
         current = evaluate(problem, plan, states[r].copy(), parts)
-        lam = duals[r]
         solutions.append(
             MPCSolution(
                 u=plan[0].copy(),
@@ -411,7 +485,7 @@ def _solve_batch(
                 warm_start=WarmStart(
                     inputs=plan.reshape(-1)[step_shift].reshape(n, 2),
                     multipliers=mult[r][step_shift[1::2] // 2],
-                    qp_duals=None if lam is None else lam[layout.dual_shift],
+                    qp_duals=duals[r][layout.dual_shift],  # every robot here solved a QP
                 ),
                 info={
                     "qp_iterations": float(qp_iterations[r]),
