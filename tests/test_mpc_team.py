@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import fields, replace
 
 import numpy as np
 import pytest
@@ -91,6 +91,9 @@ def _assert_same(a, b) -> None:
     np.testing.assert_array_equal(a.states, b.states)
     assert a.status == b.status and a.iterations == b.iterations and a.info == b.info
     np.testing.assert_array_equal(a.cost, b.cost)  # NaN for a non-finite problem
+    for field in fields(a.evaluation):  # cost parts, slacks and bound violations
+        name = field.name
+        np.testing.assert_array_equal(getattr(a.evaluation, name), getattr(b.evaluation, name))
     for x, y in zip(a.warm_start.arrays(), b.warm_start.arrays(), strict=True):
         np.testing.assert_array_equal(x, y)
 
@@ -182,3 +185,19 @@ def test_team_of_one_and_of_none() -> None:
     assert solve_sqp_team([], [], options) == []
     with pytest.raises(ValueError, match="warm starts"):
         solve_sqp_team(problems, [], options)
+
+
+def test_warm_starts_outside_the_speed_band_are_projected_as_alone() -> None:
+    cfg, problems, warms = _warm_problems(4, seed=7)
+    options = make_solver(cfg).options
+    # Full throttle, then full braking, all along the horizon: both leave the speed band.
+    pushed = [
+        replace(warms[0], inputs=np.tile([ROBOT.a_max, 0.0], (cfg.horizon_steps, 1))),
+        replace(warms[1], inputs=np.tile([ROBOT.a_min, 0.5], (cfg.horizon_steps, 1))),
+        *warms[2:],
+    ]
+    solved = solve_sqp_team(problems, pushed, options)
+    for problem, warm, solution in zip(problems, pushed, solved, strict=True):
+        _assert_same(solution, solve_sqp(problem, warm, options))
+        speeds = solution.states[1:, 3]
+        assert np.all(speeds >= problem.v_lower - 1e-9) and np.all(speeds <= problem.v_upper + 1e-9)

@@ -70,14 +70,24 @@ def _no_tracking(n: int) -> Array:
     return zeros
 
 
+@functools.lru_cache(maxsize=64)
+def _constant(values: tuple[float, ...]) -> Array:
+    """``np.array(values, dtype=float)``, memoised and read-only: the weights and input
+    bounds that every problem of a configuration shares (one array, so that the team solve
+    compares them by identity)."""
+    out = np.array(values, dtype=float)
+    out.flags.writeable = False
+    return out
+
+
 def _bounds(x0: Array, robot: RobotParams, n: int, dt: float) -> dict[str, Array]:
     v0 = float(x0[3])
     if not math.isfinite(v0):
         v0 = 0.0
     v_lower, v_upper = speed_band(v0, n, robot.v_min, robot.v_max, robot.a_min, robot.a_max, dt)
     return {
-        "u_lower": np.array((robot.a_min, robot.omega_min)),
-        "u_upper": np.array((robot.a_max, robot.omega_max)),
+        "u_lower": _constant((robot.a_min, robot.omega_min)),
+        "u_upper": _constant((robot.a_max, robot.omega_max)),
         "v_lower": v_lower,
         "v_upper": v_upper,
     }
@@ -121,10 +131,10 @@ def clf_problem(
         x0=x0,
         x_ref=unwrap_reference(x_hat, headings),
         dt=float(dt),
-        input_weights=np.array(cfg.input_weights, dtype=float),
+        input_weights=_constant(tuple(cfg.input_weights)),
         tracking_weights=_no_tracking(n),
         clf=ClfRows(
-            error_weights=np.array(cfg.error_weights, dtype=float),
+            error_weights=_constant(tuple(cfg.error_weights)),
             decay=1.0 - cfg.beta * dt,
             slack_weight=cfg.slack_weight,
             slack_quadratic_weight=cfg.slack_quadratic_weight,
@@ -183,7 +193,7 @@ def cbf_problem(
         x0=x0,
         x_ref=unwrap_reference(x_ref, headings),
         dt=float(dt),
-        input_weights=np.asarray(cfg.input_weights, dtype=float),
+        input_weights=_constant(tuple(cfg.input_weights)),
         tracking_weights=weights,
         cbf=CbfRows(
             centers=centers,

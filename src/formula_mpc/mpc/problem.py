@@ -400,6 +400,27 @@ def merit(problem: HorizonProblem, inputs: Array, states: Array) -> float:
     return cost_parts(problem, inputs, states).total
 
 
+def bound_violations(
+    inputs: Array, speeds: Array, u_lower: Array, u_upper: Array, v_lower: Array, v_upper: Array
+) -> tuple[Array, Array]:
+    """Largest excursions outside the input box and the speed band, for a batch.
+
+    Args:
+        inputs: Inputs, shape ``(B, H, 2)``.
+        speeds: Their predicted speeds ``v_1 .. v_H``, shape ``(B, H)`` [m/s].
+        u_lower: Lower input bounds, shape ``(2,)``.
+        u_upper: Upper input bounds, shape ``(2,)``.
+        v_lower: Lower speed bounds, shape ``(B, H)`` or ``(H,)`` [m/s].
+        v_upper: Upper speed bounds, shape ``(B, H)`` or ``(H,)`` [m/s].
+
+    Returns:
+        ``(input_violation, speed_violation)``, each ``(B,)``, zero where within bounds.
+    """
+    inputs_out = _max(np.maximum(inputs - u_upper, u_lower - inputs), axis=(1, 2))
+    speeds_out = _max(np.maximum(speeds - v_upper, v_lower - speeds), axis=1)
+    return np.maximum(inputs_out, 0.0), np.maximum(speeds_out, 0.0)
+
+
 def evaluate(
     problem: HorizonProblem,
     inputs: Array,
@@ -422,13 +443,13 @@ def evaluate(
     if parts is None:
         parts = cost_parts(problem, inputs, states)
     effort, tracking, slack_cost, clf_slack, cbf_slack = parts
-    input_violation = max(
-        float(_max(np.maximum(inputs - problem.u_upper, problem.u_lower - inputs), axis=None)),
-        0.0,
-    )
-    speed = states[1:, 3]
-    speed_violation = max(
-        float(_max(np.maximum(speed - problem.v_upper, problem.v_lower - speed))), 0.0
+    input_violation, speed_violation = bound_violations(
+        inputs[None],
+        states[None, 1:, 3],
+        problem.u_lower,
+        problem.u_upper,
+        problem.v_lower,
+        problem.v_upper,
     )
     return Evaluation(
         states=states,
@@ -437,6 +458,6 @@ def evaluate(
         tracking_cost=tracking,
         clf_slack=clf_slack,
         cbf_slack=cbf_slack,
-        input_violation=input_violation,
-        speed_violation=speed_violation,
+        input_violation=float(input_violation[0]),
+        speed_violation=float(speed_violation[0]),
     )

@@ -27,13 +27,13 @@ from numpy.typing import NDArray
 
 from formula_mpc.mpc.model import _operators, project_inputs
 from formula_mpc.mpc.problem import (
-    CostParts,
+    Evaluation,
     HorizonProblem,
     _max,
     _sum,
     _zeros,
     all_finite,
-    evaluate,
+    bound_violations,
 )
 from formula_mpc.mpc.solution import MPCSolution, SolveStatus, WarmStart, fallback_solution
 from formula_mpc.mpc.sqp import (
@@ -312,14 +312,22 @@ def _solve_batch(
     inputs = np.empty((b, n, 2))
     mult = np.zeros((b, n))
     duals = np.zeros((b, size))  # the warm-start active sets (zero: none), then the QPs'
-    for r, (p, warm) in enumerate(zip(problems, warms, strict=True)):
+    guesses = np.empty((b, n, 2))
+    for r, warm in enumerate(warms):
         assert warm is not None
-        guess = np.asarray(warm.inputs, dtype=float)
-        inputs[r] = project_inputs(p.x0, guess, lo, hi, p.v_lower, p.v_upper, dt)
+        guesses[r] = warm.inputs
         if warm.multipliers is not None and len(warm.multipliers) == n:
             mult[r] = warm.multipliers
         if warm.qp_duals is not None and len(warm.qp_duals) == size:
             duals[r] = warm.qp_duals
+    # model.project_inputs for the batch: the box, then the speed band where it is left.
+    np.maximum(guesses, lo, out=inputs)
+    np.minimum(inputs, hi, out=inputs)
+    speeds = team.x0[:, 3:] + dt * np.add.accumulate(inputs[:, :, 0], axis=1)
+    inside = ((speeds >= team.v_lower) & (speeds <= team.v_upper)).all(axis=1)
+    for r in np.flatnonzero(~inside):
+        p = problems[r]
+        inputs[r] = project_inputs(p.x0, guesses[r], lo, hi, p.v_lower, p.v_upper, dt)
     budget = options.max_iterations
     limit = budget + options.transient_iterations
 
@@ -463,16 +471,27 @@ def _solve_batch(
 
     elapsed = (perf_counter() - started) / b
     step_shift = layout.dual_shift[:nu]
+    input_violation, speed_violation = bound_violations(
+        inputs, states[:, 1:, 3], lo, hi, team.v_lower, team.v_upper
+    )
+    no_cbf_slack = _zeros(n, 0)
     solutions = []
-    for r, problem in enumerate(problems):
+    for r in range(b):
         if r in failed:
             solutions.append(failed[r])
             continue
         plan = inputs[r].copy()
-        parts = CostParts(
-            float(effort[r]), 0.0, float(slack_cost[r]), slack[r].copy(), _zeros(n, 0)
+        robot_effort, robot_slack_cost = float(effort[r]), float(slack_cost[r])
+        current = Evaluation(  # problem.evaluate, with the batch's violations
+            states=states[r].copy(),
+            cost=robot_effort + 0.0 + robot_slack_cost,
+            effort_cost=robot_effort,
+            tracking_cost=0.0,
+            clf_slack=slack[r].copy(),
+            cbf_slack=no_cbf_slack,
+            input_violation=float(input_violation[r]),
+            speed_violation=float(speed_violation[r]),
         )
-        current = evaluate(problem, plan, states[r].copy(), parts)
         solutions.append(
             MPCSolution(
                 u=plan[0].copy(),
