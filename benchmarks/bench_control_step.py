@@ -52,7 +52,7 @@ from formula_mpc.config import BarrierFilterConfig
 from formula_mpc.controllers import make_controller
 from formula_mpc.controllers.base import Observation, StepInfo
 from formula_mpc.dynamics import Unicycle
-from formula_mpc.safety_filter import SafetyFilter
+from formula_mpc.safety_filter import FilterResult, SafetyFilter
 from formula_mpc.scenarios import Scenario, load_scenario
 from formula_mpc.simulate import simulate
 
@@ -76,14 +76,31 @@ class FilteredMpc:
         return self._filter(obs, *self.mpc.act(obs, state))
 
     def act_team(self, observations: list[Observation], states: list[Any]) -> list[Any]:
-        """The team's MPCs in one batch (``MpcClf.act_team``), then each robot's filter."""
+        """The team's MPCs in one batch (``MpcClf.act_team``), then the filters, their
+        barrier rows built in one batch (``SafetyFilter.certify_team``, the same answers)."""
         solved = self.mpc.act_team(observations, states)
-        return [self._filter(obs, *out) for obs, out in zip(observations, solved, strict=True)]
+        results = self.safety.certify_team(
+            np.array([obs.state for obs in observations]),
+            np.array([u for u, _, _ in solved]),
+            [obs.obstacles for obs in observations],
+            [obs.others for obs in observations],
+            [obs.others_radius for obs in observations],
+        )
+        return [
+            self._step(u, state, info, result)
+            for (u, state, info), result in zip(solved, results, strict=True)
+        ]
 
     def _filter(
         self, obs: Observation, u: np.ndarray, state: Any, info: StepInfo
     ) -> tuple[np.ndarray, Any, StepInfo]:
         result = self.safety.certify(obs.state, u, obs.obstacles, obs.others, obs.others_radius)
+        return self._step(u, state, info, result)
+
+    @staticmethod
+    def _step(
+        u: np.ndarray, state: Any, info: StepInfo, result: FilterResult
+    ) -> tuple[np.ndarray, Any, StepInfo]:
         return (
             result.u,
             state,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -173,3 +174,63 @@ def test_head_on_pair_each_take_half_and_together_satisfy_the_condition() -> Non
     assert h_ddot + k1 * h_dot + k0 * h >= -1e-9
     assert ul[0] < 0 and ur[0] < 0  # symmetric: both brake
     np.testing.assert_allclose(ul, ur, atol=1e-9)
+
+
+def _team_scene(rng: np.random.Generator, robots: int) -> tuple:
+    """Robots among obstacles and each other, some with nothing in range, some NaN-free
+    inputs that bind the rows (heading at the nearest circle)."""
+    states = np.column_stack(
+        [rng.uniform(-1.5, 1.5, (robots, 2)), rng.uniform(-np.pi, np.pi, robots)]
+    )
+    states = np.column_stack([states, rng.uniform(0.0, 0.5, robots)])
+    u_refs = rng.normal(scale=[0.5, 1.0], size=(robots, 2))
+    obstacles, others, radii = [], [], []
+    for i in range(robots):
+        m = int(rng.integers(0, 5))
+        obstacles.append(
+            np.column_stack([rng.uniform(-2, 2, (m, 2)), rng.uniform(0.05, 0.4, m)])
+        )
+        near = [j for j in range(robots) if j != i and rng.random() < 0.5]
+        others.append(states[near])
+        radii.append(np.full(len(near), 0.1))
+    return states, u_refs, obstacles, others, radii
+
+
+def test_a_team_is_certified_as_each_robot_alone_bit_for_bit() -> None:
+    rng = np.random.default_rng(11)
+    statuses = set()
+    for robots in (1, 3, 9, 14):
+        scene = _team_scene(rng, robots)
+        team = FILTER.certify_team(*scene)
+        for i, got in enumerate(team):
+            alone = FILTER.certify(*(part[i] for part in scene))
+            np.testing.assert_array_equal(got.u, alone.u)
+            assert got.status == alone.status and got.n_rows == alone.n_rows
+            np.testing.assert_array_equal(got.max_violation, alone.max_violation)
+            np.testing.assert_array_equal(got.bounds, alone.bounds)
+            statuses.add(got.status)
+    assert statuses >= {FilterStatus.INACTIVE, FilterStatus.ACTIVE}
+    assert FILTER.certify_team(np.zeros((0, 4)), np.zeros((0, 2)), [], [], []) == []
+
+
+def test_a_team_with_the_neural_barrier_is_certified_as_alone_to_rounding() -> None:
+    """The network's matrix products round differently for other batch sizes (which is
+    why ``Formula`` certifies robot by robot); the certified inputs agree to rounding."""
+    from formula_mpc.barriers.neural import NeuralBarrier
+
+    neural = SafetyFilter(
+        NeuralBarrier.load(), Unicycle(RobotParams()), BarrierFilterConfig(), dt=0.05
+    )
+    rng = np.random.default_rng(12)
+    for robots in (3, 9):
+        scene = _team_scene(rng, robots)
+        for i, got in enumerate(neural.certify_team(*scene)):
+            alone = neural.certify(*(part[i] for part in scene))
+            np.testing.assert_allclose(got.u, alone.u, rtol=0, atol=1e-9)
+            assert got.n_rows == alone.n_rows
+
+
+def test_certify_team_rejects_mismatched_team_sizes() -> None:
+    states, u_refs, obstacles, others, radii = _team_scene(np.random.default_rng(1), 3)
+    with pytest.raises(ValueError, match="one entry per robot"):
+        FILTER.certify_team(states, u_refs[:2], obstacles, others, radii)

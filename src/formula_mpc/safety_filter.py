@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import daqp
@@ -98,10 +99,30 @@ def cbf_rows(
         ``A`` of shape ``(m, 2)`` and ``b`` of shape ``(m,)``.
     """
     theta, v = float(state[2]), float(state[3])
-    cos, sin = math.cos(theta), math.sin(theta)
+    return pair_rows(
+        math.cos(theta), math.sin(theta), v, h, grad, hess, other_velocity, share, alpha1, alpha2
+    )
+
+
+def pair_rows(
+    cos: Array | float,
+    sin: Array | float,
+    v: Array | float,
+    h: Array,
+    grad: Array,
+    hess: Array,
+    other_velocity: Array,
+    share: Array,
+    alpha1: float,
+    alpha2: float,
+) -> tuple[Array, Array]:
+    """:func:`cbf_rows` for ``m`` (robot, circle) pairs, each with its robot's heading
+    cosine and sine and its speed (scalars for one robot, or shape ``(m,)``); the same
+    arithmetic, element by element, whichever robots the pairs belong to."""
     # rel = v c - other_velocity, (m, 2); written element-wise, a few ufunc calls in all.
     rel = np.negative(other_velocity)
-    rel += (v * cos, v * sin)
+    rel[:, 0] += v * cos
+    rel[:, 1] += v * sin
     gx, gy = grad[:, 0], grad[:, 1]
     rx, ry = rel[:, 0], rel[:, 1]
     h_dot = gx * rx + gy * ry
@@ -324,6 +345,111 @@ class SafetyFilter:
         return FilterResult(
             u=u, status=status, max_violation=violation, n_rows=len(b), bounds=(lower, upper)
         )
+
+    def certify_team(
+        self,
+        states: Array,
+        u_refs: Array,
+        obstacles: Sequence[Array],
+        others: Sequence[Array],
+        others_radius: Sequence[Array],
+    ) -> list[FilterResult]:
+        """:meth:`certify` for ``B`` robots, their barrier rows built in one batch.
+
+        The barrier is evaluated once for every (robot, circle) pair of the team and the
+        rows of :func:`pair_rows` are built for all pairs at once; each robot's QP is then
+        solved on its own. The arithmetic is that of :meth:`certify`, element by element
+        (``tests/test_safety_filter.py`` compares the two bit for bit).
+
+        Args:
+            states: The robots' states, shape ``(B, 4)``.
+            u_refs: Their nominal inputs, shape ``(B, 2)``.
+            obstacles: Per robot, the obstacles it perceives, shape ``(m_i, 3)`` [m].
+            others: Per robot, the robots it perceives, shape ``(q_i, 4)``.
+            others_radius: Their radii, shape ``(q_i,)`` [m].
+
+        Returns:
+            One :class:`FilterResult` per robot, in order.
+        """
+        states = np.asarray(states, dtype=float).reshape(-1, 4)
+        u_refs = np.asarray(u_refs, dtype=float).reshape(-1, 2)
+        count = len(states)
+        if not (len(u_refs) == len(obstacles) == len(others) == len(others_radius) == count):
+            raise ValueError(
+                f"certify_team needs one entry per robot: {count} states, {len(u_refs)} "
+                f"inputs, {len(obstacles)} obstacle sets, {len(others)} neighbour sets, "
+                f"{len(others_radius)} radius sets"
+            )
+        seen = [np.asarray(o, dtype=float).reshape(-1, 3) for o in obstacles]
+        near = [np.asarray(o, dtype=float).reshape(-1, 4) for o in others]
+        sizes = np.array([len(o) + len(q) for o, q in zip(seen, near, strict=True)], dtype=np.intp)
+        ends = np.cumsum(sizes)
+        total = int(ends[-1]) if count else 0
+        # Every pair: obstacles, then robots as circles of their radii, robot by robot.
+        circles = np.empty((total, 3))
+        other_velocity = np.zeros((total, 2))
+        share = np.ones(total)
+        robot_pairs = []
+        at = 0
+        for i in range(count):
+            m, q = len(seen[i]), len(near[i])
+            circles[at : at + m] = seen[i]
+            circles[at + m : at + m + q, :2] = near[i][:, :2]
+            circles[at + m : at + m + q, 2] = others_radius[i]
+            robot_pairs.append(np.arange(at + m, at + m + q))
+            at += m + q
+        if total:
+            moving = np.concatenate(robot_pairs)
+            if len(moving):
+                heard = np.concatenate(near)
+                velocity = np.empty((len(heard), 2))
+                np.cos(heard[:, 2], out=velocity[:, 0])
+                np.sin(heard[:, 2], out=velocity[:, 1])
+                velocity *= heard[:, 3:4]
+                other_velocity[moving] = velocity
+                share[moving] = NEIGHBOUR_SHARE
+            owner = np.repeat(np.arange(count), sizes)
+            values = self.barrier.evaluate(states[owner, :2], circles)
+            headings = states[owner, 2]
+            A, b = pair_rows(
+                np.cos(headings),
+                np.sin(headings),
+                states[owner, 3],
+                values.h,
+                values.grad,
+                values.hess,
+                other_velocity,
+                share,
+                self.config.alpha1,
+                self.config.alpha2,
+            )
+        else:
+            A, b = np.zeros((0, 2)), np.zeros(0)
+        results = []
+        start = 0
+        for i in range(count):
+            stop = int(ends[i])
+            lower, upper = input_box(states[i], self.dynamics.params, self.dt)
+            u, status, violation = project(
+                u_refs[i],
+                A[start:stop],
+                b[start:stop],
+                lower,
+                upper,
+                self._weights,
+                self.config.slack_weight,
+            )
+            results.append(
+                FilterResult(
+                    u=u,
+                    status=status,
+                    max_violation=violation,
+                    n_rows=stop - start,
+                    bounds=(lower, upper),
+                )
+            )
+            start = stop
+        return results
 
     @functools.cached_property
     def _weights(self) -> Array:
