@@ -201,3 +201,48 @@ def test_warm_starts_outside_the_speed_band_are_projected_as_alone() -> None:
         _assert_same(solution, solve_sqp(problem, warm, options))
         speeds = solution.states[1:, 3]
         assert np.all(speeds >= problem.v_lower - 1e-9) and np.all(speeds <= problem.v_upper + 1e-9)
+
+
+class Recording:
+    """Wraps a controller; keeps every step's (spec, observation) pairs."""
+
+    def __init__(self, inner, robots: int):
+        self.inner, self.name, self.robots, self.steps = inner, inner.name, robots, []
+
+    def init(self, spec):
+        return self.inner.init(spec)
+
+    def act(self, obs, state):
+        if not self.steps or len(self.steps[-1]) == self.robots:
+            self.steps.append([])
+        self.steps[-1].append((state.spec, obs))
+        return self.inner.act(obs, state)
+
+    def parameters(self):
+        return self.inner.parameters()
+
+
+def test_team_horizon_references_are_each_robots_bit_for_bit() -> None:
+    from formula_mpc.config import LeaderConfig
+    from formula_mpc.controllers.mpc_clf import horizon_reference, horizon_references
+
+    scenario = short("paper-8", 0, 3.0)
+    method = make_controller("mpc-clf", scenario.robot_params(), scenario.sim_config())
+    recording = Recording(method, scenario.n_robots)
+    simulate(scenario, recording)
+    leader, n = LeaderConfig(), MPCConfig().horizon_steps
+    steps = [s for s in recording.steps if len(s) == scenario.n_robots]
+    # The first step has no plans. Make one robot's plans NaN, drop another's frame plan
+    # and a third's frame heading (its sources' mean heading then orients the offsets).
+    changes = {
+        2: {"source_plans": np.full_like(steps[10][2][1].source_plans, np.nan)},
+        3: {"frame_plan": None},
+        4: {"frame_heading": None},
+    }
+    broken = [replace(obs, **changes.get(k, {})) for k, (_, obs) in enumerate(steps[10])]
+    cases = [*steps, list(zip([spec for spec, _ in steps[10]], broken, strict=True))]
+    for step in cases:
+        specs, observations = [s for s, _ in step], [o for _, o in step]
+        team = horizon_references(specs, observations, n, DT, leader)
+        for spec, obs, got in zip(specs, observations, team, strict=True):
+            np.testing.assert_array_equal(got, horizon_reference(spec, obs, n, DT, leader))

@@ -49,7 +49,7 @@ from formula_mpc.controllers.base import (
     advance_detector,
     check_param_groups,
 )
-from formula_mpc.controllers.mpc_clf import horizon_reference
+from formula_mpc.controllers.mpc_clf import horizon_reference, horizon_references
 from formula_mpc.deadlock import DeadlockState, perturb_nominal
 from formula_mpc.dynamics import Unicycle
 from formula_mpc.mpc import (
@@ -105,17 +105,27 @@ class Formula:
     ) -> list[tuple[Array, FormulaState, StepInfo]]:
         """:meth:`act` for every robot of a team, the MPCs solved in one batch (the same
         answers: :func:`formula_mpc.mpc.solve_all`)."""
-        prepared = [self._problem(o, s) for o, s in zip(observations, states, strict=True)]
+        references = horizon_references(
+            [s.spec for s in states], observations, self.mpc.horizon_steps, self.sim.dt, self.leader
+        )
+        prepared = [
+            self._problem(o, s, x_hat)
+            for o, s, x_hat in zip(observations, states, references, strict=True)
+        ]
         solutions = solve_all(self.solver, [p for _, p in prepared], [s.warm for s in states])
         return [
             self._finish(o, s, x_hat, sol)
             for o, s, (x_hat, _), sol in zip(observations, states, prepared, solutions, strict=True)
         ]
 
-    def _problem(self, obs: Observation, state: FormulaState) -> tuple[Array, HorizonProblem]:
-        """Steps 1-2: the nominal trajectory, perturbed while resolving, and its problem."""
+    def _problem(
+        self, obs: Observation, state: FormulaState, x_hat: Array | None = None
+    ) -> tuple[Array, HorizonProblem]:
+        """Steps 1-2: the nominal trajectory (``x_hat`` if given: the team's batch),
+        perturbed while resolving, and its problem."""
         dt = self.sim.dt
-        x_hat = horizon_reference(state.spec, obs, self.mpc.horizon_steps, dt, self.leader)
+        if x_hat is None:
+            x_hat = horizon_reference(state.spec, obs, self.mpc.horizon_steps, dt, self.leader)
         x_ref = x_hat
         if self.deadlock.enabled and state.deadlock.active:
             x_ref = perturb_nominal(self.deadlock, obs.state, x_hat, state.deadlock.turn)

@@ -19,6 +19,7 @@ barrier filter on top of its input.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -45,6 +46,7 @@ from formula_mpc.mpc import (
     frame_headings,
     make_solver,
     nominal_trajectory,
+    shift_plan,
     solve_all,
     source_trajectories,
 )
@@ -52,6 +54,8 @@ from formula_mpc.mpc.solution import saturate
 from formula_mpc.reference import leader_reference_trajectory
 
 Array = NDArray[np.float64]
+
+_sum = np.add.reduce
 
 
 def horizon_reference(
@@ -78,6 +82,108 @@ def horizon_reference(
         heading = float(circular_mean(obs.source_states[:, 2]))
     headings = frame_headings(heading, obs.frame_plan, steps)
     return nominal_trajectory(spec.slot, spec.source_slots, trajectories, headings)
+
+
+def horizon_references(
+    specs: Sequence[RobotSpec],
+    observations: Sequence[Observation],
+    steps: int,
+    dt: float,
+    leader: LeaderConfig,
+) -> list[Array]:
+    """:func:`horizon_reference` for every robot of a team, bit for bit, with the
+    followers' arithmetic done in a few batched calls.
+
+    Every follower's sources' plans are shifted in one :func:`~formula_mpc.mpc.shift_plan`
+    call, the frame headings are built together, and paper eq. (Eq.nominalstate) runs
+    once per number of sources. Leaders, and followers whose sources broadcast no usable
+    plan, go through :func:`horizon_reference` itself.
+
+    Returns:
+        One array of shape ``(H + 1, 4)`` per robot, in order.
+    """
+    out: list[Array | None] = [None] * len(specs)
+    batch: list[int] = []
+    for i, (spec, obs) in enumerate(zip(specs, observations, strict=True)):
+        plans = obs.source_plans
+        if (
+            spec.role == "leader"
+            or not spec.sources
+            or plans is None
+            or np.shape(plans)[-2] != steps + 1
+        ):
+            out[i] = horizon_reference(spec, obs, steps, dt, leader)
+        else:
+            batch.append(i)
+    if not batch:
+        return out  # type: ignore[return-value]
+    # plans.source_trajectories: shift and re-anchor every source's plan at once.
+    counts = [len(observations[i].source_states) for i in batch]
+    shifted = shift_plan(
+        np.concatenate([np.asarray(observations[i].source_plans, dtype=float) for i in batch]),
+        dt,
+        current=np.concatenate(
+            [np.asarray(observations[i].source_states, dtype=float) for i in batch]
+        ),
+    )
+    trajectories = np.split(shifted, np.cumsum(counts)[:-1])
+    if not np.isfinite(_sum(shifted, axis=None)):  # a plan with NaN: that robot alone
+        keep = [math.isfinite(_sum(t, axis=None)) for t in trajectories]
+        for i, ok in zip(list(batch), keep, strict=True):
+            if not ok:
+                out[i] = horizon_reference(specs[i], observations[i], steps, dt, leader)
+        trajectories = [t for t, ok in zip(trajectories, keep, strict=True) if ok]
+        counts = [c for c, ok in zip(counts, keep, strict=True) if ok]
+        batch = [i for i, ok in zip(batch, keep, strict=True) if ok]
+    headings = _frame_headings([observations[i] for i in batch], steps)
+    for count in sorted(set(counts)):  # plans.nominal_trajectory, per number of sources
+        rows = [k for k, c in enumerate(counts) if c == count]
+        group = [batch[k] for k in rows]
+        nominal = _nominal_trajectories(
+            np.array([specs[i].slot for i in group], dtype=float),
+            np.array([specs[i].source_slots for i in group], dtype=float),
+            np.stack([trajectories[k] for k in rows]),
+            headings[rows],
+        )
+        for i, x_hat in zip(group, nominal, strict=True):
+            out[i] = x_hat
+    return out  # type: ignore[return-value]
+
+
+def _frame_headings(observations: Sequence[Observation], steps: int) -> Array:
+    """:func:`~formula_mpc.mpc.frame_headings` of followers, shape ``(B, H + 1)``."""
+    out = np.empty((len(observations), steps + 1))
+    for r, obs in enumerate(observations):
+        heading = obs.frame_heading
+        if heading is None:
+            heading = float(circular_mean(obs.source_states[:, 2]))
+        out[r] = float(heading)
+        plan = obs.frame_plan
+        if plan is not None and np.shape(plan) == (steps + 1,):
+            shift = np.asarray(plan, dtype=float)[1:] - float(plan[1])
+            if math.isfinite(_sum(shift)):
+                out[r, :-1] += shift
+                out[r, -1] += shift[-1]
+    return out
+
+
+def _nominal_trajectories(
+    slots: Array, source_slots: Array, trajectories: Array, headings: Array
+) -> Array:
+    """:func:`~formula_mpc.mpc.nominal_trajectory` of ``B`` followers with ``k`` sources
+    each: ``slots`` ``(B, 2)``, ``source_slots`` ``(B, k, 2)``, ``trajectories``
+    ``(B, k, H + 1, 4)``, ``headings`` ``(B, H + 1)``; returns ``(B, H + 1, 4)``."""
+    count = trajectories.shape[1]
+    offset = slots - _sum(source_slots, 1) / count
+    out = np.empty((len(trajectories), *trajectories.shape[2:]))
+    np.divide(_sum(trajectories, 1), count, out=out)
+    rotation = np.empty(len(offset), dtype=complex)
+    rotation.real, rotation.imag = offset[:, 0], offset[:, 1]
+    rotated = np.exp(1j * headings) * rotation[:, None]
+    out[:, :, :2] += rotated.view(float).reshape(len(out), -1, 2)
+    heard = trajectories[:, :, :, 2]
+    out[:, :, 2] = np.arctan2(_sum(np.sin(heard), 1), _sum(np.cos(heard), 1))
+    return out
 
 
 @dataclass(frozen=True)
@@ -113,7 +219,14 @@ class MpcClf:
     ) -> list[tuple[Array, MpcState, StepInfo]]:
         """:meth:`act` for every robot of a team, the MPCs solved in one batch (the same
         answers: :func:`formula_mpc.mpc.solve_all`)."""
-        problems = [self._problem(o, s) for o, s in zip(observations, states, strict=True)]
+        dt = self.sim.dt
+        references = horizon_references(
+            [s.spec for s in states], observations, self.mpc.horizon_steps, dt, self.leader
+        )
+        problems = [
+            clf_problem(o.state, x_hat, self.robot, self.mpc, dt, _warm_inputs(s))
+            for o, s, x_hat in zip(observations, states, references, strict=True)
+        ]
         solutions = solve_all(self.solver, problems, [s.warm for s in states])
         return [
             self._finish(o, s, sol)
@@ -123,8 +236,7 @@ class MpcClf:
     def _problem(self, obs: Observation, state: MpcState) -> HorizonProblem:
         dt = self.sim.dt
         x_hat = horizon_reference(state.spec, obs, self.mpc.horizon_steps, dt, self.leader)
-        warm = None if state.warm is None else state.warm.inputs
-        return clf_problem(obs.state, x_hat, self.robot, self.mpc, dt, warm)
+        return clf_problem(obs.state, x_hat, self.robot, self.mpc, dt, _warm_inputs(state))
 
     def _finish(
         self, obs: Observation, state: MpcState, sol: MPCSolution
@@ -136,6 +248,11 @@ class MpcClf:
     def parameters(self) -> dict[str, Any]:
         """Every parameter of the method, for ``scenario.yaml``."""
         return {"mpc": config_to_dict(self.mpc), "leader": config_to_dict(self.leader)}
+
+
+def _warm_inputs(state: MpcState) -> Array | None:
+    """The warm start's inputs, ``(H, 2)``, or ``None`` before the first solve."""
+    return None if state.warm is None else state.warm.inputs
 
 
 def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> MpcClf:
