@@ -246,3 +246,32 @@ def test_team_horizon_references_are_each_robots_bit_for_bit() -> None:
         team = horizon_references(specs, observations, n, DT, leader)
         for spec, obs, got in zip(specs, observations, team, strict=True):
             np.testing.assert_array_equal(got, horizon_reference(spec, obs, n, DT, leader))
+
+
+def test_team_problems_are_each_robots_bit_for_bit() -> None:
+    from formula_mpc.mpc import clf_problems
+
+    cfg, problems, warms = _warm_problems(5, seed=9)
+    rng = np.random.default_rng(9)
+    states = np.array([p.x0 for p in problems])
+    states[1, 3] = np.nan  # a non-finite speed: the band of a robot at rest
+    states[2, 2] = 7.0  # a heading beyond pi: the reference is unwrapped towards it
+    x_hats = [p.x_ref + rng.normal(scale=3.0, size=p.x_ref.shape) for p in problems]
+    inputs = [w.inputs for w in warms]
+    inputs[3] = None  # no warm start
+    team = clf_problems(states, x_hats, ROBOT, cfg, DT, inputs)
+    for r, got in enumerate(team):
+        alone = clf_problem(states[r], x_hats[r], ROBOT, cfg, DT, inputs[r])
+        for field in fields(alone):
+            want, have = getattr(alone, field.name), getattr(got, field.name)
+            if field.name == "clf":
+                np.testing.assert_array_equal(have.error_weights, want.error_weights)
+                assert (have.decay, have.slack_weight, have.slack_quadratic_weight) == (
+                    want.decay,
+                    want.slack_weight,
+                    want.slack_quadratic_weight,
+                )
+            else:
+                np.testing.assert_array_equal(have, want)
+    with pytest.raises(ValueError, match="one entry per robot"):
+        clf_problems(states, x_hats[:2], ROBOT, cfg, DT, inputs)

@@ -187,9 +187,7 @@ def _team_scene(rng: np.random.Generator, robots: int) -> tuple:
     obstacles, others, radii = [], [], []
     for i in range(robots):
         m = int(rng.integers(0, 5))
-        obstacles.append(
-            np.column_stack([rng.uniform(-2, 2, (m, 2)), rng.uniform(0.05, 0.4, m)])
-        )
+        obstacles.append(np.column_stack([rng.uniform(-2, 2, (m, 2)), rng.uniform(0.05, 0.4, m)]))
         near = [j for j in range(robots) if j != i and rng.random() < 0.5]
         others.append(states[near])
         radii.append(np.full(len(near), 0.1))

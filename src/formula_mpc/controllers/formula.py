@@ -58,6 +58,7 @@ from formula_mpc.mpc import (
     MPCSolution,
     WarmStart,
     clf_problem,
+    clf_problems,
     make_solver,
     solve_all,
 )
@@ -103,34 +104,44 @@ class Formula:
     def act_team(
         self, observations: Sequence[Observation], states: Sequence[FormulaState]
     ) -> list[tuple[Array, FormulaState, StepInfo]]:
-        """:meth:`act` for every robot of a team, the MPCs solved in one batch (the same
-        answers: :func:`formula_mpc.mpc.solve_all`)."""
-        references = horizon_references(
-            [s.spec for s in states], observations, self.mpc.horizon_steps, self.sim.dt, self.leader
+        """:meth:`act` for every robot of a team, the nominal trajectories, problems and
+        MPCs in batches (the same answers: ``horizon_references``, ``clf_problems``,
+        :func:`formula_mpc.mpc.solve_all`)."""
+        dt = self.sim.dt
+        x_hats = horizon_references(
+            [s.spec for s in states], observations, self.mpc.horizon_steps, dt, self.leader
         )
-        prepared = [
-            self._problem(o, s, x_hat)
-            for o, s, x_hat in zip(observations, states, references, strict=True)
+        x_refs = [
+            self._perturbed(o, s, x_hat)
+            for o, s, x_hat in zip(observations, states, x_hats, strict=True)
         ]
-        solutions = solve_all(self.solver, [p for _, p in prepared], [s.warm for s in states])
+        problems = clf_problems(
+            np.array([o.state for o in observations]),
+            x_refs,
+            self.robot,
+            self.mpc,
+            dt,
+            [None if s.warm is None else s.warm.inputs for s in states],
+        )
+        solutions = solve_all(self.solver, problems, [s.warm for s in states])
         return [
             self._finish(o, s, x_hat, sol)
-            for o, s, (x_hat, _), sol in zip(observations, states, prepared, solutions, strict=True)
+            for o, s, x_hat, sol in zip(observations, states, x_hats, solutions, strict=True)
         ]
 
-    def _problem(
-        self, obs: Observation, state: FormulaState, x_hat: Array | None = None
-    ) -> tuple[Array, HorizonProblem]:
-        """Steps 1-2: the nominal trajectory (``x_hat`` if given: the team's batch),
-        perturbed while resolving, and its problem."""
+    def _problem(self, obs: Observation, state: FormulaState) -> tuple[Array, HorizonProblem]:
+        """Steps 1-2: the nominal trajectory, perturbed while resolving, and its problem."""
         dt = self.sim.dt
-        if x_hat is None:
-            x_hat = horizon_reference(state.spec, obs, self.mpc.horizon_steps, dt, self.leader)
-        x_ref = x_hat
-        if self.deadlock.enabled and state.deadlock.active:
-            x_ref = perturb_nominal(self.deadlock, obs.state, x_hat, state.deadlock.turn)
+        x_hat = horizon_reference(state.spec, obs, self.mpc.horizon_steps, dt, self.leader)
+        x_ref = self._perturbed(obs, state, x_hat)
         warm = None if state.warm is None else state.warm.inputs
         return x_hat, clf_problem(obs.state, x_ref, self.robot, self.mpc, dt, warm)
+
+    def _perturbed(self, obs: Observation, state: FormulaState, x_hat: Array) -> Array:
+        """The nominal trajectory the MPC tracks: ``x_hat``, turned aside while resolving."""
+        if self.deadlock.enabled and state.deadlock.active:
+            return perturb_nominal(self.deadlock, obs.state, x_hat, state.deadlock.turn)
+        return x_hat
 
     def _finish(
         self, obs: Observation, state: FormulaState, x_hat: Array, sol: MPCSolution

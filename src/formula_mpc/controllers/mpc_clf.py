@@ -43,6 +43,7 @@ from formula_mpc.mpc import (
     MPCSolution,
     WarmStart,
     clf_problem,
+    clf_problems,
     frame_headings,
     make_solver,
     nominal_trajectory,
@@ -223,10 +224,14 @@ class MpcClf:
         references = horizon_references(
             [s.spec for s in states], observations, self.mpc.horizon_steps, dt, self.leader
         )
-        problems = [
-            clf_problem(o.state, x_hat, self.robot, self.mpc, dt, _warm_inputs(s))
-            for o, s, x_hat in zip(observations, states, references, strict=True)
-        ]
+        problems = clf_problems(
+            np.array([o.state for o in observations]),
+            references,
+            self.robot,
+            self.mpc,
+            dt,
+            [_warm_inputs(s) for s in states],
+        )
         solutions = solve_all(self.solver, problems, [s.warm for s in states])
         return [
             self._finish(o, s, sol)

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formula_mpc.config import MPCCBFConfig, MPCConfig, RobotParams
-from formula_mpc.mpc.builders import cbf_problem, clf_problem
+from formula_mpc.mpc.builders import cbf_problem, clf_problem, clf_problems
 from formula_mpc.mpc.plans import (
     circles_over_horizon,
     constant_velocity_plan,
@@ -188,6 +188,7 @@ __all__ = [
     "cbf_problem",
     "circles_over_horizon",
     "clf_problem",
+    "clf_problems",
     "constant_velocity_plan",
     "evaluate",
     "frame_headings",

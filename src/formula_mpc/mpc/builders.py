@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
 from formula_mpc.config import MPCCBFConfig, MPCConfig, RobotParams
-from formula_mpc.mpc.model import speed_band
+from formula_mpc.mpc.model import _step_times, speed_band
 from formula_mpc.mpc.problem import CbfRows, ClfRows, HorizonProblem
 
 Array = NDArray[np.float64]
@@ -133,14 +134,91 @@ def clf_problem(
         dt=float(dt),
         input_weights=_constant(tuple(cfg.input_weights)),
         tracking_weights=_no_tracking(n),
-        clf=ClfRows(
-            error_weights=_constant(tuple(cfg.error_weights)),
-            decay=1.0 - cfg.beta * dt,
-            slack_weight=cfg.slack_weight,
-            slack_quadratic_weight=cfg.slack_quadratic_weight,
-        ),
+        clf=_clf_rows(cfg, float(dt)),
         **_bounds(x0, robot, n, dt),
     )
+
+
+@functools.lru_cache(maxsize=16)
+def _clf_rows(cfg: MPCConfig, dt: float) -> ClfRows:
+    """The CLF rows' data of a configuration (memoised: shared by its problems)."""
+    return ClfRows(
+        error_weights=_constant(tuple(cfg.error_weights)),
+        decay=1.0 - cfg.beta * dt,
+        slack_weight=cfg.slack_weight,
+        slack_quadratic_weight=cfg.slack_quadratic_weight,
+    )
+
+
+def clf_problems(
+    states: Array,
+    x_hats: Sequence[Array],
+    robot: RobotParams,
+    cfg: MPCConfig,
+    dt: float,
+    warm_inputs: Sequence[Array | None],
+) -> list[HorizonProblem]:
+    """:func:`clf_problem` for ``B`` robots, bit for bit, in a few batched calls.
+
+    Args:
+        states: Current states, shape ``(B, 4)``.
+        x_hats: Each robot's nominal states, shape ``(H + 1, 4)``.
+        robot: Input and speed limits (the team's).
+        cfg: Horizon, ``beta``, weights and slack penalties.
+        dt: Step of the horizon [s].
+        warm_inputs: Each robot's warm-start inputs, shape ``(H, 2)``, or ``None``.
+
+    Returns:
+        One :class:`HorizonProblem` per robot, in order.
+    """
+    n = cfg.horizon_steps
+    x0 = np.array(states, dtype=float).reshape(-1, 4)
+    count = len(x0)
+    if not len(x_hats) == len(warm_inputs) == count:
+        raise ValueError(
+            f"clf_problems needs one entry per robot: {count} states, {len(x_hats)} nominal "
+            f"trajectories, {len(warm_inputs)} warm starts"
+        )
+    x_ref = np.array([_check_trajectory("x_hat", x, n) for x in x_hats]).reshape(count, n + 1, 4)
+    # predicted_headings
+    headings = np.empty((count, n + 1))
+    headings[:] = x0[:, 2:3]
+    warm = [r for r, inputs in enumerate(warm_inputs) if inputs is not None]
+    if warm:
+        turns = np.array([np.asarray(warm_inputs[r], dtype=float)[:, 1] for r in warm])
+        headings[warm, 1:] += dt * np.add.accumulate(turns, axis=1)
+    # unwrap_reference, in place on the copies
+    offset = headings - x_ref[:, :, 2]
+    offset += np.pi
+    np.mod(offset, 2.0 * np.pi, out=offset)
+    offset -= np.pi
+    offset[offset == -np.pi] = np.pi
+    np.subtract(headings, offset, out=x_ref[:, :, 2])
+    # _bounds: model.speed_band from each robot's speed (0 where it is not finite)
+    v0 = x0[:, 3].copy()
+    v0[~np.isfinite(v0)] = 0.0
+    times = _step_times(n, dt)
+    v_lower = np.minimum(robot.v_min, v0[:, None] + robot.a_max * times)
+    v_upper = np.maximum(robot.v_max, v0[:, None] + robot.a_min * times)
+    u_lower = _constant((robot.a_min, robot.omega_min))
+    u_upper = _constant((robot.a_max, robot.omega_max))
+    input_weights = _constant(tuple(cfg.input_weights))
+    clf = _clf_rows(cfg, float(dt))
+    return [
+        HorizonProblem(
+            x0=x0[r],
+            x_ref=x_ref[r],
+            dt=float(dt),
+            input_weights=input_weights,
+            tracking_weights=_no_tracking(n),
+            clf=clf,
+            u_lower=u_lower,
+            u_upper=u_upper,
+            v_lower=v_lower[r],
+            v_upper=v_upper[r],
+        )
+        for r in range(count)
+    ]
 
 
 def cbf_problem(
