@@ -19,6 +19,7 @@ or horizon) are solved one by one with :func:`~formula_mpc.mpc.sqp.solve_sqp`.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from time import perf_counter
 
@@ -392,7 +393,7 @@ def _solve_batch(
             )
             iterations[r] += 1
             qp_iterations[r] += qp_iters
-            if exitflag < 1 or not all_finite(z):
+            if exitflag < 1 or not math.isfinite(_sum(z)):  # all_finite(z): one sum
                 if iteration == 0:
                     fail(r)
                 continue  # a later iteration: keep the iterate (solve_sqp's break)
@@ -438,11 +439,14 @@ def _solve_batch(
 
         still: list[int] = []
         moved: list[int] = []  # rows of the accepted steps in the trial arrays
-        largest = _max(np.abs(step).reshape(len(moving), -1), axis=1)
+        # The per-robot decisions in Python floats (the same values as the arrays').
+        largest = _max(np.abs(step).reshape(len(moving), -1), axis=1).tolist()
+        before, after = cost[idx].tolist(), trial_cost.tolist()
+        limits, scales, halved = threshold.tolist(), alpha.tolist(), halvings.tolist()
         for k, r in enumerate(moving):
             if options.line_search:
-                backtracks[r] += int(halvings[k])
-                if trial_cost[k] > threshold[k]:
+                backtracks[r] += halved[k]
+                if after[k] > limits[k]:
                     # No decrease along the step: keep the iterate; the next QP has the new
                     # multipliers' curvature. Two rejections in a row end the solve.
                     rejected[r] += 1
@@ -450,9 +454,9 @@ def _solve_batch(
                         still.append(r)
                     continue
             rejected[r] = 0
-            decrease = (cost[r] - trial_cost[k]) / (abs(trial_cost[k]) + COST_FLOOR)
+            decrease = (before[k] - after[k]) / (abs(after[k]) + COST_FLOOR)
             moved.append(k)
-            if alpha[k] * float(largest[k]) <= options.step_tolerance:
+            if scales[k] * largest[k] <= options.step_tolerance:
                 status[r] = SolveStatus.CONVERGED
                 continue
             if iteration + 1 >= budget and decrease < options.transient_decrease:
@@ -470,41 +474,48 @@ def _solve_batch(
         active = sorted(still)
 
     elapsed = (perf_counter() - started) / b
-    step_shift = layout.dual_shift[:nu]
     input_violation, speed_violation = bound_violations(
         inputs, states[:, 1:, 3], lo, hi, team.v_lower, team.v_upper
     )
+    # The outputs of every robot at once: plans, their shifted warm starts, copies.
+    shift = layout.dual_shift
+    plans = inputs.copy()
+    first = plans[:, 0].copy()
+    next_inputs = plans.reshape(b, -1)[:, shift[:nu]].reshape(b, n, 2)
+    next_multipliers = mult[:, shift[1:nu:2] // 2]
+    next_duals = duals[:, shift]  # every robot here solved a QP
+    planned, slacks = states.copy(), slack.copy()
+    efforts, slack_costs = effort.tolist(), slack_cost.tolist()
+    input_out, speed_out = input_violation.tolist(), speed_violation.tolist()
     no_cbf_slack = _zeros(n, 0)
     solutions = []
     for r in range(b):
         if r in failed:
             solutions.append(failed[r])
             continue
-        plan = inputs[r].copy()
-        robot_effort, robot_slack_cost = float(effort[r]), float(slack_cost[r])
         current = Evaluation(  # problem.evaluate, with the batch's violations
-            states=states[r].copy(),
-            cost=robot_effort + 0.0 + robot_slack_cost,
-            effort_cost=robot_effort,
+            states=planned[r],
+            cost=efforts[r] + 0.0 + slack_costs[r],
+            effort_cost=efforts[r],
             tracking_cost=0.0,
-            clf_slack=slack[r].copy(),
+            clf_slack=slacks[r],
             cbf_slack=no_cbf_slack,
-            input_violation=float(input_violation[r]),
-            speed_violation=float(speed_violation[r]),
+            input_violation=input_out[r],
+            speed_violation=speed_out[r],
         )
         solutions.append(
             MPCSolution(
-                u=plan[0].copy(),
-                inputs=plan,
-                states=current.states,
+                u=first[r],
+                inputs=plans[r],
+                states=planned[r],
                 status=status[r],
                 evaluation=current,
                 iterations=iterations[r],
                 solve_time=elapsed,
                 warm_start=WarmStart(
-                    inputs=plan.reshape(-1)[step_shift].reshape(n, 2),
-                    multipliers=mult[r][step_shift[1::2] // 2],
-                    qp_duals=duals[r][layout.dual_shift],  # every robot here solved a QP
+                    inputs=next_inputs[r],
+                    multipliers=next_multipliers[r],
+                    qp_duals=next_duals[r],
                 ),
                 info={
                     "qp_iterations": float(qp_iterations[r]),
