@@ -165,10 +165,9 @@ def project(
     Returns:
         ``(u, status, max_violation)`` with ``u`` always finite and inside the box.
     """
-    braking = np.clip(np.array([lower[0], 0.0]), lower, upper)
     # One sum: finite only if every entry is (NaN and inf propagate).
     if not math.isfinite(_sum(A, axis=None) + _sum(b) + float(u_ref[0]) + float(u_ref[1])):
-        return braking, FilterStatus.INFEASIBLE, float("inf")
+        return _braking(lower, upper), FilterStatus.INFEASIBLE, float("inf")
     u_box = np.minimum(np.maximum(u_ref, lower), upper)  # np.clip's result, without its wrapper
     if len(b) == 0:
         return u_box, _reference_status(u_box, u_ref), -np.inf
@@ -197,8 +196,14 @@ def project(
             return np.clip(u, lower, upper), FilterStatus.ACTIVE, float(-_min(residual))
     u = _project_with_slack(u_ref, A, b, lower, upper, weights, slack_weight)
     if u is None:
+        braking = _braking(lower, upper)
         return braking, FilterStatus.INFEASIBLE, _violation(A, b, braking)
     return u, FilterStatus.INFEASIBLE, _violation(A, b, u)
+
+
+def _braking(lower: Array, upper: Array) -> Array:
+    """Full braking with zero turn rate, inside the box, shape ``(2,)``."""
+    return np.clip(np.array([lower[0], 0.0]), lower, upper)
 
 
 def _reference_status(u_box: Array, u_ref: Array) -> FilterStatus:
