@@ -254,12 +254,17 @@ class Evaluation:
     @property
     def slack_total(self) -> float:
         """Sum of all slacks."""
-        return float(self.clf_slack.sum() + self.cbf_slack.sum())
+        return float(_sum(self.clf_slack, axis=None) + _sum(self.cbf_slack, axis=None))
 
     @property
     def slack_max(self) -> float:
         """Largest slack."""
-        return float(max(self.clf_slack.max(initial=0.0), self.cbf_slack.max(initial=0.0)))
+        return float(
+            max(
+                _max(self.clf_slack, axis=None, initial=0.0),
+                _max(self.cbf_slack, axis=None, initial=0.0),
+            )
+        )
 
 
 def clf_excess(problem: HorizonProblem, states: Array) -> Array:

@@ -125,8 +125,9 @@ class _Team:
         self.layout = _layout_of(first)
         self.x0 = np.array([p.x0 for p in problems])
         self.x_ref = np.array([p.x_ref for p in problems])
-        self.v_lower = np.array([p.v_lower for p in problems])
-        self.v_upper = np.array([p.v_upper for p in problems])
+        self.v_bounds = np.array([(p.v_lower, p.v_upper) for p in problems])  # (B, 2, H)
+        self.v_lower, self.v_upper = self.v_bounds[:, 0], self.v_bounds[:, 1]
+        self.u_bounds = np.array([first.u_lower, first.u_upper])[:, None]  # (2, 1, 2)
 
     def costs(self, rows: Index, inputs: Array, states: Array) -> tuple[Array, Array, Array]:
         """``problem.cost_parts`` of robots ``rows``: efforts ``(b,)``, slack costs ``(b,)``
@@ -148,17 +149,33 @@ class _Team:
         return effort, slack_cost, slack
 
     def qps(
-        self, rows: Index, inputs: Array, states: Array, sens: Array, mult: Array, mode: str
-    ) -> tuple[Array, Array, Array, Array, Array]:
-        """``sqp.build_qp`` for robots ``rows`` (CLF rows, speed rows, no CBF rows).
+        self,
+        rows: Index | None,
+        inputs: Array,
+        states: Array,
+        sens: Array,
+        mult: Array,
+        mode: str,
+    ) -> tuple[Array, Array, Array, Array, Array, Array]:
+        """``sqp.build_qp`` for robots ``rows`` (``None``: all; CLF rows, speed rows, no
+        CBF rows), each robot's numbers in one row of a buffer as ``build_qp`` lays them
+        out (``P``, ``q``, ``A``, ``lower``, ``upper``), so that one sum per robot checks
+        them for NaN and inf (``CondensedQP.is_finite``).
 
         Returns:
-            ``(P, q, A, lower, upper)`` of shapes ``(b, 2H, 2H)``, ``(b, 2H)``,
-            ``(b, 2H, 2H)``, ``(b, 4H)``, ``(b, 4H)``.
+            ``(P, q, A, lower, upper, buffer)`` of shapes ``(b, 2H, 2H)``, ``(b, 2H)``,
+            ``(b, 2H, 2H)``, ``(b, 4H)``, ``(b, 4H)`` (views) and ``(b, 12 H^2 + 10 H)``.
         """
         n, clf, layout = self.n, self.clf, self.layout
-        nu, b = 2 * n, len(rows)
-        P = np.empty((b, nu, nu))
+        nu, b = 2 * n, len(inputs)
+        size = nu + 2 * n
+        buffer = np.empty((b, nu * nu + nu + 2 * n * nu + 2 * size))
+        P = buffer[:, : nu * nu].reshape(b, nu, nu)
+        q = buffer[:, nu * nu : nu * nu + nu]
+        at = nu * nu + nu
+        A = buffer[:, at : at + 2 * n * nu].reshape(b, 2 * n, nu)
+        bounds = buffer[:, at + 2 * n * nu :].reshape(b, 2, size)  # lower, upper
+        lower, upper = bounds[:, 0], bounds[:, 1]
         if mode != "none":
             mu = np.maximum(mult, 0.0)
             if mode == "lagrangian":
@@ -173,14 +190,12 @@ class _Team:
         else:
             P[...] = 0.0
         P.reshape(b, -1)[:, :: nu + 1] += self.effort_diagonal
-        q = self.effort_diagonal * inputs.reshape(b, -1)
-        size = nu + 2 * n
-        lower, upper = np.empty((b, size)), np.empty((b, size))
-        lower[:, nu:] = layout.lower[nu:]
-        np.subtract(self.u_lower, inputs, out=lower[:, :nu].reshape(b, n, 2))
-        np.subtract(self.u_upper, inputs, out=upper[:, :nu].reshape(b, n, 2))
-        A = np.empty((b, 2 * n, nu))
-        err = states - self.x_ref[rows]
+        np.multiply(self.effort_diagonal, inputs.reshape(b, -1), out=q)
+        # Input box of the step: u_lower - u and u_upper - u in one call.
+        np.subtract(self.u_bounds, inputs[:, None], out=bounds[:, :, :nu].reshape(b, 2, n, 2))
+        lower[:, nu : nu + n] = layout.lower[nu : nu + n]
+        x_ref = self.x_ref if rows is None else self.x_ref[rows]
+        err = states - x_ref
         we = err * clf.error_weights
         lyap = _sum(we * err, axis=2)
         grad = (we[:, :, None, :] @ sens)[:, :, 0]  # (b, H + 1, 2 H)
@@ -193,10 +208,10 @@ class _Team:
         rhs -= lyap[:, 1:]
         rhs *= layout.clf_scale
         A[:, n:] = sens[:, 1:, 3]
-        speed = states[:, 1:, 3]
-        np.subtract(self.v_lower[rows], speed, out=lower[:, nu + n :])
-        np.subtract(self.v_upper[rows], speed, out=upper[:, nu + n :])
-        return P, q, A, lower, upper
+        # Speed rows: v_lower - v_k and v_upper - v_k in one call.
+        v_bounds = self.v_bounds if rows is None else self.v_bounds[rows]
+        np.subtract(v_bounds, states[:, None, 1:, 3], out=bounds[:, :, nu + n :])
+        return P, q, A, lower, upper, buffer
 
 
 def _shared_finite(problem: HorizonProblem) -> bool:
@@ -361,21 +376,15 @@ def _solve_batch(
             break
         if len(active) == b:  # everyone: no copies
             rows = everyone
-            P, q, A, lower, upper = team.qps(
-                rows, inputs, states, sens, mult, options.clf_curvature
+            P, q, A, lower, upper, buffer = team.qps(
+                None, inputs, states, sens, mult, options.clf_curvature
             )
         else:
             rows = np.array(active, dtype=np.intp)
-            P, q, A, lower, upper = team.qps(
+            P, q, A, lower, upper, buffer = team.qps(
                 rows, inputs[rows], states[rows], sens[rows], mult[rows], options.clf_curvature
             )
-        finite = np.isfinite(
-            _sum(P.reshape(len(rows), -1), 1)
-            + _sum(q, 1)
-            + _sum(A.reshape(len(rows), -1), 1)
-            + _sum(lower, 1)
-            + _sum(upper, 1)
-        )
+        finite = np.isfinite(_sum(buffer, 1))  # CondensedQP.is_finite, robot by robot
         start = duals[rows]  # sqp.warm_sense for every robot at once
         sense = np.empty((len(rows), size), dtype=layout.sense.dtype)
         sense[:] = layout.sense
