@@ -14,9 +14,11 @@ states come from a real closed loop of that stack on ``paper-8`` (seed 0), recor
 each recorded step is then replayed for every robot, so every variant sees exactly the
 same inputs:
 
-* ``MPC-CLF fast + filter``: the default fast solver, the step as the simulator runs it:
-  the team's MPCs in one batch (``MpcClf.act_team``, ``formula_mpc.mpc.team``: the same
-  answers as one by one), then each robot's filter (the target: median <= 4 ms);
+* ``MPC-CLF fast + filter``: the default fast solver, the step as the simulator runs it
+  with ``team_step=True``: the team's nominal trajectories, problems and MPCs in batches
+  (``MpcClf.act_team``, ``formula_mpc.mpc.team``), then the filters with their barrier
+  rows built in one batch (``SafetyFilter.certify_team``); the same answers as one by one
+  (the target: median <= 4 ms);
 * ``MPC-CLF fast + filter, one by one``: the same, every robot's ``act`` in turn;
 * ``MPC-CLF reference + filter``: the same step with the CasADi + IPOPT reference solver
   (``mpc.solver = "reference"``), started from the recorded plan (primal only: the

@@ -426,6 +426,31 @@ def test_dual_warm_start_gives_the_same_answer():
     np.testing.assert_allclose(warm[0], cold[0], atol=1e-8)
 
 
+def test_a_reused_daqp_workspace_answers_as_a_fresh_one_across_layouts():
+    """QPs of one size but two slack weightings (two soft-weight arrays) share a cached
+    daqp workspace; solved in turn there, each gets a fresh model's answer bit for bit."""
+    x0 = np.array([0.0, 0.5, 0.0, 0.05])  # the CLF rows' slacks bind
+    qps = []
+    for weight in (1e3, 1e2):
+        cfg = MPCConfig(slack_weight=weight)
+        problem = clf_problem(x0, moving_reference(0.0, 0.0, 20), ROBOT, cfg, DT)
+        lin = terms.linearize(problem, np.zeros((20, 2)))
+        qps.append(build_qp(problem, lin, np.full(20, 50.0), "lagrangian"))
+    assert qps[0].soft_rho is not qps[1].soft_rho
+    assert not np.array_equal(qps[0].soft_rho, qps[1].soft_rho)
+    fresh = []
+    for qp in qps:
+        sqp_module._models.by_size = {}  # a new workspace for each
+        fresh.append(solve_qp(qp, 1e-9))
+    sqp_module._models.by_size = {}
+    for qp, want in [(qps[0], fresh[0]), (qps[1], fresh[1])] * 3:  # alternating, one model
+        got = solve_qp(qp, 1e-9)
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
+        assert got[2:] == want[2:]
+    assert len(sqp_module._models.by_size) == 1
+
+
 # --------------------------------------------------------------- MPC-CBF
 
 

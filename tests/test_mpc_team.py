@@ -98,7 +98,7 @@ def _assert_same(a, b) -> None:
         np.testing.assert_array_equal(x, y)
 
 
-def test_a_mixed_team_solves_what_it_cannot_batch_one_by_one() -> None:
+def test_a_mixed_team_solves_what_it_cannot_batch_one_by_one(monkeypatch) -> None:
     cfg, problems, warms = _warm_problems(5)
     options = make_solver(cfg).options
     cold = clf_problem(problems[0].x0, problems[0].x_ref, ROBOT, cfg, DT)
@@ -122,13 +122,44 @@ def test_a_mixed_team_solves_what_it_cannot_batch_one_by_one() -> None:
         DT,
         warms[3].inputs,
     )
-    team = [*problems, cold, cbf, broken, other_weights]
-    team_warms = [*warms, None, None, warms[2], warms[3]]
+    tracking = replace(problems[4], tracking_weights=np.full((cfg.horizon_steps, 4), 0.5))
+    # The unbatchable first: the batch's lead is the first problem that can join it.
+    team = [cold, tracking, *problems, cbf, broken, other_weights]
+    team_warms = [None, warms[4], *warms, None, warms[2], warms[3]]
+    batched = _spy_batches(monkeypatch)
     solved = solve_sqp_team(team, team_warms, options)
+    assert batched == [len(problems)]  # the five plain problems, nothing else
     for problem, warm, solution in zip(team, team_warms, solved, strict=True):
         _assert_same(solution, solve_sqp(problem, warm, options))
-    assert solved[7].status == SolveStatus.INVALID_INPUT
-    assert np.isfinite(solved[7].u).all()
+    assert solved[8].status == SolveStatus.INVALID_INPUT
+    assert np.isfinite(solved[8].u).all()
+
+
+def test_a_lead_with_a_tracking_cost_is_not_batched(monkeypatch) -> None:
+    cfg, problems, warms = _warm_problems(3, seed=2)
+    weights = np.full((cfg.horizon_steps, 4), 0.5)  # one array shared by all three
+    team = [replace(p, tracking_weights=weights) for p in problems]
+    options = make_solver(cfg).options
+    batched = _spy_batches(monkeypatch)
+    solved = solve_sqp_team(team, warms, options)
+    assert batched == []
+    for problem, warm, solution in zip(team, warms, solved, strict=True):
+        _assert_same(solution, solve_sqp(problem, warm, options))
+
+
+def _spy_batches(monkeypatch) -> list[int]:
+    """Record the size of every batch ``solve_sqp_team`` runs."""
+    from formula_mpc.mpc import team
+
+    sizes: list[int] = []
+    real = team._solve_batch
+
+    def spy(problems, warms, options):
+        sizes.append(len(problems))
+        return real(problems, warms, options)
+
+    monkeypatch.setattr(team, "_solve_batch", spy)
+    return sizes
 
 
 @pytest.mark.parametrize(
@@ -142,10 +173,12 @@ def test_a_mixed_team_solves_what_it_cannot_batch_one_by_one() -> None:
         {"transient_iterations": 6, "max_backtracks": 1},
     ],
 )
-def test_team_matches_one_by_one_for_every_iteration_setting(change: dict) -> None:
+def test_team_matches_one_by_one_for_every_iteration_setting(change: dict, monkeypatch) -> None:
     cfg, problems, warms = _warm_problems(6, seed=3)
     options = replace(make_solver(cfg).options, **change)
+    batched = _spy_batches(monkeypatch)
     solved = solve_sqp_team(problems, warms, options)
+    assert batched == [6]
     for problem, warm, solution in zip(problems, warms, solved, strict=True):
         _assert_same(solution, solve_sqp(problem, warm, options))
 
@@ -187,7 +220,17 @@ def test_team_of_one_and_of_none() -> None:
         solve_sqp_team(problems, [], options)
 
 
-def test_warm_starts_outside_the_speed_band_are_projected_as_alone() -> None:
+def test_warm_starts_outside_the_speed_band_are_projected_as_alone(monkeypatch) -> None:
+    from formula_mpc.mpc import team as team_module
+
+    projected = []
+    real = team_module.project_inputs
+
+    def spy(x0, *args):
+        projected.append(float(x0[3]))
+        return real(x0, *args)
+
+    monkeypatch.setattr(team_module, "project_inputs", spy)
     cfg, problems, warms = _warm_problems(4, seed=7)
     options = make_solver(cfg).options
     # Full throttle, then full braking, all along the horizon: both leave the speed band.
@@ -197,6 +240,7 @@ def test_warm_starts_outside_the_speed_band_are_projected_as_alone() -> None:
         *warms[2:],
     ]
     solved = solve_sqp_team(problems, pushed, options)
+    assert projected == [float(problems[0].x0[3]), float(problems[1].x0[3])]  # the loop ran
     for problem, warm, solution in zip(problems, pushed, solved, strict=True):
         _assert_same(solution, solve_sqp(problem, warm, options))
         speeds = solution.states[1:, 3]
@@ -239,6 +283,7 @@ def test_team_horizon_references_are_each_robots_bit_for_bit() -> None:
         3: {"frame_plan": None},
         4: {"frame_heading": None},
     }
+    assert all(steps[10][k][0].role == "follower" for k in changes)
     broken = [replace(obs, **changes.get(k, {})) for k, (_, obs) in enumerate(steps[10])]
     cases = [*steps, list(zip([spec for spec, _ in steps[10]], broken, strict=True))]
     for step in cases:
@@ -275,3 +320,30 @@ def test_team_problems_are_each_robots_bit_for_bit() -> None:
                 np.testing.assert_array_equal(have, want)
     with pytest.raises(ValueError, match="one entry per robot"):
         clf_problems(states, x_hats[:2], ROBOT, cfg, DT, inputs)
+
+
+def test_a_robot_whose_qp_data_turn_non_finite_fails_alone(monkeypatch) -> None:
+    """Non-finite QP data (which finite problems do not produce) end that robot's solve
+    with the fallback, as ``solve_sqp`` does; the others are unaffected."""
+    from formula_mpc.mpc import team
+
+    real = team._Team.qps
+
+    def poisoned(self, rows, *args):
+        out = real(self, rows, *args)
+        out[-1][0, 0] = np.nan  # the first robot of the round: its P, via the buffer
+        return out
+
+    monkeypatch.setattr(team._Team, "qps", poisoned)
+    cfg, problems, warms = _warm_problems(4, seed=4)
+    options = make_solver(cfg).options
+    solved = solve_sqp_team(problems, warms, options)
+    assert solved[0].status == SolveStatus.SOLVER_FAILED and np.isfinite(solved[0].u).all()
+    monkeypatch.undo()
+    clean = 0
+    for problem, warm, solution in zip(problems[1:], warms[1:], solved[1:], strict=True):
+        if solution.status != SolveStatus.SOLVER_FAILED:  # the poison of later rounds
+            _assert_same(solution, solve_sqp(problem, warm, options))  # hit another robot
+            clean += 1
+        assert np.isfinite(solution.u).all()
+    assert clean >= 1

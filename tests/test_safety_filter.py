@@ -177,8 +177,8 @@ def test_head_on_pair_each_take_half_and_together_satisfy_the_condition() -> Non
 
 
 def _team_scene(rng: np.random.Generator, robots: int) -> tuple:
-    """Robots among obstacles and each other, some with nothing in range, some NaN-free
-    inputs that bind the rows (heading at the nearest circle)."""
+    """Robots at random poses among obstacles and each other (some with nothing in range),
+    with random nominal inputs: some leave the rows inactive, others make them bind."""
     states = np.column_stack(
         [rng.uniform(-1.5, 1.5, (robots, 2)), rng.uniform(-np.pi, np.pi, robots)]
     )

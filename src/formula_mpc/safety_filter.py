@@ -363,8 +363,11 @@ class SafetyFilter:
 
         The barrier is evaluated once for every (robot, circle) pair of the team and the
         rows of :func:`pair_rows` are built for all pairs at once; each robot's QP is then
-        solved on its own. The arithmetic is that of :meth:`certify`, element by element
-        (``tests/test_safety_filter.py`` compares the two bit for bit).
+        solved on its own. The rows' arithmetic is that of :meth:`certify`, element by
+        element, so a barrier whose values do not depend on the batch (the analytic one)
+        gives :meth:`certify`'s answers bit for bit; the neural barrier's matrix
+        products round differently for other batch sizes (``tests/test_safety_filter.py``
+        checks both).
 
         Args:
             states: The robots' states, shape ``(B, 4)``.
@@ -415,10 +418,11 @@ class SafetyFilter:
                 share[moving] = NEIGHBOUR_SHARE
             owner = np.repeat(np.arange(count), sizes)
             values = self.barrier.evaluate(states[owner, :2], circles)
-            headings = states[owner, 2]
+            # Each robot's cosine and sine as cbf_rows takes them (math, not numpy).
+            turns = np.array([(math.cos(t), math.sin(t)) for t in states[:, 2].tolist()])
             A, b = pair_rows(
-                np.cos(headings),
-                np.sin(headings),
+                turns[owner, 0],
+                turns[owner, 1],
                 states[owner, 3],
                 values.h,
                 values.grad,

@@ -71,12 +71,16 @@ def _no_tracking(n: int) -> Array:
     return zeros
 
 
-@functools.lru_cache(maxsize=64)
 def _constant(values: tuple[float, ...]) -> Array:
     """``np.array(values, dtype=float)``, memoised and read-only: the weights and input
     bounds that every problem of a configuration shares (one array, so that the team solve
     compares them by identity)."""
-    out = np.array(values, dtype=float)
+    return _constant_of(tuple(float(v).hex() for v in values))  # -0.0 is not 0.0
+
+
+@functools.lru_cache(maxsize=64)
+def _constant_of(key: tuple[str, ...]) -> Array:
+    out = np.array([float.fromhex(v) for v in key])
     out.flags.writeable = False
     return out
 

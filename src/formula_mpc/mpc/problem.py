@@ -423,7 +423,11 @@ def bound_violations(
     """
     inputs_out = _max(np.maximum(inputs - u_upper, u_lower - inputs), axis=(1, 2))
     speeds_out = _max(np.maximum(speeds - v_upper, v_lower - speeds), axis=1)
-    return np.maximum(inputs_out, 0.0), np.maximum(speeds_out, 0.0)
+    # Python's max(x, 0.0), element by element (it keeps x when x is -0.0 or NaN).
+    return (
+        np.where(inputs_out < 0.0, 0.0, inputs_out),
+        np.where(speeds_out < 0.0, 0.0, speeds_out),
+    )
 
 
 def evaluate(

@@ -238,12 +238,15 @@ def _layout(
         if count:
             shift += _step_shift(n, count // n, start)
         start += count
+    dual_shift = np.array(shift, dtype=np.intp)
+    for array in (sense, soft_linear, soft_rho, lower, dual_shift):
+        array.flags.writeable = False  # shared by every QP of the structure (memoised)
     return _Layout(
         sense,
         soft_linear,
         soft_rho,
         lower,
-        np.array(shift, dtype=np.intp),
+        dual_shift,
         _row_scale(clf_weights[0]),
         _row_scale(cbf_weights[0]),
     )
@@ -384,10 +387,12 @@ _DUAL_START = 1.0e-12
 of daqp's own ``dual_start``)."""
 
 _models = threading.local()
-"""Per thread, one daqp model per QP structure ``(n, n + r, soft rows)``, reused through
-``Model.update`` (``Model.setup`` allocates a new workspace on every call), with the soft
-weights it holds. The soft-row flag is part of the key: daqp 0.11 can corrupt its heap
-when a model set up without soft rows is updated with some."""
+"""Per thread, one daqp model per QP structure and tolerance ``(n, n + r, soft rows,
+primal tolerance)``, reused through ``Model.update`` (``Model.setup`` allocates a new
+workspace on every call), with the soft weights it holds (daqp 0.11 keeps them through
+``update``; ``tests/test_mpc.py`` checks alternating layouts against fresh models). The
+soft-row flag is part of the key: daqp 0.11 can corrupt its heap when a model set up
+without soft rows is updated with some."""
 
 
 class _Workspace:
@@ -450,8 +455,9 @@ def solve_dense(
         sense: daqp's sense flags, shape ``(n + r,)`` (see :func:`warm_sense`); daqp may
             write into it.
         soft: ``(rho, linear)``, the soft rows' reciprocal quadratic and linear weights,
-            each ``(n + r,)`` (memoised arrays: compared by identity), or ``None``
-            without soft rows.
+            each ``(n + r,)``, or ``None`` without soft rows. They are compared by
+            identity with the weights the workspace holds, so they must not be changed in
+            place (the layout's arrays are memoised and read-only).
         tolerance: daqp's primal feasibility tolerance.
 
     Returns:

@@ -164,7 +164,7 @@ class _Team:
 
         Returns:
             ``(P, q, A, lower, upper, buffer)`` of shapes ``(b, 2H, 2H)``, ``(b, 2H)``,
-            ``(b, 2H, 2H)``, ``(b, 4H)``, ``(b, 4H)`` (views) and ``(b, 12 H^2 + 10 H)``.
+            ``(b, 2H, 2H)``, ``(b, 4H)``, ``(b, 4H)`` (views) and ``(b, 8 H^2 + 10 H)``.
         """
         n, clf, layout = self.n, self.clf, self.layout
         nu, b = 2 * n, len(inputs)
@@ -286,7 +286,11 @@ def solve_sqp_team(
         if members:
             joins = _batchable(problem, warm, problems[members[0]])
         else:  # the batch's first problem: its shared data decide for the others
-            joins = _batchable(problem, warm, problem) and _shared_finite(problem)
+            joins = (
+                _batchable(problem, warm, problem)
+                and not problem.has_tracking
+                and _shared_finite(problem)
+            )
         if joins:
             members.append(i)
         else:
@@ -474,7 +478,6 @@ def _solve_batch(
         if moved:
             take = idx[moved]
             inputs[take], states[take] = trial[moved], trial_states[moved]
-            sums[take] = trial_sums[moved]
             effort[take], slack_cost[take] = t_effort[moved], t_slack_cost[moved]
             slack[take], cost[take] = t_slack[moved], trial_cost[moved]
             going = [k for k in moved if moving[k] in still]  # accepted and iterating on
