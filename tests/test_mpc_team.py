@@ -347,3 +347,14 @@ def test_a_robot_whose_qp_data_turn_non_finite_fails_alone(monkeypatch) -> None:
             clean += 1
         assert np.isfinite(solution.u).all()
     assert clean >= 1
+
+
+def test_weights_given_as_lists_build_and_batch() -> None:
+    """Parameters read from JSON or YAML hold lists: the memoised builders take them."""
+    scenario = short("paper-4", 0, 1.0)
+    params = {"mpc": {"error_weights": [1, 1, 0.1, 1], "input_weights": [1.0, 1.0]}}
+    method = make_controller("mpc-clf", scenario.robot_params(), scenario.sim_config(), params)
+    team = simulate(scenario, method, team_step=True)
+    alone = simulate(scenario, OneByOne(method), team_step=True)
+    np.testing.assert_array_equal(team.states, alone.states)
+    assert np.isfinite(team.states).all()

@@ -75,7 +75,12 @@ def _constant(values: tuple[float, ...]) -> Array:
     """``np.array(values, dtype=float)``, memoised and read-only: the weights and input
     bounds that every problem of a configuration shares (one array, so that the team solve
     compares them by identity)."""
-    return _constant_of(tuple(float(v).hex() for v in values))  # -0.0 is not 0.0
+    return _constant_of(_key(values))
+
+
+def _key(values: Sequence[float]) -> tuple[str, ...]:
+    """A memo key of numbers that tells -0.0 from 0.0 (and NaN from NaN)."""
+    return tuple(float(v).hex() for v in values)
 
 
 @functools.lru_cache(maxsize=64)
@@ -143,15 +148,22 @@ def clf_problem(
     )
 
 
-@functools.lru_cache(maxsize=16)
 def _clf_rows(cfg: MPCConfig, dt: float) -> ClfRows:
-    """The CLF rows' data of a configuration (memoised: shared by its problems)."""
-    return ClfRows(
-        error_weights=_constant(tuple(cfg.error_weights)),
-        decay=1.0 - cfg.beta * dt,
-        slack_weight=cfg.slack_weight,
-        slack_quadratic_weight=cfg.slack_quadratic_weight,
+    """The CLF rows' data of a configuration, shared by its problems (memoised on the
+    numbers: a configuration read from a file may hold lists, which do not hash)."""
+    return _clf_rows_of(
+        _key(cfg.error_weights),
+        1.0 - cfg.beta * dt,
+        float(cfg.slack_weight),
+        float(cfg.slack_quadratic_weight),
     )
+
+
+@functools.lru_cache(maxsize=16)
+def _clf_rows_of(
+    error_weights: tuple[str, ...], decay: float, slack_weight: float, slack_quadratic_weight: float
+) -> ClfRows:
+    return ClfRows(_constant_of(error_weights), decay, slack_weight, slack_quadratic_weight)
 
 
 def clf_problems(
