@@ -112,6 +112,7 @@ def horizon_references(
             or not spec.sources
             or plans is None
             or np.shape(plans)[-2] != steps + 1
+            or len(plans) != len(obs.source_states)  # (as given: horizon_reference decides)
         ):
             out[i] = horizon_reference(spec, obs, steps, dt, leader)
         else:
@@ -218,8 +219,9 @@ class MpcClf:
     def act_team(
         self, observations: Sequence[Observation], states: Sequence[MpcState]
     ) -> list[tuple[Array, MpcState, StepInfo]]:
-        """:meth:`act` for every robot of a team, the MPCs solved in one batch (the same
-        answers: :func:`formula_mpc.mpc.solve_all`)."""
+        """:meth:`act` for every robot of a team, the nominal trajectories, problems and
+        MPCs in batches (the same answers: :func:`horizon_references`,
+        ``clf_problems``, :func:`formula_mpc.mpc.solve_all`)."""
         dt = self.sim.dt
         references = horizon_references(
             [s.spec for s in states], observations, self.mpc.horizon_steps, dt, self.leader
