@@ -261,6 +261,39 @@ def input_box(state: Array, robot: RobotParams, dt: float) -> tuple[Array, Array
     return np.array((a_lo, float(robot.omega_min))), np.array((a_hi, float(robot.omega_max)))
 
 
+def perceived_circles(
+    obstacles: Array, others: Array, others_radius: Array
+) -> tuple[Array, Array, Array]:
+    """The circles one robot's barrier rows are built for: its perceived obstacles, then
+    the robots it perceives as circles of their radii.
+
+    Args:
+        obstacles: Obstacles ``[x, y, r]``, shape ``(m, 3)`` [m].
+        others: Robots' states, shape ``(q, 4)``.
+        others_radius: Their radii, shape ``(q,)`` [m].
+
+    Returns:
+        ``(circles, velocity, share)`` of shapes ``(m + q, 3)``, ``(m + q, 2)`` [m/s]
+        (zero for obstacles) and ``(m + q,)`` (1 for obstacles, :data:`NEIGHBOUR_SHARE`
+        for robots).
+    """
+    obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
+    others = np.asarray(others, dtype=float).reshape(-1, 4)
+    m, count = len(obstacles), len(obstacles) + len(others)
+    circles = np.empty((count, 3))  # written in place
+    circles[:m] = obstacles
+    circles[m:, :2] = others[:, :2]
+    circles[m:, 2] = others_radius
+    velocity = np.zeros((count, 2))
+    if count > m:
+        np.cos(others[:, 2], out=velocity[m:, 0])
+        np.sin(others[:, 2], out=velocity[m:, 1])
+        velocity[m:] *= others[:, 3:4]
+    share = np.ones(count)
+    share[m:] = NEIGHBOUR_SHARE
+    return circles, velocity, share
+
+
 @dataclass(frozen=True)
 class SafetyFilter:
     """Certifies one robot's input against the circles it perceives.
@@ -286,24 +319,10 @@ class SafetyFilter:
             ``A`` of shape ``(m + q, 2)`` and ``b`` of shape ``(m + q,)``: obstacles
             first, then robots (see :func:`cbf_rows`).
         """
-        obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
-        others = np.asarray(others, dtype=float).reshape(-1, 4)
-        m, count = len(obstacles), len(obstacles) + len(others)
-        if count == 0:
+        circles, other_velocity, share = perceived_circles(obstacles, others, others_radius)
+        if len(circles) == 0:
             return np.zeros((0, 2)), np.zeros(0)
-        # circles: obstacles, then the robots as circles of their radii; written in place.
-        circles = np.empty((count, 3))
-        circles[:m] = obstacles
-        circles[m:, :2] = others[:, :2]
-        circles[m:, 2] = others_radius
-        values = self.barrier.evaluate(np.broadcast_to(state[:2], (count, 2)), circles)
-        other_velocity = np.zeros((count, 2))
-        if count > m:
-            np.cos(others[:, 2], out=other_velocity[m:, 0])
-            np.sin(others[:, 2], out=other_velocity[m:, 1])
-            other_velocity[m:] *= others[:, 3:4]
-        share = np.ones(count)
-        share[m:] = NEIGHBOUR_SHARE
+        values = self.barrier.evaluate(np.broadcast_to(state[:2], (len(circles), 2)), circles)
         return cbf_rows(
             state,
             values.h,
@@ -388,34 +407,15 @@ class SafetyFilter:
                 f"inputs, {len(obstacles)} obstacle sets, {len(others)} neighbour sets, "
                 f"{len(others_radius)} radius sets"
             )
-        seen = [np.asarray(o, dtype=float).reshape(-1, 3) for o in obstacles]
-        near = [np.asarray(o, dtype=float).reshape(-1, 4) for o in others]
-        sizes = np.array([len(o) + len(q) for o, q in zip(seen, near, strict=True)], dtype=np.intp)
+        perceived = [
+            perceived_circles(*seen) for seen in zip(obstacles, others, others_radius, strict=True)
+        ]
+        sizes = np.array([len(circles) for circles, _, _ in perceived], dtype=np.intp)
         ends = np.cumsum(sizes)
-        total = int(ends[-1]) if count else 0
-        # Every pair: obstacles, then robots as circles of their radii, robot by robot.
-        circles = np.empty((total, 3))
-        other_velocity = np.zeros((total, 2))
-        share = np.ones(total)
-        robot_pairs = []
-        at = 0
-        for i in range(count):
-            m, q = len(seen[i]), len(near[i])
-            circles[at : at + m] = seen[i]
-            circles[at + m : at + m + q, :2] = near[i][:, :2]
-            circles[at + m : at + m + q, 2] = others_radius[i]
-            robot_pairs.append(np.arange(at + m, at + m + q))
-            at += m + q
-        if total:
-            moving = np.concatenate(robot_pairs)
-            if len(moving):
-                heard = np.concatenate(near)
-                velocity = np.empty((len(heard), 2))
-                np.cos(heard[:, 2], out=velocity[:, 0])
-                np.sin(heard[:, 2], out=velocity[:, 1])
-                velocity *= heard[:, 3:4]
-                other_velocity[moving] = velocity
-                share[moving] = NEIGHBOUR_SHARE
+        if count and ends[-1]:
+            circles, other_velocity, share = (
+                np.concatenate(part) for part in zip(*perceived, strict=True)
+            )
             owner = np.repeat(np.arange(count), sizes)
             values = self.barrier.evaluate(states[owner, :2], circles)
             # Each robot's cosine and sine as cbf_rows takes them (math, not numpy).

@@ -78,10 +78,7 @@ def horizon_reference(
         goal = spec.goal if spec.goal is not None else obs.state[:2]
         return leader_reference_trajectory(obs.state[:2], spec.start, goal, leader, dt, steps)
     trajectories = source_trajectories(obs.source_states, obs.source_plans, steps, dt)
-    heading = obs.frame_heading
-    if heading is None:
-        heading = float(circular_mean(obs.source_states[:, 2]))
-    headings = frame_headings(heading, obs.frame_plan, steps)
+    headings = frame_headings(_frame_heading(obs), obs.frame_plan, steps)
     return nominal_trajectory(spec.slot, spec.source_slots, trajectories, headings)
 
 
@@ -96,9 +93,10 @@ def horizon_references(
     followers' arithmetic done in a few batched calls.
 
     Every follower's sources' plans are shifted in one :func:`~formula_mpc.mpc.shift_plan`
-    call, the frame headings are built together, and paper eq. (Eq.nominalstate) runs
-    once per number of sources. Leaders, and followers whose sources broadcast no usable
-    plan, go through :func:`horizon_reference` itself.
+    call, and :func:`~formula_mpc.mpc.nominal_trajectory` (paper eq. Eq.nominalstate)
+    runs once per number of sources on all followers with that many. Leaders, and
+    followers whose sources broadcast no usable plan, go through
+    :func:`horizon_reference` itself.
 
     Returns:
         One array of shape ``(H + 1, 4)`` per robot, in order.
@@ -137,11 +135,12 @@ def horizon_references(
         trajectories = [t for t, ok in zip(trajectories, keep, strict=True) if ok]
         counts = [c for c, ok in zip(counts, keep, strict=True) if ok]
         batch = [i for i, ok in zip(batch, keep, strict=True) if ok]
-    headings = _frame_headings([observations[i] for i in batch], steps)
-    for count in sorted(set(counts)):  # plans.nominal_trajectory, per number of sources
+    followers = [observations[i] for i in batch]
+    headings = np.array([frame_headings(_frame_heading(o), o.frame_plan, steps) for o in followers])
+    for count in sorted(set(counts)):  # nominal_trajectory, once per number of sources
         rows = [k for k, c in enumerate(counts) if c == count]
         group = [batch[k] for k in rows]
-        nominal = _nominal_trajectories(
+        nominal = nominal_trajectory(
             np.array([specs[i].slot for i in group], dtype=float),
             np.array([specs[i].source_slots for i in group], dtype=float),
             np.stack([trajectories[k] for k in rows]),
@@ -152,40 +151,11 @@ def horizon_references(
     return out  # type: ignore[return-value]
 
 
-def _frame_headings(observations: Sequence[Observation], steps: int) -> Array:
-    """:func:`~formula_mpc.mpc.frame_headings` of followers, shape ``(B, H + 1)``."""
-    out = np.empty((len(observations), steps + 1))
-    for r, obs in enumerate(observations):
-        heading = obs.frame_heading
-        if heading is None:
-            heading = float(circular_mean(obs.source_states[:, 2]))
-        out[r] = float(heading)
-        plan = obs.frame_plan
-        if plan is not None and np.shape(plan) == (steps + 1,):
-            shift = np.asarray(plan, dtype=float)[1:] - float(plan[1])
-            if math.isfinite(_sum(shift)):
-                out[r, :-1] += shift
-                out[r, -1] += shift[-1]
-    return out
-
-
-def _nominal_trajectories(
-    slots: Array, source_slots: Array, trajectories: Array, headings: Array
-) -> Array:
-    """:func:`~formula_mpc.mpc.nominal_trajectory` of ``B`` followers with ``k`` sources
-    each: ``slots`` ``(B, 2)``, ``source_slots`` ``(B, k, 2)``, ``trajectories``
-    ``(B, k, H + 1, 4)``, ``headings`` ``(B, H + 1)``; returns ``(B, H + 1, 4)``."""
-    count = trajectories.shape[1]
-    offset = slots - _sum(source_slots, 1) / count
-    out = np.empty((len(trajectories), *trajectories.shape[2:]))
-    np.divide(_sum(trajectories, 1), count, out=out)
-    rotation = np.empty(len(offset), dtype=complex)
-    rotation.real, rotation.imag = offset[:, 0], offset[:, 1]
-    rotated = np.exp(1j * headings) * rotation[:, None]
-    out[:, :, :2] += rotated.view(float).reshape(len(out), -1, 2)
-    heard = trajectories[:, :, :, 2]
-    out[:, :, 2] = np.arctan2(_sum(np.sin(heard), 1), _sum(np.cos(heard), 1))
-    return out
+def _frame_heading(obs: Observation) -> float:
+    """The leader's heading relayed to a follower, or its sources' mean heading [rad]."""
+    if obs.frame_heading is None:
+        return float(circular_mean(obs.source_states[:, 2]))
+    return obs.frame_heading
 
 
 @dataclass(frozen=True)

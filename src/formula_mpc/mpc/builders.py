@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formula_mpc.config import MPCCBFConfig, MPCConfig, RobotParams
-from formula_mpc.mpc.model import _step_times, speed_band
+from formula_mpc.mpc.model import speed_band
 from formula_mpc.mpc.problem import CbfRows, ClfRows, HorizonProblem
 
 Array = NDArray[np.float64]
@@ -26,20 +26,20 @@ def unwrap_reference(x_ref: Array, headings: Array) -> Array:
     """Copy of ``x_ref`` with headings shifted by multiples of 2 pi towards ``headings``.
 
     Args:
-        x_ref: Reference states, shape ``(H + 1, 4)``.
-        headings: Predicted headings, shape ``(H + 1,)`` [rad].
+        x_ref: Reference states, shape ``(..., H + 1, 4)``.
+        headings: Predicted headings, shape ``(..., H + 1)`` [rad].
 
     Returns:
         ``x_ref`` with ``theta_ref_k = headings_k - wrap(headings_k - theta_ref_k)``.
     """
     out = np.array(x_ref, dtype=float)
     # headings - wrap_angle(headings - theta_ref), with wrap_angle's arithmetic in place.
-    offset = headings - out[:, 2]
+    offset = headings - out[..., 2]
     offset += np.pi
     np.mod(offset, 2.0 * np.pi, out=offset)
     offset -= np.pi
     offset[offset == -np.pi] = np.pi
-    np.subtract(headings, offset, out=out[:, 2])
+    np.subtract(headings, offset, out=out[..., 2])
     return out
 
 
@@ -195,27 +195,21 @@ def clf_problems(
             f"clf_problems needs one entry per robot: {count} states, {len(x_hats)} nominal "
             f"trajectories, {len(warm_inputs)} warm starts"
         )
-    x_ref = np.array([_check_trajectory("x_hat", x, n) for x in x_hats]).reshape(count, n + 1, 4)
-    # predicted_headings
+    x_hat = np.array([_check_trajectory("x_hat", x, n) for x in x_hats]).reshape(count, n + 1, 4)
+    # predicted_headings, for the batch
     headings = np.empty((count, n + 1))
     headings[:] = x0[:, 2:3]
     warm = [r for r, inputs in enumerate(warm_inputs) if inputs is not None]
     if warm:
         turns = np.array([np.asarray(warm_inputs[r], dtype=float)[:, 1] for r in warm])
         headings[warm, 1:] += dt * np.add.accumulate(turns, axis=1)
-    # unwrap_reference, in place on the copies
-    offset = headings - x_ref[:, :, 2]
-    offset += np.pi
-    np.mod(offset, 2.0 * np.pi, out=offset)
-    offset -= np.pi
-    offset[offset == -np.pi] = np.pi
-    np.subtract(headings, offset, out=x_ref[:, :, 2])
-    # _bounds: model.speed_band from each robot's speed (0 where it is not finite)
+    x_ref = unwrap_reference(x_hat, headings)
+    # _bounds: the speed band from each robot's speed (0 where it is not finite)
     v0 = x0[:, 3].copy()
     v0[~np.isfinite(v0)] = 0.0
-    times = _step_times(n, dt)
-    v_lower = np.minimum(robot.v_min, v0[:, None] + robot.a_max * times)
-    v_upper = np.maximum(robot.v_max, v0[:, None] + robot.a_min * times)
+    v_lower, v_upper = speed_band(
+        v0[:, None], n, robot.v_min, robot.v_max, robot.a_min, robot.a_max, dt
+    )
     u_lower = _constant((robot.a_min, robot.omega_min))
     u_upper = _constant((robot.a_max, robot.omega_max))
     input_weights = _constant(tuple(cfg.input_weights))

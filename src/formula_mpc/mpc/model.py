@@ -250,7 +250,7 @@ def project_inputs(
 
 
 def speed_band(
-    v0: float, n: int, v_min: float, v_max: float, a_min: float, a_max: float, dt: float
+    v0: float | Array, n: int, v_min: float, v_max: float, a_min: float, a_max: float, dt: float
 ) -> tuple[Array, Array]:
     """Speed bounds of ``v_1 .. v_H``, relaxed only where they are unreachable from ``v0``.
 
@@ -258,8 +258,10 @@ def speed_band(
     state) is driven back at full authority, ``v_k`` bounded by ``v0 + a_min k dt`` or
     ``v0 + a_max k dt``, so the horizon problem stays feasible.
 
+    ``v0`` may be an array ``(..., 1)`` of speeds (a batch of robots).
+
     Returns:
-        ``(v_lower, v_upper)``, each of shape ``(H,)`` [m/s].
+        ``(v_lower, v_upper)``, each of shape ``(H,)`` (``(..., H)`` for a batch) [m/s].
     """
     k = _step_times(n, dt)
     v_lower = np.minimum(v_min, v0 + a_max * k)

@@ -131,30 +131,35 @@ def nominal_trajectory(
 
     The same equation as ``formation.nominal_state`` (which it matches to rounding),
     arranged for a horizon: the mean of the rotated offsets is the rotated mean offset,
-    ``mean_j R(theta_t) (slot - slot_j) = R(theta_t) (slot - mean_j slot_j)``.
+    ``mean_j R(theta_t) (slot - slot_j) = R(theta_t) (slot - mean_j slot_j)``. Leading
+    batch dimensions ``...`` (robots with the same number ``k`` of sources) are computed
+    element by element, with the arithmetic of one robot.
 
     Args:
-        slot: The robot's slot in the leader's body frame, shape ``(2,)`` [m].
-        source_slots: Slots of the robots it hears, shape ``(k, 2)`` [m].
-        trajectories: Their predicted trajectories, shape ``(k, H + 1, 4)``.
-        headings: The formation frame's heading along the horizon, shape ``(H + 1,)``
-            (see :func:`frame_headings`), or a scalar [rad].
+        slot: The robot's slot in the leader's body frame, shape ``(..., 2)`` [m].
+        source_slots: Slots of the robots it hears, shape ``(..., k, 2)`` [m].
+        trajectories: Their predicted trajectories, shape ``(..., k, H + 1, 4)``.
+        headings: The formation frame's heading along the horizon, shape
+            ``(..., H + 1)`` (see :func:`frame_headings`), or a scalar [rad].
 
     Returns:
-        Nominal states ``x_hat_0 .. x_hat_H``, shape ``(H + 1, 4)``.
+        Nominal states ``x_hat_0 .. x_hat_H``, shape ``(..., H + 1, 4)``.
     """
     trajectories = np.asarray(trajectories, dtype=float)
-    count = len(trajectories)
+    count = trajectories.shape[-3]
     if count == 0:
         raise ValueError("nominal_trajectory needs at least one source trajectory")
-    offset = np.asarray(slot, dtype=float) - _sum(np.asarray(source_slots, dtype=float), 0) / count
-    out = np.empty(trajectories.shape[1:])
-    np.divide(_sum(trajectories, 0), count, out=out)  # mean positions and speeds
-    frame = np.broadcast_to(np.asarray(headings, dtype=float), len(out))
-    rotated = np.exp(1j * frame) * complex(offset[0], offset[1])  # R(theta_t) offset
-    out[:, :2] += rotated.view(float).reshape(-1, 2)
-    headings_heard = trajectories[:, :, 2]
-    out[:, 2] = np.arctan2(_sum(np.sin(headings_heard), 0), _sum(np.cos(headings_heard), 0))
+    slot = np.asarray(slot, dtype=float)
+    offset = slot - _sum(np.asarray(source_slots, dtype=float), -2) / count  # (..., 2)
+    out = np.empty(trajectories.shape[:-3] + trajectories.shape[-2:])
+    np.divide(_sum(trajectories, -3), count, out=out)  # mean positions and speeds
+    frame = np.broadcast_to(np.asarray(headings, dtype=float), out.shape[:-1])
+    rotation = np.empty(offset.shape[:-1], dtype=complex)
+    rotation.real, rotation.imag = offset[..., 0], offset[..., 1]
+    rotated = np.exp(1j * frame) * rotation[..., None]  # R(theta_t) offset
+    out[..., :2] += rotated.view(float).reshape((*out.shape[:-1], 2))
+    headings_heard = trajectories[..., 2]
+    out[..., 2] = np.arctan2(_sum(np.sin(headings_heard), -2), _sum(np.cos(headings_heard), -2))
     return out
 
 
