@@ -34,6 +34,7 @@ from formula_mpc.mpc import (
     source_trajectories,
     terms,
 )
+from formula_mpc.mpc import qp as qp_module
 from formula_mpc.mpc import sqp as sqp_module
 from formula_mpc.mpc.model import rollout, rollout_with_sensitivities
 from formula_mpc.mpc.problem import cbf_excess, clf_excess
@@ -440,15 +441,15 @@ def test_a_reused_daqp_workspace_answers_as_a_fresh_one_across_layouts():
     assert not np.array_equal(qps[0].soft_rho, qps[1].soft_rho)
     fresh = []
     for qp in qps:
-        sqp_module._models.by_size = {}  # a new workspace for each
+        qp_module._models.by_size = {}  # a new workspace for each
         fresh.append(solve_qp(qp, 1e-9))
-    sqp_module._models.by_size = {}
+    qp_module._models.by_size = {}
     for qp, want in [(qps[0], fresh[0]), (qps[1], fresh[1])] * 3:  # alternating, one model
         got = solve_qp(qp, 1e-9)
         np.testing.assert_array_equal(got[0], want[0])
         np.testing.assert_array_equal(got[1], want[1])
         assert got[2:] == want[2:]
-    assert len(sqp_module._models.by_size) == 1
+    assert len(qp_module._models.by_size) == 1
 
 
 # --------------------------------------------------------------- MPC-CBF

@@ -186,9 +186,9 @@ def test_team_matches_one_by_one_for_every_iteration_setting(change: dict, monke
 def test_a_robot_whose_qp_fails_drops_out_of_the_batch_as_alone(monkeypatch) -> None:
     """QPs fail by a rule on their data, so the same QPs fail in the batch and alone:
     at the first iteration (the fallback plan) or later (the last good iterate)."""
-    from formula_mpc.mpc import sqp, team
+    from formula_mpc.mpc import qp, team
 
-    real = sqp.solve_dense
+    real = qp.solve_dense
     failures = []
 
     def flaky(P, q, A, lower, upper, sense, soft, tolerance):
@@ -197,7 +197,7 @@ def test_a_robot_whose_qp_fails_drops_out_of_the_batch_as_alone(monkeypatch) -> 
             return np.full(len(q), np.nan), np.zeros(len(upper)), -1, 0
         return real(P, q, A, lower, upper, sense, soft, tolerance)
 
-    monkeypatch.setattr(sqp, "solve_dense", flaky)
+    monkeypatch.setattr(qp, "solve_dense", flaky)
     monkeypatch.setattr(team, "solve_dense", flaky)
     cfg, problems, warms = _warm_problems(9, seed=5)
     options = replace(make_solver(cfg).options, transient_iterations=6)

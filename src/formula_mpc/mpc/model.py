@@ -103,19 +103,20 @@ def _grid(x0: Array, inputs: Array, ops: _Operators) -> tuple[Array, Array]:
         complex, ``exp(i theta)`` and ``v exp(i theta)`` (the planar velocity).
     """
     fine = ops.to_grid @ inputs
-    fine += x0[3:1:-1]
-    grid = np.empty((len(fine), 4))
-    np.cos(fine[:, 1], out=grid[:, 0])
-    np.sin(fine[:, 1], out=grid[:, 1])
-    np.multiply(fine[:, :1], grid[:, :2], out=grid[:, 2:])
+    fine += x0[..., None, 3:1:-1]
+    grid = np.empty((*fine.shape[:-1], 4))
+    np.cos(fine[..., 1], out=grid[..., 0])
+    np.sin(fine[..., 1], out=grid[..., 1])
+    np.multiply(fine[..., :1], grid[..., :2], out=grid[..., 2:])
     return fine, grid
 
 
 def _states(x0: Array, fine: Array, displacement: Array) -> Array:
-    """Stack positions ``p_0 + displacement`` (shape ``(H + 1, 2)``), headings and speeds."""
-    states = np.empty((len(displacement), 4))
-    np.add(displacement, x0[:2], out=states[:, :2])
-    states[:, 2:] = fine[::2, ::-1]
+    """Stack positions ``p_0 + displacement`` (shape ``(..., H + 1, 2)``), headings and
+    speeds."""
+    states = np.empty((*displacement.shape[:-1], 4))
+    np.add(displacement, x0[..., None, :2], out=states[..., :2])
+    states[..., 2:] = fine[..., ::2, ::-1]
     return states
 
 
@@ -136,16 +137,19 @@ def rollout(x0: Array, inputs: Array, dt: float) -> Array:
 def rollout_sums(x0: Array, inputs: Array, dt: float) -> tuple[Array, Array]:
     """:func:`rollout`, and the Simpson sums that :func:`sensitivities` completes.
 
+    ``x0`` ``(..., 4)`` and ``inputs`` ``(..., H, 2)`` may carry leading batch dimensions
+    (robots), computed element by element with the arithmetic of one robot.
+
     Returns:
-        ``(states, sums)``: states of shape ``(H + 1, 4)``; ``sums = simpson @ grid`` of
-        shape ``(2 H + 1, 4)`` (see :func:`rollout_with_sensitivities`).
+        ``(states, sums)``: states of shape ``(..., H + 1, 4)``; ``sums = simpson @ grid``
+        of shape ``(..., 2 H + 1, 4)`` (see :func:`rollout_with_sensitivities`).
     """
-    n = len(inputs)
+    n = inputs.shape[-2]
     ops = _operators(n, dt)
     fine, grid = _grid(x0, inputs, ops)
     # One product for the rollout and the sensitivities, so that both give the same bits.
     sums = ops.simpson @ grid
-    return _states(x0, fine, sums[: n + 1, 2:]), sums
+    return _states(x0, fine, sums[..., : n + 1, 2:]), sums
 
 
 def sensitivities(sums: Array, n: int, dt: float) -> Array:
@@ -159,18 +163,36 @@ def sensitivities(sums: Array, n: int, dt: float) -> Array:
     Returns:
         ``S``, shape ``(H + 1, 4, 2 H)`` (see :func:`rollout_with_sensitivities`).
     """
+    grad = position_sensitivities(sums, n, dt)
+    sens = _operators(n, dt).sens_template.copy()
+    sens[:, 0] = grad.real
+    sens[:, 1] = grad.imag
+    return sens.reshape(n + 1, 4, 2 * n)
+
+
+def position_sensitivities(sums: Array, n: int, dt: float) -> Array:
+    """The position rows of ``S`` (the others are constant: ``sens_template``).
+
+    Args:
+        sums: ``simpson @ grid``, shape ``(..., 2 H + 1, 4)`` (leading batch dimensions
+            are computed element by element).
+        n: Horizon ``H``.
+        dt: Step length [s].
+
+    Returns:
+        ``d p_k / d u_{j,c}`` as complex numbers ``d px + i d py``, shape
+        ``(..., H + 1, H, 2)``.
+    """
     ops = _operators(n, dt)
     # sums[:H+1] = (sum_{m<k} d dp_m / d v_m, p_k - p_0); sums[H+1:] = the direct terms.
     csum = sums.view(complex)
     # chain[i, c] = dt sum_{m < i} (d dp_m / d v_m for c = a; i dp_m for c = omega)
-    chain = csum[: n + 1] * ops.chain_factor
+    chain = csum[..., : n + 1, :] * ops.chain_factor
     # d p_k / d u_{j,c} = (chain[k, c] - chain[j + 1, c] + direct[j, c]) [j < k]
-    grad = chain[:, None, :] - (chain[1:] - csum[n + 1 :] * ops.direct_factor)
+    direct = chain[..., 1:, :] - csum[..., n + 1 :, :] * ops.direct_factor
+    grad = chain[..., :, None, :] - direct[..., None, :, :]
     grad *= ops.lower
-    sens = ops.sens_template.copy()
-    sens[:, 0] = grad.real
-    sens[:, 1] = grad.imag
-    return sens.reshape(n + 1, 4, 2 * n)
+    return grad
 
 
 def rollout_with_sensitivities(x0: Array, inputs: Array, dt: float) -> tuple[Array, Array]:

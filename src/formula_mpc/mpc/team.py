@@ -26,7 +26,12 @@ from time import perf_counter
 import numpy as np
 from numpy.typing import NDArray
 
-from formula_mpc.mpc.model import _operators, project_inputs
+from formula_mpc.mpc.model import (
+    _operators,
+    position_sensitivities,
+    project_inputs,
+    rollout_sums,
+)
 from formula_mpc.mpc.problem import (
     Evaluation,
     HorizonProblem,
@@ -36,57 +41,18 @@ from formula_mpc.mpc.problem import (
     all_finite,
     bound_violations,
 )
+from formula_mpc.mpc.qp import _ACTIVE, _DUAL_START, _LOWER, solve_dense
 from formula_mpc.mpc.solution import MPCSolution, SolveStatus, WarmStart, fallback_solution
-from formula_mpc.mpc.sqp import (
-    _ACTIVE,
-    _DUAL_START,
-    _LOWER,
-    COST_FLOOR,
-    SQPOptions,
-    _layout_of,
-    solve_dense,
-    solve_sqp,
-)
+from formula_mpc.mpc.sqp import COST_FLOOR, SQPOptions, _layout_of, solve_sqp
 
 Array = NDArray[np.float64]
 Index = NDArray[np.intp]
 
 
-def _rollout_sums(x0: Array, inputs: Array, dt: float) -> tuple[Array, Array]:
-    """``model.rollout_sums`` over a batch: ``x0`` ``(B, 4)``, ``inputs`` ``(B, H, 2)``.
-
-    Returns:
-        ``(states, sums)`` of shapes ``(B, H + 1, 4)`` and ``(B, 2 H + 1, 4)``.
-    """
-    batch, n = inputs.shape[:2]
-    ops = _operators(n, dt)
-    fine = ops.to_grid @ inputs  # (B, 2 H + 1, 2)
-    fine += x0[:, None, 3:1:-1]
-    grid = np.empty((batch, fine.shape[1], 4))
-    np.cos(fine[..., 1], out=grid[..., 0])
-    np.sin(fine[..., 1], out=grid[..., 1])
-    np.multiply(fine[..., :1], grid[..., :2], out=grid[..., 2:])
-    sums = ops.simpson @ grid
-    states = np.empty((batch, n + 1, 4))
-    np.add(sums[:, : n + 1, 2:], x0[:, None, :2], out=states[..., :2])
-    states[..., 2:] = fine[:, ::2, ::-1]
-    return states, sums
-
-
-def _sensitivities(sums: Array, n: int, dt: float) -> Array:
-    """``model.sensitivities`` over a batch: ``sums`` ``(B, 2 H + 1, 4)`` to ``S`` of shape
-    ``(B, H + 1, 4, 2 H)``."""
-    ops = _operators(n, dt)
-    sens = np.empty((len(sums), *ops.sens_template.shape))
-    sens[:] = ops.sens_template
-    _position_sensitivities(sums, n, dt, sens)
-    return sens.reshape(len(sums), n + 1, 4, 2 * n)
-
-
 def _position_sensitivities(
     sums: Array, n: int, dt: float, out: Array, rows: Index | None = None
 ) -> None:
-    """Write the position rows of ``S`` (those that depend on the inputs) into ``out``.
+    """Write the position rows of ``S`` (``model.position_sensitivities``) into ``out``.
 
     Args:
         sums: ``model.rollout_sums`` of the robots, shape ``(b, 2 H + 1, 4)``.
@@ -96,11 +62,7 @@ def _position_sensitivities(
             template's constants) are left as they are.
         rows: The robots' rows of ``out`` (``None``: all ``B = b`` of them).
     """
-    ops = _operators(n, dt)
-    csum = sums.view(complex)  # (b, 2 H + 1, 2)
-    chain = csum[:, : n + 1] * ops.chain_factor
-    grad = chain[:, :, None, :] - (chain[:, 1:] - csum[:, n + 1 :] * ops.direct_factor)[:, None]
-    grad *= ops.lower
+    grad = position_sensitivities(sums, n, dt)
     if rows is None:
         out[:, :, 0] = grad.real
         out[:, :, 1] = grad.imag
@@ -118,7 +80,6 @@ class _Team:
         self.n = first.horizon_steps
         self.dt = first.dt
         self.clf = first.clf
-        self.weights = first.input_weights
         self.weights_column = first.input_weights[:, None]  # (2, 1), for stacked matmuls
         self.effort_diagonal = first.effort_diagonal
         self.u_lower, self.u_upper = first.u_lower, first.u_upper
@@ -353,7 +314,7 @@ def _solve_batch(
 
     ops = _operators(n, dt)
     everyone = np.arange(b)
-    states, sums = _rollout_sums(team.x0, inputs, dt)
+    states, sums = rollout_sums(team.x0, inputs, dt)
     sens5 = np.empty((b, *ops.sens_template.shape))  # (b, H + 1, 4, H, 2)
     sens5[:] = ops.sens_template
     _position_sensitivities(sums, n, dt, sens5)
@@ -389,7 +350,7 @@ def _solve_batch(
                 rows, inputs[rows], states[rows], sens[rows], mult[rows], options.clf_curvature
             )
         finite = np.isfinite(_sum(buffer, 1))  # CondensedQP.is_finite, robot by robot
-        start = duals[rows]  # sqp.warm_sense for every robot at once
+        start = duals[rows]  # qp.warm_sense for every robot at once
         sense = np.empty((len(rows), size), dtype=layout.sense.dtype)
         sense[:] = layout.sense
         sense[start > _DUAL_START] |= _ACTIVE
@@ -427,7 +388,7 @@ def _solve_batch(
         trial = inputs[idx] + step
         np.maximum(trial, lo, out=trial)
         np.minimum(trial, hi, out=trial)
-        trial_states, trial_sums = _rollout_sums(team.x0[idx], trial, dt)
+        trial_states, trial_sums = rollout_sums(team.x0[idx], trial, dt)
         t_effort, t_slack_cost, t_slack = team.costs(idx, trial, trial_states)
         trial_cost = _merit(t_effort, t_slack_cost)
         threshold = cost[idx] + 1e-12 * (1.0 + np.abs(cost[idx]))
@@ -444,7 +405,7 @@ def _solve_batch(
             np.maximum(again, lo, out=again)
             np.minimum(again, hi, out=again)
             sub = idx[redo]
-            again_states, again_sums = _rollout_sums(team.x0[sub], again, dt)
+            again_states, again_sums = rollout_sums(team.x0[sub], again, dt)
             a_effort, a_slack_cost, a_slack = team.costs(sub, again, again_states)
             trial[redo], trial_states[redo], trial_sums[redo] = again, again_states, again_sums
             t_effort[redo], t_slack_cost[redo], t_slack[redo] = a_effort, a_slack_cost, a_slack
