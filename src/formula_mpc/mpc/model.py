@@ -47,8 +47,8 @@ class _Operators(NamedTuple):
         sens_template: The sensitivity tensor with its heading and speed rows
             ``d theta_k / d omega_j = d v_k / d a_j = dt [j < k]``, shape
             ``(H + 1, 4, H, 2)``.
-        lower: ``[j < k]``, shape ``(H + 1, H, 2)``, complex (a multiplication by it is
-            then a plain complex product, with no cast of a real operand per call).
+        lower: ``[j < k]``, shape ``(H + 1, H)``, complex (a multiplication by it is then
+            a plain complex product, with no cast of a real operand per call).
         chain_factor: ``(dt, i dt)``, the chain terms' factors for ``(a, omega)``.
         direct_factor: ``(1, i)``, the direct terms' factors for ``(a, omega)``.
     """
@@ -81,7 +81,7 @@ def _operators(n: int, dt: float) -> _Operators:
         to_grid=to_grid,
         simpson=simpson,
         sens_template=template,
-        lower=np.repeat(lower[:, :, None], 2, axis=2).astype(complex),
+        lower=lower.astype(complex),
         chain_factor=np.array([dt, 1j * dt]),
         direct_factor=np.array([1.0, 1j]),
     )
@@ -163,36 +163,36 @@ def sensitivities(sums: Array, n: int, dt: float) -> Array:
     Returns:
         ``S``, shape ``(H + 1, 4, 2 H)`` (see :func:`rollout_with_sensitivities`).
     """
-    grad = position_sensitivities(sums, n, dt)
     sens = _operators(n, dt).sens_template.copy()
-    sens[:, 0] = grad.real
-    sens[:, 1] = grad.imag
+    position_sensitivities(sums, n, dt, sens[:, :2])
     return sens.reshape(n + 1, 4, 2 * n)
 
 
-def position_sensitivities(sums: Array, n: int, dt: float) -> Array:
-    """The position rows of ``S`` (the others are constant: ``sens_template``).
+def position_sensitivities(sums: Array, n: int, dt: float, out: Array) -> None:
+    """Write the position rows of ``S`` (the others are constant: ``sens_template``).
 
     Args:
         sums: ``simpson @ grid``, shape ``(..., 2 H + 1, 4)`` (leading batch dimensions
             are computed element by element).
         n: Horizon ``H``.
         dt: Step length [s].
-
-    Returns:
-        ``d p_k / d u_{j,c}`` as complex numbers ``d px + i d py``, shape
-        ``(..., H + 1, H, 2)``.
+        out: Receives ``d p_k / d u_{j,c}``: ``out[..., k, 0, j, c]`` for ``px`` and
+            ``out[..., k, 1, j, c]`` for ``py``, shape ``(..., H + 1, 2, H, 2)`` (e.g. the
+            first two state rows of a sensitivity tensor ``(..., H + 1, 4, H, 2)``).
     """
     ops = _operators(n, dt)
-    # sums[:H+1] = (sum_{m<k} d dp_m / d v_m, p_k - p_0); sums[H+1:] = the direct terms.
+    # The position as a complex number: sums[:H+1] = (sum_{m<k} d dp_m / d v_m, p_k - p_0);
+    # sums[H+1:] = the direct terms.
     csum = sums.view(complex)
     # chain[i, c] = dt sum_{m < i} (d dp_m / d v_m for c = a; i dp_m for c = omega)
     chain = csum[..., : n + 1, :] * ops.chain_factor
     # d p_k / d u_{j,c} = (chain[k, c] - chain[j + 1, c] + direct[j, c]) [j < k]
     direct = chain[..., 1:, :] - csum[..., n + 1 :, :] * ops.direct_factor
-    grad = chain[..., :, None, :] - direct[..., None, :, :]
-    grad *= ops.lower
-    return grad
+    for c in (0, 1):  # one input component at a time: the inner loops run along j
+        grad = chain[..., :, None, c] - direct[..., None, :, c]
+        grad *= ops.lower
+        out[..., 0, :, c] = grad.real
+        out[..., 1, :, c] = grad.imag
 
 
 def rollout_with_sensitivities(x0: Array, inputs: Array, dt: float) -> tuple[Array, Array]:

@@ -62,13 +62,12 @@ def _position_sensitivities(
             template's constants) are left as they are.
         rows: The robots' rows of ``out`` (``None``: all ``B = b`` of them).
     """
-    grad = position_sensitivities(sums, n, dt)
     if rows is None:
-        out[:, :, 0] = grad.real
-        out[:, :, 1] = grad.imag
+        position_sensitivities(sums, n, dt, out[:, :, :2])
     else:
-        out[rows, :, 0] = grad.real
-        out[rows, :, 1] = grad.imag
+        grad = np.empty((len(rows), n + 1, 2, n, 2))
+        position_sensitivities(sums, n, dt, grad)
+        out[rows, :, :2] = grad
 
 
 class _Team:
@@ -88,7 +87,9 @@ class _Team:
         self.x_ref = np.array([p.x_ref for p in problems])
         self.v_bounds = np.array([(p.v_lower, p.v_upper) for p in problems])  # (B, 2, H)
         self.v_lower, self.v_upper = self.v_bounds[:, 0], self.v_bounds[:, 1]
-        self.u_bounds = np.array([first.u_lower, first.u_upper])[:, None]  # (2, 1, 2)
+        # The input box repeated along the horizon, (2, 2 H): lower and upper bounds of
+        # inputs.reshape(b, -1), so that the clips run along the horizon (not pairs).
+        self.u_box = np.tile(np.array([first.u_lower, first.u_upper]), self.n)
 
     def costs(self, rows: Index, inputs: Array, states: Array) -> tuple[Array, Array, Array]:
         """``problem.cost_parts`` of robots ``rows``: efforts ``(b,)``, slack costs ``(b,)``
@@ -153,7 +154,7 @@ class _Team:
         P.reshape(b, -1)[:, :: nu + 1] += self.effort_diagonal
         np.multiply(self.effort_diagonal, inputs.reshape(b, -1), out=q)
         # Input box of the step: u_lower - u and u_upper - u in one call.
-        np.subtract(self.u_bounds, inputs[:, None], out=bounds[:, :, :nu].reshape(b, 2, n, 2))
+        np.subtract(self.u_box, inputs.reshape(b, 1, nu), out=bounds[:, :, :nu])
         lower[:, nu : nu + n] = layout.lower[nu : nu + n]
         x_ref = self.x_ref if rows is None else self.x_ref[rows]
         err = states - x_ref
@@ -173,6 +174,27 @@ class _Team:
         v_bounds = self.v_bounds if rows is None else self.v_bounds[rows]
         np.subtract(v_bounds, states[:, None, 1:, 3], out=bounds[:, :, nu + n :])
         return P, q, A, lower, upper, buffer
+
+
+def _clip(inputs: Array, box: Array, out: Array) -> None:
+    """``np.minimum(np.maximum(inputs, u_lower), u_upper)`` into ``out`` (may be ``inputs``),
+    with ``box = _Team.u_box``; ``inputs`` and ``out`` of shape ``(b, H, 2)``, contiguous."""
+    flat = out.view()
+    flat.shape = (len(out), -1)  # raises rather than copy: the result must land in out
+    np.maximum(inputs.reshape(len(inputs), -1), box[0], out=flat)
+    np.minimum(flat, box[1], out=flat)
+
+
+def _stacked(vectors: Sequence[Array | None], length: int) -> Array:
+    """The vectors as rows of a ``(b, length)`` array; one that is ``None`` or of another
+    length gives a row of zeros."""
+    if all(v is not None and len(v) == length for v in vectors):
+        return np.array(vectors)
+    out = np.zeros((len(vectors), length))
+    for row, v in zip(out, vectors, strict=True):
+        if v is not None and len(v) == length:
+            row[:] = v
+    return out
 
 
 def _shared_finite(problem: HorizonProblem) -> bool:
@@ -291,19 +313,12 @@ def _solve_batch(
     size = len(layout.sense)
     soft = (layout.soft_rho, layout.soft_linear)
     inputs = np.empty((b, n, 2))
-    mult = np.zeros((b, n))
-    duals = np.zeros((b, size))  # the warm-start active sets (zero: none), then the QPs'
-    guesses = np.empty((b, n, 2))
-    for r, warm in enumerate(warms):
-        assert warm is not None
-        guesses[r] = warm.inputs
-        if warm.multipliers is not None and len(warm.multipliers) == n:
-            mult[r] = warm.multipliers
-        if warm.qp_duals is not None and len(warm.qp_duals) == size:
-            duals[r] = warm.qp_duals
+    guesses = np.array([warm.inputs for warm in warms])  # type: ignore[union-attr]
+    # The warm starts' multipliers and active sets (zero: none), then the QPs'.
+    mult = _stacked([warm.multipliers for warm in warms], n)  # type: ignore[union-attr]
+    duals = _stacked([warm.qp_duals for warm in warms], size)  # type: ignore[union-attr]
     # model.project_inputs for the batch: the box, then the speed band where it is left.
-    np.maximum(guesses, lo, out=inputs)
-    np.minimum(inputs, hi, out=inputs)
+    _clip(guesses, team.u_box, inputs)
     speeds = team.x0[:, 3:] + dt * np.add.accumulate(inputs[:, :, 0], axis=1)
     inside = ((speeds >= team.v_lower) & (speeds <= team.v_upper)).all(axis=1)
     for r in np.flatnonzero(~inside):
@@ -386,8 +401,7 @@ def _solve_batch(
 
         # Line search on the merit, batched over the robots that took a step.
         trial = inputs[idx] + step
-        np.maximum(trial, lo, out=trial)
-        np.minimum(trial, hi, out=trial)
+        _clip(trial, team.u_box, trial)
         trial_states, trial_sums = rollout_sums(team.x0[idx], trial, dt)
         t_effort, t_slack_cost, t_slack = team.costs(idx, trial, trial_states)
         trial_cost = _merit(t_effort, t_slack_cost)
@@ -402,8 +416,7 @@ def _solve_batch(
             halvings[redo] += 1
             again = alpha[redo, None, None] * step[redo]
             again += inputs[idx[redo]]
-            np.maximum(again, lo, out=again)
-            np.minimum(again, hi, out=again)
+            _clip(again, team.u_box, again)
             sub = idx[redo]
             again_states, again_sums = rollout_sums(team.x0[sub], again, dt)
             a_effort, a_slack_cost, a_slack = team.costs(sub, again, again_states)
