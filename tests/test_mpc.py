@@ -499,6 +499,23 @@ def test_shift_plan_and_constant_velocity_fallback():
     np.testing.assert_allclose(traj[0, -1], [1.0 + 0.2 * 10 * DT, 0.0, 0.0, 0.2])
 
 
+def test_frame_headings_of_a_batch_are_each_robots_and_ignore_a_broken_plan():
+    rng = np.random.default_rng(4)
+    n = 20
+    heard = rng.uniform(-np.pi, np.pi, size=6)
+    plans = np.cumsum(rng.normal(scale=0.05, size=(6, n + 1)), axis=1) + heard[:, None]
+    plans[2, 9] = np.nan  # row 2's plan is unusable: its frame is held at its heading
+    batch = frame_headings(heard, plans, n)
+    assert batch.shape == (6, n + 1)
+    for k in range(6):
+        np.testing.assert_array_equal(batch[k], frame_headings(float(heard[k]), plans[k], n))
+    np.testing.assert_array_equal(batch[2], np.full(n + 1, heard[2]))
+    # The shifted plan is re-anchored on the heading heard now; its last heading is held.
+    np.testing.assert_allclose(batch[0, :-1] - heard[0], plans[0, 1:] - plans[0, 1], atol=1e-15)
+    assert batch[0, 0] == heard[0]
+    assert batch[0, -1] == batch[0, -2]
+
+
 def test_nominal_trajectory_is_the_nominal_state_at_every_step():
     rng = np.random.default_rng(2)
     trajs = rng.normal(size=(2, 11, 4))

@@ -277,15 +277,26 @@ def test_team_horizon_references_are_each_robots_bit_for_bit() -> None:
     leader, n = LeaderConfig(), MPCConfig().horizon_steps
     steps = [s for s in recording.steps if len(s) == scenario.n_robots]
     # The first step has no plans. Make one robot's plans NaN, drop another's frame plan
-    # and a third's frame heading (its sources' mean heading then orients the offsets).
+    # and a third's frame heading (its sources' mean heading then orients the offsets),
+    # and put a NaN into a fourth's frame plan (its frame is then held constant).
+    poisoned = np.array(steps[10][5][1].frame_plan, dtype=float)
+    poisoned[7] = np.nan
     changes = {
         2: {"source_plans": np.full_like(steps[10][2][1].source_plans, np.nan)},
         3: {"frame_plan": None},
         4: {"frame_heading": None},
+        5: {"frame_plan": poisoned},
     }
     assert all(steps[10][k][0].role == "follower" for k in changes)
     broken = [replace(obs, **changes.get(k, {})) for k, (_, obs) in enumerate(steps[10])]
-    cases = [*steps, list(zip([spec for spec, _ in steps[10]], broken, strict=True))]
+    only_nan = [
+        replace(obs, **changes[5]) if k == 5 else obs for k, (_, obs) in enumerate(steps[10])
+    ]
+    cases = [
+        *steps,
+        list(zip([spec for spec, _ in steps[10]], broken, strict=True)),
+        list(zip([spec for spec, _ in steps[10]], only_nan, strict=True)),  # batched frames
+    ]
     for step in cases:
         specs, observations = [s for s, _ in step], [o for _, o in step]
         team = horizon_references(specs, observations, n, DT, leader)

@@ -126,29 +126,44 @@ def horizon_references(
             [np.asarray(observations[i].source_states, dtype=float) for i in batch]
         ),
     )
-    trajectories = np.split(shifted, np.cumsum(counts)[:-1])
+    first = np.cumsum([0, *counts[:-1]]).tolist()  # each follower's first row in shifted
     if not np.isfinite(_sum(shifted, axis=None)):  # a plan with NaN: that robot alone
-        keep = [math.isfinite(_sum(t, axis=None)) for t in trajectories]
+        keep = [
+            math.isfinite(_sum(shifted[a : a + c], axis=None))
+            for a, c in zip(first, counts, strict=True)
+        ]
         for i, ok in zip(list(batch), keep, strict=True):
             if not ok:
                 out[i] = horizon_reference(specs[i], observations[i], steps, dt, leader)
-        trajectories = [t for t, ok in zip(trajectories, keep, strict=True) if ok]
+        first = [a for a, ok in zip(first, keep, strict=True) if ok]
         counts = [c for c, ok in zip(counts, keep, strict=True) if ok]
         batch = [i for i, ok in zip(batch, keep, strict=True) if ok]
-    followers = [observations[i] for i in batch]
-    headings = np.array([frame_headings(_frame_heading(o), o.frame_plan, steps) for o in followers])
+    headings = _frame_headings([observations[i] for i in batch], steps)
     for count in sorted(set(counts)):  # nominal_trajectory, once per number of sources
         rows = [k for k, c in enumerate(counts) if c == count]
         group = [batch[k] for k in rows]
+        sources = [first[k] + j for k in rows for j in range(count)]
         nominal = nominal_trajectory(
             np.array([specs[i].slot for i in group], dtype=float),
             np.array([specs[i].source_slots for i in group], dtype=float),
-            np.stack([trajectories[k] for k in rows]),
+            shifted[sources].reshape(len(rows), count, steps + 1, 4),
             headings[rows],
         )
         for i, x_hat in zip(group, nominal, strict=True):
             out[i] = x_hat
     return out  # type: ignore[return-value]
+
+
+def _frame_headings(followers: Sequence[Observation], steps: int) -> Array:
+    """:func:`~formula_mpc.mpc.frame_headings` of every follower, shape ``(b, H + 1)``:
+    one batched call for those that received the leader's planned headings."""
+    heard = [_frame_heading(o) for o in followers]
+    if all(np.shape(o.frame_plan) == (steps + 1,) for o in followers):
+        return frame_headings(np.array(heard), np.array([o.frame_plan for o in followers]), steps)
+    out = np.empty((len(followers), steps + 1))
+    for k, (heading, obs) in enumerate(zip(heard, followers, strict=True)):
+        out[k] = frame_headings(heading, obs.frame_plan, steps)
+    return out
 
 
 def _frame_heading(obs: Observation) -> float:

@@ -101,26 +101,32 @@ def source_trajectories(
     return out
 
 
-def frame_headings(frame_heading: float, frame_plan: Array | None, steps: int) -> Array:
+def frame_headings(frame_heading: float | Array, frame_plan: Array | None, steps: int) -> Array:
     """The leader's heading (the formation frame) along the horizon.
 
     Args:
-        frame_heading: The leader's heading now, relayed through the graph [rad].
+        frame_heading: The leader's heading now, relayed through the graph [rad]; an
+            array ``(...,)`` for a batch of robots.
         frame_plan: The leader's planned headings broadcast at the previous step, shape
-            ``(H + 1,)``, or ``None``.
+            ``(..., H + 1)``, or ``None``. In a batch, a row holding NaN or inf is
+            ignored on its own.
         steps: Horizon ``H``.
 
     Returns:
-        Headings at ``t .. t + H dt``, shape ``(H + 1,)`` [rad]: the shifted plan
+        Headings at ``t .. t + H dt``, shape ``(..., H + 1)`` [rad]: the shifted plan
         re-anchored on ``frame_heading``, or ``frame_heading`` held constant.
     """
-    out = np.full(steps + 1, float(frame_heading))
-    if frame_plan is not None and np.shape(frame_plan) == (steps + 1,):
+    heading = np.asarray(frame_heading, dtype=float)
+    out = np.empty((*heading.shape, steps + 1))
+    out[...] = heading[..., None]
+    if frame_plan is not None and np.shape(frame_plan) == out.shape:
         plan = np.asarray(frame_plan, dtype=float)
-        shift = plan[1:] - plan[1]  # the shifted plan, relative to its first heading
-        if math.isfinite(_sum(shift)):
-            out[:-1] += shift
-            out[-1] += shift[-1]
+        shift = plan[..., 1:] - plan[..., 1:2]  # the shifted plan, relative to its first
+        out[..., :-1] += shift
+        out[..., -1] += shift[..., -1]
+        bad = ~np.isfinite(_sum(shift, -1))
+        if bad.any():  # a plan holding NaN or inf: that heading held constant
+            out[bad] = heading[bad][..., None]
     return out
 
 

@@ -147,7 +147,18 @@ class HorizonProblem:
 
     def __post_init__(self) -> None:
         n = len(self.v_lower)
-        got = tuple(np.shape(getattr(self, name)) for name in _SHAPED_FIELDS)
+        try:  # the fields are arrays: their shapes without a call per field
+            got = (
+                self.x0.shape,
+                self.x_ref.shape,
+                self.u_lower.shape,
+                self.u_upper.shape,
+                self.v_upper.shape,
+                self.input_weights.shape,
+                self.tracking_weights.shape,
+            )
+        except AttributeError:  # lists or tuples: np.shape
+            got = tuple(np.shape(getattr(self, name)) for name in _SHAPED_FIELDS)
         if got != ((4,), (n + 1, 4), (2,), (2,), (n,), (2,), (n, 4)):
             expected = {
                 "x0": (4,),
