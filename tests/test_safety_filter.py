@@ -211,6 +211,26 @@ def test_a_team_is_certified_as_each_robot_alone_bit_for_bit() -> None:
     assert FILTER.certify_team(np.zeros((0, 4)), np.zeros((0, 2)), [], [], []) == []
 
 
+def test_a_robot_with_non_finite_data_brakes_alone_in_a_team() -> None:
+    states, u_refs, obstacles, others, radii = _team_scene(np.random.default_rng(5), 6)
+    obstacles[1] = np.array([[np.nan, 0.0, 0.2], *obstacles[1]])  # NaN rows
+    obstacles[2] = np.array([[np.inf, 0.0, 0.2], *obstacles[2]])  # inf rows
+    u_refs[3] = [np.inf, 0.0]  # a non-finite nominal input (inside the box once clipped)
+    obstacles[4], others[4], radii[4] = np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0)
+    u_refs[4] = [np.nan, 0.0]  # and one without any row
+    team = FILTER.certify_team(states, u_refs, obstacles, others, radii)
+    for i, got in enumerate(team):
+        alone = FILTER.certify(states[i], u_refs[i], obstacles[i], others[i], radii[i])
+        np.testing.assert_array_equal(got.u, alone.u)
+        assert got.status == alone.status
+        np.testing.assert_array_equal(got.max_violation, alone.max_violation)
+    for i in (1, 2, 3, 4):
+        lower, _ = team[i].bounds
+        assert team[i].status == FilterStatus.INFEASIBLE
+        np.testing.assert_array_equal(team[i].u, [lower[0], 0.0])  # full braking, no turn
+    assert all(np.isfinite(r.u).all() for r in team)
+
+
 def test_a_team_with_the_neural_barrier_is_certified_as_alone_to_rounding() -> None:
     """The network's matrix products round differently for other batch sizes (which is
     why ``Formula`` certifies robot by robot); the certified inputs agree to rounding."""

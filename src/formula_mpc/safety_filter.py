@@ -165,17 +165,13 @@ def project(
     Returns:
         ``(u, status, max_violation)`` with ``u`` always finite and inside the box.
     """
-    # One sum: finite only if every entry is (NaN and inf propagate).
-    if not math.isfinite(_sum(A, axis=None) + _sum(b) + float(u_ref[0]) + float(u_ref[1])):
+    if not (_all_finite(A) and _all_finite(b) and _all_finite(u_ref)):
         return _braking(lower, upper), FilterStatus.INFEASIBLE, float("inf")
     u_box = np.minimum(np.maximum(u_ref, lower), upper)  # np.clip's result, without its wrapper
     if len(b) == 0:
         return u_box, _reference_status(u_box, u_ref), -np.inf
-    scale = np.abs(b)
-    scale += 1.0
-    scale += _sum(np.abs(A), axis=1)
-    scale *= -_ROW_TOL
-    residual = A @ u_box - b
+    scale = _row_scale(A, b)
+    residual = _residual(A, b, u_box[0], u_box[1])
     if _min(residual - scale) >= 0.0:  # every row within its tolerance
         return u_box, _reference_status(u_box, u_ref), float(-_min(residual))
     H = 2.0 * np.diag(weights)
@@ -185,7 +181,7 @@ def project(
     u, _, flag, _ = daqp.solve(H, f, A, bupper, blower)
     u = np.asarray(u, dtype=float)
     if flag in _DAQP_OPTIMAL and math.isfinite(float(u[0]) + float(u[1])):
-        residual = A @ u - b
+        residual = _residual(A, b, u[0], u[1])
         if (
             _min(residual - scale) >= 0.0
             and float(u[0]) >= float(lower[0]) - 1e-9
@@ -199,6 +195,28 @@ def project(
         braking = _braking(lower, upper)
         return braking, FilterStatus.INFEASIBLE, _violation(A, b, braking)
     return u, FilterStatus.INFEASIBLE, _violation(A, b, u)
+
+
+def _all_finite(values: Array) -> bool:
+    return bool(np.isfinite(values).all())
+
+
+def _row_scale(A: Array, b: Array) -> Array:
+    """Each row's accepted residual, ``-1e-7 (1 + |b| + |A|_1)`` (negative), shape ``(m,)``."""
+    scale = np.abs(b)
+    scale += 1.0
+    scale += _sum(np.abs(A), axis=1)
+    scale *= -_ROW_TOL
+    return scale
+
+
+def _residual(A: Array, b: Array, a: Array | float, omega: Array | float) -> Array:
+    """``A u - b`` for ``u = (a, omega)``, written out element-wise (so that one robot's and
+    a team's rows, each with its own robot's input, give the same bits), shape ``(m,)``."""
+    residual = A[:, 0] * a
+    residual += A[:, 1] * omega
+    residual -= b
+    return residual
 
 
 def _braking(lower: Array, upper: Array) -> Array:
@@ -434,20 +452,23 @@ class SafetyFilter:
             )
         else:
             A, b = np.zeros((0, 2)), np.zeros(0)
+        boxes = [input_box(state, self.dynamics.params, self.dt) for state in states]
+        screened = self._screen(u_refs, boxes, A, b, ends - sizes, sizes)
         results = []
-        start = 0
-        for i in range(count):
-            stop = int(ends[i])
-            lower, upper = input_box(states[i], self.dynamics.params, self.dt)
-            u, status, violation = project(
-                u_refs[i],
-                A[start:stop],
-                b[start:stop],
-                lower,
-                upper,
-                self._weights,
-                self.config.slack_weight,
-            )
+        for i, (lower, upper) in enumerate(boxes):
+            start, stop = int(ends[i] - sizes[i]), int(ends[i])
+            answer = screened[i]
+            if answer is None:  # a row binds (or something is not finite): the QP
+                answer = project(
+                    u_refs[i],
+                    A[start:stop],
+                    b[start:stop],
+                    lower,
+                    upper,
+                    self._weights,
+                    self.config.slack_weight,
+                )
+            u, status, violation = answer
             results.append(
                 FilterResult(
                     u=u,
@@ -457,8 +478,57 @@ class SafetyFilter:
                     bounds=(lower, upper),
                 )
             )
-            start = stop
         return results
+
+    @staticmethod
+    def _screen(
+        u_refs: Array,
+        boxes: Sequence[tuple[Array, Array]],
+        A: Array,
+        b: Array,
+        starts: Array,
+        sizes: Array,
+    ) -> list[tuple[Array, FilterStatus, float] | None]:
+        """:func:`project`'s answer for every robot whose rows its boxed nominal input
+        already satisfies (most robots at most steps), for the team at once; ``None`` for
+        the others. The arithmetic of :func:`project`, element by element.
+
+        Args:
+            u_refs: Nominal inputs, shape ``(B, 2)``.
+            boxes: Each robot's input box ``(lower, upper)``.
+            A: All robots' rows, shape ``(P, 2)``, robot by robot.
+            b: Their bounds, shape ``(P,)``.
+            starts: Each robot's first row, shape ``(B,)``.
+            sizes: Its number of rows, shape ``(B,)``.
+        """
+        lower = np.array([box[0] for box in boxes]).reshape(-1, 2)
+        upper = np.array([box[1] for box in boxes]).reshape(-1, 2)
+        u_box = np.minimum(np.maximum(u_refs, lower), upper)
+        finite = np.isfinite(u_refs).all(axis=1).tolist()
+        out: list[tuple[Array, FilterStatus, float] | None] = [None] * len(u_refs)
+        with_rows = np.flatnonzero(sizes)
+        if len(with_rows):
+            owner = np.repeat(np.arange(len(u_refs)), sizes)
+            with np.errstate(invalid="ignore", over="ignore"):  # non-finite rows: project's
+                residual = _residual(A, b, u_box[owner, 0], u_box[owner, 1])
+                margin = residual - _row_scale(A, b)
+            first = starts[with_rows]
+            worst = np.full(len(u_refs), np.nan)  # min margin; NaN: no verdict
+            worst[with_rows] = np.minimum.reduceat(margin, first)
+            # Every margin finite (a row with NaN or inf goes to project for its verdict).
+            bounded = np.zeros(len(u_refs), dtype=bool)
+            bounded[with_rows] = np.maximum.reduceat(np.abs(margin), first) < np.inf
+            lowest = np.zeros(len(u_refs))
+            lowest[with_rows] = np.minimum.reduceat(residual, first)
+            passes = ((worst >= 0.0) & bounded).tolist()
+            for i in with_rows.tolist():
+                if finite[i] and passes[i]:
+                    u = u_box[i]
+                    out[i] = (u, _reference_status(u, u_refs[i]), float(-lowest[i]))
+        for i in np.flatnonzero(sizes == 0).tolist():
+            if finite[i]:
+                out[i] = (u_box[i], _reference_status(u_box[i], u_refs[i]), -np.inf)
+        return out
 
     @functools.cached_property
     def _weights(self) -> Array:
