@@ -405,31 +405,36 @@ def _solve_batch(
         trial_states, trial_sums = rollout_sums(team.x0[idx], trial, dt)
         t_effort, t_slack_cost, t_slack = team.costs(idx, trial, trial_states)
         trial_cost = _merit(t_effort, t_slack_cost)
-        threshold = cost[idx] + 1e-12 * (1.0 + np.abs(cost[idx]))
-        alpha = np.ones(len(moving))
-        halvings = np.zeros(len(moving), dtype=np.intp)
-        while options.line_search:
-            redo = np.flatnonzero((trial_cost > threshold) & (halvings < options.max_backtracks))
-            if not len(redo):
-                break
-            alpha[redo] *= 0.5
-            halvings[redo] += 1
-            again = alpha[redo, None, None] * step[redo]
-            again += inputs[idx[redo]]
-            _clip(again, team.u_box, again)
-            sub = idx[redo]
-            again_states, again_sums = rollout_sums(team.x0[sub], again, dt)
-            a_effort, a_slack_cost, a_slack = team.costs(sub, again, again_states)
-            trial[redo], trial_states[redo], trial_sums[redo] = again, again_states, again_sums
-            t_effort[redo], t_slack_cost[redo], t_slack[redo] = a_effort, a_slack_cost, a_slack
-            trial_cost[redo] = _merit(a_effort, a_slack_cost)
+        current = cost[idx]
+        threshold = current + 1e-12 * (1.0 + np.abs(current))
+        # The per-robot decisions in Python floats (the same values as the arrays').
+        before, after, limits = current.tolist(), trial_cost.tolist(), threshold.tolist()
+        scales, halved = [1.0] * len(moving), [0] * len(moving)  # step fractions, halvings
+        if options.line_search and any(a > t for a, t in zip(after, limits, strict=True)):
+            alpha = np.ones(len(moving))
+            halvings = np.zeros(len(moving), dtype=np.intp)
+            while True:
+                redo = np.flatnonzero(
+                    (trial_cost > threshold) & (halvings < options.max_backtracks)
+                )
+                if not len(redo):
+                    break
+                alpha[redo] *= 0.5
+                halvings[redo] += 1
+                again = alpha[redo, None, None] * step[redo]
+                again += inputs[idx[redo]]
+                _clip(again, team.u_box, again)
+                sub = idx[redo]
+                again_states, again_sums = rollout_sums(team.x0[sub], again, dt)
+                a_effort, a_slack_cost, a_slack = team.costs(sub, again, again_states)
+                trial[redo], trial_states[redo], trial_sums[redo] = again, again_states, again_sums
+                t_effort[redo], t_slack_cost[redo], t_slack[redo] = a_effort, a_slack_cost, a_slack
+                trial_cost[redo] = _merit(a_effort, a_slack_cost)
+            after, scales, halved = trial_cost.tolist(), alpha.tolist(), halvings.tolist()
 
         still: list[int] = []
         moved: list[int] = []  # rows of the accepted steps in the trial arrays
-        # The per-robot decisions in Python floats (the same values as the arrays').
         largest = _max(np.abs(step).reshape(len(moving), -1), axis=1).tolist()
-        before, after = cost[idx].tolist(), trial_cost.tolist()
-        limits, scales, halved = threshold.tolist(), alpha.tolist(), halvings.tolist()
         for k, r in enumerate(moving):
             if options.line_search:
                 backtracks[r] += halved[k]
