@@ -312,6 +312,48 @@ def perceived_circles(
     return circles, velocity, share
 
 
+def _per_robot(radius: Array | float, count: int) -> Array:
+    """``radius`` as ``count`` radii (an array of them, or one for all)."""
+    radius = np.asarray(radius, dtype=float)
+    return radius if radius.shape == (count,) else np.broadcast_to(radius, count)
+
+
+def _team_circles(
+    obstacles: Sequence[Array], others: Sequence[Array], others_radius: Sequence[Array]
+) -> tuple[Array, Array, Array, Array]:
+    """:func:`perceived_circles` of every robot of a team, concatenated robot by robot.
+
+    Returns:
+        ``(circles, velocity, share, sizes)``: the robots' circles, velocities and shares
+        one after the other (shapes ``(P, 3)``, ``(P, 2)``, ``(P,)``) and each robot's
+        number of circles, shape ``(B,)``.
+    """
+    seen = [np.asarray(o, dtype=float).reshape(-1, 3) for o in obstacles]
+    heard = [np.asarray(o, dtype=float).reshape(-1, 4) for o in others]
+    counts = np.array([[len(o), len(q)] for o, q in zip(seen, heard, strict=True)], dtype=np.intp)
+    counts = counts.reshape(-1, 2)
+    sizes = counts.sum(axis=1)
+    total = int(sizes.sum())
+    circles, velocity, share = np.empty((total, 3)), np.zeros((total, 2)), np.ones(total)
+    if total:
+        # Each robot's rows: its obstacles, then the robots it perceives.
+        robot_rows = np.repeat(np.tile([False, True], len(counts)), counts.reshape(-1))
+        circles[~robot_rows] = np.concatenate(seen)
+        if robot_rows.any():
+            states = np.concatenate(heard)
+            circles[robot_rows, :2] = states[:, :2]
+            circles[robot_rows, 2] = np.concatenate(
+                [_per_robot(r, len(q)) for r, q in zip(others_radius, heard, strict=True)]
+            )
+            moving = np.empty((len(states), 2))
+            np.cos(states[:, 2], out=moving[:, 0])
+            np.sin(states[:, 2], out=moving[:, 1])
+            moving *= states[:, 3:4]
+            velocity[robot_rows] = moving
+            share[robot_rows] = NEIGHBOUR_SHARE
+    return circles, velocity, share, sizes
+
+
 @dataclass(frozen=True)
 class SafetyFilter:
     """Certifies one robot's input against the circles it perceives.
@@ -425,15 +467,9 @@ class SafetyFilter:
                 f"inputs, {len(obstacles)} obstacle sets, {len(others)} neighbour sets, "
                 f"{len(others_radius)} radius sets"
             )
-        perceived = [
-            perceived_circles(*seen) for seen in zip(obstacles, others, others_radius, strict=True)
-        ]
-        sizes = np.array([len(circles) for circles, _, _ in perceived], dtype=np.intp)
+        circles, other_velocity, share, sizes = _team_circles(obstacles, others, others_radius)
         ends = np.cumsum(sizes)
         if count and ends[-1]:
-            circles, other_velocity, share = (
-                np.concatenate(part) for part in zip(*perceived, strict=True)
-            )
             owner = np.repeat(np.arange(count), sizes)
             values = self.barrier.evaluate(states[owner, :2], circles)
             # Each robot's cosine and sine as cbf_rows takes them (math, not numpy).
