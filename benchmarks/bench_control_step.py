@@ -3,7 +3,7 @@
 Run on demand (not a test)::
 
     python benchmarks/bench_control_step.py                # paper-8, every 5th step
-    python benchmarks/bench_control_step.py --every 1 --repeats 5
+    python benchmarks/bench_control_step.py --every 1 --rounds 9
 
 A control step is what every robot computes between two simulator steps: its nominal
 trajectory from the plans its sources broadcast (``mpc_clf.horizon_reference``), its
@@ -22,7 +22,7 @@ same inputs:
 * ``MPC-CLF fast + filter, one by one``: the same, every robot's ``act`` in turn;
 * ``MPC-CLF reference + filter``: the same step with the CasADi + IPOPT reference solver
   (``mpc.solver = "reference"``), started from the recorded plan (primal only: the
-  recorded warm start carries no IPOPT multipliers), timed once per step (needs CasADi);
+  recorded warm start carries no IPOPT multipliers; needs CasADi);
 * ``CLF+CBF-QP``: the ``clf-cbf-qp`` baseline's step on the same observations;
 * for the break-down: the fast step without the filter (nominal trajectories and MPC
   only), and with the pure real-time iteration (``transient_iterations = 0``: one SQP
@@ -32,10 +32,18 @@ same inputs:
   loop of the same scenario (so on other observations than the rows above), as a team
   step and one by one.
 
-Variants are interleaved step by step (each step timed ``--repeats`` times, median kept)
-so that all of them see the same machine load. Times are per whole step (all robots), as
-wall-clock and as process CPU time; on a shared machine the CPU time is the better
-estimate of the unloaded wall-clock time.
+Variants are interleaved step by step, so that all of them see the same machine load,
+and the whole replay is repeated ``--rounds`` times. Times are
+per whole step (all robots), as wall-clock and as process CPU time. These 2-core machines
+are shared with other jobs whose load slows every variant by up to 1.5x for seconds to
+minutes, so each step is reported two ways:
+
+* ``best``: its fastest round, the usual estimate of what the code costs on an unloaded
+  machine (the rounds lie seconds apart, so they fall into different load phases); the
+  target is judged on the median over steps of this CPU time;
+* ``typical``: its median round, what this run saw.
+
+The CLF+CBF-QP row, whose code is the simplest, shows how loaded the machine was.
 """
 
 from __future__ import annotations
@@ -182,15 +190,11 @@ def clf_cbf_qp_step(controller: Any, specs: list[Any]) -> Step:
     return run
 
 
-def timed(step: Step, recorded: list[tuple[Observation, Any]], repeats: int) -> tuple[float, float]:
-    """Median wall-clock and CPU time of ``repeats`` replays of one step [s]."""
-    walls, cpus = [], []
-    for _ in range(repeats):
-        wall, cpu = time.perf_counter(), time.process_time()
-        step(recorded)
-        cpus.append(time.process_time() - cpu)
-        walls.append(time.perf_counter() - wall)
-    return float(np.median(walls)), float(np.median(cpus))
+def timed(step: Step, recorded: list[tuple[Observation, Any]]) -> tuple[float, float]:
+    """Wall-clock and CPU time of one replay of one step [s]."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    step(recorded)
+    return time.perf_counter() - wall, time.process_time() - cpu
 
 
 def main() -> None:
@@ -198,7 +202,7 @@ def main() -> None:
     parser.add_argument("--scenario", default="paper-8")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--every", type=int, default=5, help="replay every k-th recorded step")
-    parser.add_argument("--repeats", type=int, default=3, help="timed replays per step")
+    parser.add_argument("--rounds", type=int, default=5, help="timed replays of every step")
     parser.add_argument("--no-reference", action="store_true", help="skip the IPOPT variant")
     args = parser.parse_args()
 
@@ -213,7 +217,7 @@ def main() -> None:
     print(
         f"recorded {trajectory.n_steps} closed-loop steps of {scenario.name} (seed {args.seed}, "
         f"{scenario.n_robots} robots) in {time.perf_counter() - started:.1f} s; replaying "
-        f"{len(recorded)} steps x {args.repeats}"
+        f"{len(recorded)} steps x {args.rounds} rounds"
     )
 
     rti = filtered(scenario, {"mpc": {"transient_iterations": 0}})
@@ -249,38 +253,48 @@ def main() -> None:
     for step in variants.values():  # warm-up: first calls compile and allocate
         for recorded_step in recorded[:3]:
             step(recorded_step)
-    times: dict[str, list[tuple[float, float]]] = {name: [] for name in [*variants, *own]}
-    for k, recorded_step in enumerate(recorded):
-        for name, step in variants.items():
-            repeats = 1 if "reference" in name else args.repeats  # IPOPT: ~100x slower
-            times[name].append(timed(step, recorded_step, repeats))
-        for name, (step, steps) in own.items():
-            if k < len(steps):
-                times[name].append(timed(step, steps[k], args.repeats))
+    # times[name][k]: the (wall, cpu) of every round of step k.
+    times: dict[str, list[list[tuple[float, float]]]] = {name: [] for name in [*variants, *own]}
+    for round_ in range(args.rounds):
+        for k, recorded_step in enumerate(recorded):
+            for name, step in variants.items():
+                if not round_:
+                    times[name].append([])
+                times[name][k].append(timed(step, recorded_step))
+            for name, (step, steps) in own.items():
+                if k < len(steps):
+                    if not round_:
+                        times[name].append([])
+                    times[name][k].append(timed(step, steps[k]))
+        print(f"round {round_ + 1} of {args.rounds} done", flush=True)
 
-    fast_wall = np.median([w for w, _ in times[TARGET]])
-    fast_cpu = np.median([c for _, c in times[TARGET]])
+    def per_step(name: str, column: int, pick: Callable[..., Any]) -> np.ndarray:
+        return np.array([pick([t[column] for t in rounds]) for rounds in times[name]]) * 1e3
+
+    target_best = float(np.median(per_step(TARGET, 1, min)))
+    target_typical = float(np.median(per_step(TARGET, 1, np.median)))
     print(
-        f"\nwhole control step, {scenario.n_robots} robots (ms; ratio = variant / fast, "
-        f"median over steps)"
+        f"\nwhole control step, {scenario.n_robots} robots (ms, median over steps; best: each "
+        f"step's fastest of {args.rounds} rounds, typical: its median round; ratio: best cpu "
+        f"/ the fast step's)"
     )
     print(
-        f"{'variant':<36}{'wall med':>10}{'wall p95':>10}{'cpu med':>10}{'cpu p95':>10}"
-        f"{'ratio wall':>12}{'ratio cpu':>11}"
+        f"{'variant':<36}{'cpu best':>10}{'best p95':>10}{'cpu typ':>10}{'typ p95':>10}"
+        f"{'wall typ':>10}{'ratio':>8}"
     )
-    for name, rows in times.items():
-        wall = np.array([w for w, _ in rows]) * 1e3
-        cpu = np.array([c for _, c in rows]) * 1e3
+    for name in times:
+        best = per_step(name, 1, min)
+        typical = per_step(name, 1, np.median)
+        wall = per_step(name, 0, np.median)
         print(
-            f"{name:<36}{np.median(wall):>10.2f}{np.percentile(wall, 95):>10.2f}"
-            f"{np.median(cpu):>10.2f}{np.percentile(cpu, 95):>10.2f}"
-            f"{np.median(wall) / (fast_wall * 1e3):>12.2f}"
-            f"{np.median(cpu) / (fast_cpu * 1e3):>11.2f}"
+            f"{name:<36}{np.median(best):>10.2f}{np.percentile(best, 95):>10.2f}"
+            f"{np.median(typical):>10.2f}{np.percentile(typical, 95):>10.2f}"
+            f"{np.median(wall):>10.2f}{np.median(best) / target_best:>8.2f}"
         )
-    verdict = "meets" if min(fast_wall, fast_cpu) * 1e3 <= TARGET_MS else "misses"
+    verdict = "meets" if target_best <= TARGET_MS else "misses"
     print(
-        f"\ntarget: fast step median <= {TARGET_MS} ms: {verdict} it "
-        f"(wall {fast_wall * 1e3:.2f} ms, cpu {fast_cpu * 1e3:.2f} ms)"
+        f"\ntarget: fast step median <= {TARGET_MS} ms: {verdict} it (cpu best "
+        f"{target_best:.2f} ms; typical in this run {target_typical:.2f} ms)"
     )
 
 
