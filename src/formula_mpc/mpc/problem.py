@@ -265,17 +265,14 @@ class Evaluation:
     @property
     def slack_total(self) -> float:
         """Sum of all slacks."""
-        return float(_sum(self.clf_slack, axis=None) + _sum(self.cbf_slack, axis=None))
+        cbf = _sum(self.cbf_slack, axis=None) if self.cbf_slack.size else 0.0  # 0.0: an empty sum
+        return float(_sum(self.clf_slack, axis=None) + cbf)
 
     @property
     def slack_max(self) -> float:
         """Largest slack."""
-        return float(
-            max(
-                _max(self.clf_slack, axis=None, initial=0.0),
-                _max(self.cbf_slack, axis=None, initial=0.0),
-            )
-        )
+        cbf = _max(self.cbf_slack, axis=None, initial=0.0) if self.cbf_slack.size else 0.0
+        return float(max(_max(self.clf_slack, axis=None, initial=0.0), cbf))
 
 
 def clf_excess(problem: HorizonProblem, states: Array) -> Array:
