@@ -33,10 +33,10 @@ same inputs:
   step and one by one.
 
 Variants are interleaved step by step, so that all of them see the same machine load,
-and the whole replay is repeated ``--rounds`` times. Times are
-per whole step (all robots), as wall-clock and as process CPU time. These 2-core machines
-are shared with other jobs whose load slows every variant by up to 1.5x for seconds to
-minutes, so each step is reported two ways:
+and the whole replay is repeated ``--rounds`` times (IPOPT's too, so that its ratio is
+best against best). Times are per whole step (all robots), as wall-clock and as process
+CPU time. These 2-core machines are shared with other jobs whose load slows every variant
+by up to 1.5x for seconds to minutes, so each step is reported two ways:
 
 * ``best``: its fastest round, the usual estimate of what the code costs on an unloaded
   machine (the rounds lie seconds apart, so they fall into different load phases); the
@@ -205,6 +205,8 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=5, help="timed replays of every step")
     parser.add_argument("--no-reference", action="store_true", help="skip the IPOPT variant")
     args = parser.parse_args()
+    if args.rounds < 1:
+        parser.error("--rounds must be at least 1")
 
     print(machine())
     scenario = load_scenario(args.scenario, seed=args.seed)

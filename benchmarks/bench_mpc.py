@@ -367,6 +367,8 @@ def main() -> None:
         help="closed loop again with MPCConfig.formula()'s error weights (heading 0.1)",
     )
     args = parser.parse_args()
+    if args.rounds < 1:
+        parser.error("--rounds must be at least 1")
 
     print(machine_line())
     started = time.perf_counter()

@@ -183,6 +183,21 @@ def test_team_matches_one_by_one_for_every_iteration_setting(change: dict, monke
         _assert_same(solution, solve_sqp(problem, warm, options))
 
 
+def test_warm_starts_without_multipliers_or_duals_batch_as_alone(monkeypatch) -> None:
+    """Warm starts whose multipliers or QP duals are missing or of another length start
+    those robots with none, as a solve alone does."""
+    cfg, problems, warms = _warm_problems(5, seed=8)
+    assert all(w.multipliers is not None and w.qp_duals is not None for w in warms)
+    warms[1] = replace(warms[1], multipliers=None)
+    warms[2] = replace(warms[2], qp_duals=warms[2].qp_duals[:-3])
+    options = make_solver(cfg).options
+    batched = _spy_batches(monkeypatch)
+    solved = solve_sqp_team(problems, warms, options)
+    assert batched == [5]
+    for problem, warm, solution in zip(problems, warms, solved, strict=True):
+        _assert_same(solution, solve_sqp(problem, warm, options))
+
+
 def test_a_robot_whose_qp_fails_drops_out_of_the_batch_as_alone(monkeypatch) -> None:
     """QPs fail by a rule on their data, so the same QPs fail in the batch and alone:
     at the first iteration (the fallback plan) or later (the last good iterate)."""

@@ -231,6 +231,33 @@ def test_a_robot_with_non_finite_data_brakes_alone_in_a_team() -> None:
     assert all(np.isfinite(r.u).all() for r in team)
 
 
+def test_a_team_takes_neighbour_radii_in_any_shape_certify_does() -> None:
+    states, u_refs, obstacles, others, radii = _team_scene(np.random.default_rng(6), 5)
+    radii = [0.1 if k % 2 else np.full((1, len(r)), 0.1) for k, r in enumerate(radii)]
+    team = FILTER.certify_team(states, u_refs, obstacles, others, radii)
+    for i, got in enumerate(team):
+        alone = FILTER.certify(states[i], u_refs[i], obstacles[i], others[i], radii[i])
+        np.testing.assert_array_equal(got.u, alone.u)
+        assert got.status == alone.status and got.n_rows == alone.n_rows
+
+
+def test_reported_violation_is_the_least_row_margin_of_the_answer() -> None:
+    """``max_violation`` is ``-min(A u - b)`` of the returned input (negative: every row
+    holds with that much to spare), whether the QP ran or the boxed input passed."""
+    rng = np.random.default_rng(7)
+    lower, upper = np.array([-1.0, -2.0]), np.array([1.0, 2.0])
+    seen = set()
+    for _ in range(200):
+        A = rng.normal(size=(4, 2))
+        b = rng.normal(scale=0.3, size=4) - 0.5
+        u, status, violation = project(
+            rng.normal(size=2), A, b, lower, upper, np.array([1.0, 0.5]), 1e4
+        )
+        seen.add(status)
+        np.testing.assert_allclose(violation, -np.min(A @ u - b), rtol=1e-12, atol=1e-15)
+    assert {FilterStatus.INACTIVE, FilterStatus.ACTIVE} <= seen
+
+
 def test_a_team_with_the_neural_barrier_is_certified_as_alone_to_rounding() -> None:
     """The network's matrix products round differently for other batch sizes (which is
     why ``Formula`` certifies robot by robot); the certified inputs agree to rounding."""

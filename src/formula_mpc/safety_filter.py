@@ -294,6 +294,9 @@ def perceived_circles(
         ``(circles, velocity, share)`` of shapes ``(m + q, 3)``, ``(m + q, 2)`` [m/s]
         (zero for obstacles) and ``(m + q,)`` (1 for obstacles, :data:`NEIGHBOUR_SHARE`
         for robots).
+
+    ``_team_circles`` builds the same arrays for a whole team in one pass; the two must
+    stay in step (``tests/test_safety_filter.py`` compares a team with its robots alone).
     """
     obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
     others = np.asarray(others, dtype=float).reshape(-1, 4)
@@ -313,9 +316,10 @@ def perceived_circles(
 
 
 def _per_robot(radius: Array | float, count: int) -> Array:
-    """``radius`` as ``count`` radii (an array of them, or one for all)."""
+    """``radius`` as ``count`` radii (``count`` of them in any shape, or one for all), as
+    ``perceived_circles`` assigns them."""
     radius = np.asarray(radius, dtype=float)
-    return radius if radius.shape == (count,) else np.broadcast_to(radius, count)
+    return radius.reshape(-1) if radius.size == count else np.broadcast_to(radius, count)
 
 
 def _team_circles(

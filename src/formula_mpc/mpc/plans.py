@@ -108,8 +108,9 @@ def frame_headings(frame_heading: float | Array, frame_plan: Array | None, steps
         frame_heading: The leader's heading now, relayed through the graph [rad]; an
             array ``(...,)`` for a batch of robots.
         frame_plan: The leader's planned headings broadcast at the previous step, shape
-            ``(..., H + 1)``, or ``None``. In a batch, a row holding NaN or inf is
-            ignored on its own.
+            ``(..., H + 1)`` with the batch dimensions of ``frame_heading``, or ``None``
+            (a plan of any other shape is ignored). A row holding NaN or inf is ignored
+            on its own.
         steps: Horizon ``H``.
 
     Returns:

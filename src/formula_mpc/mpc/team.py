@@ -65,7 +65,7 @@ def _position_sensitivities(
     if rows is None:
         position_sensitivities(sums, n, dt, out[:, :, :2])
     else:
-        grad = np.empty((len(rows), n + 1, 2, n, 2))
+        grad = np.empty((sums.shape[0], n + 1, 2, n, 2))
         position_sensitivities(sums, n, dt, grad)
         out[rows, :, :2] = grad
 
@@ -179,8 +179,9 @@ class _Team:
 def _clip(inputs: Array, box: Array, out: Array) -> None:
     """``np.minimum(np.maximum(inputs, u_lower), u_upper)`` into ``out`` (may be ``inputs``),
     with ``box = _Team.u_box``; ``inputs`` and ``out`` of shape ``(b, H, 2)``, contiguous."""
-    flat = out.view()
-    flat.shape = (len(out), -1)  # raises rather than copy: the result must land in out
+    if not out.flags.c_contiguous:  # a reshape would copy, and the result not land in out
+        raise ValueError("_clip needs a contiguous out")
+    flat = out.reshape(len(out), -1)
     np.maximum(inputs.reshape(len(inputs), -1), box[0], out=flat)
     np.minimum(flat, box[1], out=flat)
 
@@ -189,7 +190,7 @@ def _stacked(vectors: Sequence[Array | None], length: int) -> Array:
     """The vectors as rows of a ``(b, length)`` array; one that is ``None`` or of another
     length gives a row of zeros."""
     if all(v is not None and len(v) == length for v in vectors):
-        return np.array(vectors)
+        return np.array(vectors, dtype=float)
     out = np.zeros((len(vectors), length))
     for row, v in zip(out, vectors, strict=True):
         if v is not None and len(v) == length:
@@ -313,7 +314,7 @@ def _solve_batch(
     size = len(layout.sense)
     soft = (layout.soft_rho, layout.soft_linear)
     inputs = np.empty((b, n, 2))
-    guesses = np.array([warm.inputs for warm in warms])  # type: ignore[union-attr]
+    guesses = np.array([warm.inputs for warm in warms], dtype=float)  # type: ignore[union-attr]
     # The warm starts' multipliers and active sets (zero: none), then the QPs'.
     mult = _stacked([warm.multipliers for warm in warms], n)  # type: ignore[union-attr]
     duals = _stacked([warm.qp_duals for warm in warms], size)  # type: ignore[union-attr]
@@ -405,10 +406,10 @@ def _solve_batch(
         trial_states, trial_sums = rollout_sums(team.x0[idx], trial, dt)
         t_effort, t_slack_cost, t_slack = team.costs(idx, trial, trial_states)
         trial_cost = _merit(t_effort, t_slack_cost)
-        current = cost[idx]
-        threshold = current + 1e-12 * (1.0 + np.abs(current))
+        merit = cost[idx]  # the iterates' merits
+        threshold = merit + 1e-12 * (1.0 + np.abs(merit))
         # The per-robot decisions in Python floats (the same values as the arrays').
-        before, after, limits = current.tolist(), trial_cost.tolist(), threshold.tolist()
+        before, after, limits = merit.tolist(), trial_cost.tolist(), threshold.tolist()
         scales, halved = [1.0] * len(moving), [0] * len(moving)  # step fractions, halvings
         if options.line_search and any(a > t for a, t in zip(after, limits, strict=True)):
             alpha = np.ones(len(moving))
