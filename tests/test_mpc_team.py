@@ -98,6 +98,26 @@ def _assert_same(a, b) -> None:
         np.testing.assert_array_equal(x, y)
 
 
+def test_solve_clf_team_gives_each_robots_solve_clf(monkeypatch) -> None:
+    from formula_mpc.mpc import solve_clf, solve_clf_team
+
+    rng = np.random.default_rng(13)
+    cfg, solver, n = MPCConfig(), make_solver(MPCConfig()), MPCConfig().horizon_steps
+    states = np.column_stack(
+        [rng.uniform(-1, 1, (4, 2)), rng.uniform(-np.pi, np.pi, 4), rng.uniform(0, 0.4, 4)]
+    )
+    x_hats = [np.zeros((n + 1, 4)) for _ in range(4)]
+    for x_hat in x_hats:
+        x_hat[:, 0], x_hat[:, 3] = 0.3 * DT * np.arange(n + 1), 0.3
+    cold = solve_clf_team(solver, states, x_hats, ROBOT, cfg, DT, [None] * 4)
+    warms = [None, *(s.warm_start for s in cold[1:])]  # one cold start in the team
+    batched = _spy_batches(monkeypatch)
+    team = solve_clf_team(solver, states, x_hats, ROBOT, cfg, DT, warms)
+    assert batched == [3]
+    for state, x_hat, warm, got in zip(states, x_hats, warms, team, strict=True):
+        _assert_same(got, solve_clf(solver, state, x_hat, ROBOT, cfg, DT, warm))
+
+
 def test_a_mixed_team_solves_what_it_cannot_batch_one_by_one(monkeypatch) -> None:
     cfg, problems, warms = _warm_problems(5)
     options = make_solver(cfg).options

@@ -58,9 +58,8 @@ from formula_mpc.mpc import (
     MPCSolution,
     WarmStart,
     clf_problem,
-    clf_problems,
     make_solver,
-    solve_all,
+    solve_clf_team,
 )
 from formula_mpc.safety_filter import SafetyFilter
 
@@ -105,8 +104,8 @@ class Formula:
         self, observations: Sequence[Observation], states: Sequence[FormulaState]
     ) -> list[tuple[Array, FormulaState, StepInfo]]:
         """:meth:`act` for every robot of a team, the nominal trajectories, problems and
-        MPCs in batches (the same answers: ``horizon_references``, ``clf_problems``,
-        :func:`formula_mpc.mpc.solve_all`)."""
+        MPCs in batches (the same answers: ``horizon_references``,
+        :func:`formula_mpc.mpc.solve_clf_team`)."""
         dt = self.sim.dt
         x_hats = horizon_references(
             [s.spec for s in states], observations, self.mpc.horizon_steps, dt, self.leader
@@ -115,15 +114,15 @@ class Formula:
             self._perturbed(o, s, x_hat)
             for o, s, x_hat in zip(observations, states, x_hats, strict=True)
         ]
-        problems = clf_problems(
+        solutions = solve_clf_team(
+            self.solver,
             np.array([o.state for o in observations]),
             x_refs,
             self.robot,
             self.mpc,
             dt,
-            [None if s.warm is None else s.warm.inputs for s in states],
+            [s.warm for s in states],
         )
-        solutions = solve_all(self.solver, problems, [s.warm for s in states])
         return [
             self._finish(o, s, x_hat, sol)
             for o, s, x_hat, sol in zip(observations, states, x_hats, solutions, strict=True)

@@ -43,12 +43,11 @@ from formula_mpc.mpc import (
     MPCSolution,
     WarmStart,
     clf_problem,
-    clf_problems,
     frame_headings,
     make_solver,
     nominal_trajectory,
     shift_plan,
-    solve_all,
+    solve_clf_team,
     source_trajectories,
 )
 from formula_mpc.mpc.solution import saturate
@@ -206,20 +205,20 @@ class MpcClf:
     ) -> list[tuple[Array, MpcState, StepInfo]]:
         """:meth:`act` for every robot of a team, the nominal trajectories, problems and
         MPCs in batches (the same answers: :func:`horizon_references`,
-        ``clf_problems``, :func:`formula_mpc.mpc.solve_all`)."""
+        :func:`formula_mpc.mpc.solve_clf_team`)."""
         dt = self.sim.dt
         references = horizon_references(
             [s.spec for s in states], observations, self.mpc.horizon_steps, dt, self.leader
         )
-        problems = clf_problems(
+        solutions = solve_clf_team(
+            self.solver,
             np.array([o.state for o in observations]),
             references,
             self.robot,
             self.mpc,
             dt,
-            [_warm_inputs(s) for s in states],
+            [s.warm for s in states],
         )
-        solutions = solve_all(self.solver, problems, [s.warm for s in states])
         return [
             self._finish(o, s, sol)
             for o, s, sol in zip(observations, states, solutions, strict=True)
@@ -228,7 +227,8 @@ class MpcClf:
     def _problem(self, obs: Observation, state: MpcState) -> HorizonProblem:
         dt = self.sim.dt
         x_hat = horizon_reference(state.spec, obs, self.mpc.horizon_steps, dt, self.leader)
-        return clf_problem(obs.state, x_hat, self.robot, self.mpc, dt, _warm_inputs(state))
+        warm = None if state.warm is None else state.warm.inputs
+        return clf_problem(obs.state, x_hat, self.robot, self.mpc, dt, warm)
 
     def _finish(
         self, obs: Observation, state: MpcState, sol: MPCSolution
@@ -240,11 +240,6 @@ class MpcClf:
     def parameters(self) -> dict[str, Any]:
         """Every parameter of the method, for ``scenario.yaml``."""
         return {"mpc": config_to_dict(self.mpc), "leader": config_to_dict(self.leader)}
-
-
-def _warm_inputs(state: MpcState) -> Array | None:
-    """The warm start's inputs, ``(H, 2)``, or ``None`` before the first solve."""
-    return None if state.warm is None else state.warm.inputs
 
 
 def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> MpcClf:

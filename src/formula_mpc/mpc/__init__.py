@@ -138,6 +138,35 @@ def solve_clf(
     return solver.solve(problem, warm)
 
 
+def solve_clf_team(
+    solver: HorizonSolver,
+    states: Array,
+    x_hats: Sequence[Array],
+    robot: RobotParams,
+    cfg: MPCConfig,
+    dt: float,
+    warms: Sequence[WarmStart | None],
+) -> list[MPCSolution]:
+    """:func:`solve_clf` for every robot of a team, the same answers: the problems built in
+    a few batched calls (:func:`clf_problems`) and solved in one batch where the solver
+    can (:func:`solve_all`).
+
+    Args:
+        solver: From :func:`make_solver`.
+        states: The robots' states, shape ``(B, 4)``.
+        x_hats: Each robot's nominal states, shape ``(H + 1, 4)``.
+        robot: Limits (the team's).
+        cfg: MPC-CLF configuration.
+        dt: Control step [s].
+        warms: Each robot's previous ``warm_start``, or ``None``.
+
+    Returns:
+        One :class:`MPCSolution` per robot, in order.
+    """
+    inputs = [None if warm is None else warm.inputs for warm in warms]
+    return solve_all(solver, clf_problems(states, x_hats, robot, cfg, dt, inputs), warms)
+
+
 def solve_cbf(
     solver: HorizonSolver,
     x0: Array,
@@ -198,6 +227,7 @@ __all__ = [
     "solve_all",
     "solve_cbf",
     "solve_clf",
+    "solve_clf_team",
     "solve_sqp",
     "solve_sqp_team",
     "source_trajectories",

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import functools
 import math
+import operator
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -111,6 +112,8 @@ _SHAPED_FIELDS = (
     "input_weights",
     "tracking_weights",
 )
+_shaped_fields = operator.attrgetter(*_SHAPED_FIELDS)
+"""The values of ``_SHAPED_FIELDS`` of a problem, in that order."""
 
 
 @dataclass(frozen=True)
@@ -147,18 +150,11 @@ class HorizonProblem:
 
     def __post_init__(self) -> None:
         n = len(self.v_lower)
+        shaped = _shaped_fields(self)
         try:  # the fields are arrays: their shapes without a call per field
-            got = (
-                self.x0.shape,
-                self.x_ref.shape,
-                self.u_lower.shape,
-                self.u_upper.shape,
-                self.v_upper.shape,
-                self.input_weights.shape,
-                self.tracking_weights.shape,
-            )
+            got = tuple([value.shape for value in shaped])
         except AttributeError:  # lists or tuples: np.shape
-            got = tuple(np.shape(getattr(self, name)) for name in _SHAPED_FIELDS)
+            got = tuple(np.shape(value) for value in shaped)
         if got != ((4,), (n + 1, 4), (2,), (2,), (n,), (2,), (n, 4)):
             expected = {
                 "x0": (4,),

@@ -121,14 +121,19 @@ def _workspace(size: tuple[int, int, bool], tolerance: float) -> tuple[_Workspac
 
 
 def warm_sense(sense: Array, duals: Array | None) -> Array:
-    """daqp's sense flags with a warm-start active set: a copy of ``sense`` with the
-    constraints whose multiplier in ``duals`` exceeds ``1e-12`` marked active (at the
-    upper bound), and those below ``-1e-12`` active at the lower bound (what daqp's
-    ``dual_start`` does). ``duals`` of another length than ``sense`` are ignored."""
-    out = sense.copy()
-    if duals is not None and len(duals) == len(sense):
-        out[duals > _DUAL_START] |= _ACTIVE
-        out[duals < -_DUAL_START] |= _ACTIVE | _LOWER
+    """daqp's sense flags with a warm-start active set: ``sense`` with the constraints
+    whose multiplier in ``duals`` exceeds ``1e-12`` marked active (at the upper bound), and
+    those below ``-1e-12`` active at the lower bound (what daqp's ``dual_start`` does).
+
+    ``duals`` may carry leading batch dimensions (one row of flags per robot, shape
+    ``(..., n + r)``); ``duals`` of another length than ``sense`` are ignored. Returns a new
+    array (``sense``, the layout's, stays as it is)."""
+    if duals is None or np.shape(duals)[-1:] != sense.shape:
+        return sense.copy()
+    out = np.empty(np.shape(duals), dtype=sense.dtype)
+    out[...] = sense
+    out[duals > _DUAL_START] |= _ACTIVE
+    out[duals < -_DUAL_START] |= _ACTIVE | _LOWER
     return out
 
 

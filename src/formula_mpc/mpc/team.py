@@ -41,7 +41,7 @@ from formula_mpc.mpc.problem import (
     all_finite,
     bound_violations,
 )
-from formula_mpc.mpc.qp import _ACTIVE, _DUAL_START, _LOWER, solve_dense
+from formula_mpc.mpc.qp import solve_dense, warm_sense
 from formula_mpc.mpc.solution import MPCSolution, SolveStatus, WarmStart, fallback_solution
 from formula_mpc.mpc.sqp import COST_FLOOR, SQPOptions, _layout_of, solve_sqp
 
@@ -366,11 +366,7 @@ def _solve_batch(
                 rows, inputs[rows], states[rows], sens[rows], mult[rows], options.clf_curvature
             )
         finite = np.isfinite(_sum(buffer, 1))  # CondensedQP.is_finite, robot by robot
-        start = duals[rows]  # qp.warm_sense for every robot at once
-        sense = np.empty((len(rows), size), dtype=layout.sense.dtype)
-        sense[:] = layout.sense
-        sense[start > _DUAL_START] |= _ACTIVE
-        sense[start < -_DUAL_START] |= _ACTIVE | _LOWER
+        sense = warm_sense(layout.sense, duals[rows])  # every robot's flags at once
         moving: list[int] = []  # robots with a step, and their steps and multipliers
         steps = np.empty((len(rows), nu))
         lams = np.empty((len(rows), size))
