@@ -2,8 +2,8 @@
 
 Run on demand (not a test)::
 
-    python benchmarks/bench_mpc.py         # solver tables and closed loop, ~7 min
-    python benchmarks/bench_mpc.py --closed-loop-seeds 0 --formula-weight-seeds 0  # ~1 min
+    python benchmarks/bench_mpc.py         # solver tables and closed loop, ~8 min
+    python benchmarks/bench_mpc.py --closed-loop-seeds 0 --formula-weight-seeds 0  # ~1.5 min
 
 Instances. ``paper-4`` (seed 0) is simulated with the ``mpc-clf`` controller (fast solver);
 a thin wrapper around the controller records, at every robot-step, what the solver was
@@ -42,7 +42,9 @@ CBF rows hold by construction with the slacks the plan reports).
 Closed loop (``--closed-loop-seeds``): ``paper-4`` with ``mpc-clf``, fast against
 ``{"mpc": {"solver": "reference"}}``, average formation error per seed and over seeds
 (target: within 2 %); again with the error weights of ``MPCConfig.formula()`` (heading
-0.1, ``--formula-weight-seeds``), which make the start-up NLP multimodal (docs/mpc.md).
+0.1, ``--formula-weight-seeds``), which make the start-up NLP multimodal (docs/mpc.md),
+and with those weights and cold restarts (``MPCConfig.restart_cost``, ``RESTART_COST``),
+which let the fast solver leave the start-up's worse local minima.
 """
 
 from __future__ import annotations
@@ -77,6 +79,9 @@ TARGET_SPEED_UP = 6.0
 TARGET_GAP = 1e-3
 TARGET_VIOLATION = 1e-6
 TARGET_CLOSED_LOOP = 0.02
+RESTART_COST = 1e-3
+"""The cold-restart threshold of the last closed loop: far above the costs of the cruise
+(median about 5e-8 on paper-4), below those of the start-up and the arrival."""
 
 
 @dataclass(frozen=True)
@@ -300,11 +305,14 @@ def verdict(results: Results, name: str = "fast (default)") -> str:
             max(r["violation"]) <= TARGET_VIOLATION,
         ),
     ]
+    load = np.median(typical(ref["cpu"])) / np.median(best(ref["cpu"]))
     return (
         "targets ("
         + name
         + "): "
         + "; ".join(f"{text} {'ok' if ok else 'MISSED'}" for text, ok in checks)
+        + f"\nmachine load: the reference's typical round took {load:.2f}x its best (about "
+        "1.05 on a quiet machine; well above, some rounds ran on a loaded machine)"
     )
 
 
@@ -358,7 +366,7 @@ def main() -> None:
     parser.add_argument("--windows", type=int, default=6, help="windows of consecutive steps")
     parser.add_argument("--window-steps", type=int, default=10, help="steps per window")
     parser.add_argument("--cbf-windows", type=int, default=4)
-    parser.add_argument("--rounds", type=int, default=3, help="timed passes over the instances")
+    parser.add_argument("--rounds", type=int, default=5, help="timed passes over the instances")
     parser.add_argument("--closed-loop-seeds", type=int, default=10)
     parser.add_argument(
         "--formula-weight-seeds",
@@ -422,6 +430,9 @@ def main() -> None:
     if args.formula_weight_seeds:
         weights = {"error_weights": list(MPCConfig.formula().error_weights)}
         print(closed_loop(args.formula_weight_seeds, weights, "with MPCConfig.formula()'s V"))
+        restarts = {**weights, "restart_cost": RESTART_COST}
+        label = f"with that V and restart_cost {RESTART_COST:g}"
+        print(closed_loop(args.formula_weight_seeds, restarts, label))
     print(f"\n(total {time.perf_counter() - started:.0f} s)")
 
 

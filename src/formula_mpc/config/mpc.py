@@ -45,6 +45,12 @@ class MPCConfig:
     warm-started solve keeps iterating (up to ``transient_iterations``) [1]."""
     cold_start_iterations: int = 20
     """SQP iterations of a solve without a warm start (the first step of a run) [1]."""
+    restart_cost: float | None = None
+    """If set, a warm-started fast solve that fails or ends with a cost above this is
+    solved again from a cold start (zero inputs, ``cold_start_iterations``) and the
+    cheaper of the two plans is kept: a second start for transients, where the NLP can
+    have several local minima and the warm start stays on its previous one. Off by
+    default: each such step pays a cold solve (docs/mpc.md, "Measured") [1]."""
     line_search: bool = True
     """Backtrack on the exact-penalty merit function when a full SQP step does not decrease
     it."""
@@ -80,6 +86,8 @@ class MPCConfig:
             raise ValueError("max_iterations and cold_start_iterations must be >= 1")
         if self.transient_iterations < 0:
             raise ValueError("transient_iterations must be >= 0")
+        if self.restart_cost is not None and not self.restart_cost >= 0:
+            raise ValueError(f"restart_cost must be None or >= 0, got {self.restart_cost}")
         if self.solver not in ("fast", "reference"):
             raise ValueError(f"solver must be 'fast' or 'reference', got {self.solver!r}")
         if self.clf_curvature not in ("lagrangian", "rows", "none"):

@@ -40,7 +40,7 @@ from formula_mpc.mpc.problem import (
     evaluate,
 )
 from formula_mpc.mpc.solution import MPCSolution, SolveStatus, WarmStart
-from formula_mpc.mpc.sqp import SQPOptions, solve_sqp
+from formula_mpc.mpc.sqp import SQPOptions, solve_sqp, with_restart
 from formula_mpc.mpc.team import solve_sqp_team
 
 Array = NDArray[np.float64]
@@ -65,15 +65,23 @@ class FastSolver:
     options: SQPOptions
 
     def solve(self, problem: HorizonProblem, warm: WarmStart | None) -> MPCSolution:
-        """Solve ``problem`` from ``warm`` (see :func:`~formula_mpc.mpc.sqp.solve_sqp`)."""
-        return solve_sqp(problem, warm, self.options)
+        """Solve ``problem`` from ``warm`` (see :func:`~formula_mpc.mpc.sqp.solve_sqp`),
+        from a cold start too where ``options.restart_cost`` asks for it
+        (:func:`~formula_mpc.mpc.sqp.with_restart`)."""
+        return with_restart(problem, warm, solve_sqp(problem, warm, self.options), self.options)
 
     def solve_team(
         self, problems: Sequence[HorizonProblem], warms: Sequence[WarmStart | None]
     ) -> list[MPCSolution]:
         """Every robot's problem in one batch, with the answers of :meth:`solve`
-        (:func:`~formula_mpc.mpc.team.solve_sqp_team`)."""
-        return solve_sqp_team(problems, warms, self.options)
+        (:func:`~formula_mpc.mpc.team.solve_sqp_team`; cold restarts one by one)."""
+        firsts = solve_sqp_team(problems, warms, self.options)
+        if self.options.restart_cost is None:
+            return firsts
+        return [
+            with_restart(problem, warm, first, self.options)
+            for problem, warm, first in zip(problems, warms, firsts, strict=True)
+        ]
 
 
 def solve_all(
@@ -231,4 +239,5 @@ __all__ = [
     "solve_sqp",
     "solve_sqp_team",
     "source_trajectories",
+    "with_restart",
 ]

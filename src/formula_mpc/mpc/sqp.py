@@ -32,6 +32,7 @@ silently ignore NaN rows); a failed or skipped solve returns the fallback plan o
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 from time import perf_counter
@@ -90,6 +91,8 @@ class SQPOptions:
             ``"none"`` (plain Gauss-Newton); see :func:`terms.clf_curvature`.
         step_tolerance: Convergence threshold on the largest input step [m/s^2, rad/s].
         qp_tolerance: daqp primal feasibility tolerance.
+        restart_cost: Cost above which a warm-started solve is tried again from a cold
+            start (:func:`with_restart`), or ``None`` for never.
     """
 
     max_iterations: int
@@ -101,6 +104,7 @@ class SQPOptions:
     clf_curvature: str
     step_tolerance: float
     qp_tolerance: float
+    restart_cost: float | None = None
 
     @classmethod
     def from_config(cls, cfg: MPCConfig | MPCCBFConfig) -> SQPOptions:
@@ -115,6 +119,7 @@ class SQPOptions:
             clf_curvature=getattr(cfg, "clf_curvature", "none"),
             step_tolerance=cfg.step_tolerance,
             qp_tolerance=cfg.qp_tolerance,
+            restart_cost=getattr(cfg, "restart_cost", None),
         )
 
 
@@ -464,4 +469,35 @@ def solve_sqp(problem: HorizonProblem, warm: WarmStart | None, options: SQPOptio
             qp_duals=None if duals is None else duals[layout.dual_shift],
         ),
         info={"qp_iterations": float(qp_iterations), "backtracks": float(backtracks)},
+    )
+
+
+def with_restart(
+    problem: HorizonProblem, warm: WarmStart | None, first: MPCSolution, options: SQPOptions
+) -> MPCSolution:
+    """``first``, the solve of ``problem`` from ``warm``, or a solve from a cold start where
+    that one is cheaper.
+
+    The cold start (zero inputs, ``cold_start_iterations``) is tried only where
+    ``options.restart_cost`` is set, ``warm`` is given and ``first`` failed or ended with
+    a cost above ``restart_cost``. It is a second start for transients: from rest, or
+    after a large change of the nominal trajectory, the NLP can have several local
+    minima, and a warm start stays on the one its previous plan was on.
+
+    Returns:
+        The kept solution, with the iterations and solve times of both solves and
+        ``info["restarted"]`` (1 if the cold start's plan was kept, 0 if not) where the
+        cold start was tried; otherwise ``first`` itself.
+    """
+    limit = options.restart_cost
+    if limit is None or warm is None or (first.ok and not first.cost > limit):
+        return first
+    cold = solve_sqp(problem, None, options)
+    taken = cold.ok and cold.cost < first.cost
+    kept = cold if taken else first
+    return dataclasses.replace(
+        kept,
+        iterations=first.iterations + cold.iterations,
+        solve_time=first.solve_time + cold.solve_time,
+        info={**kept.info, "restarted": float(taken)},
     )
