@@ -13,7 +13,9 @@ import numpy as np
 import pytest
 
 from formula_mpc.config import MPCConfig, RobotParams, config_from_dict
-from formula_mpc.mpc import WarmStart, clf_problem, make_solver, solve_sqp
+from formula_mpc.mpc import SolveStatus, WarmStart, clf_problem, make_solver, solve_sqp
+from formula_mpc.mpc.solution import fallback_solution
+from formula_mpc.mpc.sqp import with_restart
 from formula_mpc.run import run
 
 ROBOT, DT = RobotParams(), 0.05
@@ -65,6 +67,17 @@ def test_a_restart_keeps_the_warm_plan_where_it_is_cheaper() -> None:
     assert got.cost == first.cost
     assert got.iterations == first.iterations + cold.iterations
     assert got.info["restarted"] == 0.0
+
+
+def test_a_failed_warm_solve_is_replaced_by_a_successful_cold_one() -> None:
+    cfg = MPCConfig(restart_cost=1.0e9)  # a failure restarts whatever its cost
+    solver = make_solver(cfg)
+    problem, warm = _problem(np.zeros((N, 2)), cfg), WarmStart(inputs=np.zeros((N, 2)))
+    failed = fallback_solution(problem, warm, SolveStatus.SOLVER_FAILED, 0.0, 0.0)
+    got = with_restart(problem, warm, failed, solver.options)
+    cold = solve_sqp(problem, None, solver.options)
+    assert got.ok and got.info["restarted"] == 1.0
+    np.testing.assert_array_equal(got.inputs, cold.inputs)
 
 
 def test_no_restart_below_the_cost_or_without_a_warm_start() -> None:

@@ -485,7 +485,8 @@ def with_restart(
     minima, and a warm start stays on the one its previous plan was on.
 
     Returns:
-        The kept solution, with the iterations and solve times of both solves and
+        The cold start's solution where it succeeded and ``first`` failed or cost more,
+        else ``first``; with the iterations and solve times of both solves and
         ``info["restarted"]`` (1 if the cold start's plan was kept, 0 if not) where the
         cold start was tried; otherwise ``first`` itself.
     """
@@ -493,7 +494,7 @@ def with_restart(
     if limit is None or warm is None or (first.ok and not first.cost > limit):
         return first
     cold = solve_sqp(problem, None, options)
-    taken = cold.ok and cold.cost < first.cost
+    taken = cold.ok and (not first.ok or cold.cost < first.cost)
     kept = cold if taken else first
     return dataclasses.replace(
         kept,
