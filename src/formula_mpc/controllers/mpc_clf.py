@@ -19,6 +19,7 @@ barrier filter on top of its input.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -125,7 +126,7 @@ def horizon_references(
             [np.asarray(observations[i].source_states, dtype=float) for i in batch]
         ),
     )
-    first = np.cumsum([0, *counts[:-1]]).tolist()  # each follower's first row in shifted
+    first = list(itertools.accumulate(counts[:-1], initial=0))  # each one's first row
     if not np.isfinite(_sum(shifted, axis=None)):  # a plan with NaN: that robot alone
         keep = [
             math.isfinite(_sum(shifted[a : a + c], axis=None))
