@@ -35,29 +35,42 @@ def _problem(warm_inputs: np.ndarray, cfg: MPCConfig):
 SPINNING = np.column_stack([np.full(N, ROBOT.a_min), np.full(N, ROBOT.omega_max)])
 
 
+def _converged(cfg: MPCConfig):
+    """A converged plan of :func:`_problem`, and the problem built around it."""
+    converged = make_solver(dataclasses.replace(cfg, restart_cost=None, cold_start_iterations=50))
+    plan = converged.solve(_problem(np.zeros((N, 2)), cfg), None)
+    return plan, _problem(plan.inputs, cfg)
+
+
+def _assert_same_plan(a, b) -> None:
+    np.testing.assert_array_equal(a.inputs, b.inputs)
+    assert a.cost == b.cost and a.iterations == b.iterations and a.info == b.info
+
+
 def test_a_restart_keeps_the_cold_plan_where_it_is_cheaper() -> None:
     cfg = MPCConfig(restart_cost=0.0)
     solver = make_solver(cfg)
     problem, warm = _problem(SPINNING, cfg), WarmStart(inputs=SPINNING)
     first = solve_sqp(problem, warm, solver.options)
     cold = solve_sqp(problem, None, solver.options)
-    got = solver.solve(problem, warm)
+    got = with_restart(problem, warm, first, solver.options)
     assert cold.cost < 0.9 * first.cost  # the bad start's RTI stays far from the optimum
     np.testing.assert_array_equal(got.inputs, cold.inputs)
     np.testing.assert_array_equal(got.u, cold.u)
     assert got.cost == cold.cost
     assert got.iterations == first.iterations + cold.iterations
+    for key in ("qp_iterations", "backtracks"):
+        assert got.info[key] == first.info[key] + cold.info[key]
     assert got.info["restarted"] == 1.0
-    assert got.solve_time >= cold.solve_time
+    assert got.solve_time > first.solve_time
+    _assert_same_plan(solver.solve(problem, warm), got)  # what the solver itself does
 
 
 def test_a_restart_keeps_the_warm_plan_where_it_is_cheaper() -> None:
     # A one-iteration cold start from zero inputs cannot match a converged plan.
     cfg = MPCConfig(restart_cost=0.0, cold_start_iterations=1)
-    converged = make_solver(dataclasses.replace(cfg, restart_cost=None, cold_start_iterations=50))
-    plan = converged.solve(_problem(np.zeros((N, 2)), cfg), None)
     solver = make_solver(cfg)
-    problem = _problem(plan.inputs, cfg)
+    plan, problem = _converged(cfg)
     warm = dataclasses.replace(plan.warm_start, inputs=plan.inputs)
     first = solve_sqp(problem, warm, solver.options)
     cold = solve_sqp(problem, None, solver.options)
@@ -70,23 +83,42 @@ def test_a_restart_keeps_the_warm_plan_where_it_is_cheaper() -> None:
 
 
 def test_a_failed_warm_solve_is_replaced_by_a_successful_cold_one() -> None:
-    cfg = MPCConfig(restart_cost=1.0e9)  # a failure restarts whatever its cost
+    # The fallback holds a converged plan, cheaper than a one-iteration cold start: the
+    # cold plan is kept all the same, because the fallback is no solution.
+    cfg = MPCConfig(restart_cost=1.0e9, cold_start_iterations=1)  # a failure restarts
     solver = make_solver(cfg)
-    problem, warm = _problem(np.zeros((N, 2)), cfg), WarmStart(inputs=np.zeros((N, 2)))
+    plan, problem = _converged(cfg)
+    warm = WarmStart(inputs=plan.inputs)
     failed = fallback_solution(problem, warm, SolveStatus.SOLVER_FAILED, 0.0, 0.0)
-    got = with_restart(problem, warm, failed, solver.options)
     cold = solve_sqp(problem, None, solver.options)
+    assert cold.ok and failed.cost < cold.cost
+    got = with_restart(problem, warm, failed, solver.options)
     assert got.ok and got.info["restarted"] == 1.0
     np.testing.assert_array_equal(got.inputs, cold.inputs)
 
 
-def test_no_restart_below_the_cost_or_without_a_warm_start() -> None:
+def test_a_nan_warm_start_is_replaced_and_a_nan_problem_is_not_retried() -> None:
+    cfg = MPCConfig(restart_cost=0.0)
+    solver = make_solver(cfg)
+    problem = _problem(np.zeros((N, 2)), cfg)
+    warm = WarmStart(inputs=np.full((N, 2), np.nan))
+    got = solver.solve(problem, warm)
+    assert got.ok and got.info["restarted"] == 1.0
+    broken = dataclasses.replace(problem, x0=np.array([np.nan, 0.0, 0.0, 0.0]))
+    first = solve_sqp(broken, WarmStart(inputs=np.zeros((N, 2))), solver.options)
+    assert first.status == SolveStatus.INVALID_INPUT
+    assert with_restart(broken, WarmStart(inputs=np.zeros((N, 2))), first, solver.options) is first
+
+
+def test_no_restart_at_or_below_the_cost_or_without_a_warm_start() -> None:
     cfg = MPCConfig(restart_cost=1.0e9)
     solver = make_solver(cfg)
     problem, warm = _problem(SPINNING, cfg), WarmStart(inputs=SPINNING)
     got, plain = solver.solve(problem, warm), solve_sqp(problem, warm, solver.options)
     np.testing.assert_array_equal(got.inputs, plain.inputs)
     assert got.iterations == plain.iterations and "restarted" not in got.info
+    at_limit = dataclasses.replace(solver.options, restart_cost=plain.cost)
+    assert with_restart(problem, warm, plain, at_limit) is plain
     cold_cfg = MPCConfig(restart_cost=0.0)
     cold = make_solver(cold_cfg).solve(_problem(SPINNING, cold_cfg), None)
     assert "restarted" not in cold.info  # a cold start is not started again

@@ -46,11 +46,12 @@ class MPCConfig:
     cold_start_iterations: int = 20
     """SQP iterations of a solve without a warm start (the first step of a run) [1]."""
     restart_cost: float | None = None
-    """If set, a warm-started fast solve that fails or ends with a cost above this is
-    solved again from a cold start (zero inputs, ``cold_start_iterations``) and the
-    cheaper of the two plans is kept: a second start for transients, where the NLP can
-    have several local minima and the warm start stays on its previous one. Off by
-    default: each such step pays a cold solve (docs/mpc.md, "Measured") [1]."""
+    """If set, a warm-started solve of the fast solver (the reference ignores it) that
+    fails or ends with a cost above this is solved again from a cold start (zero inputs,
+    ``cold_start_iterations``), and the cold plan is kept where it is cheaper or the
+    first solve failed: a second start for transients, where the NLP can have several
+    local minima and the warm start stays on its previous one. Off by default: each such
+    step pays a cold solve (docs/mpc.md, "Measured") [1]."""
     line_search: bool = True
     """Backtrack on the exact-penalty merit function when a full SQP step does not decrease
     it."""

@@ -18,7 +18,9 @@ full-step iteration is unusable). A backtracking line search on the exact-penalt
 (the cost of :func:`~formula_mpc.mpc.problem.evaluate`) keeps every accepted step a
 decrease. ``max_iterations = 1`` is the real-time iteration from the shifted previous
 plan, with up to ``transient_iterations`` more while a step still cuts the cost by
-``transient_decrease`` or more; larger ``max_iterations`` converge the SQP.
+``transient_decrease`` or more; larger ``max_iterations`` converge the SQP. With
+``restart_cost`` set, :func:`with_restart` tries a costly or failed warm-started solve
+again from a cold start and keeps the cheaper plan.
 
 Soft rows enter the QP scaled by their linear slack price (``_row_scale``) and daqp runs
 with a tight dual tolerance (``qp._DUAL_TOL``), so that its tolerances are tolerances on the
@@ -476,29 +478,44 @@ def with_restart(
     problem: HorizonProblem, warm: WarmStart | None, first: MPCSolution, options: SQPOptions
 ) -> MPCSolution:
     """``first``, the solve of ``problem`` from ``warm``, or a solve from a cold start where
-    that one is cheaper.
+    that one is cheaper or ``first`` failed.
 
     The cold start (zero inputs, ``cold_start_iterations``) is tried only where
     ``options.restart_cost`` is set, ``warm`` is given and ``first`` failed or ended with
-    a cost above ``restart_cost``. It is a second start for transients: from rest, or
-    after a large change of the nominal trajectory, the NLP can have several local
-    minima, and a warm start stays on the one its previous plan was on.
+    a cost above ``restart_cost`` (a problem with NaN or inf, which no start can solve,
+    is not tried again; a warm start with them is replaced by the cold start). It is a
+    second start for transients: from rest, or after a large change of the nominal
+    trajectory, the NLP can have several local minima, and a warm start stays on the one
+    its previous plan was on.
+
+    Args:
+        problem: The horizon problem.
+        warm: The warm start ``first`` was solved from, or ``None``.
+        first: :func:`solve_sqp`'s solution of ``problem`` from ``warm``.
+        options: Iteration settings (``restart_cost`` among them).
 
     Returns:
         The cold start's solution where it succeeded and ``first`` failed or cost more,
-        else ``first``; with the iterations and solve times of both solves and
-        ``info["restarted"]`` (1 if the cold start's plan was kept, 0 if not) where the
-        cold start was tried; otherwise ``first`` itself.
+        else ``first``. Where the cold start was tried, ``iterations``, ``solve_time`` and
+        the ``info`` counters ``qp_iterations`` and ``backtracks`` are those of both
+        solves, and ``info["restarted"]`` is 1 if the cold start's plan was kept, 0 if
+        not; otherwise ``first`` is returned as it is.
     """
     limit = options.restart_cost
     if limit is None or warm is None or (first.ok and not first.cost > limit):
         return first
+    if first.status == SolveStatus.INVALID_INPUT and not problem.is_finite():
+        return first
     cold = solve_sqp(problem, None, options)
     taken = cold.ok and (not first.ok or cold.cost < first.cost)
     kept = cold if taken else first
+    info = dict(kept.info)
+    for key in ("qp_iterations", "backtracks"):
+        info[key] = first.info.get(key, 0.0) + cold.info.get(key, 0.0)
+    info["restarted"] = float(taken)
     return dataclasses.replace(
         kept,
         iterations=first.iterations + cold.iterations,
         solve_time=first.solve_time + cold.solve_time,
-        info={**kept.info, "restarted": float(taken)},
+        info=info,
     )
