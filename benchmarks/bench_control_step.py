@@ -256,17 +256,17 @@ def main() -> None:
         for recorded_step in recorded[:3]:
             step(recorded_step)
     # times[name][k]: the (wall, cpu) of every round of step k.
-    times: dict[str, list[list[tuple[float, float]]]] = {name: [] for name in [*variants, *own]}
+    times: dict[str, list[list[tuple[float, float]]]] = {
+        name: [[] for _ in recorded] for name in variants
+    }
+    for name, (_, steps) in own.items():
+        times[name] = [[] for _ in steps[: len(recorded)]]
     for round_ in range(args.rounds):
         for k, recorded_step in enumerate(recorded):
             for name, step in variants.items():
-                if not round_:
-                    times[name].append([])
                 times[name][k].append(timed(step, recorded_step))
             for name, (step, steps) in own.items():
                 if k < len(steps):
-                    if not round_:
-                        times[name].append([])
                     times[name][k].append(timed(step, steps[k]))
         print(f"round {round_ + 1} of {args.rounds} done", flush=True)
 
