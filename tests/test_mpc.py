@@ -528,6 +528,30 @@ def test_nominal_trajectory_is_the_nominal_state_at_every_step():
         )
 
 
+
+def test_nominal_trajectory_of_a_padded_batch_has_each_robots_own_bits():
+    rng = np.random.default_rng(3)
+    counts = np.array([1, 3, 2, 3])
+    trajs = rng.normal(size=(4, 3, 11, 4))
+    slots = rng.normal(size=(4, 3, 2))
+    own = rng.normal(size=(4, 2))
+    headings = rng.normal(size=(4, 11))
+    # Signed zeros where a padded +0.0 would flip a sum's sign: the padding must not.
+    trajs[0, 0, :, 3] = -0.0
+    trajs[0, 0, :, 2] = -0.0
+    slots[0, 0] = -0.0
+    trajs[0, 1:] = 7.0  # padding: ignored
+    slots[0, 1:] = 7.0
+    batch = nominal_trajectory(own, slots, trajs, headings, counts=counts)
+    for r, c in enumerate(counts):
+        alone = nominal_trajectory(own[r], slots[r, :c], trajs[r, :c], headings[r])
+        assert np.array_equal(np.signbit(batch[r]), np.signbit(alone))
+        np.testing.assert_array_equal(batch[r], alone)
+    with pytest.raises(ValueError, match="counts"):
+        nominal_trajectory(own, slots, trajs, headings, counts=np.array([0, 1, 2, 3]))
+    with pytest.raises(ValueError, match="counts"):
+        nominal_trajectory(own, slots, trajs, headings, counts=np.array([1, 2]))
+
 def test_warm_start_shift_repeats_the_last_step():
     inputs = np.arange(10.0).reshape(5, 2)
     warm = shift(inputs, np.arange(5.0))

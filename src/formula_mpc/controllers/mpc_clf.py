@@ -139,18 +139,24 @@ def horizon_references(
         counts = [c for c, ok in zip(counts, keep, strict=True) if ok]
         batch = [i for i, ok in zip(batch, keep, strict=True) if ok]
     headings = _frame_headings([observations[i] for i in batch], steps)
-    for count in sorted(set(counts)):  # nominal_trajectory, once per number of sources
-        rows = [k for k, c in enumerate(counts) if c == count]
-        group = [batch[k] for k in rows]
-        sources = [first[k] + j for k in rows for j in range(count)]
-        nominal = nominal_trajectory(
-            np.array([specs[i].slot for i in group], dtype=float),
-            np.array([specs[i].source_slots for i in group], dtype=float),
-            shifted[sources].reshape(len(rows), count, steps + 1, 4),
-            headings[rows],
-        )
-        for i, x_hat in zip(group, nominal, strict=True):
-            out[i] = x_hat
+    # One nominal_trajectory call for all: each robot's sources padded to the most any
+    # has (the padding repeats its last source; `counts` makes the call ignore it).
+    widest = max(counts)
+    number = np.array(counts)
+    padded = np.minimum(np.arange(widest), number[:, None] - 1)  # (b, widest)
+    source_slots = np.empty((len(batch), widest, 2))
+    for row, i in enumerate(batch):
+        slots = specs[i].source_slots
+        source_slots[row] = slots[padded[row]] if len(slots) < widest else slots
+    nominal = nominal_trajectory(
+        np.array([specs[i].slot for i in batch], dtype=float),
+        source_slots,
+        shifted[np.asarray(first)[:, None] + padded],  # (b, widest, H + 1, 4)
+        headings,
+        counts=number if len(set(counts)) > 1 else None,
+    )
+    for i, x_hat in zip(batch, nominal, strict=True):
+        out[i] = x_hat
     return out  # type: ignore[return-value]
 
 

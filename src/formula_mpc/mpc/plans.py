@@ -132,15 +132,19 @@ def frame_headings(frame_heading: float | Array, frame_plan: Array | None, steps
 
 
 def nominal_trajectory(
-    slot: Array, source_slots: Array, trajectories: Array, headings: Array | float
+    slot: Array,
+    source_slots: Array,
+    trajectories: Array,
+    headings: Array | float,
+    counts: Array | None = None,
 ) -> Array:
     """Paper eq. (Eq.nominalstate) along the horizon.
 
     The same equation as ``formation.nominal_state`` (which it matches to rounding),
     arranged for a horizon: the mean of the rotated offsets is the rotated mean offset,
     ``mean_j R(theta_t) (slot - slot_j) = R(theta_t) (slot - mean_j slot_j)``. Leading
-    batch dimensions ``...`` (robots with the same number ``k`` of sources) are computed
-    element by element, with the arithmetic of one robot.
+    batch dimensions ``...`` (robots) are computed element by element, with the
+    arithmetic of one robot.
 
     Args:
         slot: The robot's slot in the leader's body frame, shape ``(..., 2)`` [m].
@@ -148,25 +152,46 @@ def nominal_trajectory(
         trajectories: Their predicted trajectories, shape ``(..., k, H + 1, 4)``.
         headings: The formation frame's heading along the horizon, shape
             ``(..., H + 1)`` (see :func:`frame_headings`), or a scalar [rad].
+        counts: For robots with different numbers of sources in one batch: each one's
+            number, shape ``(...,)``, between 1 and ``k``; its first ``counts`` sources
+            are its own and the rest of the ``k`` axis is ignored (they enter the sums
+            as ``-0.0``, which adds nothing, so each robot gets the bits of a call with
+            its own sources alone). ``None``: all ``k`` are every robot's.
 
     Returns:
         Nominal states ``x_hat_0 .. x_hat_H``, shape ``(..., H + 1, 4)``.
     """
     trajectories = np.asarray(trajectories, dtype=float)
-    count = trajectories.shape[-3]
-    if count == 0:
+    source_slots = np.asarray(source_slots, dtype=float)
+    k = trajectories.shape[-3]
+    if k == 0:
         raise ValueError("nominal_trajectory needs at least one source trajectory")
+    own = None  # (..., k): which entries of the source axis are the robot's own
+    per_slot: Array | int = k  # divisors of the source sums, broadcast to slots and states
+    per_state: Array | int = k
+    if counts is not None:
+        number = np.asarray(counts)
+        if number.shape != trajectories.shape[:-3] or not np.all((number >= 1) & (number <= k)):
+            raise ValueError(f"counts needs one number in 1..{k} per robot")
+        own = np.arange(k) < number[..., None]
+        trajectories = np.where(own[..., None, None], trajectories, -0.0)
+        source_slots = np.where(own[..., None], source_slots, -0.0)
+        per_slot = number.astype(float)[..., None]
+        per_state = per_slot[..., None]
     slot = np.asarray(slot, dtype=float)
-    offset = slot - _sum(np.asarray(source_slots, dtype=float), -2) / count  # (..., 2)
+    offset = slot - _sum(source_slots, -2) / per_slot  # (..., 2)
     out = np.empty(trajectories.shape[:-3] + trajectories.shape[-2:])
-    np.divide(_sum(trajectories, -3), count, out=out)  # mean positions and speeds
+    np.divide(_sum(trajectories, -3), per_state, out=out)  # mean positions and speeds
     frame = np.broadcast_to(np.asarray(headings, dtype=float), out.shape[:-1])
     rotation = np.empty(offset.shape[:-1], dtype=complex)
     rotation.real, rotation.imag = offset[..., 0], offset[..., 1]
     rotated = np.exp(1j * frame) * rotation[..., None]  # R(theta_t) offset
     out[..., :2] += rotated.view(float).reshape((*out.shape[:-1], 2))
     headings_heard = trajectories[..., 2]
-    out[..., 2] = np.arctan2(_sum(np.sin(headings_heard), -2), _sum(np.cos(headings_heard), -2))
+    sines, cosines = np.sin(headings_heard), np.cos(headings_heard)
+    if own is not None:
+        np.copyto(cosines, -0.0, where=~own[..., None])  # the sines of -0.0 are -0.0
+    out[..., 2] = np.arctan2(_sum(sines, -2), _sum(cosines, -2))
     return out
 
 
