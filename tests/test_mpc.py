@@ -528,7 +528,6 @@ def test_nominal_trajectory_is_the_nominal_state_at_every_step():
         )
 
 
-
 def test_nominal_trajectory_of_a_padded_batch_has_each_robots_own_bits():
     rng = np.random.default_rng(3)
     counts = np.array([1, 3, 2, 3])
@@ -551,6 +550,7 @@ def test_nominal_trajectory_of_a_padded_batch_has_each_robots_own_bits():
         nominal_trajectory(own, slots, trajs, headings, counts=np.array([0, 1, 2, 3]))
     with pytest.raises(ValueError, match="counts"):
         nominal_trajectory(own, slots, trajs, headings, counts=np.array([1, 2]))
+
 
 def test_warm_start_shift_repeats_the_last_step():
     inputs = np.arange(10.0).reshape(5, 2)
