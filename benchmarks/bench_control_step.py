@@ -57,6 +57,7 @@ from typing import Any
 import numpy as np
 
 from _machine import machine
+from _replay import Wrapper, fastest, typical
 from formula_mpc.barriers import DistanceBarrier
 from formula_mpc.config import BarrierFilterConfig
 from formula_mpc.controllers import make_controller
@@ -133,28 +134,17 @@ def filtered(scenario: Scenario, params: dict[str, Any]) -> FilteredMpc:
 
 
 @dataclass
-class Recorder:
+class Recorder(Wrapper):
     """Wraps a controller and keeps every ``(obs, state)`` it is called with, per step."""
 
-    inner: Any
     n_robots: int
     steps: list[list[tuple[Observation, Any]]]
-
-    @property
-    def name(self) -> str:
-        return self.inner.name
-
-    def init(self, spec: Any) -> Any:
-        return self.inner.init(spec)
 
     def act(self, obs: Observation, state: Any) -> tuple[np.ndarray, Any, StepInfo]:
         if not self.steps or len(self.steps[-1]) == self.n_robots:
             self.steps.append([])
         self.steps[-1].append((obs, state))
         return self.inner.act(obs, state)
-
-    def parameters(self) -> dict[str, Any]:
-        return self.inner.parameters()
 
 
 Step = Callable[[list[tuple[Observation, Any]]], None]
@@ -270,11 +260,11 @@ def main() -> None:
                     times[name][k].append(timed(step, steps[k]))
         print(f"round {round_ + 1} of {args.rounds} done", flush=True)
 
-    def per_step(name: str, column: int, pick: Callable[..., Any]) -> np.ndarray:
-        return np.array([pick([t[column] for t in rounds]) for rounds in times[name]]) * 1e3
+    def column(name: str, index: int) -> list[list[float]]:  # 0: wall, 1: cpu
+        return [[t[index] for t in rounds] for rounds in times[name]]
 
-    target_best = float(np.median(per_step(TARGET, 1, min)))
-    target_typical = float(np.median(per_step(TARGET, 1, np.median)))
+    target_best = float(np.median(fastest(column(TARGET, 1))))
+    target_typical = float(np.median(typical(column(TARGET, 1))))
     print(
         f"\nwhole control step, {scenario.n_robots} robots (ms, median over steps; best: each "
         f"step's fastest of {args.rounds} rounds, typical: its median round; ratio: best cpu "
@@ -285,12 +275,11 @@ def main() -> None:
         f"{'wall typ':>10}{'ratio':>8}"
     )
     for name in times:
-        best = per_step(name, 1, min)
-        typical = per_step(name, 1, np.median)
-        wall = per_step(name, 0, np.median)
+        best, seen = fastest(column(name, 1)), typical(column(name, 1))
+        wall = typical(column(name, 0))
         print(
             f"{name:<36}{np.median(best):>10.2f}{np.percentile(best, 95):>10.2f}"
-            f"{np.median(typical):>10.2f}{np.percentile(typical, 95):>10.2f}"
+            f"{np.median(seen):>10.2f}{np.percentile(seen, 95):>10.2f}"
             f"{np.median(wall):>10.2f}{np.median(best) / target_best:>8.2f}"
         )
     verdict = "meets" if target_best <= TARGET_MS else "misses"

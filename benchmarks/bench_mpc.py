@@ -59,6 +59,7 @@ from typing import Any
 import numpy as np
 
 from _machine import machine
+from _replay import Wrapper, fastest, typical
 from formula_mpc.config import MPCCBFConfig, MPCConfig
 from formula_mpc.controllers import make_controller
 from formula_mpc.controllers.base import Observation, StepInfo
@@ -95,28 +96,17 @@ class Instance:
 
 
 @dataclass
-class Recording:
+class Recording(Wrapper):
     """A controller wrapper that keeps every robot-step's horizon problem and warm start."""
 
-    inner: Any
     n_robots: int
     instances: list[Instance]
-
-    @property
-    def name(self) -> str:
-        return self.inner.name
-
-    def init(self, spec: Any) -> Any:
-        return self.inner.init(spec)
 
     def act(self, obs: Observation, state: Any) -> tuple[np.ndarray, Any, StepInfo]:
         step = len(self.instances) // self.n_robots
         problem = problem_of(self.inner, obs, state)
         self.instances.append(Instance(state.spec.index, step, problem, state.warm))
         return self.inner.act(obs, state)
-
-    def parameters(self) -> dict[str, Any]:
-        return self.inner.parameters()
 
 
 def problem_of(controller: Any, obs: Observation, state: Any) -> HorizonProblem:
@@ -255,18 +245,8 @@ def compare(
     return out, ref_failed
 
 
-def best(times: list[list[float]]) -> np.ndarray:
-    """Each instance's fastest round [ms]."""
-    return np.array([min(t) for t in times]) * 1e3
-
-
-def typical(times: list[list[float]]) -> np.ndarray:
-    """Each instance's median round [ms]."""
-    return np.array([np.median(t) for t in times]) * 1e3
-
-
 def table(title: str, results: Results, ref_failed: int, n: int, rounds: int) -> str:
-    ref_cpu = np.median(best(results["reference"]["cpu"]))
+    ref_cpu = np.median(fastest(results["reference"]["cpu"]))
     lines = [
         f"\n{title}: {n} recorded instances (IPOPT not converged on {ref_failed}); CPU "
         f"[ms]: best and typical of {rounds} rounds",
@@ -274,7 +254,7 @@ def table(title: str, results: Results, ref_failed: int, n: int, rounds: int) ->
         f"{'ref/this':>9}{'gap med':>10}{'gap p95':>10}{'gap max':>10}{'max viol':>10}",
     ]
     for name, r in results.items():
-        cpu = best(r["cpu"])
+        cpu = fastest(r["cpu"])
         row = f"{name:<26}{np.median(cpu):>9.3f}{np.percentile(cpu, 95):>9.3f}"
         row += f"{np.median(typical(r['cpu'])):>9.3f}{np.median(typical(r['wall'])):>9.3f}"
         row += f"{ref_cpu / np.median(cpu):>9.1f}"
@@ -288,8 +268,8 @@ def table(title: str, results: Results, ref_failed: int, n: int, rounds: int) ->
 
 def verdict(results: Results, name: str = "fast (default)") -> str:
     r, ref = results[name], results["reference"]
-    cpu, seen = np.median(best(r["cpu"])), np.median(typical(r["cpu"]))
-    speed_up = np.median(best(ref["cpu"])) / cpu
+    cpu, seen = np.median(fastest(r["cpu"])), np.median(typical(r["cpu"]))
+    speed_up = np.median(fastest(ref["cpu"])) / cpu
     checks = [
         (
             f"median <= {TARGET_MEDIAN_MS} ms (cpu best {cpu:.3f}; typical {seen:.3f})",
@@ -305,7 +285,7 @@ def verdict(results: Results, name: str = "fast (default)") -> str:
             max(r["violation"]) <= TARGET_VIOLATION,
         ),
     ]
-    load = np.median(typical(ref["cpu"])) / np.median(best(ref["cpu"]))
+    load = np.median(typical(ref["cpu"])) / np.median(fastest(ref["cpu"]))
     return (
         "targets ("
         + name

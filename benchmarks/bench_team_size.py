@@ -1,0 +1,179 @@
+"""Benchmark how the whole control step grows with the team: square grids of 9 to 49 robots.
+
+Run on demand (not a test)::
+
+    python benchmarks/bench_team_size.py                  # 3x3, 5x5, 7x7 grids
+    python benchmarks/bench_team_size.py --sizes 3 5 7 9 --rounds 5
+
+``paper-8``'s team is a 3x3 grid behind its leader; this benchmark builds ``g x g`` grids
+of the same spacing (0.5 m; the leader front-centre, every follower hearing its grid
+neighbours, the robots beside and behind the leader hearing it) in a clutter scaled with
+the workspace (``paper-8``'s obstacle density and corridor), records a closed loop of
+MPC-CLF and the analytic-barrier QP filter on each, and replays recorded steps as
+``bench_control_step.py`` does: the team step as the simulator runs it (``act_team``,
+then ``SafetyFilter.certify_team``) and the CLF+CBF-QP baseline on the same observations.
+Each step is timed in ``--rounds`` interleaved rounds; the table gives, per team size,
+the median over steps of each step's fastest round (process CPU time) and of its median
+round, the time per robot, and the step's share of the control period ``dt`` (50 ms:
+what a real-time loop on one core must stay below).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Any
+
+import numpy as np
+
+from _machine import machine
+from _replay import fastest, typical
+from bench_control_step import Recorder, clf_cbf_qp_step, filtered, team_step_of, timed
+from formula_mpc.controllers import make_controller
+from formula_mpc.metrics import compute_metrics
+from formula_mpc.scenarios import Scenario, load_scenario
+from formula_mpc.scenarios.generators import resolve_scenario
+from formula_mpc.scenarios.schema import scenario_from_dict
+from formula_mpc.simulate import simulate
+
+SPACING = 0.5
+"""Grid spacing of the formation, ``paper-8``'s [m]."""
+CLUTTER_DENSITY = 14 / 45.0
+"""``paper-8``'s clutter obstacles per square metre of workspace [1/m^2]."""
+
+
+def grid_scenario(size: int, seed: int) -> Scenario:
+    """A ``size x size`` grid team (``size`` odd, >= 3) crossing a seeded clutter.
+
+    The leader is the front row's middle robot; followers stand in columns behind it,
+    ``SPACING`` apart, each hearing its four grid neighbours (the leader's neighbours hear
+    the leader). ``size = 3`` has ``paper-8``'s workspace, path and obstacle counts (its
+    hearing differs a little); larger grids get a workspace wider and longer by the
+    formation's growth, the same 7.5-m path, corridor (0.35 m) and 8 edge obstacles, and
+    clutter at ``paper-8``'s density.
+    """
+    if size < 3 or size % 2 == 0:
+        raise ValueError(f"grid size must be odd and >= 3, got {size}")
+    centre = size // 2
+    depth = (size - 1) * SPACING  # the formation's length behind the leader [m]
+    width = depth + 3.5  # paper-8's 4.5 m for 3 x 3
+    start_x = depth + 0.5
+    length = 7.5
+    workspace = {"x_min": 0.0, "x_max": start_x + length + 1.0, "y_min": 0.0, "y_max": width}
+    y = width / 2
+
+    def name(column: int, row: int) -> str:
+        return "L" if (column, row) == (0, centre) else f"F{column}_{row}"
+
+    robots: list[dict[str, Any]] = []
+    for column in range(size):
+        for row in range(size):
+            if (column, row) == (0, centre):
+                robots.insert(
+                    0,
+                    {
+                        "name": "L",
+                        "role": "leader",
+                        "start": [start_x, y, 0.0],
+                        "goal": [start_x + length, y],
+                    },
+                )
+                continue
+            around = ((column - 1, row), (column + 1, row), (column, row - 1), (column, row + 1))
+            near = [(c, r) for c, r in around if 0 <= c < size and 0 <= r < size]
+            robots.append(
+                {
+                    "name": name(column, row),
+                    "role": "follower",
+                    "slot": [-column * SPACING, (row - centre) * SPACING],
+                    "hears_leader": (0, centre) in near,
+                    "neighbors": [name(c, r) for c, r in near if (c, r) != (0, centre)],
+                }
+            )
+    area = (workspace["x_max"] - workspace["x_min"]) * width
+    scenario = scenario_from_dict(
+        {
+            "name": f"grid-{size}x{size}",
+            "description": f"Leader and {size * size - 1} followers in a {size}x{size} grid.",
+            "workspace": workspace,
+            "duration": 50.0,
+            "robots": robots,
+            "layout": {
+                "kind": "corridor-clutter",
+                "corridor_half_width": 0.35,
+                "edge_count": 8,
+                "clutter_count": round(CLUTTER_DENSITY * area),
+            },
+        },
+        source=f"grid-{size}x{size}",
+    )
+    return resolve_scenario(scenario, seed)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[3, 5, 7], help="odd grid sizes")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--every", type=int, default=10, help="replay every k-th recorded step")
+    parser.add_argument("--rounds", type=int, default=3, help="timed replays of every step")
+    args = parser.parse_args()
+    if args.rounds < 1:
+        parser.error("--rounds must be at least 1")
+
+    print(machine())
+    paper = load_scenario("paper-8", seed=args.seed)
+    period_ms = 1e3 * paper.sim_config().dt
+    rows = []
+    for size in args.sizes:
+        scenario = grid_scenario(size, args.seed)
+        stack = filtered(scenario, {})
+        recorder = Recorder(stack, scenario.n_robots, [])
+        started = time.perf_counter()
+        trajectory = simulate(scenario, recorder)
+        elapsed = time.perf_counter() - started
+        metrics = compute_metrics(trajectory, scenario)
+        steps = [s for s in recorder.steps[1:] if len(s) == scenario.n_robots][:: args.every]
+        print(
+            f"{scenario.name}: {scenario.n_robots} robots, {len(scenario.obstacles)} obstacles; "
+            f"recorded {trajectory.n_steps} steps in {elapsed:.1f} s (collisions "
+            f"{metrics['collisions']}, goal reached {metrics['goal_reached']}, formation error "
+            f"{metrics['avg_formation_error']:.3f} m); replaying {len(steps)} x {args.rounds} "
+            "rounds",
+            flush=True,
+        )
+        baseline = make_controller("clf-cbf-qp", scenario.robot_params(), scenario.sim_config())
+        variants = {
+            "team": team_step_of(stack),
+            "clf-cbf-qp": clf_cbf_qp_step(baseline, [state.spec for _, state in steps[0]]),
+        }
+        for step in variants.values():  # warm-up
+            step(steps[0])
+        cpu: dict[str, list[list[float]]] = {name: [[] for _ in steps] for name in variants}
+        for _ in range(args.rounds):
+            for k, recorded in enumerate(steps):
+                for name, step in variants.items():
+                    cpu[name][k].append(timed(step, recorded)[1])
+        best, seen = fastest(cpu["team"]), typical(cpu["team"])
+        gauge = float(np.median(fastest(cpu["clf-cbf-qp"])))
+        rows.append((scenario.n_robots, len(steps), best, seen, gauge))
+
+    print(
+        f"\nwhole control step (MPC-CLF team step + filter) by team size; ms, median over "
+        f"steps of each step's fastest / median of {args.rounds} rounds; period: dt = "
+        f"{period_ms:.0f} ms"
+    )
+    print(
+        f"{'robots':>7}{'steps':>7}{'cpu best':>10}{'best p95':>10}{'cpu typ':>10}"
+        f"{'per robot':>11}{'of period':>11}{'CLF+CBF-QP':>12}"
+    )
+    for robots, count, best, seen, gauge in rows:
+        median = float(np.median(best))
+        print(
+            f"{robots:>7}{count:>7}{median:>10.2f}{np.percentile(best, 95):>10.2f}"
+            f"{np.median(seen):>10.2f}{median / robots:>11.3f}{median / period_ms:>10.1%}"
+            f"{gauge:>12.2f}"
+        )
+
+
+if __name__ == "__main__":
+    main()
