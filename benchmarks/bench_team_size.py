@@ -137,8 +137,10 @@ def main() -> None:
             f"{scenario.name}: {scenario.n_robots} robots, {len(scenario.obstacles)} obstacles; "
             f"recorded {trajectory.n_steps} steps in {elapsed:.1f} s (collisions "
             f"{metrics['collisions']}, goal reached {metrics['goal_reached']}, formation error "
-            f"{metrics['avg_formation_error']:.3f} m); replaying {len(steps)} x {args.rounds} "
-            "rounds",
+            f"{metrics['avg_formation_error']:.3f} m, filter active "
+            f"{metrics['filter_active_fraction']:.0%} of robot-steps, SQP iterations "
+            f"{np.nanmean(trajectory.extras['iterations']):.2f} per solve); replaying "
+            f"{len(steps)} x {args.rounds} rounds",
             flush=True,
         )
         baseline = make_controller("clf-cbf-qp", scenario.robot_params(), scenario.sim_config())
