@@ -31,7 +31,7 @@ from _replay import fastest, typical
 from bench_control_step import Recorder, clf_cbf_qp_step, filtered, team_step_of, timed
 from formula_mpc.controllers import make_controller
 from formula_mpc.metrics import compute_metrics
-from formula_mpc.scenarios import Scenario, load_scenario
+from formula_mpc.scenarios import Scenario
 from formula_mpc.scenarios.generators import resolve_scenario
 from formula_mpc.scenarios.schema import scenario_from_dict
 from formula_mpc.simulate import simulate
@@ -119,13 +119,14 @@ def main() -> None:
     args = parser.parse_args()
     if args.rounds < 1:
         parser.error("--rounds must be at least 1")
+    if any(size < 3 or size % 2 == 0 for size in args.sizes):
+        parser.error(f"--sizes must be odd and at least 3, got {args.sizes}")
 
     print(machine())
-    paper = load_scenario("paper-8", seed=args.seed)
-    period_ms = 1e3 * paper.sim_config().dt
     rows = []
     for size in args.sizes:
         scenario = grid_scenario(size, args.seed)
+        period_ms = 1e3 * scenario.sim_config().dt  # the control period, the same for all
         stack = filtered(scenario, {})
         recorder = Recorder(stack, scenario.n_robots, [])
         started = time.perf_counter()
