@@ -9,7 +9,8 @@ Run on demand (not a test)::
 of the same spacing (0.5 m; the leader front-centre, every follower hearing its grid
 neighbours, the robots beside and behind the leader hearing it) in a clutter scaled with
 the workspace (``paper-8``'s obstacle density and corridor), records a closed loop of
-MPC-CLF and the analytic-barrier QP filter on each, and replays recorded steps as
+MPC-CLF and the analytic-barrier QP filter on each, and replays every ``--every``-th
+recorded step of the mission (until the leader reaches its goal) as
 ``bench_control_step.py`` does: the team step as the simulator runs it (``act_team``,
 then ``SafetyFilter.certify_team``) and the CLF+CBF-QP baseline on the same observations.
 Each step is timed in ``--rounds`` interleaved rounds; the table gives, per team size,
@@ -47,10 +48,10 @@ def grid_scenario(size: int, seed: int) -> Scenario:
 
     The leader is the front row's middle robot; followers stand in columns behind it,
     ``SPACING`` apart, each hearing its four grid neighbours (the leader's neighbours hear
-    the leader). ``size = 3`` has ``paper-8``'s workspace, path and obstacle counts (its
-    hearing differs a little); larger grids get a workspace wider and longer by the
-    formation's growth, the same 7.5-m path, corridor (0.35 m) and 8 edge obstacles, and
-    clutter at ``paper-8``'s density.
+    the leader). ``size = 3`` is ``paper-8``'s team (slots and hearing; other names and
+    order) in its workspace, on its path, with its obstacle counts; larger grids get a
+    workspace wider and longer by the formation's growth, the same 7.5-m path, corridor
+    (0.35 m) and 8 edge obstacles, and clutter at ``paper-8``'s density.
     """
     if size < 3 or size % 2 == 0:
         raise ValueError(f"grid size must be odd and >= 3, got {size}")
@@ -119,6 +120,8 @@ def main() -> None:
     args = parser.parse_args()
     if args.rounds < 1:
         parser.error("--rounds must be at least 1")
+    if args.every < 1:
+        parser.error("--every must be at least 1")
     if any(size < 3 or size % 2 == 0 for size in args.sizes):
         parser.error(f"--sizes must be odd and at least 3, got {args.sizes}")
 
@@ -133,17 +136,25 @@ def main() -> None:
         trajectory = simulate(scenario, recorder)
         elapsed = time.perf_counter() - started
         metrics = compute_metrics(trajectory, scenario)
-        steps = [s for s in recorder.steps[1:] if len(s) == scenario.n_robots][:: args.every]
+        # The mission: the steps until the leader arrives (a team that then waits for
+        # stragglers in front of obstacles would otherwise fill the replay with cheap steps).
+        arrival = metrics["time_to_goal_s"][scenario.roles().index("leader")]
+        mission = len(recorder.steps) if arrival is None else round(arrival / scenario.dt)
+        steps = [s for s in recorder.steps[1:mission] if len(s) == scenario.n_robots]
+        steps = steps[:: args.every]
         print(
             f"{scenario.name}: {scenario.n_robots} robots, {len(scenario.obstacles)} obstacles; "
             f"recorded {trajectory.n_steps} steps in {elapsed:.1f} s (collisions "
-            f"{metrics['collisions']}, goal reached {metrics['goal_reached']}, formation error "
-            f"{metrics['avg_formation_error']:.3f} m, filter active "
-            f"{metrics['filter_active_fraction']:.0%} of robot-steps, SQP iterations "
-            f"{np.nanmean(trajectory.extras['iterations']):.2f} per solve); replaying "
-            f"{len(steps)} x {args.rounds} rounds",
+            f"{metrics['collisions']}, leader at its goal after "
+            f"{'never' if arrival is None else f'{arrival:.1f} s'}, whole team arrived "
+            f"{metrics['success']}, formation error {metrics['avg_formation_error']:.3f} m, "
+            f"filter active {metrics['filter_active_fraction']:.0%} of robot-steps, SQP "
+            f"iterations {np.nanmean(trajectory.extras['iterations']):.2f} per solve); "
+            f"replaying {len(steps)} steps of the mission x {args.rounds} rounds",
             flush=True,
         )
+        if not steps:
+            raise SystemExit(f"{scenario.name}: no step to replay (lower --every)")
         baseline = make_controller("clf-cbf-qp", scenario.robot_params(), scenario.sim_config())
         variants = {
             "team": team_step_of(stack),
@@ -173,7 +184,7 @@ def main() -> None:
         median = float(np.median(best))
         print(
             f"{robots:>7}{count:>7}{median:>10.2f}{np.percentile(best, 95):>10.2f}"
-            f"{np.median(seen):>10.2f}{median / robots:>11.3f}{median / period_ms:>10.1%}"
+            f"{np.median(seen):>10.2f}{median / robots:>11.3f}{median / period_ms:>11.1%}"
             f"{gauge:>12.2f}"
         )
 

@@ -535,21 +535,20 @@ def test_nominal_trajectory_of_a_padded_batch_has_each_robots_own_bits():
     slots = rng.normal(size=(4, 3, 2))
     own = rng.normal(size=(4, 2))
     headings = rng.normal(size=(4, 11))
-    # Signed zeros where a padded +0.0 would flip a sum's sign: the padding must not.
-    trajs[0, 0, :, 3] = -0.0
+    trajs[0, 0, :, 3] = 0.0  # a speed of zero and a heading of zero: signs kept too
     trajs[0, 0, :, 2] = -0.0
-    slots[0, 0] = -0.0
-    trajs[0, 1:] = 7.0  # padding: ignored
-    slots[0, 1:] = 7.0
+    trajs[0, 1:] = np.nan  # padding: whatever it holds is ignored
+    trajs[2, 2:] = np.inf
+    slots[0, 1:] = -np.inf
+    slots[2, 2:] = 7.0
     batch = nominal_trajectory(own, slots, trajs, headings, counts=counts)
     for r, c in enumerate(counts):
         alone = nominal_trajectory(own[r], slots[r, :c], trajs[r, :c], headings[r])
         assert np.array_equal(np.signbit(batch[r]), np.signbit(alone))
         np.testing.assert_array_equal(batch[r], alone)
-    with pytest.raises(ValueError, match="counts"):
-        nominal_trajectory(own, slots, trajs, headings, counts=np.array([0, 1, 2, 3]))
-    with pytest.raises(ValueError, match="counts"):
-        nominal_trajectory(own, slots, trajs, headings, counts=np.array([1, 2]))
+    for bad in (np.array([0, 1, 2, 3]), np.array([1, 2]), np.array([1.0, 2.0, 1.5, 3.0])):
+        with pytest.raises(ValueError, match="counts"):
+            nominal_trajectory(own, slots, trajs, headings, counts=bad)
 
 
 def test_warm_start_shift_repeats_the_last_step():

@@ -94,7 +94,8 @@ def horizon_references(
 
     Every follower's sources' plans are shifted in one :func:`~formula_mpc.mpc.shift_plan`
     call, and :func:`~formula_mpc.mpc.nominal_trajectory` (paper eq. Eq.nominalstate)
-    runs once per number of sources on all followers with that many. Leaders, and
+    runs once on all followers, their sources padded to the largest number (its
+    ``counts``). Leaders, and
     followers whose sources broadcast no usable plan, go through
     :func:`horizon_reference` itself.
 

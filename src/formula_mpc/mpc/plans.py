@@ -153,10 +153,14 @@ def nominal_trajectory(
         headings: The formation frame's heading along the horizon, shape
             ``(..., H + 1)`` (see :func:`frame_headings`), or a scalar [rad].
         counts: For robots with different numbers of sources in one batch: each one's
-            number, shape ``(...,)``, between 1 and ``k``; its first ``counts`` sources
-            are its own and the rest of the ``k`` axis is ignored (they enter the sums
-            as ``-0.0``, which adds nothing, so each robot gets the bits of a call with
-            its own sources alone). ``None``: all ``k`` are every robot's.
+            number, shape ``(...,)``, integers between 1 and ``k``; its first ``counts``
+            sources are its own and the rest of the ``k`` axis is ignored (those entries,
+            whatever they hold, enter the sums as ``-0.0``, which adds nothing). Each
+            robot then gets the bits of a call with its own sources alone wherever numpy
+            adds the source axis in order, which it does for every horizon of at least
+            one step (``H >= 1``; ``horizon_references`` passes C-ordered arrays); a
+            one-point horizon with 8 or more sources is summed pairwise and can differ in
+            the last bit. ``None``: all ``k`` are every robot's.
 
     Returns:
         Nominal states ``x_hat_0 .. x_hat_H``, shape ``(..., H + 1, 4)``.
@@ -171,8 +175,12 @@ def nominal_trajectory(
     per_state: Array | int = k
     if counts is not None:
         number = np.asarray(counts)
-        if number.shape != trajectories.shape[:-3] or not np.all((number >= 1) & (number <= k)):
-            raise ValueError(f"counts needs one number in 1..{k} per robot")
+        if (
+            number.shape != trajectories.shape[:-3]
+            or not np.issubdtype(number.dtype, np.integer)
+            or not np.all((number >= 1) & (number <= k))
+        ):
+            raise ValueError(f"counts needs one integer in 1..{k} per robot")
         own = np.arange(k) < number[..., None]
         trajectories = np.where(own[..., None, None], trajectories, -0.0)
         source_slots = np.where(own[..., None], source_slots, -0.0)
