@@ -296,11 +296,13 @@ def verdict(results: Results, name: str = "fast (default)") -> str:
     )
 
 
-def closed_loop(seeds: int, params: dict[str, Any], label: str) -> str:
+def closed_loop(seeds: int, params: dict[str, Any], label: str, target: bool = True) -> str:
     """Average formation error on paper-4, fast against reference, per seed.
 
     ``mpc-clf`` has no barrier, so on ``paper-4`` the seed (the obstacle layout) does not
-    change its trajectory; the seeds are run all the same, as the target asks.
+    change its trajectory; the seeds are run all the same, as the target asks. With
+    ``target=False`` the last line reports the same comparison without calling it the
+    target (which is the default configuration's loop).
     """
     lines = [
         f"\nclosed loop: paper-4, mpc-clf {label}, {seeds} seeds; average formation error [mm]",
@@ -324,9 +326,15 @@ def closed_loop(seeds: int, params: dict[str, Any], label: str) -> str:
     mean_fast, mean_ref = np.mean(fast_err), np.mean(ref_err)
     rel = (mean_fast - mean_ref) / mean_ref
     ok = abs(rel) <= TARGET_CLOSED_LOOP
+    if target:
+        verdict = f"target |diff| <= {TARGET_CLOSED_LOOP:.0%}: {'ok' if ok else 'MISSED'}"
+    else:
+        verdict = (
+            f"|diff| {'within' if ok else 'beyond'} {TARGET_CLOSED_LOOP:.0%} (a comparison; the "
+            "target is the default MPCConfig's loop)"
+        )
     lines.append(
-        f"mean{mean_fast * 1e3:>10.3f}{mean_ref * 1e3:>11.3f}{rel:>+11.2%}   "
-        f"target |diff| <= {TARGET_CLOSED_LOOP:.0%}: {'ok' if ok else 'MISSED'} "
+        f"mean{mean_fast * 1e3:>10.3f}{mean_ref * 1e3:>11.3f}{rel:>+11.2%}   {verdict} "
         "(CPU seconds per run)"
     )
     return "\n".join(lines)
@@ -409,10 +417,14 @@ def main() -> None:
         print(closed_loop(args.closed_loop_seeds, {}, "(default MPCConfig)"))
     if args.formula_weight_seeds:
         weights = {"error_weights": list(MPCConfig.formula().error_weights)}
-        print(closed_loop(args.formula_weight_seeds, weights, "with MPCConfig.formula()'s V"))
+        print(
+            closed_loop(
+                args.formula_weight_seeds, weights, "with MPCConfig.formula()'s V", target=False
+            )
+        )
         restarts = {**weights, "restart_cost": RESTART_COST}
         label = f"with that V and restart_cost {RESTART_COST:g}"
-        print(closed_loop(args.formula_weight_seeds, restarts, label))
+        print(closed_loop(args.formula_weight_seeds, restarts, label, target=False))
     print(f"\n(total {time.perf_counter() - started:.0f} s)")
 
 
