@@ -292,7 +292,7 @@ def verdict(results: Results, name: str = "fast (default)") -> str:
         + "): "
         + "; ".join(f"{text} {'ok' if ok else 'MISSED'}" for text, ok in checks)
         + f"\nmachine load: the reference's typical round took {load:.2f}x its best (about "
-        "1.05 on a quiet machine; well above, some rounds ran on a loaded machine)"
+        "1.05 on a quiet machine; well above that, some rounds ran on a loaded machine)"
     )
 
 

@@ -145,13 +145,9 @@ def horizon_references(
     widest = max(counts)
     number = np.array(counts)
     padded = np.minimum(np.arange(widest), number[:, None] - 1)  # (b, widest)
-    source_slots = np.empty((len(batch), widest, 2))
-    for row, i in enumerate(batch):
-        slots = specs[i].source_slots
-        source_slots[row] = slots[padded[row]] if len(slots) < widest else slots
     nominal = nominal_trajectory(
         np.array([specs[i].slot for i in batch], dtype=float),
-        source_slots,
+        np.array([specs[i].source_slots[row] for i, row in zip(batch, padded, strict=True)]),
         shifted[np.asarray(first)[:, None] + padded],  # (b, widest, H + 1, 4)
         headings,
         counts=number if len(set(counts)) > 1 else None,
