@@ -5,12 +5,18 @@ answers the code gave when they were recorded (``scripts/make_regression_data.py
 speed work on these paths must not change the numerics beyond round-off. Checked: planned
 inputs within ``1e-9``, the same SQP, daqp and line-search counts and status; the
 controller's nominal trajectory, input and plan; the filter's input and status.
+
+The answers were recorded in the numpy arithmetic; the compiled one (``MPCConfig.kernels``)
+is held to the same tolerances, except on the instances where the numpy answer itself does
+not survive a change of the data in its last bit (see :func:`_ill_conditioned`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from functools import cache
+from importlib.util import find_spec
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +35,15 @@ from formula_mpc.config import (
 from formula_mpc.controllers.base import Observation, RobotSpec
 from formula_mpc.controllers.mpc_clf import MpcClf, MpcState, horizon_reference
 from formula_mpc.dynamics import Unicycle
-from formula_mpc.mpc import CbfRows, ClfRows, HorizonProblem, WarmStart, make_solver
+from formula_mpc.mpc import (
+    CbfRows,
+    ClfRows,
+    HorizonProblem,
+    HorizonSolver,
+    SolveStatus,
+    WarmStart,
+    make_solver,
+)
 from formula_mpc.safety_filter import SafetyFilter
 
 DATA = Path(__file__).parent / "data" / "mpc_regression.npz"
@@ -37,6 +51,15 @@ INPUT_TOL = 1e-9
 """Largest allowed difference of a planned input [m/s^2, rad/s]."""
 STATE_TOL = 1e-9
 """Largest allowed difference of a planned state or nominal trajectory entry."""
+KERNELS = [
+    "numpy",
+    pytest.param(
+        "numba",
+        marks=pytest.mark.skipif(
+            find_spec("numba") is None, reason="numba is not installed (the fast extra)"
+        ),
+    ),
+]
 
 
 @cache
@@ -149,11 +172,55 @@ def check_solution(family: str, i: int, name: str, sol: Any) -> None:
             np.testing.assert_allclose(got_array, want, rtol=1e-6, atol=1e-6, err_msg=where)
 
 
+def _ill_conditioned(numpy_solver: HorizonSolver, family: str, i: int, name: str) -> bool:
+    """Whether the numpy solve of instance ``i`` leaves the recorded plan by more than
+    ``INPUT_TOL`` when the reference ``x_ref`` is scaled by ``1 + 1e-15`` (its last bits).
+
+    Such an answer is not an answer to round-off: on some instances the converged SQP
+    stalls, rejecting steps, and a change in the 15th digit of the data moves its plan by
+    up to 0.3 (15 of the 50 recorded instances with ``MPCConfig.converged()``, measured
+    2026-12-13); another arithmetic's round-off moves it likewise."""
+    p = problem(family, i)
+    nudged = dataclasses.replace(p, x_ref=p.x_ref * (1.0 + 1e-15))
+    plan = numpy_solver.solve(nudged, warm(family, i)).inputs
+    return bool(np.abs(plan - need(family, i, f"{name}.inputs")).max() > INPUT_TOL)
+
+
+def _check_valid(family: str, i: int, sol: Any) -> None:
+    """A usable plan: finite, inside the input box and the speed band, from a solve that
+    did not fail, its merit no higher than its first iterate's (the warm start projected
+    onto the bounds: the line search takes decreasing steps only)."""
+    from formula_mpc.mpc import evaluate
+    from formula_mpc.mpc.model import project_inputs, rollout
+
+    p, w = problem(family, i), warm(family, i)
+    assert sol.status in (SolveStatus.CONVERGED, SolveStatus.ITERATION_LIMIT)
+    assert np.isfinite(sol.inputs).all() and np.isfinite(sol.cost)
+    assert np.all(sol.inputs >= p.u_lower - 1e-12) and np.all(sol.inputs <= p.u_upper + 1e-12)
+    speeds = sol.states[1:, 3]
+    assert np.all(speeds >= p.v_lower - 1e-9) and np.all(speeds <= p.v_upper + 1e-9)
+    assert w is not None  # a cold start is solved in numpy in either arithmetic
+    first = project_inputs(p.x0, w.inputs, p.u_lower, p.u_upper, p.v_lower, p.v_upper, p.dt)
+    assert sol.cost <= evaluate(p, first, rollout(p.x0, first, p.dt)).cost * (1 + 1e-12)
+
+
+@pytest.mark.parametrize("kernels", KERNELS)
 @pytest.mark.parametrize("name", ["default", "rti", "converged", "gauss_newton", "rows"])
-def test_fast_clf_solver_keeps_its_recorded_answers(name: str) -> None:
-    solver = make_solver(MPCConfig(**_tuples(meta()["clf_configs"][name])))
+def test_fast_clf_solver_keeps_its_recorded_answers(name: str, kernels: str) -> None:
+    config = MPCConfig(**{**_tuples(meta()["clf_configs"][name]), "kernels": kernels})
+    solver = make_solver(config)
+    numpy_solver = make_solver(dataclasses.replace(config, kernels="numpy"))
+    exempt = []
     for i in range(count("clf")):
-        check_solution("clf", i, name, solver.solve(problem("clf", i), warm("clf", i)))
+        sol = solver.solve(problem("clf", i), warm("clf", i))
+        try:
+            check_solution("clf", i, name, sol)
+        except AssertionError:
+            if kernels == "numpy" or not _ill_conditioned(numpy_solver, "clf", i, name):
+                raise
+            _check_valid("clf", i, sol)
+            exempt.append(i)
+    assert len(exempt) <= 3, exempt  # measured: 2 (converged SQP); the comparison is the rule
 
 
 @pytest.mark.parametrize("name", ["default", "converged"])
@@ -194,11 +261,11 @@ def _observation(i: int) -> Observation:
     )
 
 
-def _stack() -> tuple[MpcClf, SafetyFilter]:
+def _stack(kernels: str = "numpy") -> tuple[MpcClf, SafetyFilter]:
     m = meta()
     robot = RobotParams(**m["robot"])
     sim = SimConfig(**m["sim"])
-    mpc = MPCConfig(**_tuples(m["mpc"]))
+    mpc = MPCConfig(**{**_tuples(m["mpc"]), "kernels": kernels})
     controller = MpcClf(
         robot=robot, sim=sim, mpc=mpc, leader=LeaderConfig(**m["leader"]), solver=make_solver(mpc)
     )
@@ -207,8 +274,9 @@ def _stack() -> tuple[MpcClf, SafetyFilter]:
     return controller, SafetyFilter(barrier, Unicycle(robot), config, sim.dt)
 
 
-def test_mpc_clf_control_step_keeps_its_recorded_answers() -> None:
-    controller, safety = _stack()
+@pytest.mark.parametrize("kernels", KERNELS)
+def test_mpc_clf_control_step_keeps_its_recorded_answers(kernels: str) -> None:
+    controller, safety = _stack(kernels)
     for i in range(count("step")):
         obs, spec = _observation(i), _spec(i)
         state = MpcState(spec=spec, warm=warm("step", i))

@@ -3,6 +3,8 @@
 A warm-started solve that ends above ``restart_cost`` is solved again from zero inputs and
 the cheaper plan is kept: checked against the two solves it chooses between, in a team
 batch as alone, and in a closed loop, where it must lower the start-up formation error.
+The solvers here use the numpy arithmetic (``kernels="numpy"``), whose warm-started solve
+is ``solve_sqp`` bit for bit; the rule does not depend on the arithmetic.
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ def _assert_same_plan(a, b) -> None:
 
 
 def test_a_restart_keeps_the_cold_plan_where_it_is_cheaper() -> None:
-    cfg = MPCConfig(restart_cost=0.0)
+    cfg = MPCConfig(kernels="numpy", restart_cost=0.0)
     solver = make_solver(cfg)
     problem, warm = _problem(SPINNING, cfg), WarmStart(inputs=SPINNING)
     first = solve_sqp(problem, warm, solver.options)
@@ -68,7 +70,7 @@ def test_a_restart_keeps_the_cold_plan_where_it_is_cheaper() -> None:
 
 def test_a_restart_keeps_the_warm_plan_where_it_is_cheaper() -> None:
     # A one-iteration cold start from zero inputs cannot match a converged plan.
-    cfg = MPCConfig(restart_cost=0.0, cold_start_iterations=1)
+    cfg = MPCConfig(kernels="numpy", restart_cost=0.0, cold_start_iterations=1)
     solver = make_solver(cfg)
     plan, problem = _converged(cfg)
     warm = dataclasses.replace(plan.warm_start, inputs=plan.inputs)
@@ -85,7 +87,9 @@ def test_a_restart_keeps_the_warm_plan_where_it_is_cheaper() -> None:
 def test_a_failed_warm_solve_is_replaced_by_a_successful_cold_one() -> None:
     # The fallback holds a converged plan, cheaper than a one-iteration cold start: the
     # cold plan is kept all the same, because the fallback is no solution.
-    cfg = MPCConfig(restart_cost=1.0e9, cold_start_iterations=1)  # a failure restarts
+    cfg = MPCConfig(
+        kernels="numpy", restart_cost=1.0e9, cold_start_iterations=1
+    )  # a failure restarts
     solver = make_solver(cfg)
     plan, problem = _converged(cfg)
     warm = WarmStart(inputs=plan.inputs)
@@ -98,7 +102,7 @@ def test_a_failed_warm_solve_is_replaced_by_a_successful_cold_one() -> None:
 
 
 def test_a_nan_warm_start_is_replaced_and_a_nan_problem_is_not_retried() -> None:
-    cfg = MPCConfig(restart_cost=0.0)
+    cfg = MPCConfig(kernels="numpy", restart_cost=0.0)
     solver = make_solver(cfg)
     problem = _problem(np.zeros((N, 2)), cfg)
     warm = WarmStart(inputs=np.full((N, 2), np.nan))
@@ -111,7 +115,7 @@ def test_a_nan_warm_start_is_replaced_and_a_nan_problem_is_not_retried() -> None
 
 
 def test_no_restart_at_or_below_the_cost_or_without_a_warm_start() -> None:
-    cfg = MPCConfig(restart_cost=1.0e9)
+    cfg = MPCConfig(kernels="numpy", restart_cost=1.0e9)
     solver = make_solver(cfg)
     problem, warm = _problem(SPINNING, cfg), WarmStart(inputs=SPINNING)
     got, plain = solver.solve(problem, warm), solve_sqp(problem, warm, solver.options)
@@ -119,7 +123,7 @@ def test_no_restart_at_or_below_the_cost_or_without_a_warm_start() -> None:
     assert got.iterations == plain.iterations and "restarted" not in got.info
     at_limit = dataclasses.replace(solver.options, restart_cost=plain.cost)
     assert with_restart(problem, warm, plain, at_limit) is plain
-    cold_cfg = MPCConfig(restart_cost=0.0)
+    cold_cfg = MPCConfig(kernels="numpy", restart_cost=0.0)
     cold = make_solver(cold_cfg).solve(_problem(SPINNING, cold_cfg), None)
     assert "restarted" not in cold.info  # a cold start is not started again
 
@@ -136,7 +140,7 @@ def test_restart_cost_must_be_none_or_non_negative() -> None:
 
 
 def test_team_restarts_give_each_robots_solve() -> None:
-    cfg = MPCConfig(restart_cost=0.0)
+    cfg = MPCConfig(kernels="numpy", restart_cost=0.0)
     solver = make_solver(cfg)
     rng = np.random.default_rng(5)
     starts = [SPINNING, np.zeros((N, 2)), rng.uniform(-1.0, 1.0, (N, 2)), SPINNING[::-1]]

@@ -1,8 +1,15 @@
-"""The team solve: every robot's MPC-CLF in one batch gives the one-by-one answers, bit for bit."""
+"""The team solve: every robot's MPC-CLF in one batch gives the one-by-one answers, bit for bit.
+
+With either arithmetic (``MPCConfig.kernels``): the numpy batch gives the bits of
+``solve_sqp``, the compiled batch those of the compiled solve of a robot alone
+(``FastSolver.solve``), whatever the batch. That the two arithmetics agree with each other
+up to round-off is ``tests/test_mpc_kernels.py``'s.
+"""
 
 from __future__ import annotations
 
 from dataclasses import fields, replace
+from importlib.util import find_spec
 
 import numpy as np
 import pytest
@@ -10,6 +17,7 @@ import pytest
 from formula_mpc.config import MPCCBFConfig, MPCConfig, RobotParams
 from formula_mpc.controllers import make_controller
 from formula_mpc.mpc import (
+    FastSolver,
     SolveStatus,
     cbf_problem,
     clf_problem,
@@ -21,6 +29,27 @@ from formula_mpc.scenarios import load_scenario
 from formula_mpc.simulate import simulate
 
 ROBOT, DT = RobotParams(), 0.05
+
+KERNELS = [
+    "numpy",
+    pytest.param(
+        "numba",
+        marks=pytest.mark.skipif(
+            find_spec("numba") is None, reason="numba is not installed (the fast extra)"
+        ),
+    ),
+]
+
+
+@pytest.fixture(params=KERNELS)
+def kernels(request) -> str:
+    """The arithmetic under test: ``"numpy"``, and ``"numba"`` where it is installed."""
+    return request.param
+
+
+def _alone(problem, warm, options):
+    """A robot's solve on its own with ``options``' arithmetic (what the team must match)."""
+    return FastSolver(options).solve(problem, warm)
 
 
 class OneByOne:
@@ -49,11 +78,12 @@ def short(name: str, seed: int, duration: float):
     [("paper-8", 0, "mpc-clf", 5.0), ("intersection", 0, "formula", 9.0)],
 )
 def test_team_step_gives_the_one_by_one_trajectory_bit_for_bit(
-    name: str, seed: int, controller: str, duration: float
+    name: str, seed: int, controller: str, duration: float, kernels: str
 ) -> None:
     scenario = short(name, seed, duration)
-    method = make_controller(controller, scenario.robot_params(), scenario.sim_config())
-    assert hasattr(method, "act_team")
+    params = {"mpc": {"kernels": kernels}}
+    method = make_controller(controller, scenario.robot_params(), scenario.sim_config(), params)
+    assert hasattr(method, "act_team") and method.solver.options.kernels == kernels
     team = simulate(scenario, method, team_step=True)
     alone = simulate(scenario, OneByOne(method), team_step=True)
     default = simulate(scenario, method)  # each robot's act timed on its own
@@ -69,10 +99,10 @@ def test_team_step_gives_the_one_by_one_trajectory_bit_for_bit(
         assert len(np.unique(team.extras["iterations"][1:])) > 1
 
 
-def _warm_problems(count: int, seed: int = 0):
+def _warm_problems(count: int, seed: int = 0, kernels: str = "numpy"):
     """Robots 0.3-1 m off their nominal, each with a one-step-old plan as warm start."""
     rng = np.random.default_rng(seed)
-    cfg = MPCConfig()
+    cfg = MPCConfig(kernels=kernels)
     solver = make_solver(cfg)
     problems, warms = [], []
     for _ in range(count):
@@ -98,11 +128,12 @@ def _assert_same(a, b) -> None:
         np.testing.assert_array_equal(x, y)
 
 
-def test_solve_clf_team_gives_each_robots_solve_clf(monkeypatch) -> None:
+def test_solve_clf_team_gives_each_robots_solve_clf(monkeypatch, kernels: str) -> None:
     from formula_mpc.mpc import solve_clf, solve_clf_team
 
     rng = np.random.default_rng(13)
-    cfg, solver, n = MPCConfig(), make_solver(MPCConfig()), MPCConfig().horizon_steps
+    cfg = MPCConfig(kernels=kernels)
+    solver, n = make_solver(cfg), cfg.horizon_steps
     states = np.column_stack(
         [rng.uniform(-1, 1, (4, 2)), rng.uniform(-np.pi, np.pi, 4), rng.uniform(0, 0.4, 4)]
     )
@@ -113,13 +144,13 @@ def test_solve_clf_team_gives_each_robots_solve_clf(monkeypatch) -> None:
     warms = [None, *(s.warm_start for s in cold[1:])]  # one cold start in the team
     batched = _spy_batches(monkeypatch)
     team = solve_clf_team(solver, states, x_hats, ROBOT, cfg, DT, warms)
-    assert batched == [3]
+    assert batched[:1] == [3]  # (compiled: then each robot alone, a batch of one)
     for state, x_hat, warm, got in zip(states, x_hats, warms, team, strict=True):
         _assert_same(got, solve_clf(solver, state, x_hat, ROBOT, cfg, DT, warm))
 
 
-def test_a_mixed_team_solves_what_it_cannot_batch_one_by_one(monkeypatch) -> None:
-    cfg, problems, warms = _warm_problems(5)
+def test_a_mixed_team_solves_what_it_cannot_batch_one_by_one(monkeypatch, kernels: str) -> None:
+    cfg, problems, warms = _warm_problems(5, kernels=kernels)
     options = make_solver(cfg).options
     cold = clf_problem(problems[0].x0, problems[0].x_ref, ROBOT, cfg, DT)
     circles = np.tile([0.5, 0.0], (cfg.horizon_steps + 1, 1, 1))
@@ -148,15 +179,16 @@ def test_a_mixed_team_solves_what_it_cannot_batch_one_by_one(monkeypatch) -> Non
     team_warms = [None, warms[4], *warms, None, warms[2], warms[3]]
     batched = _spy_batches(monkeypatch)
     solved = solve_sqp_team(team, team_warms, options)
-    assert batched == [len(problems)]  # the five plain problems, nothing else
+    # The five plain problems, nothing else; compiled, the one with other weights alone too.
+    assert batched == ([len(problems)] if kernels == "numpy" else [1, len(problems)])
     for problem, warm, solution in zip(team, team_warms, solved, strict=True):
-        _assert_same(solution, solve_sqp(problem, warm, options))
+        _assert_same(solution, _alone(problem, warm, options))
     assert solved[8].status == SolveStatus.INVALID_INPUT
     assert np.isfinite(solved[8].u).all()
 
 
-def test_a_lead_with_a_tracking_cost_is_not_batched(monkeypatch) -> None:
-    cfg, problems, warms = _warm_problems(3, seed=2)
+def test_a_lead_with_a_tracking_cost_is_not_batched(monkeypatch, kernels: str) -> None:
+    cfg, problems, warms = _warm_problems(3, seed=2, kernels=kernels)
     weights = np.full((cfg.horizon_steps, 4), 0.5)  # one array shared by all three
     team = [replace(p, tracking_weights=weights) for p in problems]
     options = make_solver(cfg).options
@@ -164,21 +196,27 @@ def test_a_lead_with_a_tracking_cost_is_not_batched(monkeypatch) -> None:
     solved = solve_sqp_team(team, warms, options)
     assert batched == []
     for problem, warm, solution in zip(team, warms, solved, strict=True):
-        _assert_same(solution, solve_sqp(problem, warm, options))
+        _assert_same(solution, solve_sqp(problem, warm, options))  # the numpy path, alone
 
 
 def _spy_batches(monkeypatch) -> list[int]:
-    """Record the size of every batch ``solve_sqp_team`` runs."""
+    """Record the size of every batch ``solve_sqp_team`` runs, in numpy or compiled."""
     from formula_mpc.mpc import team
 
     sizes: list[int] = []
-    real = team._solve_batch
 
-    def spy(problems, warms, options):
-        sizes.append(len(problems))
-        return real(problems, warms, options)
+    def spying(real):
+        def spy(problems, warms, options):
+            sizes.append(len(problems))
+            return real(problems, warms, options)
 
-    monkeypatch.setattr(team, "_solve_batch", spy)
+        return spy
+
+    monkeypatch.setattr(team, "_solve_batch", spying(team._solve_batch))
+    if find_spec("numba") is not None:
+        from formula_mpc.mpc import compiled
+
+        monkeypatch.setattr(compiled, "solve_batch", spying(compiled.solve_batch))
     return sizes
 
 
@@ -193,20 +231,22 @@ def _spy_batches(monkeypatch) -> list[int]:
         {"transient_iterations": 6, "max_backtracks": 1},
     ],
 )
-def test_team_matches_one_by_one_for_every_iteration_setting(change: dict, monkeypatch) -> None:
-    cfg, problems, warms = _warm_problems(6, seed=3)
+def test_team_matches_one_by_one_for_every_iteration_setting(
+    change: dict, monkeypatch, kernels: str
+) -> None:
+    cfg, problems, warms = _warm_problems(6, seed=3, kernels=kernels)
     options = replace(make_solver(cfg).options, **change)
     batched = _spy_batches(monkeypatch)
     solved = solve_sqp_team(problems, warms, options)
     assert batched == [6]
     for problem, warm, solution in zip(problems, warms, solved, strict=True):
-        _assert_same(solution, solve_sqp(problem, warm, options))
+        _assert_same(solution, _alone(problem, warm, options))
 
 
-def test_warm_starts_without_multipliers_or_duals_batch_as_alone(monkeypatch) -> None:
+def test_warm_starts_without_multipliers_or_duals_batch_as_alone(monkeypatch, kernels: str) -> None:
     """Warm starts whose multipliers or QP duals are missing or of another length start
     those robots with none, as a solve alone does."""
-    cfg, problems, warms = _warm_problems(5, seed=8)
+    cfg, problems, warms = _warm_problems(5, seed=8, kernels=kernels)
     assert all(w.multipliers is not None and w.qp_duals is not None for w in warms)
     warms[1] = replace(warms[1], multipliers=None)
     warms[2] = replace(warms[2], qp_duals=warms[2].qp_duals[:-3])
@@ -215,10 +255,10 @@ def test_warm_starts_without_multipliers_or_duals_batch_as_alone(monkeypatch) ->
     solved = solve_sqp_team(problems, warms, options)
     assert batched == [5]
     for problem, warm, solution in zip(problems, warms, solved, strict=True):
-        _assert_same(solution, solve_sqp(problem, warm, options))
+        _assert_same(solution, _alone(problem, warm, options))
 
 
-def test_a_robot_whose_qp_fails_drops_out_of_the_batch_as_alone(monkeypatch) -> None:
+def test_a_robot_whose_qp_fails_drops_out_of_the_batch_as_alone(monkeypatch, kernels: str) -> None:
     """QPs fail by a rule on their data, so the same QPs fail in the batch and alone:
     at the first iteration (the fallback plan) or later (the last good iterate)."""
     from formula_mpc.mpc import qp, team
@@ -234,28 +274,33 @@ def test_a_robot_whose_qp_fails_drops_out_of_the_batch_as_alone(monkeypatch) -> 
 
     monkeypatch.setattr(qp, "solve_dense", flaky)
     monkeypatch.setattr(team, "solve_dense", flaky)
-    cfg, problems, warms = _warm_problems(9, seed=5)
+    if kernels == "numba":
+        from formula_mpc.mpc import compiled
+
+        monkeypatch.setattr(compiled, "solve_dense", flaky)
+    cfg, problems, warms = _warm_problems(9, seed=5, kernels=kernels)
     options = replace(make_solver(cfg).options, transient_iterations=6)
     solved = solve_sqp_team(problems, warms, options)
     assert failures
     statuses = {s.status for s in solved}
     assert SolveStatus.SOLVER_FAILED in statuses and len(statuses) > 1
     for problem, warm, solution in zip(problems, warms, solved, strict=True):
-        _assert_same(solution, solve_sqp(problem, warm, options))
+        _assert_same(solution, _alone(problem, warm, options))
         assert np.isfinite(solution.u).all()
 
 
-def test_team_of_one_and_of_none() -> None:
-    cfg, problems, warms = _warm_problems(1)
+def test_team_of_one_and_of_none(kernels: str) -> None:
+    cfg, problems, warms = _warm_problems(1, kernels=kernels)
     options = make_solver(cfg).options
     (only,) = solve_sqp_team(problems, warms, options)
-    _assert_same(only, solve_sqp(problems[0], warms[0], options))
+    _assert_same(only, _alone(problems[0], warms[0], options))
     assert solve_sqp_team([], [], options) == []
     with pytest.raises(ValueError, match="warm starts"):
         solve_sqp_team(problems, [], options)
 
 
 def test_warm_starts_outside_the_speed_band_are_projected_as_alone(monkeypatch) -> None:
+    """The numpy batch (the compiled one: ``test_mpc_kernels.py``)."""
     from formula_mpc.mpc import team as team_module
 
     projected = []
@@ -268,6 +313,7 @@ def test_warm_starts_outside_the_speed_band_are_projected_as_alone(monkeypatch) 
     monkeypatch.setattr(team_module, "project_inputs", spy)
     cfg, problems, warms = _warm_problems(4, seed=7)
     options = make_solver(cfg).options
+    assert options.kernels == "numpy"
     # Full throttle, then full braking, all along the horizon: both leave the speed band.
     pushed = [
         replace(warms[0], inputs=np.tile([ROBOT.a_max, 0.0], (cfg.horizon_steps, 1))),
@@ -370,7 +416,8 @@ def test_team_problems_are_each_robots_bit_for_bit() -> None:
 
 def test_a_robot_whose_qp_data_turn_non_finite_fails_alone(monkeypatch) -> None:
     """Non-finite QP data (which finite problems do not produce) end that robot's solve
-    with the fallback, as ``solve_sqp`` does; the others are unaffected."""
+    with the fallback, as ``solve_sqp`` does; the others are unaffected. (The numpy
+    batch; the compiled one: ``test_mpc_kernels.py``.)"""
     from formula_mpc.mpc import team
 
     real = team._Team.qps

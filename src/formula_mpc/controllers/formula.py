@@ -60,6 +60,7 @@ from formula_mpc.mpc import (
     clf_problem,
     make_solver,
     solve_clf_team,
+    with_kernels_resolved,
 )
 from formula_mpc.safety_filter import SafetyFilter
 
@@ -214,7 +215,9 @@ def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> Formula
     ``barrier``."""
     allowed = {"mpc", "leader", "safety", "deadlock", "barrier"}
     check_param_groups(params, allowed)
-    mpc = config_from_dict(MPCConfig, params.get("mpc"), base=MPCConfig.formula())
+    mpc = with_kernels_resolved(
+        config_from_dict(MPCConfig, params.get("mpc"), base=MPCConfig.formula())
+    )
     safety = config_from_dict(BarrierFilterConfig, params.get("safety"))
     choice = config_from_dict(BarrierChoice, params.get("barrier"))
     barrier = make_barrier(choice, robot, sim, safety)

@@ -50,6 +50,7 @@ from formula_mpc.mpc import (
     shift_plan,
     solve_clf_team,
     source_trajectories,
+    with_kernels_resolved,
 )
 from formula_mpc.mpc.solution import saturate
 from formula_mpc.reference import leader_reference_trajectory
@@ -249,7 +250,7 @@ class MpcClf:
 def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> MpcClf:
     """Registry entry ``mpc-clf``: parameter groups ``mpc`` (``MPCConfig``) and ``leader``."""
     check_param_groups(params, {"mpc", "leader"})
-    mpc = config_from_dict(MPCConfig, params.get("mpc"))
+    mpc = with_kernels_resolved(config_from_dict(MPCConfig, params.get("mpc")))
     return MpcClf(
         robot=robot,
         sim=sim,

@@ -40,8 +40,8 @@ from formula_mpc.mpc.problem import (
     evaluate,
 )
 from formula_mpc.mpc.solution import MPCSolution, SolveStatus, WarmStart
-from formula_mpc.mpc.sqp import SQPOptions, solve_sqp, with_restart
-from formula_mpc.mpc.team import solve_sqp_team
+from formula_mpc.mpc.sqp import SQPOptions, solve_sqp, with_kernels_resolved, with_restart
+from formula_mpc.mpc.team import solve_alone, solve_sqp_team
 
 Array = NDArray[np.float64]
 
@@ -68,7 +68,8 @@ class FastSolver:
         """Solve ``problem`` from ``warm`` (see :func:`~formula_mpc.mpc.sqp.solve_sqp`),
         from a cold start too where ``options.restart_cost`` asks for it
         (:func:`~formula_mpc.mpc.sqp.with_restart`)."""
-        return with_restart(problem, warm, solve_sqp(problem, warm, self.options), self.options)
+        first = solve_alone(problem, warm, self.options)  # solve_sqp, or compiled
+        return with_restart(problem, warm, first, self.options)
 
     def solve_team(
         self, problems: Sequence[HorizonProblem], warms: Sequence[WarmStart | None]
@@ -239,5 +240,6 @@ __all__ = [
     "solve_sqp",
     "solve_sqp_team",
     "source_trajectories",
+    "with_kernels_resolved",
     "with_restart",
 ]

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import importlib.util
 from dataclasses import dataclass
 from time import perf_counter
 from typing import NamedTuple
@@ -95,6 +96,9 @@ class SQPOptions:
         qp_tolerance: daqp primal feasibility tolerance.
         restart_cost: Cost above which a warm-started solve is tried again from a cold
             start (:func:`with_restart`), or ``None`` for never.
+        kernels: ``"numpy"`` or ``"numba"`` (``MPCConfig.kernels`` resolved): how
+            :func:`~formula_mpc.mpc.team.solve_sqp_team` computes a batch (or a robot
+            alone, through ``FastSolver``); :func:`solve_sqp` is the numpy path.
     """
 
     max_iterations: int
@@ -107,10 +111,19 @@ class SQPOptions:
     step_tolerance: float
     qp_tolerance: float
     restart_cost: float | None = None
+    kernels: str = "numpy"
+
+    def __post_init__(self) -> None:
+        if self.kernels not in ("numpy", "numba"):
+            raise ValueError(f"kernels must be 'numpy' or 'numba', got {self.kernels!r}")
 
     @classmethod
     def from_config(cls, cfg: MPCConfig | MPCCBFConfig) -> SQPOptions:
-        """Take the solver fields of a method's configuration."""
+        """Take the solver fields of a method's configuration.
+
+        Raises:
+            ImportError: for ``kernels="numba"`` without numba installed.
+        """
         return cls(
             max_iterations=cfg.max_iterations,
             transient_iterations=cfg.transient_iterations,
@@ -122,7 +135,31 @@ class SQPOptions:
             step_tolerance=cfg.step_tolerance,
             qp_tolerance=cfg.qp_tolerance,
             restart_cost=getattr(cfg, "restart_cost", None),
+            kernels=resolve_kernels(getattr(cfg, "kernels", "numpy")),
         )
+
+
+def with_kernels_resolved(cfg: MPCConfig) -> MPCConfig:
+    """``cfg`` with ``kernels`` made concrete (:func:`resolve_kernels`), so that a run's
+    ``scenario.yaml`` records the arithmetic it used."""
+    return dataclasses.replace(cfg, kernels=resolve_kernels(cfg.kernels))
+
+
+def resolve_kernels(choice: str) -> str:
+    """``MPCConfig.kernels`` made concrete: ``"auto"`` is ``"numba"`` where numba is
+    installed, else ``"numpy"``.
+
+    Raises:
+        ImportError: for ``"numba"`` without numba installed.
+    """
+    available = importlib.util.find_spec("numba") is not None
+    if choice == "auto":
+        return "numba" if available else "numpy"
+    if choice == "numba" and not available:
+        raise ImportError(
+            "kernels='numba' needs numba: pip install 'formula-mpc[fast]' (or kernels='numpy')"
+        )
+    return choice
 
 
 class _Layout(NamedTuple):

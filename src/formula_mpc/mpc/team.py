@@ -20,8 +20,10 @@ or horizon) are solved one by one with :func:`~formula_mpc.mpc.sqp.solve_sqp`.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from time import perf_counter
+from types import ModuleType
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -79,6 +81,7 @@ class _Team:
         self.n = first.horizon_steps
         self.dt = first.dt
         self.clf = first.clf
+        self.input_weights = first.input_weights
         self.weights_column = first.input_weights[:, None]  # (2, 1), for stacked matmuls
         self.effort_diagonal = first.effort_diagonal
         self.u_lower, self.u_upper = first.u_lower, first.u_upper
@@ -90,6 +93,25 @@ class _Team:
         # The input box repeated along the horizon, (2, 2 H): lower and upper bounds of
         # inputs.reshape(b, -1), so that the clips run along the horizon (not pairs).
         self.u_box = np.tile(np.array([first.u_lower, first.u_upper]), self.n)
+
+    def kernel_data(self, kernels: ModuleType) -> Any:
+        """The batch's data for the compiled kernels (a ``_kernels.TeamData``)."""
+        clf, layout = self.clf, self.layout
+        return kernels.TeamData(
+            self.x0,
+            self.x_ref,
+            self.v_bounds,
+            self.u_box,
+            clf.error_weights,
+            self.input_weights,
+            self.effort_diagonal,
+            layout.lower,
+            self.dt,
+            clf.decay,
+            layout.clf_scale,
+            clf.slack_weight,
+            clf.slack_quadratic_weight,
+        )
 
     def costs(self, rows: Index, inputs: Array, states: Array) -> tuple[Array, Array, Array]:
         """``problem.cost_parts`` of robots ``rows``: efforts ``(b,)``, slack costs ``(b,)``
@@ -109,6 +131,24 @@ class _Team:
         slack_cost = clf.slack_weight * sums
         slack_cost += clf.slack_quadratic_weight * quadratic
         return effort, slack_cost, slack
+
+    def qp_buffer(self, b: int) -> tuple[Array, Array, Array, Array, Array]:
+        """A new buffer for ``b`` QPs and its views, laid out as :meth:`qps` lays them.
+
+        Returns:
+            ``(P, q, A, bounds, buffer)`` of shapes ``(b, 2H, 2H)``, ``(b, 2H)``,
+            ``(b, 2H, 2H)``, ``(b, 2, 4H)`` (lower, upper) and ``(b, 8 H^2 + 10 H)``.
+        """
+        n = self.n
+        nu = 2 * n
+        size = nu + 2 * n
+        buffer = np.empty((b, nu * nu + nu + 2 * n * nu + 2 * size))
+        P = buffer[:, : nu * nu].reshape(b, nu, nu)
+        q = buffer[:, nu * nu : nu * nu + nu]
+        at = nu * nu + nu
+        A = buffer[:, at : at + 2 * n * nu].reshape(b, 2 * n, nu)
+        bounds = buffer[:, at + 2 * n * nu :].reshape(b, 2, size)
+        return P, q, A, bounds, buffer
 
     def qps(
         self,
@@ -130,13 +170,7 @@ class _Team:
         """
         n, clf, layout = self.n, self.clf, self.layout
         nu, b = 2 * n, len(inputs)
-        size = nu + 2 * n
-        buffer = np.empty((b, nu * nu + nu + 2 * n * nu + 2 * size))
-        P = buffer[:, : nu * nu].reshape(b, nu, nu)
-        q = buffer[:, nu * nu : nu * nu + nu]
-        at = nu * nu + nu
-        A = buffer[:, at : at + 2 * n * nu].reshape(b, 2 * n, nu)
-        bounds = buffer[:, at + 2 * n * nu :].reshape(b, 2, size)  # lower, upper
+        P, q, A, bounds, buffer = self.qp_buffer(b)
         lower, upper = bounds[:, 0], bounds[:, 1]
         if mode != "none":
             mu = np.maximum(mult, 0.0)
@@ -252,6 +286,10 @@ def solve_sqp_team(
 ) -> list[MPCSolution]:
     """:func:`~formula_mpc.mpc.sqp.solve_sqp` for every robot of a team, batched.
 
+    With ``options.kernels == "numba"`` the batch runs on the compiled kernels
+    (:func:`formula_mpc.mpc.compiled.solve_batch`), and so does each problem that cannot
+    join it but could lead a batch of its own (:func:`solve_alone`).
+
     Args:
         problems: One MPC-CLF problem per robot.
         warms: Their warm starts (``None`` for a cold start), in the same order.
@@ -270,15 +308,11 @@ def solve_sqp_team(
         if members:
             joins = _batchable(problem, warm, problems[members[0]])
         else:  # the batch's first problem: its shared data decide for the others
-            joins = (
-                _batchable(problem, warm, problem)
-                and not problem.has_tracking
-                and _shared_finite(problem)
-            )
+            joins = _can_lead(problem, warm)
         if joins:
             members.append(i)
         else:
-            out[i] = solve_sqp(problem, warm, options)
+            out[i] = solve_alone(problem, warm, options)
     own = [_own_arrays(problems[i], warms[i]) for i in members]  # type: ignore[arg-type]
     if own and not all_finite(*(a for arrays in own for a in arrays)):  # rare: find which
         finite = [all_finite(*arrays) for arrays in own]
@@ -286,14 +320,47 @@ def solve_sqp_team(
             if not ok:
                 members.remove(i)
                 out[i] = solve_sqp(problems[i], warms[i], options)
-    if len(members) == 1:
+    if len(members) == 1 and options.kernels == "numpy":  # alone is faster in numpy
         out[members[0]] = solve_sqp(problems[members[0]], warms[members[0]], options)
     elif members:
-        solved = _solve_batch([problems[i] for i in members], [warms[i] for i in members], options)
+        solve = _solve_batch if options.kernels == "numpy" else _compiled_batch()
+        solved = solve([problems[i] for i in members], [warms[i] for i in members], options)
         for i, solution in zip(members, solved, strict=True):
             out[i] = solution
     assert all(s is not None for s in out)
     return out  # type: ignore[return-value]
+
+
+def solve_alone(
+    problem: HorizonProblem, warm: WarmStart | None, options: SQPOptions
+) -> MPCSolution:
+    """One robot's solve, as :func:`solve_sqp_team` would give it in a team of one: on the
+    compiled kernels where ``options.kernels == "numba"`` and the problem could lead a
+    batch (warm, plain MPC-CLF, finite), else :func:`~formula_mpc.mpc.sqp.solve_sqp`."""
+    if (
+        options.kernels == "numba"
+        and _can_lead(problem, warm)
+        and all_finite(*_own_arrays(problem, warm))  # type: ignore[arg-type]
+    ):
+        return _compiled_batch()([problem], [warm], options)[0]
+    return solve_sqp(problem, warm, options)
+
+
+def _can_lead(problem: HorizonProblem, warm: WarmStart | None) -> bool:
+    """Whether ``problem`` can be a batch's first (its shared data decide for the others)."""
+    return (
+        _batchable(problem, warm, problem) and not problem.has_tracking and _shared_finite(problem)
+    )
+
+
+def _compiled_batch() -> Callable[
+    [list[HorizonProblem], list[WarmStart | None], SQPOptions], list[MPCSolution]
+]:
+    """:func:`formula_mpc.mpc.compiled.solve_batch`, imported on first use (it imports
+    numba)."""
+    from formula_mpc.mpc import compiled
+
+    return compiled.solve_batch
 
 
 def _merit(effort: Array, slack_cost: Array) -> Array:
@@ -462,11 +529,49 @@ def _solve_batch(
         active = sorted(still)
 
     elapsed = (perf_counter() - started) / b
+    return _solutions(
+        problems,
+        warms,
+        team,
+        (inputs, states, slack, effort, slack_cost, mult, duals),
+        (status, iterations, qp_iterations, backtracks),
+        failed,
+        elapsed,
+    )
+
+
+def _solutions(
+    problems: list[HorizonProblem],
+    warms: list[WarmStart | None],
+    team: _Team,
+    iterates: tuple[Array, Array, Array, Array, Array, Array, Array],
+    counts: tuple[Sequence[SolveStatus], Sequence[int], Sequence[int], Sequence[int]],
+    failed: dict[int, MPCSolution],
+    elapsed: float,
+) -> list[MPCSolution]:
+    """A batch's :class:`MPCSolution` objects, in order: its plans with their
+    diagnostics and shifted warm starts, or the fallback of a robot in ``failed``.
+
+    Args:
+        problems: The batch's problems.
+        warms: Their warm starts.
+        team: Their shared data.
+        iterates: ``(inputs, states, slack, effort, slack_cost, mult, duals)`` of the
+            last iterates, shapes ``(B, H, 2)``, ``(B, H + 1, 4)``, ``(B, H)``, ``(B,)``,
+            ``(B,)``, ``(B, H)``, ``(B, 4 H)``.
+        counts: Per robot: statuses, SQP iterations, daqp iterations, halvings.
+        failed: Fallback solutions by robot.
+        elapsed: Solve time of each robot [s].
+    """
+    inputs, states, slack, effort, slack_cost, mult, duals = iterates
+    status, iterations, qp_iterations, backtracks = counts
+    n, b = team.n, len(problems)
+    nu = 2 * n
     input_violation, speed_violation = bound_violations(
-        inputs, states[:, 1:, 3], lo, hi, team.v_lower, team.v_upper
+        inputs, states[:, 1:, 3], team.u_lower, team.u_upper, team.v_lower, team.v_upper
     )
     # The outputs of every robot at once: plans, their shifted warm starts, copies.
-    shift = layout.dual_shift
+    shift = team.layout.dual_shift
     plans = inputs.copy()
     first = plans[:, 0].copy()
     next_inputs = plans.reshape(b, -1)[:, shift[:nu]].reshape(b, n, 2)
