@@ -18,7 +18,10 @@ same inputs:
   with ``team_step=True``: the team's nominal trajectories, problems and MPCs in batches
   (``MpcClf.act_team``, ``formula_mpc.mpc.team``), then the filters with their barrier
   rows built in one batch (``SafetyFilter.certify_team``); the same answers as one by one
-  (the target: median <= 4 ms);
+  (the target: median <= 4 ms), in the default arithmetic (``MPCConfig.kernels =
+  "auto"``: the compiled kernels where numba is installed, as by ``make test``);
+* ``MPC-CLF fast + filter, numpy``: the same team step in the numpy arithmetic
+  (``kernels = "numpy"``, what runs without numba);
 * ``MPC-CLF fast + filter, one by one``: the same, every robot's ``act`` in turn;
 * ``MPC-CLF reference + filter``: the same step with the CasADi + IPOPT reference solver
   (``mpc.solver = "reference"``), started from the recorded plan (primal only: the
@@ -212,10 +215,15 @@ def main() -> None:
         f"{len(recorded)} steps x {args.rounds} rounds"
     )
 
+    arithmetic = fast.mpc.solver.options.kernels
+    print(f"the fast solver's arithmetic: {arithmetic} (MPCConfig.kernels = 'auto')")
     rti = filtered(scenario, {"mpc": {"transient_iterations": 0}})
+    numpy_step = filtered(scenario, {"mpc": {"kernels": "numpy"}})
     variants: dict[str, Step] = {
         TARGET: team_step_of(fast),
         "  of which MPC-CLF": team_step_of(fast.mpc),
+        "MPC-CLF fast + filter, numpy": team_step_of(numpy_step),
+        "  of which MPC-CLF, numpy": team_step_of(numpy_step.mpc),
         "MPC-CLF fast + filter, one by one": step_of(fast),
         "  of which MPC-CLF, one by one": step_of(fast.mpc),
         "MPC-CLF pure RTI + filter": team_step_of(rti),

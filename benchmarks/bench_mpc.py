@@ -21,9 +21,11 @@ the whole pass repeated ``--rounds`` times:
 
 * ``fast`` (default): the real-time iteration from the recorded shifted plan, with up to
   ``transient_iterations`` more SQP iterations while an iteration still cuts the cost by
-  10 % or more; ``fast, pure RTI`` exactly one iteration; ``fast, converged`` the same
-  SQP iterated to convergence; ablations without the CLF curvature (plain Gauss-Newton)
-  and with the SPEC's per-row curvature;
+  10 % or more, in the default arithmetic (``MPCConfig.kernels = "auto"``: compiled where
+  numba is installed, as by ``make test``); ``fast (default), numpy`` the same in numpy
+  (what runs without numba); ``fast, pure RTI`` exactly one iteration; ``fast,
+  converged`` the same SQP iterated to convergence; ablations without the CLF curvature
+  (plain Gauss-Newton) and with the SPEC's per-row curvature;
 * ``reference``: CasADi + IPOPT (tol 1e-10) on the same NLP, warm-started primal-dual
   from its own solution of the same robot at the previous step (its own chain, primed
   untimed on the step before each window, so it never starts from the fast answer).
@@ -367,6 +369,8 @@ def main() -> None:
         parser.error("--rounds must be at least 1")
 
     print(machine_line())
+    arithmetic = make_solver(MPCConfig()).options.kernels  # type: ignore[attr-defined]
+    print(f"the fast solver's arithmetic: {arithmetic} (MPCConfig.kernels = 'auto')")
     started = time.perf_counter()
     recorded = record(args.scenario, "mpc-clf", args.seed)
     clf, primers = windows(recorded, args.windows, args.window_steps)
@@ -375,6 +379,7 @@ def main() -> None:
         primers,
         {
             "fast (default)": fast(make_solver(MPCConfig())),
+            "fast (default), numpy": fast(make_solver(MPCConfig(kernels="numpy"))),
             "fast, pure RTI": fast(make_solver(MPCConfig.rti())),
             "fast, converged SQP": fast(make_solver(MPCConfig.converged())),
             "pure RTI, Gauss-Newton": fast(

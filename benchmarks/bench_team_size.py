@@ -12,7 +12,9 @@ the workspace (``paper-8``'s obstacle density and corridor), records a closed lo
 MPC-CLF and the analytic-barrier QP filter on each, and replays every ``--every``-th
 recorded step of the mission (until the leader reaches its goal) as
 ``bench_control_step.py`` does: the team step as the simulator runs it (``act_team``,
-then ``SafetyFilter.certify_team``) and the CLF+CBF-QP baseline on the same observations.
+then ``SafetyFilter.certify_team``) in the default arithmetic (compiled where numba is
+installed) and in numpy (``MPCConfig.kernels = "numpy"``), and the CLF+CBF-QP baseline
+on the same observations.
 Each step is timed in ``--rounds`` interleaved rounds; the table gives, per team size,
 the median over steps of each step's fastest round (process CPU time) and of its median
 round, the time per robot, and the step's share of the control period ``dt`` (50 ms:
@@ -127,6 +129,7 @@ def main() -> None:
 
     print(machine())
     rows = []
+    numpy_only = {"mpc": {"kernels": "numpy"}}
     for size in args.sizes:
         scenario = grid_scenario(size, args.seed)
         period_ms = 1e3 * scenario.sim_config().dt  # the control period, the same for all
@@ -158,6 +161,7 @@ def main() -> None:
         baseline = make_controller("clf-cbf-qp", scenario.robot_params(), scenario.sim_config())
         variants = {
             "team": team_step_of(stack),
+            "numpy": team_step_of(filtered(scenario, numpy_only)),
             "clf-cbf-qp": clf_cbf_qp_step(baseline, [state.spec for _, state in steps[0]]),
         }
         for step in variants.values():  # warm-up
@@ -168,24 +172,26 @@ def main() -> None:
                 for name, step in variants.items():
                     cpu[name][k].append(timed(step, recorded)[1])
         best, seen = fastest(cpu["team"]), typical(cpu["team"])
+        numpy_best = float(np.median(fastest(cpu["numpy"])))
         gauge = float(np.median(fastest(cpu["clf-cbf-qp"])))
-        rows.append((scenario.n_robots, len(steps), best, seen, gauge))
+        rows.append((scenario.n_robots, len(steps), best, seen, numpy_best, gauge))
 
     print(
         f"\nwhole control step (MPC-CLF team step + filter) by team size; ms, median over "
         f"steps of each step's fastest / median of {args.rounds} rounds; period: dt = "
-        f"{period_ms:.0f} ms"
+        f"{period_ms:.0f} ms; arithmetic: {stack.mpc.solver.options.kernels} (numpy: the "
+        f"same step in numpy, cpu best)"
     )
     print(
         f"{'robots':>7}{'steps':>7}{'cpu best':>10}{'best p95':>10}{'cpu typ':>10}"
-        f"{'per robot':>11}{'of period':>11}{'CLF+CBF-QP':>12}"
+        f"{'per robot':>11}{'of period':>11}{'numpy':>9}{'CLF+CBF-QP':>12}"
     )
-    for robots, count, best, seen, gauge in rows:
+    for robots, count, best, seen, numpy_best, gauge in rows:
         median = float(np.median(best))
         print(
             f"{robots:>7}{count:>7}{median:>10.2f}{np.percentile(best, 95):>10.2f}"
             f"{np.median(seen):>10.2f}{median / robots:>11.3f}{median / period_ms:>11.1%}"
-            f"{gauge:>12.2f}"
+            f"{numpy_best:>9.2f}{gauge:>12.2f}"
         )
 
 
