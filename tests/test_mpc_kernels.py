@@ -28,6 +28,7 @@ from formula_mpc.mpc import sqp as sqp_module
 from formula_mpc.mpc.model import project_inputs, rollout_with_sensitivities
 from formula_mpc.mpc.qp import warm_sense
 from formula_mpc.mpc.sqp import SQPOptions, resolve_kernels
+from formula_mpc.mpc.team import qp_buffer
 from formula_mpc.scenarios import load_scenario
 from formula_mpc.simulate import simulate
 
@@ -69,11 +70,12 @@ def _assert_close(got, want) -> None:
 
 
 def _team_of(problems):
-    from formula_mpc.mpc import _kernels
+    """The numpy batch's shared data, the kernels' data and the kernels module."""
+    from formula_mpc.mpc import _kernels, compiled
     from formula_mpc.mpc.team import _Team
 
     team = _Team(problems)
-    return team, team.kernel_data(_kernels), _kernels
+    return team, compiled._data(problems, team.layout), _kernels
 
 
 @needs_numba
@@ -125,7 +127,7 @@ def test_kernel_qps_match_the_numpy_batch(curvature: str) -> None:
     kernels.start(data, np.array([w.inputs for w in warms]), it)
     rows = np.arange(b)
     *_, want = team.qps(None, it.inputs, it.states, it.sens, mult, curvature)
-    *_, buffer = team.qp_buffer(b)
+    *_, buffer = qp_buffer(b, n)
     sense = np.empty((b, len(team.layout.sense)), dtype=team.layout.sense.dtype)
     finite = np.zeros(b, dtype=np.bool_)
     mode = _CURVATURE_MODES[curvature]

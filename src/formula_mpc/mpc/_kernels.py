@@ -370,13 +370,16 @@ def build(data, rows, it, mode, base_sense, buffer, sense, finite):  # type: ign
 
 
 @_jit
-def advance(data, rows, steps, lams, usable, iteration, rules, it):  # type: ignore[no-untyped-def]
+def advance(data, rows, steps, lams, usable, iteration, rules, it, next_rows):  # type: ignore[no-untyped-def]
     """One SQP iteration's end for robots ``rows``, whose QP steps ``steps[t]`` and
     multipliers ``lams[t]`` daqp gave (``usable[t]``: a solved QP with a finite step):
     the multipliers kept, the merit line search, the step accepted or rejected and the
-    robot's stopping rule, as ``sqp.solve_sqp`` (and ``team._solve_batch``) decide.
+    robot's stopping rule, as ``sqp.solve_sqp`` (and ``team._solve_batch``) decide. A
+    robot without a usable step stops on its iterate (``solve_sqp``'s break).
 
-    A robot without a usable step stops on its iterate (``solve_sqp``'s break)."""
+    Returns:
+        How many robots iterate on; their indices, in order, in ``next_rows[:count]``.
+    """
     n = it.inputs.shape[1]
     nu = 2 * n
     lower, upper = data.u_box[0], data.u_box[1]
@@ -432,3 +435,36 @@ def advance(data, rows, steps, lams, usable, iteration, rules, it):  # type: ign
             it.active[r] = True
             if iteration + 1 < rules.limit:
                 _sensitivities(data.x0[r], trial, data.dt, it.sens[r])
+    count = 0
+    for r in range(it.active.shape[0]):
+        if it.active[r]:
+            next_rows[count] = r
+            count += 1
+    return count
+
+
+@_jit
+def finish(data, it, shift, next_inputs, next_mult, next_duals, violations):  # type: ignore[no-untyped-def]
+    """The outputs of every robot: its plan's warm start for the next step (inputs,
+    CLF multipliers and QP duals shifted one step by the layout's index ``shift``, as
+    ``team._ends``) and its largest excursions outside the input box and the speed band
+    (``problem.bound_violations``) into ``violations[r]``."""
+    b, n = it.inputs.shape[0], it.inputs.shape[1]
+    nu = 2 * n
+    lower, upper = data.u_box[0], data.u_box[1]
+    for r in range(b):
+        flat, out = it.inputs[r].reshape(nu), next_inputs[r].reshape(nu)
+        worst = -np.inf
+        for i in range(nu):
+            out[i] = flat[shift[i]]
+            worst = max(worst, flat[i] - upper[i], lower[i] - flat[i])
+        violations[r, 0] = 0.0 if worst < 0.0 else worst
+        for k in range(n):
+            next_mult[r, k] = it.mult[r, shift[2 * k + 1] // 2]
+        for i in range(shift.shape[0]):
+            next_duals[r, i] = it.duals[r, shift[i]]
+        worst = -np.inf
+        for k in range(n):
+            speed = it.states[r, k + 1, 3]
+            worst = max(worst, speed - data.v_bounds[r, 1, k], data.v_bounds[r, 0, k] - speed)
+        violations[r, 1] = 0.0 if worst < 0.0 else worst

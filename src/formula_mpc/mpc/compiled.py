@@ -23,8 +23,8 @@ from formula_mpc.mpc import _kernels
 from formula_mpc.mpc.problem import HorizonProblem, _sum
 from formula_mpc.mpc.qp import solve_dense
 from formula_mpc.mpc.solution import MPCSolution, SolveStatus, WarmStart, fallback_solution
-from formula_mpc.mpc.sqp import COST_FLOOR, SQPOptions
-from formula_mpc.mpc.team import _solutions, _stacked, _Team
+from formula_mpc.mpc.sqp import COST_FLOOR, SQPOptions, _Layout, _layout_of
+from formula_mpc.mpc.team import _solutions, _stacked, input_box, qp_buffer
 
 _CURVATURE_MODES = {
     "none": _kernels.NO_CURVATURE,
@@ -42,12 +42,12 @@ def solve_batch(
     started = perf_counter()
     if options.clf_curvature not in _CURVATURE_MODES:
         raise ValueError(f"unknown CLF curvature mode {options.clf_curvature!r}")
-    team = _Team(problems)
-    n, b = team.n, len(problems)
-    layout = team.layout
+    first = problems[0]
+    n, b = first.horizon_steps, len(problems)
+    layout = _layout_of(first)
     size = len(layout.sense)
     soft = (layout.soft_rho, layout.soft_linear)
-    data = team.kernel_data(_kernels)
+    data = _data(problems, layout)
     it = _kernels.Iterates.empty(
         b,
         n,
@@ -66,7 +66,7 @@ def solve_batch(
         COST_FLOOR,
     )
     mode = _CURVATURE_MODES[options.clf_curvature]
-    P, q, A, bounds, buffer = team.qp_buffer(b)
+    P, q, A, bounds, buffer = qp_buffer(b, n)
     lower, upper = bounds[:, 0], bounds[:, 1]
     sense = np.empty((b, size), dtype=layout.sense.dtype)
     finite = np.empty(b, dtype=np.bool_)
@@ -74,22 +74,27 @@ def solve_batch(
     usable = np.empty(b, dtype=np.bool_)
     failed: dict[int, MPCSolution] = {}
     iterations, qp_iterations = it.iterations, it.qp_iterations
+
+    def fail(r: int) -> None:
+        failed[r] = fallback_solution(
+            problems[r],
+            warms[r],
+            SolveStatus.SOLVER_FAILED,
+            started,
+            perf_counter(),
+            int(iterations[r]),
+        )
+
+    rows, count = np.arange(b), b
     for iteration in range(rules.limit):
-        rows = np.flatnonzero(it.active)
-        if not len(rows):
+        if not count:
             break
-        _kernels.build(data, rows, it, mode, layout.sense, buffer, sense, finite)
-        for t, r in enumerate(rows.tolist()):
+        active = rows[:count]
+        _kernels.build(data, active, it, mode, layout.sense, buffer, sense, finite)
+        for t, r in enumerate(active.tolist()):
             usable[t] = False
             if not finite[t]:
-                failed[r] = fallback_solution(
-                    problems[r],
-                    warms[r],
-                    SolveStatus.SOLVER_FAILED,
-                    started,
-                    perf_counter(),
-                    int(iterations[r]),
-                )
+                fail(r)
                 continue
             z, lam, exitflag, qp_iters = solve_dense(
                 P[t], q[t], A[t], lower[t], upper[t], sense[t], soft, options.qp_tolerance
@@ -98,23 +103,23 @@ def solve_batch(
             qp_iterations[r] += qp_iters
             if exitflag < 1 or not math.isfinite(_sum(z)):
                 if iteration == 0:
-                    failed[r] = fallback_solution(
-                        problems[r],
-                        warms[r],
-                        SolveStatus.SOLVER_FAILED,
-                        started,
-                        perf_counter(),
-                        int(iterations[r]),
-                    )
+                    fail(r)
                 continue  # a later iteration: keep the iterate (solve_sqp's break)
             steps[t], lams[t], usable[t] = z, lam, True
-        _kernels.advance(data, rows, steps, lams, usable, iteration, rules, it)
+        rows = np.empty(b, dtype=np.intp)
+        count = _kernels.advance(data, active, steps, lams, usable, iteration, rules, it, rows)
     elapsed = (perf_counter() - started) / b
+    next_inputs, next_multipliers = np.empty((b, n, 2)), np.empty((b, n))
+    next_duals, violations = np.empty((b, size)), np.empty((b, 2))
+    _kernels.finish(
+        data, it, layout.dual_shift, next_inputs, next_multipliers, next_duals, violations
+    )
+    input_violation, speed_violation = violations.T
     return _solutions(
         problems,
         warms,
-        team,
-        (it.inputs, it.states, it.slack, it.effort, it.slack_cost, it.mult, it.duals),
+        (it.inputs, it.states, it.slack, it.effort, it.slack_cost),
+        (next_inputs, next_multipliers, next_duals, input_violation, speed_violation),
         (
             [SolveStatus(s) for s in it.status.tolist()],
             iterations.tolist(),
@@ -123,4 +128,30 @@ def solve_batch(
         ),
         failed,
         elapsed,
+    )
+
+
+def _data(problems: list[HorizonProblem], layout: _Layout) -> _kernels.TeamData:
+    """The batch's data for the kernels (the shared ones from the first problem)."""
+    first = problems[0]
+    clf = first.clf
+    assert clf is not None
+    if len(problems) == 1:  # a robot alone: no copies
+        x0, x_ref = first.x0[None], first.x_ref[None]
+    else:
+        x0, x_ref = np.array([p.x0 for p in problems]), np.array([p.x_ref for p in problems])
+    return _kernels.TeamData(
+        x0,
+        x_ref,
+        np.array([(p.v_lower, p.v_upper) for p in problems]),
+        input_box(first.u_lower, first.u_upper, first.horizon_steps),
+        clf.error_weights,
+        first.input_weights,
+        first.effort_diagonal,
+        layout.lower,
+        first.dt,
+        clf.decay,
+        layout.clf_scale,
+        clf.slack_weight,
+        clf.slack_quadratic_weight,
     )

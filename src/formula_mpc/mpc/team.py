@@ -19,11 +19,10 @@ or horizon) are solved one by one with :func:`~formula_mpc.mpc.sqp.solve_sqp`.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from time import perf_counter
-from types import ModuleType
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -90,28 +89,7 @@ class _Team:
         self.x_ref = np.array([p.x_ref for p in problems])
         self.v_bounds = np.array([(p.v_lower, p.v_upper) for p in problems])  # (B, 2, H)
         self.v_lower, self.v_upper = self.v_bounds[:, 0], self.v_bounds[:, 1]
-        # The input box repeated along the horizon, (2, 2 H): lower and upper bounds of
-        # inputs.reshape(b, -1), so that the clips run along the horizon (not pairs).
-        self.u_box = np.tile(np.array([first.u_lower, first.u_upper]), self.n)
-
-    def kernel_data(self, kernels: ModuleType) -> Any:
-        """The batch's data for the compiled kernels (a ``_kernels.TeamData``)."""
-        clf, layout = self.clf, self.layout
-        return kernels.TeamData(
-            self.x0,
-            self.x_ref,
-            self.v_bounds,
-            self.u_box,
-            clf.error_weights,
-            self.input_weights,
-            self.effort_diagonal,
-            layout.lower,
-            self.dt,
-            clf.decay,
-            layout.clf_scale,
-            clf.slack_weight,
-            clf.slack_quadratic_weight,
-        )
+        self.u_box = input_box(first.u_lower, first.u_upper, self.n)
 
     def costs(self, rows: Index, inputs: Array, states: Array) -> tuple[Array, Array, Array]:
         """``problem.cost_parts`` of robots ``rows``: efforts ``(b,)``, slack costs ``(b,)``
@@ -131,24 +109,6 @@ class _Team:
         slack_cost = clf.slack_weight * sums
         slack_cost += clf.slack_quadratic_weight * quadratic
         return effort, slack_cost, slack
-
-    def qp_buffer(self, b: int) -> tuple[Array, Array, Array, Array, Array]:
-        """A new buffer for ``b`` QPs and its views, laid out as :meth:`qps` lays them.
-
-        Returns:
-            ``(P, q, A, bounds, buffer)`` of shapes ``(b, 2H, 2H)``, ``(b, 2H)``,
-            ``(b, 2H, 2H)``, ``(b, 2, 4H)`` (lower, upper) and ``(b, 8 H^2 + 10 H)``.
-        """
-        n = self.n
-        nu = 2 * n
-        size = nu + 2 * n
-        buffer = np.empty((b, nu * nu + nu + 2 * n * nu + 2 * size))
-        P = buffer[:, : nu * nu].reshape(b, nu, nu)
-        q = buffer[:, nu * nu : nu * nu + nu]
-        at = nu * nu + nu
-        A = buffer[:, at : at + 2 * n * nu].reshape(b, 2 * n, nu)
-        bounds = buffer[:, at + 2 * n * nu :].reshape(b, 2, size)
-        return P, q, A, bounds, buffer
 
     def qps(
         self,
@@ -170,7 +130,7 @@ class _Team:
         """
         n, clf, layout = self.n, self.clf, self.layout
         nu, b = 2 * n, len(inputs)
-        P, q, A, bounds, buffer = self.qp_buffer(b)
+        P, q, A, bounds, buffer = qp_buffer(b, n)
         lower, upper = bounds[:, 0], bounds[:, 1]
         if mode != "none":
             mu = np.maximum(mult, 0.0)
@@ -208,6 +168,41 @@ class _Team:
         v_bounds = self.v_bounds if rows is None else self.v_bounds[rows]
         np.subtract(v_bounds, states[:, None, 1:, 3], out=bounds[:, :, nu + n :])
         return P, q, A, lower, upper, buffer
+
+
+def input_box(u_lower: Array, u_upper: Array, n: int) -> Array:
+    """The input box repeated along a horizon of ``n`` steps, shape ``(2, 2 n)``: lower and
+    upper bounds of ``inputs.reshape(b, -1)``, so that clips run along the horizon (not
+    pairs). Memoised (read-only)."""
+    return _input_box(
+        (float(u_lower[0]), float(u_lower[1])), (float(u_upper[0]), float(u_upper[1])), n
+    )
+
+
+@functools.lru_cache(maxsize=16)
+def _input_box(u_lower: tuple[float, float], u_upper: tuple[float, float], n: int) -> Array:
+    box = np.tile(np.array([u_lower, u_upper]), n)
+    box.flags.writeable = False
+    return box
+
+
+def qp_buffer(b: int, n: int) -> tuple[Array, Array, Array, Array, Array]:
+    """A new buffer for ``b`` QPs of horizon ``n`` and its views, as :meth:`_Team.qps`
+    lays them out (MPC-CLF: CLF and speed rows, no CBF rows).
+
+    Returns:
+        ``(P, q, A, bounds, buffer)`` of shapes ``(b, 2n, 2n)``, ``(b, 2n)``,
+        ``(b, 2n, 2n)``, ``(b, 2, 4n)`` (lower, upper) and ``(b, 8 n^2 + 10 n)``.
+    """
+    nu = 2 * n
+    size = nu + 2 * n
+    buffer = np.empty((b, nu * nu + nu + 2 * n * nu + 2 * size))
+    P = buffer[:, : nu * nu].reshape(b, nu, nu)
+    q = buffer[:, nu * nu : nu * nu + nu]
+    at = nu * nu + nu
+    A = buffer[:, at : at + 2 * n * nu].reshape(b, 2 * n, nu)
+    bounds = buffer[:, at + 2 * n * nu :].reshape(b, 2, size)
+    return P, q, A, bounds, buffer
 
 
 def _clip(inputs: Array, box: Array, out: Array) -> None:
@@ -529,22 +524,37 @@ def _solve_batch(
         active = sorted(still)
 
     elapsed = (perf_counter() - started) / b
+    iterates = (inputs, states, slack, effort, slack_cost)
+    counts = (status, iterations, qp_iterations, backtracks)
     return _solutions(
-        problems,
-        warms,
-        team,
-        (inputs, states, slack, effort, slack_cost, mult, duals),
-        (status, iterations, qp_iterations, backtracks),
-        failed,
-        elapsed,
+        problems, warms, iterates, _ends(team, iterates, mult, duals), counts, failed, elapsed
     )
+
+
+def _ends(
+    team: _Team, iterates: tuple[Array, ...], mult: Array, duals: Array
+) -> tuple[Array, Array, Array, Array, Array]:
+    """The shifted warm starts and the bound violations of a batch's last iterates:
+    ``(next inputs, next multipliers, next duals, input violations, speed violations)``
+    of shapes ``(B, H, 2)``, ``(B, H)``, ``(B, 4 H)``, ``(B,)``, ``(B,)``."""
+    inputs, states = iterates[0], iterates[1]
+    n, b = team.n, len(inputs)
+    nu = 2 * n
+    shift = team.layout.dual_shift
+    input_violation, speed_violation = bound_violations(
+        inputs, states[:, 1:, 3], team.u_lower, team.u_upper, team.v_lower, team.v_upper
+    )
+    next_inputs = inputs.reshape(b, -1)[:, shift[:nu]].reshape(b, n, 2)
+    next_multipliers = mult[:, shift[1:nu:2] // 2]
+    next_duals = duals[:, shift]  # every robot here solved a QP
+    return next_inputs, next_multipliers, next_duals, input_violation, speed_violation
 
 
 def _solutions(
     problems: list[HorizonProblem],
     warms: list[WarmStart | None],
-    team: _Team,
-    iterates: tuple[Array, Array, Array, Array, Array, Array, Array],
+    iterates: tuple[Array, ...],
+    ends: tuple[Array, Array, Array, Array, Array],
     counts: tuple[Sequence[SolveStatus], Sequence[int], Sequence[int], Sequence[int]],
     failed: dict[int, MPCSolution],
     elapsed: float,
@@ -555,28 +565,20 @@ def _solutions(
     Args:
         problems: The batch's problems.
         warms: Their warm starts.
-        team: Their shared data.
-        iterates: ``(inputs, states, slack, effort, slack_cost, mult, duals)`` of the
-            last iterates, shapes ``(B, H, 2)``, ``(B, H + 1, 4)``, ``(B, H)``, ``(B,)``,
-            ``(B,)``, ``(B, H)``, ``(B, 4 H)``.
+        iterates: ``(inputs, states, slack, effort, slack_cost)`` of the last iterates,
+            shapes ``(B, H, 2)``, ``(B, H + 1, 4)``, ``(B, H)``, ``(B,)``, ``(B,)``.
+        ends: Their shifted warm starts and bound violations (:func:`_ends`).
         counts: Per robot: statuses, SQP iterations, daqp iterations, halvings.
         failed: Fallback solutions by robot.
         elapsed: Solve time of each robot [s].
     """
-    inputs, states, slack, effort, slack_cost, mult, duals = iterates
+    inputs, states, slack, effort, slack_cost = iterates
+    next_inputs, next_multipliers, next_duals, input_violation, speed_violation = ends
     status, iterations, qp_iterations, backtracks = counts
-    n, b = team.n, len(problems)
-    nu = 2 * n
-    input_violation, speed_violation = bound_violations(
-        inputs, states[:, 1:, 3], team.u_lower, team.u_upper, team.v_lower, team.v_upper
-    )
-    # The outputs of every robot at once: plans, their shifted warm starts, copies.
-    shift = team.layout.dual_shift
+    n, b = inputs.shape[1], len(problems)
+    # The outputs of every robot at once: plans and copies.
     plans = inputs.copy()
     first = plans[:, 0].copy()
-    next_inputs = plans.reshape(b, -1)[:, shift[:nu]].reshape(b, n, 2)
-    next_multipliers = mult[:, shift[1:nu:2] // 2]
-    next_duals = duals[:, shift]  # every robot here solved a QP
     planned, slacks = states.copy(), slack.copy()
     efforts, slack_costs = effort.tolist(), slack_cost.tolist()
     input_out, speed_out = input_violation.tolist(), speed_violation.tolist()
