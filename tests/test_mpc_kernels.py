@@ -13,6 +13,7 @@ from importlib.util import find_spec
 
 import numpy as np
 import pytest
+import yaml
 
 from formula_mpc.config import MPCConfig, RobotParams
 from formula_mpc.controllers import make_controller
@@ -27,8 +28,9 @@ from formula_mpc.mpc import (
 from formula_mpc.mpc import sqp as sqp_module
 from formula_mpc.mpc.model import project_inputs, rollout_with_sensitivities
 from formula_mpc.mpc.qp import warm_sense
-from formula_mpc.mpc.sqp import SQPOptions, resolve_kernels
+from formula_mpc.mpc.sqp import SQPOptions, resolve_kernels, with_kernels_resolved
 from formula_mpc.mpc.team import qp_buffer
+from formula_mpc.run import run
 from formula_mpc.scenarios import load_scenario
 from formula_mpc.simulate import simulate
 
@@ -58,15 +60,24 @@ def _warm_problems(count: int, seed: int, cfg: MPCConfig):
 
 
 def _assert_close(got, want) -> None:
-    """The same solve up to round-off: plan, states, cost; the same counts and status."""
+    """The same solve up to round-off: input, plan, states, cost, slacks, violations and
+    warm start; the same counts and status."""
+    np.testing.assert_allclose(got.u, want.u, rtol=0, atol=PLAN_TOL)
     np.testing.assert_allclose(got.inputs, want.inputs, rtol=0, atol=PLAN_TOL)
     np.testing.assert_allclose(got.states, want.states, rtol=0, atol=PLAN_TOL)
     assert got.cost == pytest.approx(want.cost, rel=1e-9, abs=1e-12)
     assert (got.status, got.iterations, got.info) == (want.status, want.iterations, want.info)
+    a, b = got.evaluation, want.evaluation
+    np.testing.assert_allclose(a.clf_slack, b.clf_slack, rtol=1e-9, atol=1e-12)
+    assert a.input_violation == pytest.approx(b.input_violation, abs=1e-12)
+    assert a.speed_violation == pytest.approx(b.speed_violation, abs=1e-12)
     np.testing.assert_allclose(got.warm_start.inputs, want.warm_start.inputs, atol=PLAN_TOL)
-    np.testing.assert_allclose(
-        got.warm_start.multipliers, want.warm_start.multipliers, rtol=1e-6, atol=1e-6
-    )
+    # Multipliers scale with the slack price (1e3): a relative tolerance.
+    for x, y in (
+        (got.warm_start.multipliers, want.warm_start.multipliers),
+        (got.warm_start.qp_duals, want.warm_start.qp_duals),
+    ):
+        np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-6)
 
 
 def _team_of(problems):
@@ -165,6 +176,114 @@ def test_compiled_solves_match_the_numpy_solves(change: dict) -> None:
 
 
 @needs_numba
+def test_compiled_line_search_backtracks_and_rejects_as_numpy() -> None:
+    """Robots pushed off their plans (by up to 0.3 m and 1 rad, as a safety filter
+    pushes them): full steps overshoot, so the line search halves some; with no halving
+    allowed (``max_backtracks = 0``) those steps are rejected and the robots end on
+    other plans. Both arithmetics take the same paths."""
+    problems, warms = _warm_problems(8, 6, MPCConfig())
+    rng = np.random.default_rng(7)  # four of the eight robots back-track
+    pushed = [
+        replace(p, x0=p.x0 + np.r_[rng.uniform(-0.3, 0.3, 2), rng.uniform(-1.0, 1.0), 0.0])
+        for p in problems
+    ]
+    base = replace(make_solver(MPCConfig(kernels="numpy")).options, transient_iterations=6)
+    plans = {}
+    for max_backtracks in (4, 0):
+        numpy_options = replace(base, max_backtracks=max_backtracks)
+        options = replace(numpy_options, kernels="numba")
+        solved = solve_sqp_team(pushed, warms, options)
+        wants = [solve_sqp(p, w, numpy_options) for p, w in zip(pushed, warms, strict=True)]
+        for got, want in zip(solved, wants, strict=True):
+            _assert_close(got, want)
+        plans[max_backtracks] = wants
+    halved = [r for r, w in enumerate(plans[4]) if w.info["backtracks"] > 0]
+    assert len(halved) >= 2  # the line search ran
+    for r in halved:  # without halvings the same robots were rejected onto other plans
+        assert np.abs(plans[0][r].inputs - plans[4][r].inputs).max() > 1e-6
+
+
+@needs_numba
+@pytest.mark.parametrize("failing_call", [1, 2, 3])
+@pytest.mark.parametrize("how", ["exitflag", "nan"])
+def test_compiled_qp_failures_end_a_solve_as_numpy(monkeypatch, failing_call, how) -> None:
+    """daqp failing on its k-th call of a solve: the fallback (first iteration) or the last
+    good iterate (later), as ``solve_sqp`` gives them."""
+    from formula_mpc.mpc import compiled, qp, sqp
+
+    real = qp.solve_dense
+    calls = [0]
+
+    def flaky(P, q, A, lower, upper, sense, soft, tolerance):
+        calls[0] += 1
+        z, lam, exitflag, iterations = real(P, q, A, lower, upper, sense, soft, tolerance)
+        if calls[0] != failing_call:
+            return z, lam, exitflag, iterations
+        if how == "nan":
+            return np.full_like(z, np.nan), lam, exitflag, iterations
+        return z, lam, -1, iterations
+
+    monkeypatch.setattr(compiled, "solve_dense", flaky)
+    real_solve_qp = qp.solve_qp
+
+    def flaky_qp(qp_data, tolerance, duals=None):  # solve_sqp's path to daqp
+        calls[0] += 1
+        z, lam, exitflag, iterations = real_solve_qp(qp_data, tolerance, duals)
+        if calls[0] != failing_call:
+            return z, lam, exitflag, iterations
+        if how == "nan":
+            return np.full_like(z, np.nan), lam, exitflag, iterations
+        return z, lam, -1, iterations
+
+    monkeypatch.setattr(sqp, "solve_qp", flaky_qp)
+    problems, warms = _warm_problems(5, 7, MPCConfig())
+    numpy_options = replace(make_solver(MPCConfig(kernels="numpy")).options, transient_iterations=6)
+    options = replace(numpy_options, kernels="numba")
+    statuses = set()
+    for problem, warm in zip(problems, warms, strict=True):
+        calls[0] = 0
+        got = FastSolver(options).solve(problem, warm)
+        calls[0] = 0
+        want = solve_sqp(problem, warm, numpy_options)
+        statuses.add(want.status)
+        if want.status == SolveStatus.SOLVER_FAILED:  # the fallback: the projected warm plan
+            assert got.status == want.status and got.iterations == want.iterations
+            np.testing.assert_array_equal(got.inputs, want.inputs)
+        else:
+            _assert_close(got, want)
+        assert np.isfinite(got.u).all()
+    if failing_call == 1:
+        assert statuses == {SolveStatus.SOLVER_FAILED}
+
+
+@needs_numba
+def test_kernel_finish_gives_the_numpy_warm_starts_and_violations() -> None:
+    """Plans outside the input box and the speed band: the violations and the shifted
+    warm starts of ``team._ends``, bit for bit."""
+    from formula_mpc.mpc.team import _ends
+
+    problems, warms = _warm_problems(3, 8, MPCConfig())
+    team, data, kernels = _team_of(problems)
+    b, n = len(problems), team.n
+    rng = np.random.default_rng(8)
+    it = kernels.Iterates.empty(b, n, rng.normal(size=(b, n)), rng.normal(size=(b, 4 * n)))
+    kernels.start(data, np.array([w.inputs for w in warms]), it)
+    it.inputs[0, 3, 0] = ROBOT.a_max + 0.25  # outside the box
+    it.inputs[1, 5, 1] = -ROBOT.omega_max - 0.5
+    it.states[2, 7, 3] = problems[2].v_upper[6] + 0.125  # too fast at step 7
+    shift = team.layout.dual_shift
+    out = (np.empty((b, n, 2)), np.empty((b, n)), np.empty((b, 4 * n)), np.empty((b, 2)))
+    kernels.finish(data, it, shift, *out)
+    want = _ends(team, (it.inputs, it.states), it.mult, it.duals)
+    for got, expected in zip(out[:3], want[:3], strict=True):
+        np.testing.assert_array_equal(got, expected)
+    np.testing.assert_array_equal(out[3][:, 0], want[3])
+    np.testing.assert_array_equal(out[3][:, 1], want[4])
+    assert out[3][0, 0] == pytest.approx(0.25) and out[3][1, 0] == pytest.approx(0.5)
+    assert out[3][2, 1] == pytest.approx(0.125)
+
+
+@needs_numba
 def test_compiled_team_step_matches_numpy_along_a_closed_loop(monkeypatch) -> None:
     """``paper-8`` with FORMULA (filter and deadlock resolver in the loop), team step on
     the compiled kernels: every batch it solved, solved again robot by robot in numpy."""
@@ -221,11 +340,14 @@ def test_auto_kernels_follow_numba_and_numba_without_it_is_a_clear_error(monkeyp
     installed = find_spec("numba") is not None
     assert resolve_kernels("auto") == ("numba" if installed else "numpy")
     assert resolve_kernels("numpy") == "numpy"
-    monkeypatch.setattr(sqp_module.importlib.util, "find_spec", lambda name: None)
+    # A missing numba, or one that does not import (say, built for another numpy).
+    monkeypatch.setattr(sqp_module, "_kernels_import", lambda: ImportError("no numba"))
     assert resolve_kernels("auto") == "numpy"
     assert make_solver(MPCConfig()).options.kernels == "numpy"
-    with pytest.raises(ImportError, match=r"formula-mpc\[fast\]"):
+    with pytest.raises(ImportError, match=r"formula-mpc\[fast\].*no numba"):
         make_solver(MPCConfig(kernels="numba"))
+    # The reference solver ignores the choice; a run of it records it as given.
+    assert with_kernels_resolved(MPCConfig(solver="reference")).kernels == "auto"
 
 
 def test_unknown_kernels_are_rejected() -> None:
@@ -237,8 +359,32 @@ def test_unknown_kernels_are_rejected() -> None:
 
 
 @pytest.mark.parametrize("controller", ["mpc-clf", "formula"])
-def test_a_run_records_the_arithmetic_it_used(controller: str) -> None:
+def test_a_run_records_the_arithmetic_it_used(controller: str, tmp_path) -> None:
     scenario = load_scenario("paper-4", seed=0)
     method = make_controller(controller, scenario.robot_params(), scenario.sim_config())
     recorded = method.parameters()["mpc"]["kernels"]
     assert recorded == method.solver.options.kernels == resolve_kernels("auto")
+    short = type(scenario).model_validate({**scenario.to_yaml_dict(), "duration": 1.0})
+    first = run(short, controller, out=tmp_path / "run", plots=False)
+    written = yaml.safe_load((tmp_path / "run" / "scenario.yaml").read_text())
+    assert written["controller"]["params"]["mpc"]["kernels"] == recorded
+    again = run(tmp_path / "run" / "scenario.yaml", plots=False)  # the replay
+    np.testing.assert_array_equal(again.trajectory.states, first.trajectory.states)
+
+
+def test_a_record_from_before_the_kernels_replays_in_numpy(tmp_path) -> None:
+    """A ``scenario.yaml`` written before ``MPCConfig.kernels`` existed (every other
+    field of the ``mpc`` group, not that one) was run in numpy: its replay is too."""
+    scenario = load_scenario("paper-4", seed=0)
+    short = type(scenario).model_validate({**scenario.to_yaml_dict(), "duration": 1.0})
+    numpy_run = run(
+        short, "mpc-clf", out=tmp_path / "old", plots=False, params={"mpc": {"kernels": "numpy"}}
+    )
+    path = tmp_path / "old" / "scenario.yaml"
+    document = yaml.safe_load(path.read_text())
+    del document["controller"]["params"]["mpc"]["kernels"]
+    path.write_text(yaml.safe_dump(document, sort_keys=False))
+    again = run(path, out=tmp_path / "replay", plots=False)
+    replayed = yaml.safe_load((tmp_path / "replay" / "scenario.yaml").read_text())
+    assert replayed["controller"]["params"]["mpc"]["kernels"] == "numpy"
+    np.testing.assert_array_equal(again.trajectory.states, numpy_run.trajectory.states)

@@ -220,7 +220,8 @@ def test_fast_clf_solver_keeps_its_recorded_answers(name: str, kernels: str) -> 
                 raise
             _check_valid("clf", i, sol)
             exempt.append(i)
-    assert len(exempt) <= 3, exempt  # measured: 2 (converged SQP); the comparison is the rule
+    # Measured: instances 13 and 18, with the converged SQP only; the comparison is the rule.
+    assert len(exempt) <= (3 if name == "converged" else 0), exempt
 
 
 @pytest.mark.parametrize("name", ["default", "converged"])

@@ -144,7 +144,7 @@ def test_solve_clf_team_gives_each_robots_solve_clf(monkeypatch, kernels: str) -
     warms = [None, *(s.warm_start for s in cold[1:])]  # one cold start in the team
     batched = _spy_batches(monkeypatch)
     team = solve_clf_team(solver, states, x_hats, ROBOT, cfg, DT, warms)
-    assert batched[:1] == [3]  # (compiled: then each robot alone, a batch of one)
+    assert batched == [3]
     for state, x_hat, warm, got in zip(states, x_hats, warms, team, strict=True):
         _assert_same(got, solve_clf(solver, state, x_hat, ROBOT, cfg, DT, warm))
 

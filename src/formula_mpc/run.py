@@ -66,7 +66,8 @@ def run(
     if controller is None:
         controller = recorded.name if recorded is not None else DEFAULT_CONTROLLER
     if params is None:
-        params = recorded.params if recorded is not None and recorded.name == controller else {}
+        replay = recorded is not None and recorded.name == controller
+        params = _replayed(recorded.params) if recorded is not None and replay else {}
     method = make_controller(controller, resolved.robot_params(), resolved.sim_config(), params)
     trajectory = simulate(resolved, method, progress=progress)
     metrics = compute_metrics(trajectory, resolved)
@@ -87,3 +88,14 @@ def run(
         metrics=metrics,
         paths=paths,
     )
+
+
+def _replayed(params: dict[str, Any]) -> dict[str, Any]:
+    """A recorded run's parameters, for its replay. A record written before
+    ``MPCConfig.kernels`` existed holds every other ``MPCConfig`` field but not that one:
+    its run used the numpy arithmetic, which the replay keeps (``"auto"`` could pick the
+    compiled one, whose trajectory parts from it after a while)."""
+    mpc = params.get("mpc")
+    if isinstance(mpc, dict) and "clf_curvature" in mpc and "kernels" not in mpc:
+        return {**params, "mpc": {**mpc, "kernels": "numpy"}}
+    return params

@@ -107,11 +107,17 @@ def make_solver(cfg: MPCConfig | MPCCBFConfig, solver: str | None = None) -> Hor
 
     Raises:
         ValueError: for an unknown solver name.
-        ImportError: for ``"reference"`` without CasADi installed.
+        ImportError: for ``"reference"`` without CasADi installed, or
+            ``kernels="numba"`` without numba.
     """
     name = cfg.solver if solver is None else solver
     if name == "fast":
-        return FastSolver(SQPOptions.from_config(cfg))
+        fast = FastSolver(SQPOptions.from_config(cfg))
+        if fast.options.kernels == "numba":  # compile outside any timed solve
+            from formula_mpc.mpc.compiled import warm_up
+
+            warm_up()
+        return fast
     if name == "reference":
         from formula_mpc.mpc.reference import ReferenceSolver, _import_casadi
 

@@ -1,7 +1,8 @@
-"""Compiled kernels of the team solve (``team.py``), used where numba is installed.
+"""Compiled kernels of the MPC-CLF solve (``compiled.py``), used where numba is installed.
 
-The lockstep SQP of :func:`~formula_mpc.mpc.team.solve_sqp_team` spends most of its numpy
-time in per-call overhead on small arrays, not in arithmetic. These kernels do the same
+The SQP of :func:`~formula_mpc.mpc.sqp.solve_sqp` and of the team solve
+(:func:`~formula_mpc.mpc.team.solve_sqp_team`) spends most of its numpy time in per-call
+overhead on small arrays, not in arithmetic. These kernels do the same
 arithmetic (the RK4 rollout and its sensitivities, the costs, the QP assembly, the line
 search) robot by robot in loops compiled by numba, on the batch's arrays in place,
 addressed by an index of rows. They follow the closed forms of ``model.py`` and the
@@ -21,6 +22,9 @@ from typing import NamedTuple
 import numba
 import numpy as np
 from numpy.typing import NDArray
+
+from formula_mpc.mpc.qp import _ACTIVE, _DUAL_START, _LOWER
+from formula_mpc.mpc.solution import SolveStatus
 
 Array = NDArray[np.float64]
 
@@ -42,7 +46,7 @@ class TeamData(NamedTuple):
         error_weights: Diagonal of ``V``'s weight, shape ``(4,)``.
         input_weights: Diagonal of the effort weight, shape ``(2,)``.
         effort_diagonal: The effort's Hessian diagonal ``2 R dt``, shape ``(2 H,)``.
-        soft_lower: The QP's lower bounds with the soft rows' ``-inf`` (the layout's),
+        layout_lower: The QP's lower bounds with the soft rows' ``-inf`` (the layout's),
             shape ``(4 H,)``.
         dt: Step [s].
         decay: CLF decay factor ``1 - beta dt``.
@@ -58,7 +62,7 @@ class TeamData(NamedTuple):
     error_weights: Array
     input_weights: Array
     effort_diagonal: Array
-    soft_lower: Array
+    layout_lower: Array
     dt: float
     decay: float
     clf_scale: float
@@ -234,11 +238,8 @@ class Rules(NamedTuple):
     """``sqp.COST_FLOOR``."""
 
 
-_CONVERGED = 0
-"""``SolveStatus.CONVERGED``."""
-
-_DUAL_START, _ACTIVE, _LOWER = 1.0e-12, 1, 2
-"""``qp.warm_sense``'s threshold and daqp's sense flags (active, at the lower bound)."""
+_CONVERGED, _ITERATION_LIMIT = int(SolveStatus.CONVERGED), int(SolveStatus.ITERATION_LIMIT)
+"""The statuses the kernels set (as plain integers: module constants of the kernels)."""
 
 
 @_jit
@@ -277,7 +278,7 @@ def start(data, guesses, it):  # type: ignore[no-untyped-def]
         effort, slack_cost, cost = _evaluate(data, r, u, it.states[r], it.slack[r])
         it.effort[r], it.slack_cost[r], it.cost[r] = effort, slack_cost, cost
         _sensitivities(data.x0[r], u, data.dt, it.sens[r])
-        it.status[r] = 1  # SolveStatus.ITERATION_LIMIT
+        it.status[r] = _ITERATION_LIMIT
 
 
 @_jit
@@ -347,7 +348,7 @@ def build(data, rows, it, mode, base_sense, buffer, sense, finite):  # type: ign
             base = at_a + k * nu
             for i in range(nu):
                 out[base + i] = (grad[k + 1, i] - decay * grad[k, i]) * (2.0 * scale)
-            out[at_lower + nu + k] = data.soft_lower[nu + k]
+            out[at_lower + nu + k] = data.layout_lower[nu + k]
             out[at_upper + nu + k] = (decay * lyap[k] - lyap[k + 1]) * scale
         # Speed rows: v_{k+1} against its bounds.
         for k in range(n):
@@ -399,19 +400,19 @@ def advance(data, rows, steps, lams, usable, iteration, rules, it, next_rows):  
         # The merit line search from the iterate along the step.
         base = it.inputs[r].reshape(nu)
         merit = it.cost[r]
-        limit = merit + 1e-12 * (1.0 + abs(merit))
+        threshold = merit + 1e-12 * (1.0 + abs(merit))
         alpha, halvings = 1.0, 0
         while True:
             for i in range(nu):
                 flat[i] = min(max(base[i] + alpha * step[i], lower[i]), upper[i])
             effort, slack_cost, value = _evaluate(data, r, trial, trial_states, trial_slack)
-            if not rules.line_search or not value > limit or halvings >= rules.max_backtracks:
-                break  # (a NaN merit is not above the limit: kept, as numpy's rule does)
+            if not rules.line_search or not value > threshold or halvings >= rules.max_backtracks:
+                break  # (a NaN merit is not above the threshold: kept, as numpy's rule does)
             alpha *= 0.5
             halvings += 1
         if rules.line_search:
             it.backtracks[r] += halvings
-            if value > limit:
+            if value > threshold:
                 # No decrease along the step: keep the iterate; the next QP has the new
                 # multipliers' curvature. Two rejections in a row end the solve.
                 it.rejected[r] += 1
@@ -444,6 +445,15 @@ def advance(data, rows, steps, lams, usable, iteration, rules, it, next_rows):  
 
 
 @_jit
+def _largest(worst, value):  # type: ignore[no-untyped-def]
+    """``np.maximum(worst, value)``: the larger, or NaN if either is NaN (numba's ``max``,
+    like Python's, would skip a NaN second argument)."""
+    if math.isnan(worst) or math.isnan(value):
+        return math.nan
+    return max(worst, value)
+
+
+@_jit
 def finish(data, it, shift, next_inputs, next_mult, next_duals, violations):  # type: ignore[no-untyped-def]
     """The outputs of every robot: its plan's warm start for the next step (inputs,
     CLF multipliers and QP duals shifted one step by the layout's index ``shift``, as
@@ -457,7 +467,7 @@ def finish(data, it, shift, next_inputs, next_mult, next_duals, violations):  # 
         worst = -np.inf
         for i in range(nu):
             out[i] = flat[shift[i]]
-            worst = max(worst, flat[i] - upper[i], lower[i] - flat[i])
+            worst = _largest(worst, _largest(flat[i] - upper[i], lower[i] - flat[i]))
         violations[r, 0] = 0.0 if worst < 0.0 else worst
         for k in range(n):
             next_mult[r, k] = it.mult[r, shift[2 * k + 1] // 2]
@@ -466,5 +476,6 @@ def finish(data, it, shift, next_inputs, next_mult, next_duals, violations):  # 
         worst = -np.inf
         for k in range(n):
             speed = it.states[r, k + 1, 3]
-            worst = max(worst, speed - data.v_bounds[r, 1, k], data.v_bounds[r, 0, k] - speed)
+            above, below = speed - data.v_bounds[r, 1, k], data.v_bounds[r, 0, k] - speed
+            worst = _largest(worst, _largest(above, below))
         violations[r, 1] = 0.0 if worst < 0.0 else worst

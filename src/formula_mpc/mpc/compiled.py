@@ -1,4 +1,4 @@
-"""The team solve's lockstep SQP on compiled kernels (``MPCConfig.kernels = "numba"``).
+"""The MPC-CLF's lockstep SQP on compiled kernels (``MPCConfig.kernels = "numba"``).
 
 :func:`solve_batch` runs the iteration of ``team._solve_batch`` (that is, of
 :func:`~formula_mpc.mpc.sqp.solve_sqp`, robot by robot) with its arithmetic and its
@@ -18,6 +18,7 @@ import math
 from time import perf_counter
 
 import numpy as np
+from numpy.typing import NDArray
 
 from formula_mpc.mpc import _kernels
 from formula_mpc.mpc.problem import HorizonProblem, _sum
@@ -132,26 +133,55 @@ def solve_batch(
 
 
 def _data(problems: list[HorizonProblem], layout: _Layout) -> _kernels.TeamData:
-    """The batch's data for the kernels (the shared ones from the first problem)."""
+    """The batch's data for the kernels (the shared ones from the first problem).
+
+    The per-robot arrays are fresh copies and the shared ones read-only views, whatever
+    the problems hold, so that every call has the argument types numba compiled for
+    (another writeable flag or layout would compile the kernels again)."""
     first = problems[0]
     clf = first.clf
     assert clf is not None
-    if len(problems) == 1:  # a robot alone: no copies
-        x0, x_ref = first.x0[None], first.x_ref[None]
-    else:
-        x0, x_ref = np.array([p.x0 for p in problems]), np.array([p.x_ref for p in problems])
     return _kernels.TeamData(
-        x0,
-        x_ref,
-        np.array([(p.v_lower, p.v_upper) for p in problems]),
+        np.array([p.x0 for p in problems], dtype=float),
+        np.array([p.x_ref for p in problems], dtype=float),
+        np.array([(p.v_lower, p.v_upper) for p in problems], dtype=float),
         input_box(first.u_lower, first.u_upper, first.horizon_steps),
-        clf.error_weights,
-        first.input_weights,
-        first.effort_diagonal,
+        _frozen(clf.error_weights),
+        _frozen(first.input_weights),
+        _frozen(first.effort_diagonal),
         layout.lower,
-        first.dt,
-        clf.decay,
-        layout.clf_scale,
-        clf.slack_weight,
-        clf.slack_quadratic_weight,
+        float(first.dt),
+        float(clf.decay),
+        float(layout.clf_scale),
+        float(clf.slack_weight),
+        float(clf.slack_quadratic_weight),
     )
+
+
+def _frozen(array: NDArray[np.float64]) -> NDArray[np.float64]:
+    """A read-only, C-contiguous float view (or copy) of ``array``."""
+    view = np.ascontiguousarray(array, dtype=float).view()
+    view.flags.writeable = False
+    return view
+
+
+_warm = False
+"""Whether :func:`warm_up` has run in this process."""
+
+
+def warm_up() -> None:
+    """Compile every kernel, or load it from numba's cache, once per process, on a small
+    problem, so that no solve's time holds it (about 10 s the first time after
+    installation, about 0.6 s from the cache). ``make_solver`` calls it."""
+    global _warm
+    if _warm:
+        return
+    from formula_mpc.config import MPCConfig, RobotParams
+    from formula_mpc.mpc.builders import clf_problem
+
+    cfg = MPCConfig(horizon_steps=3, kernels="numba")
+    x_hat = np.zeros((4, 4))
+    x_hat[:, 0] = 0.2
+    problem = clf_problem(np.array([0.0, 0.0, 0.0, 0.1]), x_hat, RobotParams(), cfg, 0.05)
+    solve_batch([problem], [WarmStart(inputs=np.zeros((3, 2)))], SQPOptions.from_config(cfg))
+    _warm = True

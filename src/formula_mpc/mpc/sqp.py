@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import importlib.util
+import importlib
 from dataclasses import dataclass
 from time import perf_counter
 from typing import NamedTuple
@@ -140,26 +140,40 @@ class SQPOptions:
 
 
 def with_kernels_resolved(cfg: MPCConfig) -> MPCConfig:
-    """``cfg`` with ``kernels`` made concrete (:func:`resolve_kernels`), so that a run's
-    ``scenario.yaml`` records the arithmetic it used."""
+    """``cfg`` with ``kernels`` made concrete (:func:`resolve_kernels`) where the fast
+    solver uses it, so that a run's ``scenario.yaml`` records the arithmetic it used."""
+    if cfg.solver != "fast":
+        return cfg
     return dataclasses.replace(cfg, kernels=resolve_kernels(cfg.kernels))
 
 
 def resolve_kernels(choice: str) -> str:
-    """``MPCConfig.kernels`` made concrete: ``"auto"`` is ``"numba"`` where numba is
-    installed, else ``"numpy"``.
+    """``MPCConfig.kernels`` made concrete: ``"auto"`` is ``"numba"`` where the compiled
+    kernels import (numba installed, and working with this numpy), else ``"numpy"``.
 
     Raises:
-        ImportError: for ``"numba"`` without numba installed.
+        ImportError: for ``"numba"`` where they do not.
     """
-    available = importlib.util.find_spec("numba") is not None
+    if choice == "numpy":
+        return choice
+    failure = _kernels_import()
     if choice == "auto":
-        return "numba" if available else "numpy"
-    if choice == "numba" and not available:
+        return "numba" if failure is None else "numpy"
+    if failure is not None:
         raise ImportError(
-            "kernels='numba' needs numba: pip install 'formula-mpc[fast]' (or kernels='numpy')"
+            f"kernels='numba' needs numba: pip install 'formula-mpc[fast]' (or "
+            f"kernels='numpy'); importing it failed: {failure}"
         )
     return choice
+
+
+def _kernels_import() -> ImportError | None:
+    """Import the compiled kernels; the error if that fails, else ``None``."""
+    try:
+        importlib.import_module("formula_mpc.mpc.compiled")
+    except ImportError as exc:
+        return exc
+    return None
 
 
 class _Layout(NamedTuple):
@@ -383,8 +397,10 @@ def shift_duals(problem: HorizonProblem, duals: Array | None) -> Array | None:
 def solve_sqp(problem: HorizonProblem, warm: WarmStart | None, options: SQPOptions) -> MPCSolution:
     """Solve the horizon problem by SQP (real-time iteration with ``max_iterations = 1``).
 
-    ``team._solve_batch`` runs this same iteration for a batch of robots: a change here
-    must be made there too (``tests/test_mpc_team.py`` compares the two bit for bit).
+    ``team._solve_batch`` runs this same iteration for a batch of robots, and
+    ``compiled.solve_batch`` with ``_kernels.advance`` on compiled loops: a change here
+    must be made there too (``tests/test_mpc_team.py`` compares the first bit for bit,
+    ``tests/test_mpc_kernels.py`` the second to round-off).
 
     Args:
         problem: The horizon problem.

@@ -14,7 +14,13 @@ the batched calls do, element by element, the arithmetic of the single ones
 closed loop and on instances with every iteration setting and with failing QPs).
 Problems the batch does not cover (a cold start, MPC-CBF rows, a tracking cost,
 non-finite data, or data that differ from the first problem's in their weights, bounds
-or horizon) are solved one by one with :func:`~formula_mpc.mpc.sqp.solve_sqp`.
+or horizon) are solved one by one (:func:`solve_alone`: with
+:func:`~formula_mpc.mpc.sqp.solve_sqp`, or as a batch of their own where they can lead
+one).
+
+With ``SQPOptions.kernels == "numba"`` the batch runs on the compiled kernels instead
+(``compiled.py``; the same iteration, equal to this one up to round-off), and a robot in
+a team gets the bits of its compiled solve alone.
 """
 
 from __future__ import annotations
