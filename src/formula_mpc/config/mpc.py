@@ -76,8 +76,8 @@ class MPCConfig:
     (``simulate(..., team_step=True)``): ``"numba"`` (compiled loops, the ``fast``
     extra; faster, with plans equal to the numpy path's up to round-off), ``"numpy"``
     (runs without numba), or ``"auto"`` (numba where it is installed; a run's
-    ``scenario.yaml`` records the choice made). Cold starts (a run's first step) and
-    MPC-CBF always run in numpy (docs/mpc.md, "Compiled kernels")."""
+    ``scenario.yaml`` records the choice made). Cold starts (a run's first step), tracking
+    costs and MPC-CBF always run in numpy (docs/mpc.md, "Compiled kernels")."""
 
     def __post_init__(self) -> None:
         if self.horizon_steps < 1:
