@@ -20,7 +20,6 @@ from formula_mpc.controllers import make_controller
 from formula_mpc.mpc import (
     FastSolver,
     SolveStatus,
-    clf_problem,
     make_solver,
     solve_sqp,
     solve_sqp_team,
@@ -41,22 +40,6 @@ PLAN_TOL = 1e-9
 needs_numba = pytest.mark.skipif(
     find_spec("numba") is None, reason="numba is not installed (the fast extra)"
 )
-
-
-def _warm_problems(count: int, seed: int, cfg: MPCConfig):
-    """Robots 0.3-1 m off a slot moving at 0.3 m/s, each with a one-step-old plan."""
-    rng = np.random.default_rng(seed)
-    solver = make_solver(replace(cfg, kernels="numpy"))
-    problems, warms = [], []
-    for _ in range(count):
-        x0 = np.array([*rng.uniform(-1, 1, 2), rng.uniform(-np.pi, np.pi), rng.uniform(0, 0.4)])
-        x_hat = np.zeros((cfg.horizon_steps + 1, 4))
-        x_hat[:, 0] = 0.3 * DT * np.arange(cfg.horizon_steps + 1)
-        x_hat[:, 3] = 0.3
-        first = solver.solve(clf_problem(x0, x_hat, ROBOT, cfg, DT), None)
-        problems.append(clf_problem(x0, x_hat, ROBOT, cfg, DT, first.warm_start.inputs))
-        warms.append(first.warm_start)
-    return problems, warms
 
 
 def _assert_close(got, want) -> None:
@@ -90,8 +73,8 @@ def _team_of(problems):
 
 
 @needs_numba
-def test_kernel_rollout_and_sensitivities_match_the_model() -> None:
-    problems, _ = _warm_problems(4, 1, MPCConfig())
+def test_kernel_rollout_and_sensitivities_match_the_model(warm_problems) -> None:
+    _, problems, _ = warm_problems(4, 1)
     team, data, kernels = _team_of(problems)
     rng = np.random.default_rng(1)
     inputs = rng.uniform(-1.5, 1.5, (4, team.n, 2))
@@ -104,8 +87,8 @@ def test_kernel_rollout_and_sensitivities_match_the_model() -> None:
 
 
 @needs_numba
-def test_kernel_start_projects_warm_starts_as_project_inputs() -> None:
-    problems, _ = _warm_problems(3, 2, MPCConfig())
+def test_kernel_start_projects_warm_starts_as_project_inputs(warm_problems) -> None:
+    _, problems, _ = warm_problems(3, 2)
     team, data, kernels = _team_of(problems)
     n = team.n
     guesses = np.stack(
@@ -126,10 +109,10 @@ def test_kernel_start_projects_warm_starts_as_project_inputs() -> None:
 
 @needs_numba
 @pytest.mark.parametrize("curvature", ["lagrangian", "rows", "none"])
-def test_kernel_qps_match_the_numpy_batch(curvature: str) -> None:
+def test_kernel_qps_match_the_numpy_batch(curvature: str, warm_problems) -> None:
     from formula_mpc.mpc.compiled import _CURVATURE_MODES
 
-    problems, warms = _warm_problems(5, 3, MPCConfig())
+    _, problems, warms = warm_problems(5, 3)
     team, data, kernels = _team_of(problems)
     b, n = len(problems), team.n
     mult = np.array([w.multipliers for w in warms])
@@ -164,8 +147,8 @@ def test_kernel_qps_match_the_numpy_batch(curvature: str) -> None:
         {"transient_iterations": 6, "max_backtracks": 1},
     ],
 )
-def test_compiled_solves_match_the_numpy_solves(change: dict) -> None:
-    problems, warms = _warm_problems(6, 4, MPCConfig())
+def test_compiled_solves_match_the_numpy_solves(change: dict, warm_problems) -> None:
+    _, problems, warms = warm_problems(6, 4)
     numpy_options = replace(make_solver(MPCConfig(kernels="numpy")).options, **change)
     options = replace(numpy_options, kernels="numba")
     team = solve_sqp_team(problems, warms, options)
@@ -176,12 +159,12 @@ def test_compiled_solves_match_the_numpy_solves(change: dict) -> None:
 
 
 @needs_numba
-def test_compiled_line_search_backtracks_and_rejects_as_numpy() -> None:
+def test_compiled_line_search_backtracks_and_rejects_as_numpy(warm_problems) -> None:
     """Robots pushed off their plans (by up to 0.3 m and 1 rad, as a safety filter
     pushes them): full steps overshoot, so the line search halves some; with no halving
     allowed (``max_backtracks = 0``) those steps are rejected and the robots end on
     other plans. Both arithmetics take the same paths."""
-    problems, warms = _warm_problems(8, 6, MPCConfig())
+    _, problems, warms = warm_problems(8, 6)
     rng = np.random.default_rng(7)  # four of the eight robots back-track
     pushed = [
         replace(p, x0=p.x0 + np.r_[rng.uniform(-0.3, 0.3, 2), rng.uniform(-1.0, 1.0), 0.0])
@@ -206,7 +189,9 @@ def test_compiled_line_search_backtracks_and_rejects_as_numpy() -> None:
 @needs_numba
 @pytest.mark.parametrize("failing_call", [1, 2, 3])
 @pytest.mark.parametrize("how", ["exitflag", "nan"])
-def test_compiled_qp_failures_end_a_solve_as_numpy(monkeypatch, failing_call, how) -> None:
+def test_compiled_qp_failures_end_a_solve_as_numpy(
+    monkeypatch, failing_call, how, warm_problems
+) -> None:
     """daqp failing on its k-th call of a solve: the fallback (first iteration) or the last
     good iterate (later), as ``solve_sqp`` gives them."""
     from formula_mpc.mpc import compiled, qp, sqp
@@ -236,7 +221,7 @@ def test_compiled_qp_failures_end_a_solve_as_numpy(monkeypatch, failing_call, ho
         return z, lam, -1, iterations
 
     monkeypatch.setattr(sqp, "solve_qp", flaky_qp)
-    problems, warms = _warm_problems(5, 7, MPCConfig())
+    _, problems, warms = warm_problems(5, 7)
     numpy_options = replace(make_solver(MPCConfig(kernels="numpy")).options, transient_iterations=6)
     options = replace(numpy_options, kernels="numba")
     statuses = set()
@@ -257,12 +242,12 @@ def test_compiled_qp_failures_end_a_solve_as_numpy(monkeypatch, failing_call, ho
 
 
 @needs_numba
-def test_kernel_finish_gives_the_numpy_warm_starts_and_violations() -> None:
+def test_kernel_finish_gives_the_numpy_warm_starts_and_violations(warm_problems) -> None:
     """Plans outside the input box and the speed band: the violations and the shifted
     warm starts of ``team._ends``, bit for bit."""
     from formula_mpc.mpc.team import _ends
 
-    problems, warms = _warm_problems(3, 8, MPCConfig())
+    _, problems, warms = warm_problems(3, 8)
     team, data, kernels = _team_of(problems)
     b, n = len(problems), team.n
     rng = np.random.default_rng(8)
@@ -315,7 +300,9 @@ def test_compiled_team_step_matches_numpy_along_a_closed_loop(monkeypatch) -> No
 
 
 @needs_numba
-def test_a_robot_whose_compiled_qp_data_turn_non_finite_fails_alone(monkeypatch) -> None:
+def test_a_robot_whose_compiled_qp_data_turn_non_finite_fails_alone(
+    monkeypatch, warm_problems
+) -> None:
     from formula_mpc.mpc import _kernels
 
     real = _kernels.build
@@ -326,7 +313,7 @@ def test_a_robot_whose_compiled_qp_data_turn_non_finite_fails_alone(monkeypatch)
             finite[0] = False  # the first robot's QP data, as if they held a NaN
 
     monkeypatch.setattr(_kernels, "build", poisoned)
-    problems, warms = _warm_problems(4, 5, MPCConfig())
+    _, problems, warms = warm_problems(4, 5)
     options = make_solver(MPCConfig(kernels="numba")).options
     solved = solve_sqp_team(problems, warms, options)
     assert solved[0].status == SolveStatus.SOLVER_FAILED and np.isfinite(solved[0].u).all()

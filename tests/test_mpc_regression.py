@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import json
 from functools import cache
-from importlib.util import find_spec
 from pathlib import Path
 from typing import Any
 
@@ -51,15 +50,6 @@ INPUT_TOL = 1e-9
 """Largest allowed difference of a planned input [m/s^2, rad/s]."""
 STATE_TOL = 1e-9
 """Largest allowed difference of a planned state or nominal trajectory entry."""
-KERNELS = [
-    "numpy",
-    pytest.param(
-        "numba",
-        marks=pytest.mark.skipif(
-            find_spec("numba") is None, reason="numba is not installed (the fast extra)"
-        ),
-    ),
-]
 
 
 @cache
@@ -204,7 +194,6 @@ def _check_valid(family: str, i: int, sol: Any) -> None:
     assert sol.cost <= evaluate(p, first, rollout(p.x0, first, p.dt)).cost * (1 + 1e-12)
 
 
-@pytest.mark.parametrize("kernels", KERNELS)
 @pytest.mark.parametrize("name", ["default", "rti", "converged", "gauss_newton", "rows"])
 def test_fast_clf_solver_keeps_its_recorded_answers(name: str, kernels: str) -> None:
     config = MPCConfig(**{**_tuples(meta()["clf_configs"][name]), "kernels": kernels})
@@ -275,7 +264,6 @@ def _stack(kernels: str = "numpy") -> tuple[MpcClf, SafetyFilter]:
     return controller, SafetyFilter(barrier, Unicycle(robot), config, sim.dt)
 
 
-@pytest.mark.parametrize("kernels", KERNELS)
 def test_mpc_clf_control_step_keeps_its_recorded_answers(kernels: str) -> None:
     controller, safety = _stack(kernels)
     for i in range(count("step")):

@@ -30,22 +30,6 @@ from formula_mpc.simulate import simulate
 
 ROBOT, DT = RobotParams(), 0.05
 
-KERNELS = [
-    "numpy",
-    pytest.param(
-        "numba",
-        marks=pytest.mark.skipif(
-            find_spec("numba") is None, reason="numba is not installed (the fast extra)"
-        ),
-    ),
-]
-
-
-@pytest.fixture(params=KERNELS)
-def kernels(request) -> str:
-    """The arithmetic under test: ``"numpy"``, and ``"numba"`` where it is installed."""
-    return request.param
-
 
 def _alone(problem, warm, options):
     """A robot's solve on its own with ``options``' arithmetic (what the team must match)."""
@@ -99,23 +83,6 @@ def test_team_step_gives_the_one_by_one_trajectory_bit_for_bit(
         assert len(np.unique(team.extras["iterations"][1:])) > 1
 
 
-def _warm_problems(count: int, seed: int = 0, kernels: str = "numpy"):
-    """Robots 0.3-1 m off their nominal, each with a one-step-old plan as warm start."""
-    rng = np.random.default_rng(seed)
-    cfg = MPCConfig(kernels=kernels)
-    solver = make_solver(cfg)
-    problems, warms = [], []
-    for _ in range(count):
-        x0 = np.array([*rng.uniform(-1, 1, 2), rng.uniform(-np.pi, np.pi), rng.uniform(0, 0.4)])
-        x_hat = np.zeros((cfg.horizon_steps + 1, 4))
-        x_hat[:, 0] = 0.3 * DT * np.arange(cfg.horizon_steps + 1)
-        x_hat[:, 3] = 0.3
-        first = solver.solve(clf_problem(x0, x_hat, ROBOT, cfg, DT), None)
-        problems.append(clf_problem(x0, x_hat, ROBOT, cfg, DT, first.warm_start.inputs))
-        warms.append(first.warm_start)
-    return cfg, problems, warms
-
-
 def _assert_same(a, b) -> None:
     np.testing.assert_array_equal(a.inputs, b.inputs)
     np.testing.assert_array_equal(a.states, b.states)
@@ -149,8 +116,10 @@ def test_solve_clf_team_gives_each_robots_solve_clf(monkeypatch, kernels: str) -
         _assert_same(got, solve_clf(solver, state, x_hat, ROBOT, cfg, DT, warm))
 
 
-def test_a_mixed_team_solves_what_it_cannot_batch_one_by_one(monkeypatch, kernels: str) -> None:
-    cfg, problems, warms = _warm_problems(5, kernels=kernels)
+def test_a_mixed_team_solves_what_it_cannot_batch_one_by_one(
+    monkeypatch, kernels: str, warm_problems
+) -> None:
+    cfg, problems, warms = warm_problems(5, kernels=kernels)
     options = make_solver(cfg).options
     cold = clf_problem(problems[0].x0, problems[0].x_ref, ROBOT, cfg, DT)
     circles = np.tile([0.5, 0.0], (cfg.horizon_steps + 1, 1, 1))
@@ -187,8 +156,10 @@ def test_a_mixed_team_solves_what_it_cannot_batch_one_by_one(monkeypatch, kernel
     assert np.isfinite(solved[8].u).all()
 
 
-def test_a_lead_with_a_tracking_cost_is_not_batched(monkeypatch, kernels: str) -> None:
-    cfg, problems, warms = _warm_problems(3, seed=2, kernels=kernels)
+def test_a_lead_with_a_tracking_cost_is_not_batched(
+    monkeypatch, kernels: str, warm_problems
+) -> None:
+    cfg, problems, warms = warm_problems(3, seed=2, kernels=kernels)
     weights = np.full((cfg.horizon_steps, 4), 0.5)  # one array shared by all three
     team = [replace(p, tracking_weights=weights) for p in problems]
     options = make_solver(cfg).options
@@ -232,9 +203,9 @@ def _spy_batches(monkeypatch) -> list[int]:
     ],
 )
 def test_team_matches_one_by_one_for_every_iteration_setting(
-    change: dict, monkeypatch, kernels: str
+    change: dict, monkeypatch, kernels: str, warm_problems
 ) -> None:
-    cfg, problems, warms = _warm_problems(6, seed=3, kernels=kernels)
+    cfg, problems, warms = warm_problems(6, seed=3, kernels=kernels)
     options = replace(make_solver(cfg).options, **change)
     batched = _spy_batches(monkeypatch)
     solved = solve_sqp_team(problems, warms, options)
@@ -243,10 +214,12 @@ def test_team_matches_one_by_one_for_every_iteration_setting(
         _assert_same(solution, _alone(problem, warm, options))
 
 
-def test_warm_starts_without_multipliers_or_duals_batch_as_alone(monkeypatch, kernels: str) -> None:
+def test_warm_starts_without_multipliers_or_duals_batch_as_alone(
+    monkeypatch, kernels: str, warm_problems
+) -> None:
     """Warm starts whose multipliers or QP duals are missing or of another length start
     those robots with none, as a solve alone does."""
-    cfg, problems, warms = _warm_problems(5, seed=8, kernels=kernels)
+    cfg, problems, warms = warm_problems(5, seed=8, kernels=kernels)
     assert all(w.multipliers is not None and w.qp_duals is not None for w in warms)
     warms[1] = replace(warms[1], multipliers=None)
     warms[2] = replace(warms[2], qp_duals=warms[2].qp_duals[:-3])
@@ -258,7 +231,9 @@ def test_warm_starts_without_multipliers_or_duals_batch_as_alone(monkeypatch, ke
         _assert_same(solution, _alone(problem, warm, options))
 
 
-def test_a_robot_whose_qp_fails_drops_out_of_the_batch_as_alone(monkeypatch, kernels: str) -> None:
+def test_a_robot_whose_qp_fails_drops_out_of_the_batch_as_alone(
+    monkeypatch, kernels: str, warm_problems
+) -> None:
     """QPs fail by a rule on their data, so the same QPs fail in the batch and alone:
     at the first iteration (the fallback plan) or later (the last good iterate)."""
     from formula_mpc.mpc import qp, team
@@ -278,7 +253,7 @@ def test_a_robot_whose_qp_fails_drops_out_of_the_batch_as_alone(monkeypatch, ker
         from formula_mpc.mpc import compiled
 
         monkeypatch.setattr(compiled, "solve_dense", flaky)
-    cfg, problems, warms = _warm_problems(9, seed=5, kernels=kernels)
+    cfg, problems, warms = warm_problems(9, seed=5, kernels=kernels)
     options = replace(make_solver(cfg).options, transient_iterations=6)
     solved = solve_sqp_team(problems, warms, options)
     assert failures
@@ -289,8 +264,8 @@ def test_a_robot_whose_qp_fails_drops_out_of_the_batch_as_alone(monkeypatch, ker
         assert np.isfinite(solution.u).all()
 
 
-def test_team_of_one_and_of_none(kernels: str) -> None:
-    cfg, problems, warms = _warm_problems(1, kernels=kernels)
+def test_team_of_one_and_of_none(kernels: str, warm_problems) -> None:
+    cfg, problems, warms = warm_problems(1, kernels=kernels)
     options = make_solver(cfg).options
     (only,) = solve_sqp_team(problems, warms, options)
     _assert_same(only, _alone(problems[0], warms[0], options))
@@ -299,7 +274,9 @@ def test_team_of_one_and_of_none(kernels: str) -> None:
         solve_sqp_team(problems, [], options)
 
 
-def test_warm_starts_outside_the_speed_band_are_projected_as_alone(monkeypatch) -> None:
+def test_warm_starts_outside_the_speed_band_are_projected_as_alone(
+    monkeypatch, warm_problems
+) -> None:
     """The numpy batch (the compiled one: ``test_mpc_kernels.py``)."""
     from formula_mpc.mpc import team as team_module
 
@@ -311,7 +288,7 @@ def test_warm_starts_outside_the_speed_band_are_projected_as_alone(monkeypatch) 
         return real(x0, *args)
 
     monkeypatch.setattr(team_module, "project_inputs", spy)
-    cfg, problems, warms = _warm_problems(4, seed=7)
+    cfg, problems, warms = warm_problems(4, seed=7)
     options = make_solver(cfg).options
     assert options.kernels == "numpy"
     # Full throttle, then full braking, all along the horizon: both leave the speed band.
@@ -385,10 +362,10 @@ def test_team_horizon_references_are_each_robots_bit_for_bit() -> None:
             np.testing.assert_array_equal(got, horizon_reference(spec, obs, n, DT, leader))
 
 
-def test_team_problems_are_each_robots_bit_for_bit() -> None:
+def test_team_problems_are_each_robots_bit_for_bit(warm_problems) -> None:
     from formula_mpc.mpc import clf_problems
 
-    cfg, problems, warms = _warm_problems(5, seed=9)
+    cfg, problems, warms = warm_problems(5, seed=9)
     rng = np.random.default_rng(9)
     states = np.array([p.x0 for p in problems])
     states[1, 3] = np.nan  # a non-finite speed: the band of a robot at rest
@@ -414,7 +391,7 @@ def test_team_problems_are_each_robots_bit_for_bit() -> None:
         clf_problems(states, x_hats[:2], ROBOT, cfg, DT, inputs)
 
 
-def test_a_robot_whose_qp_data_turn_non_finite_fails_alone(monkeypatch) -> None:
+def test_a_robot_whose_qp_data_turn_non_finite_fails_alone(monkeypatch, warm_problems) -> None:
     """Non-finite QP data (which finite problems do not produce) end that robot's solve
     with the fallback, as ``solve_sqp`` does; the others are unaffected. (The numpy
     batch; the compiled one: ``test_mpc_kernels.py``.)"""
@@ -428,7 +405,7 @@ def test_a_robot_whose_qp_data_turn_non_finite_fails_alone(monkeypatch) -> None:
         return out
 
     monkeypatch.setattr(team._Team, "qps", poisoned)
-    cfg, problems, warms = _warm_problems(4, seed=4)
+    cfg, problems, warms = warm_problems(4, seed=4)
     options = make_solver(cfg).options
     solved = solve_sqp_team(problems, warms, options)
     assert solved[0].status == SolveStatus.SOLVER_FAILED and np.isfinite(solved[0].u).all()

@@ -10,8 +10,8 @@ layout of ``team._Team.qps``, but sum in another order, so that their plans equa
 numpy path's up to round-off, not bit for bit (``tests/test_mpc_kernels.py`` bounds the
 difference).
 
-Importing this module imports numba: ``team.py`` does so on the first batch that asks
-for it (``SQPOptions.kernels == "numba"``).
+Importing this module imports numba: ``sqp.resolve_kernels`` does so (through
+``compiled.py``) for a configuration that asks for ``"auto"`` or ``"numba"``.
 """
 
 from __future__ import annotations

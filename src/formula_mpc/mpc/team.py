@@ -86,7 +86,6 @@ class _Team:
         self.n = first.horizon_steps
         self.dt = first.dt
         self.clf = first.clf
-        self.input_weights = first.input_weights
         self.weights_column = first.input_weights[:, None]  # (2, 1), for stacked matmuls
         self.effort_diagonal = first.effort_diagonal
         self.u_lower, self.u_upper = first.u_lower, first.u_upper

@@ -1,0 +1,58 @@
+"""Fixtures shared by the MPC tests: the solver's two arithmetics (``MPCConfig.kernels``)
+and warm-started MPC-CLF instances."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from importlib.util import find_spec
+from typing import Any
+
+import numpy as np
+import pytest
+
+from formula_mpc.config import MPCConfig, RobotParams
+from formula_mpc.mpc import clf_problem, make_solver
+
+ROBOT, DT = RobotParams(), 0.05
+
+
+@pytest.fixture(
+    params=[
+        "numpy",
+        pytest.param(
+            "numba",
+            marks=pytest.mark.skipif(
+                find_spec("numba") is None, reason="numba is not installed (the fast extra)"
+            ),
+        ),
+    ]
+)
+def kernels(request: pytest.FixtureRequest) -> str:
+    """The arithmetic under test: ``"numpy"``, and ``"numba"`` where it is installed."""
+    return str(request.param)
+
+
+def make_warm_problems(
+    count: int, seed: int = 0, kernels: str = "numpy"
+) -> tuple[MPCConfig, list[Any], list[Any]]:
+    """``count`` robots 0.3-1 m off a slot moving along +x at 0.3 m/s, each with the
+    one-step-old plan of a cold solve as its warm start: ``(config, problems, warms)``."""
+    rng = np.random.default_rng(seed)
+    cfg = MPCConfig(kernels=kernels)
+    solver = make_solver(cfg)
+    problems, warms = [], []
+    for _ in range(count):
+        x0 = np.array([*rng.uniform(-1, 1, 2), rng.uniform(-np.pi, np.pi), rng.uniform(0, 0.4)])
+        x_hat = np.zeros((cfg.horizon_steps + 1, 4))
+        x_hat[:, 0] = 0.3 * DT * np.arange(cfg.horizon_steps + 1)
+        x_hat[:, 3] = 0.3
+        first = solver.solve(clf_problem(x0, x_hat, ROBOT, cfg, DT), None)
+        problems.append(clf_problem(x0, x_hat, ROBOT, cfg, DT, first.warm_start.inputs))
+        warms.append(first.warm_start)
+    return cfg, problems, warms
+
+
+@pytest.fixture
+def warm_problems() -> Callable[..., tuple[MPCConfig, list[Any], list[Any]]]:
+    """:func:`make_warm_problems`."""
+    return make_warm_problems
