@@ -4,7 +4,6 @@ and warm-started MPC-CLF instances."""
 from __future__ import annotations
 
 from collections.abc import Callable
-from importlib.util import find_spec
 from typing import Any
 
 import numpy as np
@@ -12,19 +11,20 @@ import pytest
 
 from formula_mpc.config import MPCConfig, RobotParams
 from formula_mpc.mpc import clf_problem, make_solver
+from formula_mpc.mpc.sqp import resolve_kernels
 
 ROBOT, DT = RobotParams(), 0.05
+
+NUMBA = resolve_kernels("auto") == "numba"
+"""Whether the compiled kernels import here (numba installed and working)."""
+
+needs_numba = pytest.mark.skipif(not NUMBA, reason="numba is not installed (the fast extra)")
 
 
 @pytest.fixture(
     params=[
         "numpy",
-        pytest.param(
-            "numba",
-            marks=pytest.mark.skipif(
-                find_spec("numba") is None, reason="numba is not installed (the fast extra)"
-            ),
-        ),
+        pytest.param("numba", marks=needs_numba),
     ]
 )
 def kernels(request: pytest.FixtureRequest) -> str:

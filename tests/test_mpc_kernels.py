@@ -38,7 +38,7 @@ PLAN_TOL = 1e-9
 """Largest allowed difference between the two arithmetics' plans [m/s^2, rad/s]."""
 
 needs_numba = pytest.mark.skipif(
-    find_spec("numba") is None, reason="numba is not installed (the fast extra)"
+    resolve_kernels("auto") != "numba", reason="numba is not installed (the fast extra)"
 )
 
 
@@ -224,12 +224,13 @@ def test_compiled_qp_failures_end_a_solve_as_numpy(
     _, problems, warms = warm_problems(5, 7)
     numpy_options = replace(make_solver(MPCConfig(kernels="numpy")).options, transient_iterations=6)
     options = replace(numpy_options, kernels="numba")
-    statuses = set()
+    statuses, fired = set(), 0
     for problem, warm in zip(problems, warms, strict=True):
         calls[0] = 0
         got = FastSolver(options).solve(problem, warm)
         calls[0] = 0
         want = solve_sqp(problem, warm, numpy_options)
+        fired += calls[0] >= failing_call  # the failure happened in this solve
         statuses.add(want.status)
         if want.status == SolveStatus.SOLVER_FAILED:  # the fallback: the projected warm plan
             assert got.status == want.status and got.iterations == want.iterations
@@ -237,6 +238,7 @@ def test_compiled_qp_failures_end_a_solve_as_numpy(
         else:
             _assert_close(got, want)
         assert np.isfinite(got.u).all()
+    assert fired >= 1  # (seed 7: 2, 1, 3, 2 and 1 iterations; the third QP fails once)
     if failing_call == 1:
         assert statuses == {SolveStatus.SOLVER_FAILED}
 
@@ -325,7 +327,7 @@ def test_a_robot_whose_compiled_qp_data_turn_non_finite_fails_alone(
 
 def test_auto_kernels_follow_numba_and_numba_without_it_is_a_clear_error(monkeypatch) -> None:
     installed = find_spec("numba") is not None
-    assert resolve_kernels("auto") == ("numba" if installed else "numpy")
+    assert resolve_kernels("auto") == ("numba" if installed else "numpy")  # and it works
     assert resolve_kernels("numpy") == "numpy"
     # A missing numba, or one that does not import (say, built for another numpy).
     monkeypatch.setattr(sqp_module, "_kernels_import", lambda: ImportError("no numba"))
@@ -359,6 +361,7 @@ def test_a_run_records_the_arithmetic_it_used(controller: str, tmp_path) -> None
     np.testing.assert_array_equal(again.trajectory.states, first.trajectory.states)
 
 
+@needs_numba  # (without numba every replay is numpy)
 def test_a_record_from_before_the_kernels_replays_in_numpy(tmp_path) -> None:
     """A ``scenario.yaml`` written before ``MPCConfig.kernels`` existed (every other
     field of the ``mpc`` group, not that one) was run in numpy: its replay is too."""
@@ -375,3 +378,30 @@ def test_a_record_from_before_the_kernels_replays_in_numpy(tmp_path) -> None:
     replayed = yaml.safe_load((tmp_path / "replay" / "scenario.yaml").read_text())
     assert replayed["controller"]["params"]["mpc"]["kernels"] == "numpy"
     np.testing.assert_array_equal(again.trajectory.states, numpy_run.trajectory.states)
+    # A hand-written file with a few MPC parameters is no old record: "auto" stays.
+    from formula_mpc.run import _replayed
+
+    written = {"mpc": {"clf_curvature": "rows"}, "leader": {}}
+    assert _replayed(written) is written
+    assert _replayed({"mpc": {"slack_weight": 1.0}}) == {"mpc": {"slack_weight": 1.0}}
+
+
+def test_a_sweep_does_not_reuse_runs_of_the_other_arithmetic(monkeypatch) -> None:
+    """A sweep's task id holds the arithmetic its MPC-CLF runs use, so that installing
+    numba does not mix reused numpy runs with new compiled ones; numpy runs keep the ids
+    they had before the compiled arithmetic existed."""
+    from formula_mpc.experiments.presets import MethodSpec
+    from formula_mpc.experiments.sweep import Task
+
+    def task(controller: str, params: dict | None = None) -> Task:
+        method = MethodSpec(label=controller, controller=controller, params=params or {})
+        return Task("paper-4", method, seed=3, group="team", followers=4, n_robots=5)
+
+    formula, baseline = task("formula"), task("clf-cbf-qp")
+    pinned = task("formula", {"mpc": {"kernels": "numpy"}})
+    here = formula.task_id
+    monkeypatch.setattr(sqp_module, "_kernels_import", lambda: ImportError("no numba"))
+    assert formula.task_id != pinned.task_id  # "auto" and "numpy" are other parameters
+    without = formula.task_id  # "auto" resolving to numpy: the id of old
+    assert (here == without) == (find_spec("numba") is None)
+    assert baseline.task_id == task("clf-cbf-qp").task_id

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from formula_mpc.config import MPCConfig
 from formula_mpc.controllers import make_controller
 from formula_mpc.metrics import compute_metrics
 from formula_mpc.run_output import write_run
@@ -96,6 +98,7 @@ def _replayed(params: dict[str, Any]) -> dict[str, Any]:
     its run used the numpy arithmetic, which the replay keeps (``"auto"`` could pick the
     compiled one, whose trajectory parts from it after a while)."""
     mpc = params.get("mpc")
-    if isinstance(mpc, dict) and "clf_curvature" in mpc and "kernels" not in mpc:
+    older = {f.name for f in dataclasses.fields(MPCConfig)} - {"kernels"}
+    if isinstance(mpc, dict) and "kernels" not in mpc and older <= mpc.keys():
         return {**params, "mpc": {**mpc, "kernels": "numpy"}}
     return params

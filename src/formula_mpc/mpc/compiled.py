@@ -57,14 +57,14 @@ def solve_batch(
     )
     guesses = np.array([warm.inputs for warm in warms], dtype=float)  # type: ignore[union-attr]
     _kernels.start(data, guesses, it)
-    rules = _kernels.Rules(
-        options.line_search,
-        options.max_backtracks,
-        options.step_tolerance,
-        options.transient_decrease,
-        options.max_iterations,
-        options.max_iterations + options.transient_iterations,
-        COST_FLOOR,
+    rules = _kernels.Rules(  # typed as the kernels were compiled (a config may hold ints)
+        bool(options.line_search),
+        int(options.max_backtracks),
+        float(options.step_tolerance),
+        float(options.transient_decrease),
+        int(options.max_iterations),
+        int(options.max_iterations + options.transient_iterations),
+        float(COST_FLOOR),
     )
     mode = _CURVATURE_MODES[options.clf_curvature]
     P, q, A, bounds, buffer = qp_buffer(b, n)

@@ -167,11 +167,13 @@ def resolve_kernels(choice: str) -> str:
     return choice
 
 
-def _kernels_import() -> ImportError | None:
-    """Import the compiled kernels; the error if that fails, else ``None``."""
+def _kernels_import() -> Exception | None:
+    """Import the compiled kernels; the error if that fails, else ``None``. Not only
+    ImportError: a broken llvmlite raises OSError, and numba's ``cache=True`` raises
+    RuntimeError where it finds no writable cache directory."""
     try:
         importlib.import_module("formula_mpc.mpc.compiled")
-    except ImportError as exc:
+    except Exception as exc:  # any failure means: use numpy
         return exc
     return None
 
