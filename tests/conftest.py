@@ -32,6 +32,22 @@ def kernels(request: pytest.FixtureRequest) -> str:
     return str(request.param)
 
 
+@pytest.fixture(
+    params=[
+        {},
+        {"line_search": False},
+        {"clf_curvature": "rows"},
+        {"clf_curvature": "none"},
+        {"max_iterations": 3, "transient_iterations": 0},
+        {"transient_iterations": 6, "max_backtracks": 1},
+    ],
+    ids=["default", "no-line-search", "row-curvature", "gauss-newton", "converging", "long"],
+)
+def iteration_change(request: pytest.FixtureRequest) -> dict[str, Any]:
+    """Changes of ``SQPOptions`` that take the SQP along each of its paths."""
+    return dict(request.param)
+
+
 def make_warm_problems(
     count: int, seed: int = 0, kernels: str = "numpy"
 ) -> tuple[MPCConfig, list[Any], list[Any]]:

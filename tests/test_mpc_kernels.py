@@ -25,10 +25,10 @@ from formula_mpc.mpc import (
     solve_sqp_team,
 )
 from formula_mpc.mpc import sqp as sqp_module
+from formula_mpc.mpc.batch import qp_buffer
 from formula_mpc.mpc.model import project_inputs, rollout_with_sensitivities
 from formula_mpc.mpc.qp import warm_sense
 from formula_mpc.mpc.sqp import SQPOptions, resolve_kernels, with_kernels_resolved
-from formula_mpc.mpc.team import qp_buffer
 from formula_mpc.run import run
 from formula_mpc.scenarios import load_scenario
 from formula_mpc.simulate import simulate
@@ -136,20 +136,9 @@ def test_kernel_qps_match_the_numpy_batch(curvature: str, warm_problems) -> None
 
 
 @needs_numba
-@pytest.mark.parametrize(
-    "change",
-    [
-        {},
-        {"line_search": False},
-        {"clf_curvature": "rows"},
-        {"clf_curvature": "none"},
-        {"max_iterations": 3, "transient_iterations": 0},
-        {"transient_iterations": 6, "max_backtracks": 1},
-    ],
-)
-def test_compiled_solves_match_the_numpy_solves(change: dict, warm_problems) -> None:
+def test_compiled_solves_match_the_numpy_solves(iteration_change: dict, warm_problems) -> None:
     _, problems, warms = warm_problems(6, 4)
-    numpy_options = replace(make_solver(MPCConfig(kernels="numpy")).options, **change)
+    numpy_options = replace(make_solver(MPCConfig(kernels="numpy")).options, **iteration_change)
     options = replace(numpy_options, kernels="numba")
     team = solve_sqp_team(problems, warms, options)
     for problem, warm, got in zip(problems, warms, team, strict=True):
@@ -194,7 +183,7 @@ def test_compiled_qp_failures_end_a_solve_as_numpy(
 ) -> None:
     """daqp failing on its k-th call of a solve: the fallback (first iteration) or the last
     good iterate (later), as ``solve_sqp`` gives them."""
-    from formula_mpc.mpc import compiled, qp, sqp
+    from formula_mpc.mpc import qp
 
     real = qp.solve_dense
     calls = [0]
@@ -208,19 +197,7 @@ def test_compiled_qp_failures_end_a_solve_as_numpy(
             return np.full_like(z, np.nan), lam, exitflag, iterations
         return z, lam, -1, iterations
 
-    monkeypatch.setattr(compiled, "solve_dense", flaky)
-    real_solve_qp = qp.solve_qp
-
-    def flaky_qp(qp_data, tolerance, duals=None):  # solve_sqp's path to daqp
-        calls[0] += 1
-        z, lam, exitflag, iterations = real_solve_qp(qp_data, tolerance, duals)
-        if calls[0] != failing_call:
-            return z, lam, exitflag, iterations
-        if how == "nan":
-            return np.full_like(z, np.nan), lam, exitflag, iterations
-        return z, lam, -1, iterations
-
-    monkeypatch.setattr(sqp, "solve_qp", flaky_qp)
+    monkeypatch.setattr(qp, "solve_dense", flaky)  # the daqp call of both arithmetics
     _, problems, warms = warm_problems(5, 7)
     numpy_options = replace(make_solver(MPCConfig(kernels="numpy")).options, transient_iterations=6)
     options = replace(numpy_options, kernels="numba")

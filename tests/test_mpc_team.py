@@ -191,22 +191,11 @@ def _spy_batches(monkeypatch) -> list[int]:
     return sizes
 
 
-@pytest.mark.parametrize(
-    "change",
-    [
-        {},
-        {"line_search": False},
-        {"clf_curvature": "rows"},
-        {"clf_curvature": "none"},
-        {"max_iterations": 3, "transient_iterations": 0},
-        {"transient_iterations": 6, "max_backtracks": 1},
-    ],
-)
 def test_team_matches_one_by_one_for_every_iteration_setting(
-    change: dict, monkeypatch, kernels: str, warm_problems
+    iteration_change: dict, monkeypatch, kernels: str, warm_problems
 ) -> None:
     cfg, problems, warms = warm_problems(6, seed=3, kernels=kernels)
-    options = replace(make_solver(cfg).options, **change)
+    options = replace(make_solver(cfg).options, **iteration_change)
     batched = _spy_batches(monkeypatch)
     solved = solve_sqp_team(problems, warms, options)
     assert batched == [6]
@@ -236,7 +225,7 @@ def test_a_robot_whose_qp_fails_drops_out_of_the_batch_as_alone(
 ) -> None:
     """QPs fail by a rule on their data, so the same QPs fail in the batch and alone:
     at the first iteration (the fallback plan) or later (the last good iterate)."""
-    from formula_mpc.mpc import qp, team
+    from formula_mpc.mpc import qp
 
     real = qp.solve_dense
     failures = []
@@ -247,12 +236,7 @@ def test_a_robot_whose_qp_fails_drops_out_of_the_batch_as_alone(
             return np.full(len(q), np.nan), np.zeros(len(upper)), -1, 0
         return real(P, q, A, lower, upper, sense, soft, tolerance)
 
-    monkeypatch.setattr(qp, "solve_dense", flaky)
-    monkeypatch.setattr(team, "solve_dense", flaky)
-    if kernels == "numba":
-        from formula_mpc.mpc import compiled
-
-        monkeypatch.setattr(compiled, "solve_dense", flaky)
+    monkeypatch.setattr(qp, "solve_dense", flaky)  # every path's daqp call
     cfg, problems, warms = warm_problems(9, seed=5, kernels=kernels)
     options = replace(make_solver(cfg).options, transient_iterations=6)
     solved = solve_sqp_team(problems, warms, options)

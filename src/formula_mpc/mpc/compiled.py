@@ -14,18 +14,16 @@ statuses and fallbacks on the tested instances (``tests/test_mpc_kernels.py``).
 
 from __future__ import annotations
 
-import math
 from time import perf_counter
 
 import numpy as np
 from numpy.typing import NDArray
 
 from formula_mpc.mpc import _kernels
-from formula_mpc.mpc.problem import HorizonProblem, _sum
-from formula_mpc.mpc.qp import solve_dense
+from formula_mpc.mpc.batch import input_box, qp_buffer, qp_steps, solutions, stacked
+from formula_mpc.mpc.problem import HorizonProblem
 from formula_mpc.mpc.solution import MPCSolution, SolveStatus, WarmStart, fallback_solution
 from formula_mpc.mpc.sqp import COST_FLOOR, SQPOptions, _Layout, _layout_of
-from formula_mpc.mpc.team import _solutions, _stacked, input_box, qp_buffer
 
 _CURVATURE_MODES = {
     "none": _kernels.NO_CURVATURE,
@@ -52,8 +50,8 @@ def solve_batch(
     it = _kernels.Iterates.empty(
         b,
         n,
-        _stacked([warm.multipliers for warm in warms], n),  # type: ignore[union-attr]
-        _stacked([warm.qp_duals for warm in warms], size),  # type: ignore[union-attr]
+        stacked([warm.multipliers for warm in warms], n),  # type: ignore[union-attr]
+        stacked([warm.qp_duals for warm in warms], size),  # type: ignore[union-attr]
     )
     guesses = np.array([warm.inputs for warm in warms], dtype=float)  # type: ignore[union-attr]
     _kernels.start(data, guesses, it)
@@ -67,6 +65,7 @@ def solve_batch(
         float(COST_FLOOR),
     )
     mode = _CURVATURE_MODES[options.clf_curvature]
+    tolerance = options.qp_tolerance
     P, q, A, bounds, buffer = qp_buffer(b, n)
     lower, upper = bounds[:, 0], bounds[:, 1]
     sense = np.empty((b, size), dtype=layout.sense.dtype)
@@ -92,20 +91,11 @@ def solve_batch(
             break
         active = rows[:count]
         _kernels.build(data, active, it, mode, layout.sense, buffer, sense, finite)
-        for t, r in enumerate(active.tolist()):
-            usable[t] = False
-            if not finite[t]:
-                fail(r)
-                continue
-            z, lam, exitflag, qp_iters = solve_dense(
-                P[t], q[t], A[t], lower[t], upper[t], sense[t], soft, options.qp_tolerance
-            )
-            iterations[r] += 1
-            qp_iterations[r] += qp_iters
-            if exitflag < 1 or not math.isfinite(_sum(z)):
-                if iteration == 0:
-                    fail(r)
-                continue  # a later iteration: keep the iterate (solve_sqp's break)
+        usable[: len(active)] = False
+        qps, counts = (P, q, A, lower, upper), (iterations, qp_iterations)
+        for t, _, z, lam in qp_steps(
+            active.tolist(), qps, finite, sense, soft, tolerance, iteration == 0, counts, fail
+        ):
             steps[t], lams[t], usable[t] = z, lam, True
         rows = np.empty(b, dtype=np.intp)
         count = _kernels.advance(data, active, steps, lams, usable, iteration, rules, it, rows)
@@ -116,7 +106,7 @@ def solve_batch(
         data, it, layout.dual_shift, next_inputs, next_multipliers, next_duals, violations
     )
     input_violation, speed_violation = violations.T
-    return _solutions(
+    return solutions(
         problems,
         warms,
         (it.inputs, it.states, it.slack, it.effort, it.slack_cost),

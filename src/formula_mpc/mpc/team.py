@@ -25,14 +25,13 @@ a team gets the bits of its compiled solve alone.
 
 from __future__ import annotations
 
-import functools
-import math
 from collections.abc import Callable, Sequence
 from time import perf_counter
 
 import numpy as np
 from numpy.typing import NDArray
 
+from formula_mpc.mpc.batch import input_box, qp_buffer, qp_steps, solutions, stacked
 from formula_mpc.mpc.model import (
     _operators,
     position_sensitivities,
@@ -40,15 +39,13 @@ from formula_mpc.mpc.model import (
     rollout_sums,
 )
 from formula_mpc.mpc.problem import (
-    Evaluation,
     HorizonProblem,
     _max,
     _sum,
-    _zeros,
     all_finite,
     bound_violations,
 )
-from formula_mpc.mpc.qp import solve_dense, warm_sense
+from formula_mpc.mpc.qp import warm_sense
 from formula_mpc.mpc.solution import MPCSolution, SolveStatus, WarmStart, fallback_solution
 from formula_mpc.mpc.sqp import COST_FLOOR, SQPOptions, _layout_of, solve_sqp
 
@@ -175,41 +172,6 @@ class _Team:
         return P, q, A, lower, upper, buffer
 
 
-def input_box(u_lower: Array, u_upper: Array, n: int) -> Array:
-    """The input box repeated along a horizon of ``n`` steps, shape ``(2, 2 n)``: lower and
-    upper bounds of ``inputs.reshape(b, -1)``, so that clips run along the horizon (not
-    pairs). Memoised (read-only)."""
-    return _input_box(
-        (float(u_lower[0]), float(u_lower[1])), (float(u_upper[0]), float(u_upper[1])), n
-    )
-
-
-@functools.lru_cache(maxsize=16)
-def _input_box(u_lower: tuple[float, float], u_upper: tuple[float, float], n: int) -> Array:
-    box = np.tile(np.array([u_lower, u_upper]), n)
-    box.flags.writeable = False
-    return box
-
-
-def qp_buffer(b: int, n: int) -> tuple[Array, Array, Array, Array, Array]:
-    """A new buffer for ``b`` QPs of horizon ``n`` and its views, as :meth:`_Team.qps`
-    lays them out (MPC-CLF: CLF and speed rows, no CBF rows).
-
-    Returns:
-        ``(P, q, A, bounds, buffer)`` of shapes ``(b, 2n, 2n)``, ``(b, 2n)``,
-        ``(b, 2n, 2n)``, ``(b, 2, 4n)`` (lower, upper) and ``(b, 8 n^2 + 10 n)``.
-    """
-    nu = 2 * n
-    size = nu + 2 * n
-    buffer = np.empty((b, nu * nu + nu + 2 * n * nu + 2 * size))
-    P = buffer[:, : nu * nu].reshape(b, nu, nu)
-    q = buffer[:, nu * nu : nu * nu + nu]
-    at = nu * nu + nu
-    A = buffer[:, at : at + 2 * n * nu].reshape(b, 2 * n, nu)
-    bounds = buffer[:, at + 2 * n * nu :].reshape(b, 2, size)
-    return P, q, A, bounds, buffer
-
-
 def _clip(inputs: Array, box: Array, out: Array) -> None:
     """``np.minimum(np.maximum(inputs, u_lower), u_upper)`` into ``out`` (may be ``inputs``),
     with ``box = _Team.u_box``; ``inputs`` and ``out`` of shape ``(b, H, 2)``, contiguous."""
@@ -218,18 +180,6 @@ def _clip(inputs: Array, box: Array, out: Array) -> None:
     flat = out.reshape(len(out), -1)
     np.maximum(inputs.reshape(len(inputs), -1), box[0], out=flat)
     np.minimum(flat, box[1], out=flat)
-
-
-def _stacked(vectors: Sequence[Array | None], length: int) -> Array:
-    """The vectors as rows of a ``(b, length)`` array; one that is ``None`` or of another
-    length gives a row of zeros."""
-    if all(v is not None and len(v) == length for v in vectors):
-        return np.array(vectors, dtype=float)
-    out = np.zeros((len(vectors), length))
-    for row, v in zip(out, vectors, strict=True):
-        if v is not None and len(v) == length:
-            row[:] = v
-    return out
 
 
 def _shared_finite(problem: HorizonProblem) -> bool:
@@ -383,8 +333,8 @@ def _solve_batch(
     inputs = np.empty((b, n, 2))
     guesses = np.array([warm.inputs for warm in warms], dtype=float)  # type: ignore[union-attr]
     # The warm starts' multipliers and active sets (zero: none), then the QPs'.
-    mult = _stacked([warm.multipliers for warm in warms], n)  # type: ignore[union-attr]
-    duals = _stacked([warm.qp_duals for warm in warms], size)  # type: ignore[union-attr]
+    mult = stacked([warm.multipliers for warm in warms], n)  # type: ignore[union-attr]
+    duals = stacked([warm.qp_duals for warm in warms], size)  # type: ignore[union-attr]
     # model.project_inputs for the batch: the box, then the speed band where it is left.
     _clip(guesses, team.u_box, inputs)
     speeds = team.x0[:, 3:] + dt * np.add.accumulate(inputs[:, :, 0], axis=1)
@@ -437,19 +387,11 @@ def _solve_batch(
         moving: list[int] = []  # robots with a step, and their steps and multipliers
         steps = np.empty((len(rows), nu))
         lams = np.empty((len(rows), size))
-        for k, r in enumerate(active):
-            if not finite[k]:
-                fail(r)
-                continue
-            z, lam, exitflag, qp_iters = solve_dense(
-                P[k], q[k], A[k], lower[k], upper[k], sense[k], soft, options.qp_tolerance
-            )
-            iterations[r] += 1
-            qp_iterations[r] += qp_iters
-            if exitflag < 1 or not math.isfinite(_sum(z)):  # all_finite(z): one sum
-                if iteration == 0:
-                    fail(r)
-                continue  # a later iteration: keep the iterate (solve_sqp's break)
+        qps, counts = (P, q, A, lower, upper), (iterations, qp_iterations)
+        tolerance = options.qp_tolerance
+        for _, r, z, lam in qp_steps(
+            active, qps, finite, sense, soft, tolerance, iteration == 0, counts, fail
+        ):
             steps[len(moving)] = z
             lams[len(moving)] = lam
             moving.append(r)
@@ -531,7 +473,7 @@ def _solve_batch(
     elapsed = (perf_counter() - started) / b
     iterates = (inputs, states, slack, effort, slack_cost)
     counts = (status, iterations, qp_iterations, backtracks)
-    return _solutions(
+    return solutions(
         problems, warms, iterates, _ends(team, iterates, mult, duals), counts, failed, elapsed
     )
 
@@ -553,74 +495,3 @@ def _ends(
     next_multipliers = mult[:, shift[1:nu:2] // 2]
     next_duals = duals[:, shift]  # every robot here solved a QP
     return next_inputs, next_multipliers, next_duals, input_violation, speed_violation
-
-
-def _solutions(
-    problems: list[HorizonProblem],
-    warms: list[WarmStart | None],
-    iterates: tuple[Array, ...],
-    ends: tuple[Array, Array, Array, Array, Array],
-    counts: tuple[Sequence[SolveStatus], Sequence[int], Sequence[int], Sequence[int]],
-    failed: dict[int, MPCSolution],
-    elapsed: float,
-) -> list[MPCSolution]:
-    """A batch's :class:`MPCSolution` objects, in order: its plans with their
-    diagnostics and shifted warm starts, or the fallback of a robot in ``failed``.
-
-    Args:
-        problems: The batch's problems.
-        warms: Their warm starts.
-        iterates: ``(inputs, states, slack, effort, slack_cost)`` of the last iterates,
-            shapes ``(B, H, 2)``, ``(B, H + 1, 4)``, ``(B, H)``, ``(B,)``, ``(B,)``.
-        ends: Their shifted warm starts and bound violations (:func:`_ends`).
-        counts: Per robot: statuses, SQP iterations, daqp iterations, halvings.
-        failed: Fallback solutions by robot.
-        elapsed: Solve time of each robot [s].
-    """
-    inputs, states, slack, effort, slack_cost = iterates
-    next_inputs, next_multipliers, next_duals, input_violation, speed_violation = ends
-    status, iterations, qp_iterations, backtracks = counts
-    n, b = inputs.shape[1], len(problems)
-    # The outputs of every robot at once: plans and copies.
-    plans = inputs.copy()
-    first = plans[:, 0].copy()
-    planned, slacks = states.copy(), slack.copy()
-    efforts, slack_costs = effort.tolist(), slack_cost.tolist()
-    input_out, speed_out = input_violation.tolist(), speed_violation.tolist()
-    no_cbf_slack = _zeros(n, 0)
-    solutions = []
-    for r in range(b):
-        if r in failed:
-            solutions.append(failed[r])
-            continue
-        current = Evaluation(  # problem.evaluate, with the batch's violations
-            states=planned[r],
-            cost=efforts[r] + 0.0 + slack_costs[r],
-            effort_cost=efforts[r],
-            tracking_cost=0.0,
-            clf_slack=slacks[r],
-            cbf_slack=no_cbf_slack,
-            input_violation=input_out[r],
-            speed_violation=speed_out[r],
-        )
-        solutions.append(
-            MPCSolution(
-                u=first[r],
-                inputs=plans[r],
-                states=planned[r],
-                status=status[r],
-                evaluation=current,
-                iterations=iterations[r],
-                solve_time=elapsed,
-                warm_start=WarmStart(
-                    inputs=next_inputs[r],
-                    multipliers=next_multipliers[r],
-                    qp_duals=next_duals[r],
-                ),
-                info={
-                    "qp_iterations": float(qp_iterations[r]),
-                    "backtracks": float(backtracks[r]),
-                },
-            )
-        )
-    return solutions
