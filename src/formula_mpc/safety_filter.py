@@ -18,6 +18,24 @@ A neighbouring robot moves too: the row uses the relative position and velocity,
 of the two robots takes half of the condition (``share = 1/2``), so that together they
 satisfy it whenever both can (reciprocal barrier certificates).
 
+**Responsibility.** The split is sound only while both robots keep their half. A robot
+whose own QP was infeasible, or that runs no filter, does not: then its neighbour takes
+the whole condition (``share = 1``) with the other robot's known acceleration
+``a_other`` in the row, ``b = -(p_rel_dot^T H p_rel_dot + k1 h_dot + k0 h) + grad h .
+a_other`` (the world passes both on in a second round of the step,
+:func:`formula_mpc.simulate.simulate`).
+
+**Initial conditions.** The exponential CBF keeps ``h >= 0`` only if ``psi1 = h_dot +
+alpha1 h >= 0`` holds already; a robot that starts (or finds itself) moving fast towards
+a circle violates it while ``h > 0``. For such a row the filter raises ``alpha1`` to
+``-h_dot / h``, the least rate with ``psi1 >= 0``: ``h`` then still cannot reach zero
+while the rows hold, and a state that no admissible input can keep safe shows up as an
+infeasible QP at once, not as an unsafe step reported feasible.
+
+**Walls.** The workspace's edges enter as linear barriers ``h = offset - n . p - R -
+margin`` (outward normal ``n``; :func:`wall_planes`), with the same rows (``H = 0``),
+for the walls within the sensing radius.
+
 The filter solves ``min (u - u_ref)^T W (u - u_ref)`` subject to these rows and the input
 box, with daqp. If the rows cannot all hold inside the box, it solves the same QP with a
 penalised slack on every row (always feasible) and reports ``FilterStatus.INFEASIBLE``;
@@ -30,6 +48,7 @@ import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from enum import IntEnum
 
 import daqp
 import numpy as np
@@ -37,7 +56,6 @@ from numpy.typing import NDArray
 
 from formula_mpc.barriers.base import Barrier
 from formula_mpc.config import BarrierFilterConfig, RobotParams
-from formula_mpc.controllers.base import FilterStatus
 from formula_mpc.dynamics import Unicycle
 
 Array = NDArray[np.float64]
@@ -49,6 +67,24 @@ _ROW_TOL = 1e-7  # accepted violation of a row by a QP answer, relative to the r
 _DAQP_OPTIMAL = (1, 2)  # daqp exit flags: optimal, optimal with soft constraints
 _sum = np.add.reduce  # ufunc reductions without the ndarray-method wrappers
 _min = np.minimum.reduce
+
+
+class FilterStatus(IntEnum):
+    """Outcome of the safety filter at one step, as recorded in ``trajectory.csv``."""
+
+    NONE = 0
+    """The method has no safety filter (APF, unfiltered MPC-CLF)."""
+    INACTIVE = 1
+    """The filter returned the nominal input unchanged."""
+    ACTIVE = 2
+    """The filter changed the nominal input and every barrier row holds."""
+    INFEASIBLE = 3
+    """The barrier rows could not all hold within the input bounds; the input is the
+    penalised-slack compromise (counted in ``filter_infeasible``)."""
+
+
+COOPERATING = frozenset({FilterStatus.INACTIVE, FilterStatus.ACTIVE})
+"""Statuses of a robot that kept its half of every robot-robot condition."""
 
 
 @dataclass(frozen=True)
@@ -63,6 +99,8 @@ class FilterResult:
         n_rows: Number of barrier rows.
         bounds: The input box ``(lower, upper)`` it certified against, each ``(2,)``
             (``Unicycle.input_bounds`` at the state), e.g. for the deadlock detector.
+        fallbacks: Circles the barrier left to the analytic barrier (outside a learned
+            barrier's certified domain).
     """
 
     u: Array
@@ -70,6 +108,7 @@ class FilterResult:
     max_violation: float
     n_rows: int
     bounds: tuple[Array, Array]
+    fallbacks: int = 0
 
 
 def cbf_rows(
@@ -81,6 +120,7 @@ def cbf_rows(
     share: Array,
     alpha1: float,
     alpha2: float,
+    other_acceleration: Array | None = None,
 ) -> tuple[Array, Array]:
     """Exponential-CBF rows ``A u >= b`` for one robot against ``m`` circles.
 
@@ -92,15 +132,28 @@ def cbf_rows(
         other_velocity: Velocity of each circle, shape ``(m, 2)`` [m/s]; zero for an
             obstacle.
         share: Fraction of the condition this robot enforces, shape ``(m,)``.
-        alpha1: First-layer rate [1/s].
+        alpha1: First-layer rate [1/s] (raised per row where ``psi1 < 0``, module
+            docstring).
         alpha2: Second-layer rate [1/s].
+        other_acceleration: Known acceleration of each circle, shape ``(m, 2)`` [m/s^2]
+            (a neighbour whose whole condition this robot takes); ``None``: zero.
 
     Returns:
         ``A`` of shape ``(m, 2)`` and ``b`` of shape ``(m,)``.
     """
     theta, v = float(state[2]), float(state[3])
     return pair_rows(
-        math.cos(theta), math.sin(theta), v, h, grad, hess, other_velocity, share, alpha1, alpha2
+        math.cos(theta),
+        math.sin(theta),
+        v,
+        h,
+        grad,
+        hess,
+        other_velocity,
+        share,
+        alpha1,
+        alpha2,
+        other_acceleration,
     )
 
 
@@ -115,6 +168,7 @@ def pair_rows(
     share: Array,
     alpha1: float,
     alpha2: float,
+    other_acceleration: Array | None = None,
 ) -> tuple[Array, Array]:
     """:func:`cbf_rows` for ``m`` (robot, circle) pairs, each with its robot's heading
     cosine and sine and its speed (scalars for one robot, or shape ``(m,)``); the same
@@ -132,11 +186,32 @@ def pair_rows(
     A = np.empty((len(h), 2))
     np.add(gx * cos, gy * sin, out=A[:, 0])
     np.multiply(gy * cos - gx * sin, v, out=A[:, 1])
-    b = (alpha1 + alpha2) * h_dot
+    # alpha1 per row: raised to -h_dot / h where psi1 = h_dot + alpha1 h < 0 and h > 0.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rate = np.where((h > 0.0) & (h_dot + alpha1 * h < 0.0), -h_dot / h, alpha1)
+    b = (rate + alpha2) * h_dot
     b += curvature
-    b += (alpha1 * alpha2) * h
+    b += (rate * alpha2) * h
     b *= -share
+    if other_acceleration is not None:
+        b += gx * other_acceleration[:, 0] + gy * other_acceleration[:, 1]
     return A, b
+
+
+def wall_planes(x_min: float, x_max: float, y_min: float, y_max: float) -> Array:
+    """The walls of an axis-aligned workspace as rows ``[nx, ny, offset]``, shape ``(4, 3)``:
+    a point ``p`` is inside when ``n . p <= offset`` for every row (``n`` the outward
+    normal) [1, 1, m]."""
+    return np.array(
+        [[-1.0, 0.0, -x_min], [1.0, 0.0, x_max], [0.0, -1.0, -y_min], [0.0, 1.0, y_max]]
+    )
+
+
+def wall_gaps(position: Array, walls: Array, radius: float) -> Array:
+    """Distance from a footprint of ``radius`` at ``position`` to each wall, shape ``(w,)``
+    (negative: across it) [m]."""
+    walls = np.asarray(walls, dtype=float).reshape(-1, 3)
+    return walls[:, 2] - walls[:, :2] @ np.asarray(position, dtype=float)[:2] - radius
 
 
 def project(
@@ -279,93 +354,52 @@ def input_box(state: Array, robot: RobotParams, dt: float) -> tuple[Array, Array
     return np.array((a_lo, float(robot.omega_min))), np.array((a_hi, float(robot.omega_max)))
 
 
-def perceived_circles(
-    obstacles: Array, others: Array, others_radius: Array
-) -> tuple[Array, Array, Array]:
-    """The circles one robot's barrier rows are built for: its perceived obstacles, then
-    the robots it perceives as circles of their radii.
+def _per_robot(values: Array | float | None, count: int, default: float, width: int = 0) -> Array:
+    """``values`` for ``count`` robots (``count`` of them in any shape, or one for all, or
+    ``None`` for ``default``), shape ``(count,)`` or ``(count, width)``."""
+    shape = (count, width) if width else (count,)
+    if values is None:
+        return np.full(shape, default)
+    values = np.asarray(values, dtype=float)
+    if values.size == math.prod(shape):
+        return values.reshape(shape)
+    return np.broadcast_to(values, shape)
 
-    Args:
-        obstacles: Obstacles ``[x, y, r]``, shape ``(m, 3)`` [m].
-        others: Robots' states, shape ``(q, 4)``.
-        others_radius: Their radii, shape ``(q,)`` [m].
 
-    Returns:
-        ``(circles, velocity, share)`` of shapes ``(m + q, 3)``, ``(m + q, 2)`` [m/s]
-        (zero for obstacles) and ``(m + q,)`` (1 for obstacles, :data:`NEIGHBOUR_SHARE`
-        for robots).
+@dataclass(frozen=True)
+class _Pairs:
+    """Every (robot, circle or wall) pair of a team, robot by robot (each robot's
+    obstacles, then the robots it perceives, then its walls).
 
-    ``_team_circles`` builds the same arrays for a whole team in one pass; the two must
-    stay in step (``tests/test_safety_filter.py`` compares a team with its robots alone).
+    Attributes:
+        owner: The robot of each pair, shape ``(P,)``.
+        h, grad, hess: Barrier values and derivatives, ``(P,)``, ``(P, 2)``, ``(P, 2, 2)``.
+        velocity: Velocity of the circle, ``(P, 2)`` [m/s] (zero for obstacles and walls).
+        acceleration: Its known acceleration, ``(P, 2)`` [m/s^2], or ``None`` (all zero).
+        share: Fraction of the condition the robot enforces, ``(P,)``.
+        fallback: Pairs on the analytic fallback of a learned barrier, ``(P,)``.
+        sizes: Pairs per robot, ``(B,)``.
     """
-    obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
-    others = np.asarray(others, dtype=float).reshape(-1, 4)
-    m, count = len(obstacles), len(obstacles) + len(others)
-    circles = np.empty((count, 3))  # written in place
-    circles[:m] = obstacles
-    circles[m:, :2] = others[:, :2]
-    circles[m:, 2] = others_radius
-    velocity = np.zeros((count, 2))
-    if count > m:
-        np.cos(others[:, 2], out=velocity[m:, 0])
-        np.sin(others[:, 2], out=velocity[m:, 1])
-        velocity[m:] *= others[:, 3:4]
-    share = np.ones(count)
-    share[m:] = NEIGHBOUR_SHARE
-    return circles, velocity, share
 
-
-def _per_robot(radius: Array | float, count: int) -> Array:
-    """``radius`` as ``count`` radii (``count`` of them in any shape, or one for all), as
-    ``perceived_circles`` assigns them."""
-    radius = np.asarray(radius, dtype=float)
-    return radius.reshape(-1) if radius.size == count else np.broadcast_to(radius, count)
-
-
-def _team_circles(
-    obstacles: Sequence[Array], others: Sequence[Array], others_radius: Sequence[Array]
-) -> tuple[Array, Array, Array, Array]:
-    """:func:`perceived_circles` of every robot of a team, concatenated robot by robot.
-
-    Returns:
-        ``(circles, velocity, share, sizes)``: the robots' circles, velocities and shares
-        one after the other (shapes ``(P, 3)``, ``(P, 2)``, ``(P,)``) and each robot's
-        number of circles, shape ``(B,)``.
-    """
-    seen = [np.asarray(o, dtype=float).reshape(-1, 3) for o in obstacles]
-    heard = [np.asarray(o, dtype=float).reshape(-1, 4) for o in others]
-    counts = np.array([[len(o), len(q)] for o, q in zip(seen, heard, strict=True)], dtype=np.intp)
-    counts = counts.reshape(-1, 2)
-    sizes = counts.sum(axis=1)
-    total = int(sizes.sum())
-    circles, velocity, share = np.empty((total, 3)), np.zeros((total, 2)), np.ones(total)
-    if total:
-        # Each robot's rows: its obstacles, then the robots it perceives.
-        robot_rows = np.repeat(np.tile([False, True], len(counts)), counts.reshape(-1))
-        circles[~robot_rows] = np.concatenate(seen)
-        if robot_rows.any():
-            states = np.concatenate(heard)
-            circles[robot_rows, :2] = states[:, :2]
-            circles[robot_rows, 2] = np.concatenate(
-                [_per_robot(r, len(q)) for r, q in zip(others_radius, heard, strict=True)]
-            )
-            moving = np.empty((len(states), 2))
-            np.cos(states[:, 2], out=moving[:, 0])
-            np.sin(states[:, 2], out=moving[:, 1])
-            moving *= states[:, 3:4]
-            velocity[robot_rows] = moving
-            share[robot_rows] = NEIGHBOUR_SHARE
-    return circles, velocity, share, sizes
+    owner: NDArray[np.intp]
+    h: Array
+    grad: Array
+    hess: Array
+    velocity: Array
+    acceleration: Array | None
+    share: Array
+    fallback: NDArray[np.bool_]
+    sizes: NDArray[np.intp]
 
 
 @dataclass(frozen=True)
 class SafetyFilter:
-    """Certifies one robot's input against the circles it perceives.
+    """Certifies robots' inputs against the circles and walls they perceive.
 
     Attributes:
-        barrier: Position barrier (analytic or neural).
+        barrier: Position barrier (analytic or learned).
         dynamics: The robot model, for the input box.
-        config: Barrier rates, slack weight and input weights.
+        config: Barrier rates, margin, slack weight and input weights.
         dt: Control step, for the speed-aware input box [s].
     """
 
@@ -374,37 +408,17 @@ class SafetyFilter:
     config: BarrierFilterConfig
     dt: float
 
-    def rows(
-        self, state: Array, obstacles: Array, others: Array, others_radius: Array
-    ) -> tuple[Array, Array]:
-        """Barrier rows for obstacles ``(m, 3)`` and robots ``(q, 4)`` of radii ``(q,)``.
-
-        Returns:
-            ``A`` of shape ``(m + q, 2)`` and ``b`` of shape ``(m + q,)``: obstacles
-            first, then robots (see :func:`cbf_rows`).
-        """
-        circles, other_velocity, share = perceived_circles(obstacles, others, others_radius)
-        if len(circles) == 0:
-            return np.zeros((0, 2)), np.zeros(0)
-        values = self.barrier.evaluate(np.broadcast_to(state[:2], (len(circles), 2)), circles)
-        return cbf_rows(
-            state,
-            values.h,
-            values.grad,
-            values.hess,
-            other_velocity,
-            share,
-            self.config.alpha1,
-            self.config.alpha2,
-        )
-
     def certify(
         self,
         state: Array,
         u_ref: Array,
         obstacles: Array,
         others: Array,
-        others_radius: Array,
+        others_radius: Array | float,
+        *,
+        walls: Array | None = None,
+        others_share: Array | None = None,
+        others_acceleration: Array | None = None,
     ) -> FilterResult:
         """Closest admissible input to ``u_ref`` that satisfies every barrier row.
 
@@ -413,26 +427,28 @@ class SafetyFilter:
             u_ref: Nominal input ``[a, omega]``, shape ``(2,)``.
             obstacles: Perceived obstacles ``[x, y, r]``, shape ``(m, 3)`` [m].
             others: Perceived robots' states, shape ``(q, 4)``.
-            others_radius: Their radii, shape ``(q,)`` [m].
+            others_radius: Their radii, shape ``(q,)`` (or one for all) [m].
+            walls: Perceived walls ``[nx, ny, offset]``, shape ``(w, 3)``
+                (:func:`wall_planes`); ``None``: none.
+            others_share: Fraction of each robot-robot condition this robot takes, shape
+                ``(q,)``; ``None``: :data:`NEIGHBOUR_SHARE` for every robot.
+            others_acceleration: Known accelerations of the perceived robots, shape
+                ``(q, 2)`` [m/s^2], entering the rows whose whole condition this robot
+                takes; ``None``: zero.
 
         Returns:
             The certified input and the filter status; never raises on infeasibility.
         """
-        state = np.asarray(state, dtype=float)
-        A, b = self.rows(state, obstacles, others, others_radius)
-        lower, upper = input_box(state, self.dynamics.params, self.dt)
-        u, status, violation = project(
-            np.asarray(u_ref, dtype=float),
-            A,
-            b,
-            lower,
-            upper,
-            self._weights,
-            self.config.slack_weight,
-        )
-        return FilterResult(
-            u=u, status=status, max_violation=violation, n_rows=len(b), bounds=(lower, upper)
-        )
+        return self.certify_team(
+            np.asarray(state, dtype=float).reshape(1, 4),
+            np.asarray(u_ref, dtype=float).reshape(1, 2),
+            [obstacles],
+            [others],
+            [others_radius],
+            walls=None if walls is None else [walls],
+            others_share=None if others_share is None else [others_share],
+            others_acceleration=None if others_acceleration is None else [others_acceleration],
+        )[0]
 
     def certify_team(
         self,
@@ -440,17 +456,19 @@ class SafetyFilter:
         u_refs: Array,
         obstacles: Sequence[Array],
         others: Sequence[Array],
-        others_radius: Sequence[Array],
+        others_radius: Sequence[Array | float],
+        *,
+        walls: Sequence[Array | None] | None = None,
+        others_share: Sequence[Array | None] | None = None,
+        others_acceleration: Sequence[Array | None] | None = None,
     ) -> list[FilterResult]:
         """:meth:`certify` for ``B`` robots, their barrier rows built in one batch.
 
         The barrier is evaluated once for every (robot, circle) pair of the team and the
         rows of :func:`pair_rows` are built for all pairs at once; each robot's QP is then
-        solved on its own. The rows' arithmetic is that of :meth:`certify`, element by
-        element, so a barrier whose values do not depend on the batch (the analytic one)
-        gives :meth:`certify`'s answers bit for bit; the neural barrier's matrix
-        products round differently for other batch sizes (``tests/test_safety_filter.py``
-        checks both).
+        solved on its own. A learned barrier's matrix products round differently for other
+        batch sizes, so a robot certified in a team and alone agree to rounding
+        (``tests/test_safety_filter.py``).
 
         Args:
             states: The robots' states, shape ``(B, 4)``.
@@ -458,6 +476,9 @@ class SafetyFilter:
             obstacles: Per robot, the obstacles it perceives, shape ``(m_i, 3)`` [m].
             others: Per robot, the robots it perceives, shape ``(q_i, 4)``.
             others_radius: Their radii, shape ``(q_i,)`` [m].
+            walls: Per robot, its perceived walls (or ``None``); ``None``: no walls.
+            others_share: Per robot, the shares of :meth:`certify` (or ``None``).
+            others_acceleration: Per robot, the known accelerations (or ``None``).
 
         Returns:
             One :class:`FilterResult` per robot, in order.
@@ -465,38 +486,42 @@ class SafetyFilter:
         states = np.asarray(states, dtype=float).reshape(-1, 4)
         u_refs = np.asarray(u_refs, dtype=float).reshape(-1, 2)
         count = len(states)
-        if not (len(u_refs) == len(obstacles) == len(others) == len(others_radius) == count):
+        optional = [g for g in (walls, others_share, others_acceleration) if g is not None]
+        sizes_given = {len(u_refs), len(obstacles), len(others), len(others_radius)}
+        if sizes_given | {len(g) for g in optional} != {count}:
             raise ValueError(
                 f"certify_team needs one entry per robot: {count} states, {len(u_refs)} "
                 f"inputs, {len(obstacles)} obstacle sets, {len(others)} neighbour sets, "
                 f"{len(others_radius)} radius sets"
             )
-        circles, other_velocity, share, sizes = _team_circles(obstacles, others, others_radius)
-        ends = np.cumsum(sizes)
-        if count and ends[-1]:
-            owner = np.repeat(np.arange(count), sizes)
-            values = self.barrier.evaluate(states[owner, :2], circles)
+        pairs = self._pairs(
+            states, obstacles, others, others_radius, walls, others_share, others_acceleration
+        )
+        ends = np.cumsum(pairs.sizes)
+        if len(pairs.h):
             # Each robot's cosine and sine as cbf_rows takes them (math, not numpy).
             turns = np.array([(math.cos(t), math.sin(t)) for t in states[:, 2].tolist()])
             A, b = pair_rows(
-                turns[owner, 0],
-                turns[owner, 1],
-                states[owner, 3],
-                values.h,
-                values.grad,
-                values.hess,
-                other_velocity,
-                share,
+                turns[pairs.owner, 0],
+                turns[pairs.owner, 1],
+                states[pairs.owner, 3],
+                pairs.h,
+                pairs.grad,
+                pairs.hess,
+                pairs.velocity,
+                pairs.share,
                 self.config.alpha1,
                 self.config.alpha2,
+                pairs.acceleration,
             )
         else:
             A, b = np.zeros((0, 2)), np.zeros(0)
+        fallbacks = np.bincount(pairs.owner[pairs.fallback], minlength=count)
         boxes = [input_box(state, self.dynamics.params, self.dt) for state in states]
-        screened = self._screen(u_refs, boxes, A, b, ends - sizes, sizes)
+        screened = self._screen(u_refs, boxes, A, b, ends - pairs.sizes, pairs.sizes)
         results = []
         for i, (lower, upper) in enumerate(boxes):
-            start, stop = int(ends[i] - sizes[i]), int(ends[i])
+            start, stop = int(ends[i] - pairs.sizes[i]), int(ends[i])
             answer = screened[i]
             if answer is None:  # a row binds (or something is not finite): the QP
                 answer = project(
@@ -516,9 +541,97 @@ class SafetyFilter:
                     max_violation=violation,
                     n_rows=stop - start,
                     bounds=(lower, upper),
+                    fallbacks=int(fallbacks[i]),
                 )
             )
         return results
+
+    def _pairs(
+        self,
+        states: Array,
+        obstacles: Sequence[Array],
+        others: Sequence[Array],
+        others_radius: Sequence[Array | float],
+        walls: Sequence[Array | None] | None,
+        others_share: Sequence[Array | None] | None,
+        others_acceleration: Sequence[Array | None] | None,
+    ) -> _Pairs:
+        """Every pair of the team with its barrier values, robot by robot."""
+        count = len(states)
+        seen = [np.asarray(o, dtype=float).reshape(-1, 3) for o in obstacles]
+        heard = [np.asarray(o, dtype=float).reshape(-1, 4) for o in others]
+        fences = [
+            np.zeros((0, 3)) if walls is None or w is None else np.asarray(w, float).reshape(-1, 3)
+            for w in (walls if walls is not None else [None] * count)
+        ]
+        n_seen = np.array([len(o) for o in seen], dtype=np.intp).reshape(-1)
+        n_heard = np.array([len(q) for q in heard], dtype=np.intp).reshape(-1)
+        n_walls = np.array([len(w) for w in fences], dtype=np.intp).reshape(-1)
+        # Kinds per robot in order: obstacles (0), robots (1), walls (2).
+        kinds = np.tile(np.arange(3), count)
+        owner = np.repeat(
+            np.repeat(np.arange(count), 3), np.column_stack([n_seen, n_heard, n_walls]).ravel()
+        )
+        kind = np.repeat(kinds, np.column_stack([n_seen, n_heard, n_walls]).ravel())
+        total = len(owner)
+        h, grad = np.zeros(total), np.zeros((total, 2))
+        hess = np.zeros((total, 2, 2))
+        velocity, share = np.zeros((total, 2)), np.ones(total)
+        fallback = np.zeros(total, dtype=bool)
+        acceleration = None
+        circle = kind < 2
+        if circle.any():
+            circles = np.empty((int(circle.sum()), 3))
+            robot_rows = kind[circle] == 1
+            circles[~robot_rows] = np.concatenate(seen)
+            if robot_rows.any():
+                moving = np.concatenate(heard)
+                circles[robot_rows, :2] = moving[:, :2]
+                circles[robot_rows, 2] = np.concatenate(
+                    [_per_robot(r, len(q), 0.0) for r, q in zip(others_radius, heard, strict=True)]
+                )
+                speed = np.empty((len(moving), 2))
+                np.cos(moving[:, 2], out=speed[:, 0])
+                np.sin(moving[:, 2], out=speed[:, 1])
+                speed *= moving[:, 3:4]
+                at = np.flatnonzero(circle)[robot_rows]
+                velocity[at] = speed
+                shares = others_share if others_share is not None else [None] * count
+                share[at] = np.concatenate(
+                    [
+                        _per_robot(x, len(q), NEIGHBOUR_SHARE)
+                        for x, q in zip(shares, heard, strict=True)
+                    ]
+                )
+                if others_acceleration is not None:
+                    acceleration = np.zeros((total, 2))
+                    acceleration[at] = np.concatenate(
+                        [
+                            _per_robot(x, len(q), 0.0, width=2)
+                            for x, q in zip(others_acceleration, heard, strict=True)
+                        ]
+                    )
+            values = self.barrier.evaluate(states[owner[circle], :2], circles)
+            h[circle], grad[circle], hess[circle] = values.h, values.grad, values.hess
+            if values.fallback is not None:
+                fallback[circle] = values.fallback
+        wall = kind == 2
+        if wall.any():
+            planes = np.concatenate(fences)
+            gaps = planes[:, 2] - np.einsum("ij,ij->i", planes[:, :2], states[owner[wall], :2])
+            h[wall] = gaps - (self.dynamics.params.radius + self.config.margin)
+            grad[wall] = -planes[:, :2]
+        return _Pairs(
+            owner,
+            h,
+            grad,
+            hess,
+            velocity,
+            acceleration,
+            share,
+            fallback,
+            n_seen + n_heard + n_walls,
+        )
 
     @staticmethod
     def _screen(

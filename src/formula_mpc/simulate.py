@@ -3,14 +3,22 @@
 Every step, each robot receives an :class:`~formula_mpc.controllers.base.Observation`
 built from local information only: its own state, the states its formation sources
 communicate now (delay-free, paper Assumption 1) and the plans they broadcast at the
-previous step, and the obstacles and robots whose surfaces lie within the sensing radius.
-All robots act on the same snapshot, then the team is integrated by one step.
+previous step, the obstacles and robots whose surfaces lie within the sensing radius, and
+the workspace walls within it (when the scenario's ``workspace.walls`` is on). All robots
+act on the same snapshot, then the team is integrated by one step.
+
+A step has a second round when a robot did not keep its half of a robot-robot barrier
+condition (its filter was infeasible, or it has none): it announces its input, and every
+robot that perceives it and kept its own rows acts again on the same snapshot, taking
+the whole condition for that pair with the announced acceleration
+(``Observation.others_share`` / ``others_acceleration``; :mod:`formula_mpc.safety_filter`).
+Rounds repeat while they turn up new such robots.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -19,6 +27,7 @@ from tqdm import tqdm
 
 from formula_mpc.controllers.base import Controller, FilterStatus, Observation, RobotSpec
 from formula_mpc.dynamics import Unicycle
+from formula_mpc.safety_filter import COOPERATING, wall_gaps, wall_planes
 
 if TYPE_CHECKING:
     from formula_mpc.scenarios import Scenario
@@ -39,6 +48,8 @@ class Trajectory:
         control_time: Wall-clock time of each robot's ``act`` call, shape ``(T, N)`` [s]
             (with ``simulate(..., team_step=True)``, the team's step time divided by the
             number of robots).
+        barrier_fallbacks: Circles each robot's learned barrier left to the analytic one
+            (outside its certified domain), shape ``(T, N)``; ``None`` reads as zeros.
         extras: Per-step scalar diagnostics by name, each of shape ``(T, N)`` (NaN where
             a robot did not report it).
     """
@@ -49,7 +60,14 @@ class Trajectory:
     nominal_inputs: Array
     filter_status: NDArray[np.int8]
     control_time: Array
+    barrier_fallbacks: NDArray[np.int64] | None = None
     extras: dict[str, Array] = field(default_factory=dict)
+
+    def fallbacks(self) -> NDArray[np.int64]:
+        """:attr:`barrier_fallbacks`, zeros when not recorded, shape ``(T, N)``."""
+        if self.barrier_fallbacks is None:
+            return np.zeros(self.filter_status.shape, dtype=np.int64)
+        return self.barrier_fallbacks
 
     @property
     def n_steps(self) -> int:
@@ -90,6 +108,22 @@ def robot_specs(scenario: Scenario) -> list[RobotSpec]:
     return specs
 
 
+def perceived_robots(
+    index: int, states: Array, radius: float, sensing_radius: float
+) -> NDArray[np.intp]:
+    """Indices of the robots whose surface is within ``sensing_radius`` of robot ``index``."""
+    p = states[index, :2]
+    robot_gap = np.linalg.norm(states[:, :2] - p, axis=1) - 2.0 * radius
+    seen = robot_gap <= sensing_radius
+    seen[index] = False
+    return np.flatnonzero(seen)
+
+
+def perceived_walls(state: Array, walls: Array, radius: float, sensing_radius: float) -> Array:
+    """The walls ``[nx, ny, offset]`` (shape ``(w, 3)``) within ``sensing_radius`` of a robot."""
+    return walls[wall_gaps(state, walls, radius) <= sensing_radius]
+
+
 def perceive(
     index: int, states: Array, radius: float, obstacles: Array, sensing_radius: float
 ) -> tuple[Array, Array, Array]:
@@ -107,10 +141,8 @@ def perceive(
     """
     p = states[index, :2]
     obstacle_gap = np.linalg.norm(obstacles[:, :2] - p, axis=1) - obstacles[:, 2] - radius
-    robot_gap = np.linalg.norm(states[:, :2] - p, axis=1) - 2.0 * radius
-    seen = robot_gap <= sensing_radius
-    seen[index] = False
-    return obstacles[obstacle_gap <= sensing_radius], states[seen], np.full(seen.sum(), radius)
+    seen = perceived_robots(index, states, radius, sensing_radius)
+    return obstacles[obstacle_gap <= sensing_radius], states[seen], np.full(len(seen), radius)
 
 
 def goals_reached(scenario: Scenario, states: Array) -> bool:
@@ -162,7 +194,10 @@ def simulate(
     inputs = np.zeros((n_steps, n, 2))
     nominal = np.zeros((n_steps, n, 2))
     status = np.zeros((n_steps, n), dtype=np.int8)
+    fallbacks = np.zeros((n_steps, n), dtype=np.int64)
     control_time = np.zeros((n_steps, n))
+    ws = scenario.workspace
+    walls = wall_planes(ws.x_min, ws.x_max, ws.y_min, ws.y_max) if ws.walls else np.zeros((0, 3))
     extras: dict[str, Array] = {}
     controller_states: list[Any] = [controller.init(spec) for spec in specs]
     plans: list[Array | None] = [None] * n
@@ -175,10 +210,12 @@ def simulate(
     for k in steps:
         x = states[k]
         observations = []
+        heard: list[NDArray[np.intp]] = []
         for i, spec in enumerate(specs):
             seen_obstacles, others, others_radius = perceive(
                 i, x, radius, obstacles, sim.sensing_radius
             )
+            heard.append(perceived_robots(i, x, radius, sim.sensing_radius))
             src = list(spec.sources)
             src_plans = [plans[j] for j in src]
             observations.append(
@@ -196,6 +233,7 @@ def simulate(
                     frame_plan=None
                     if leader is None or i == leader or plans[leader] is None
                     else plans[leader][:, 2].copy(),  # type: ignore[index]
+                    walls=perceived_walls(x[i], walls, radius, sim.sensing_radius),
                 )
             )
         if team is not None:
@@ -208,11 +246,22 @@ def simulate(
                 tic = time.perf_counter()
                 results.append(controller.act(obs, controller_states[i]))
                 control_time[k, i] = time.perf_counter() - tic
+        _second_rounds(
+            controller,
+            observations,
+            controller_states,
+            heard,
+            results,
+            control_time[k],
+            dynamics,
+            sim.dt,
+        )
         new_plans: list[Array | None] = [None] * n
         for i, (u, controller_states[i], info) in enumerate(results):
             inputs[k, i] = u
             nominal[k, i] = info.u_nominal
             status[k, i] = int(info.filter_status)
+            fallbacks[k, i] = info.barrier_fallbacks
             new_plans[i] = info.plan
             for key, value in info.extra.items():
                 if key not in extras:
@@ -232,8 +281,68 @@ def simulate(
         nominal_inputs=nominal[:last],
         filter_status=status[:last],
         control_time=control_time[:last],
+        barrier_fallbacks=fallbacks[:last],
         extras={key: value[:last] for key, value in extras.items()},
     )
+
+
+def _second_rounds(
+    controller: Controller,
+    observations: list[Observation],
+    before: list[Any],
+    heard: list[NDArray[np.intp]],
+    results: list[Any],
+    control_time: Array,
+    dynamics: Unicycle,
+    dt: float,
+) -> None:
+    """The step's later rounds (module docstring), replacing entries of ``results``.
+
+    Args:
+        controller: The method.
+        observations: This step's observations, one per robot.
+        before: Each robot's controller state before this step.
+        heard: Per robot, the indices of the robots it perceives (``obs.others``' order).
+        results: Each robot's ``(u, state, info)`` of the first round; updated in place.
+        control_time: This step's control times, one per robot [s]; later rounds add
+            their time.
+        dynamics: The model, for the announced accelerations.
+        dt: Control step [s].
+    """
+    n = len(results)
+    announced: dict[int, Array] = {}
+    for _ in range(n):
+        fresh = [
+            j
+            for j in range(n)
+            if j not in announced and results[j][2].filter_status not in COOPERATING
+        ]
+        if not fresh:
+            return
+        for j in fresh:
+            announced[j] = _acceleration(observations[j].state, results[j][0], dynamics, dt)
+        for i in range(n):
+            if i in announced or results[i][2].filter_status not in COOPERATING:
+                continue
+            if not any(int(j) in fresh for j in heard[i]):
+                continue
+            share = np.array([1.0 if int(j) in announced else 0.5 for j in heard[i]])
+            accel = np.array([announced.get(int(j), np.zeros(2)) for j in heard[i]])
+            obs = replace(
+                observations[i], others_share=share, others_acceleration=accel.reshape(-1, 2)
+            )
+            tic = time.perf_counter()
+            results[i] = controller.act(obs, before[i])
+            control_time[i] += time.perf_counter() - tic
+
+
+def _acceleration(state: Array, u: Array, dynamics: Unicycle, dt: float) -> Array:
+    """Planar acceleration ``a c + v omega c_perp`` of a robot applying ``u`` (saturated as
+    the world applies it), shape ``(2,)`` [m/s^2]."""
+    a, omega = (float(value) for value in dynamics.saturate(state, u, dt))
+    theta, v = float(state[2]), float(state[3])
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([a * c - v * omega * s, a * s + v * omega * c])
 
 
 def _settled(scenario: Scenario, formation: Any, states: Array) -> bool:
@@ -246,4 +355,13 @@ def _settled(scenario: Scenario, formation: Any, states: Array) -> bool:
     return bool(np.all(np.linalg.norm(error, axis=1) <= scenario.sim_config().goal_tolerance))
 
 
-__all__ = ["FilterStatus", "Trajectory", "goals_reached", "perceive", "robot_specs", "simulate"]
+__all__ = [
+    "FilterStatus",
+    "Trajectory",
+    "goals_reached",
+    "perceive",
+    "perceived_robots",
+    "perceived_walls",
+    "robot_specs",
+    "simulate",
+]

@@ -20,11 +20,15 @@ class BarrierValues:
             barrier].
         grad: Gradients with respect to the robot position, shape ``(n, 2)``.
         hess: Hessians with respect to the robot position, shape ``(n, 2, 2)``.
+        fallback: Pairs a learned barrier left to the analytic one because they lie
+            outside its certified domain, shape ``(n,)``; ``None`` when there are none
+            to report (an analytic barrier).
     """
 
     h: Array
     grad: Array
     hess: Array
+    fallback: NDArray[np.bool_] | None = None
 
 
 class Barrier(Protocol):

@@ -1,37 +1,43 @@
-"""Run-time neural barrier: the paper's 5-64-64-1 SiLU MLP in numpy (SPEC part 4, paper IV-C).
+"""Run-time neural barrier: the paper's MLP in numpy, invariant by construction (SPEC part 4).
 
-The network maps a robot position ``p`` and one circle ``(c, r)`` to ``h`` [m^2]::
+The barrier keeps the paper's interface: a robot position ``p`` and one circle ``(c, r)``
+give ``h`` [m^2]. What the network sees is only what the analytic barrier
+``||p - c||^2 - (R_rob + r + s')^2`` depends on: the squared centre distance
+``q = ||p - c||^2`` and the radius ``r``::
 
-    z  = M [p; c; r] + m                   fixed input map (see below)
+    z  = M [q; r] + m                      fixed input map (see below)
     y  = w3 . silu(W2 silu(W1 z + b1) + b2) + b3
     h  = L^2 y
 
-The fixed affine input map ``(M, m)`` feeds the network ``(p - c) / L``, the radius
-scaled to [-1, 1] over the training range, and the circle centre scaled to [-k, k] over
-the workspace (``TrainConfig.centre_feature_scale``); ``L^2`` rescales the output to m^2,
-the unit of the analytic barrier
-``||p - c||^2 - (R_rob + r + s')^2`` that the network imitates. The map is invertible,
-so this is still an MLP on the paper's five inputs; :mod:`formula_mpc.training` trains
-it and stores ``M``, ``m`` and ``L^2`` with the weights. Here ``M`` and ``m`` are folded
-into the first layer and ``L^2`` into the last, so :meth:`NeuralBarrier.evaluate` is a
-plain MLP on ``[p, c, r]``.
+so ``h`` is unchanged when the robot and the circle are translated or rotated together
+(docs/neural_cbf.md, "Invariance", says why the absolute centre had to go). The fixed
+affine map ``(M, m)`` scales ``q`` and ``r`` to about [-1, 1] over the training domain;
+``L^2`` rescales the output to m^2. :mod:`formula_mpc.training` trains the network and
+stores ``M``, ``m`` and ``L^2`` with the weights; here ``M`` and ``m`` are folded into
+the first layer (``a1 = w_q q + w_r r + b1``) and ``L^2`` into the last.
 
-Derivatives with respect to ``p`` are written out by hand (no torch at run time). With
-``a1 = W1' x + b1'``, ``J = W1'[:, :2]`` (constant), ``D = W2 diag(silu'(a1)) J`` and
-``a2 = W2 silu(a1) + b2``::
+Derivatives with respect to ``p`` follow from the scalar derivatives in ``q``
+(``Delta = p - c``)::
 
-    grad h = D^T (w3' * silu'(a2)) = J^T (silu'(a1) * W2^T (w3' * silu'(a2)))
-    hess h = D^T diag(w3' * silu''(a2)) D + J^T diag((W2^T (w3' * silu'(a2))) * silu''(a1)) J
+    grad h = 2 h_q Delta
+    hess h = 4 h_qq Delta Delta^T + 2 h_q I
 
-with ``silu(a) = a s(a)``, ``silu' = s (1 + a (1 - s))``, ``silu'' = s (1 - s) (2 + a (1 - 2 s))``
-and ``s`` the logistic function.
+with ``g1 = silu'(a1) w_q``, ``g2 = W2 g1`` (``da2/dq``), ``k2 = W2 (silu''(a1) w_q^2)``::
+
+    h_q  = w3 . (silu'(a2) g2)
+    h_qq = w3 . (silu''(a2) g2^2 + silu'(a2) k2)
+
+and ``silu(a) = a s(a)``, ``silu' = s (1 + a (1 - s))``,
+``silu'' = s (1 - s) (2 + a (1 - 2 s))``, ``s`` the logistic function. ``q`` is smooth in
+``p`` (also at ``p = c``), so the Hessian exists everywhere.
 
 Weights file: safetensors (an 8-byte little-endian header length, a JSON header, raw
 little-endian tensors), read and written here with numpy alone (the writer is
 deterministic: sorted names and keys, so equal weights give equal bytes and sha256); a
-JSON sidecar with the same stem
-records the training configuration, data seeds, validation figures and the file's
-sha256, which :meth:`NeuralBarrier.load` checks.
+JSON sidecar with the same stem records the training configuration, the data seeds, the
+validation figures, the certificate (:mod:`formula_mpc.barriers.certificate`) and the
+file's sha256, which :meth:`NeuralBarrier.load` checks. Version 1 files (whose network
+saw the absolute obstacle centre) are refused.
 """
 
 from __future__ import annotations
@@ -40,7 +46,6 @@ import hashlib
 import json
 import math
 import struct
-import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -60,17 +65,17 @@ DEFAULT_WEIGHTS = WEIGHTS_DIR / "default.safetensors"
 
 FORMAT = "formula-mpc-neural-cbf"
 """Value of the ``format`` metadata entry of a weights file."""
-FORMAT_VERSION = "1"
-"""Value of the ``version`` metadata entry this reader understands."""
+FORMAT_VERSION = "2"
+"""Value of the ``version`` metadata entry this reader understands (features ``q, r``)."""
 HIDDEN = 64
 """Width of both hidden layers (paper IV-C)."""
-INPUT_DIM = 5
-"""Network input: robot position (2) and one circle (px, py, r) (paper IV-C)."""
+FEATURES = 2
+"""Network input: the squared centre distance ``q = ||p - c||^2`` and the radius ``r``."""
 
 TENSOR_SHAPES: dict[str, tuple[int, ...]] = {
-    "input_weight": (INPUT_DIM, INPUT_DIM),
-    "input_bias": (INPUT_DIM,),
-    "fc1.weight": (HIDDEN, INPUT_DIM),
+    "input_weight": (FEATURES, FEATURES),
+    "input_bias": (FEATURES,),
+    "fc1.weight": (HIDDEN, FEATURES),
     "fc1.bias": (HIDDEN,),
     "fc2.weight": (HIDDEN, HIDDEN),
     "fc2.bias": (HIDDEN,),
@@ -81,18 +86,21 @@ TENSOR_SHAPES: dict[str, tuple[int, ...]] = {
 """Every tensor of a weights file and its shape."""
 METADATA_KEYS = ("format", "version", "robot_radius", "clearance")
 """Metadata entries a weights file must carry (``robot_radius``, ``clearance`` in m)."""
+MAX_WEIGHTS_BYTES = 1 << 22
+"""Largest weights file read (4 MiB; the network's tensors take 35 kB)."""
+MAX_SIDECAR_BYTES = 1 << 22
+"""Largest sidecar read (4 MiB)."""
 
 GEMM_ROWS = 32
-"""Row block of the hidden-layer matrix products in :meth:`NeuralBarrier.evaluate`."""
-SCRATCH_ROWS = 4096
-"""Largest batch whose scratch arrays :meth:`NeuralBarrier.evaluate` keeps between calls."""
+"""Row block of the hidden-layer matrix products (see :func:`_matmul_rows`)."""
 
 _DTYPES = {"F64": np.dtype("<f8"), "F32": np.dtype("<f4")}
 _MAX_HEADER = 1 << 20
 
 
 class WeightsError(InputError):
-    """A weights file or its sidecar is missing, truncated or does not match; one line."""
+    """A weights file or its sidecar is missing, damaged, uncertified or does not match the
+    scenario; the message is one line."""
 
     def __init__(self, message: str) -> None:
         super().__init__(" ".join(str(message).split()))
@@ -103,22 +111,32 @@ def sha256_file(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+def _read_capped(path: Path, limit: int, what: str) -> bytes:
+    """The bytes of ``path``, refusing a missing file or one above ``limit`` bytes before
+    reading it."""
+    if not path.is_file():
+        raise WeightsError(f"{path}: {what} not found")
+    size = path.stat().st_size
+    if size > limit:
+        raise WeightsError(f"{path}: {what} of {size} bytes exceeds the {limit}-byte limit")
+    return path.read_bytes()
+
+
 def read_safetensors(path: Path) -> tuple[dict[str, Array], dict[str, str]]:
     """Read a safetensors file with numpy (float32 or float64 tensors only).
 
     Args:
-        path: The ``.safetensors`` file.
+        path: The ``.safetensors`` file (at most :data:`MAX_WEIGHTS_BYTES`).
 
     Returns:
         ``(tensors, metadata)``: float64 arrays by name, and the header's ``__metadata__``.
 
     Raises:
-        WeightsError: when the file is missing, truncated or not a valid safetensors file.
+        WeightsError: when the file is missing, too large, truncated or not a valid
+            safetensors file.
     """
     path = Path(path)
-    if not path.is_file():
-        raise WeightsError(f"{path}: weights file not found")
-    data = path.read_bytes()
+    data = _read_capped(path, MAX_WEIGHTS_BYTES, "weights file")
     if len(data) < 8:
         raise WeightsError(f"{path}: truncated weights file ({len(data)} bytes, no header)")
     (header_len,) = struct.unpack("<Q", data[:8])
@@ -134,6 +152,8 @@ def read_safetensors(path: Path) -> tuple[dict[str, Array], dict[str, str]]:
     if not isinstance(header, dict):
         raise WeightsError(f"{path}: invalid safetensors header (not a JSON object)")
     metadata = header.pop("__metadata__", None) or {}
+    if not isinstance(metadata, dict):
+        raise WeightsError(f"{path}: invalid safetensors header (__metadata__ is not an object)")
     body = memoryview(data)[8 + header_len :]
     tensors: dict[str, Array] = {}
     for name, info in header.items():
@@ -143,6 +163,8 @@ def read_safetensors(path: Path) -> tuple[dict[str, Array], dict[str, str]]:
             start, stop = (int(n) for n in info["data_offsets"])
         except (KeyError, TypeError, ValueError):
             raise WeightsError(f"{path}: tensor {name!r}: unsupported or invalid entry") from None
+        if any(n < 0 for n in shape):
+            raise WeightsError(f"{path}: tensor {name!r}: negative dimension in {shape}")
         expected = dtype.itemsize * math.prod(shape)
         if stop > len(body):
             raise WeightsError(
@@ -153,7 +175,7 @@ def read_safetensors(path: Path) -> tuple[dict[str, Array], dict[str, str]]:
             raise WeightsError(f"{path}: tensor {name!r}: byte range does not match its shape")
         array = np.frombuffer(body[start:stop], dtype=dtype).reshape(shape)
         tensors[name] = array.astype(np.float64)
-    return tensors, {str(k): str(v) for k, v in dict(metadata).items()}
+    return tensors, {str(k): str(v) for k, v in metadata.items()}
 
 
 def write_safetensors(path: Path, tensors: dict[str, Array], metadata: dict[str, str]) -> None:
@@ -190,15 +212,15 @@ def read_sidecar(weights_path: Path) -> dict[str, Any]:
     """Load the JSON sidecar of a weights file and check the file's sha256 against it.
 
     Raises:
-        WeightsError: when the sidecar is missing or invalid, or the sha256 differs.
+        WeightsError: when the sidecar is missing, too large or invalid, or the sha256
+            differs.
     """
     weights_path = Path(weights_path)
     sidecar = weights_path.with_suffix(".json")
-    if not sidecar.is_file():
-        raise WeightsError(f"{weights_path}: sidecar {sidecar.name} not found")
+    raw = _read_capped(sidecar, MAX_SIDECAR_BYTES, f"sidecar {sidecar.name}")
     try:
-        info = json.loads(sidecar.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        info = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise WeightsError(f"{sidecar}: invalid JSON ({exc})") from None
     expected = info.get("sha256") if isinstance(info, dict) else None
     if not isinstance(expected, str):
@@ -250,30 +272,24 @@ def silu_derivatives(a: Array) -> tuple[Array, Array, Array]:
     return silu, d, dd
 
 
-def _silu_derivatives_into(a: Array, silu: Array, d: Array, dd: Array, tmp: Array) -> None:
-    """:func:`silu_derivatives` written into ``silu``, ``d``, ``dd`` (``tmp`` is scratch)."""
-    np.multiply(a, 0.5, out=tmp)
-    np.tanh(tmp, out=tmp)
-    tmp *= 0.5
-    tmp += 0.5  # s
-    np.multiply(a, tmp, out=silu)
-    np.multiply(tmp, tmp, out=dd)
-    np.subtract(tmp, dd, out=dd)  # q = s - s^2
-    np.multiply(a, dd, out=d)
-    d += tmp  # s + a q
-    np.multiply(silu, -2.0, out=tmp)
-    tmp += a
-    tmp += 2.0
-    dd *= tmp  # q (2 + a - 2 a s)
+def silu(a: Array) -> Array:
+    """``silu(a) = a s(a)`` elementwise, a new array."""
+    return a * (0.5 + 0.5 * np.tanh(0.5 * a))
 
 
-def _silu(a: Array) -> Array:
-    """``silu(a)`` in place."""
-    s = np.tanh(0.5 * a)
-    s *= 0.5
-    s += 0.5
-    a *= s
-    return a
+@dataclass(frozen=True)
+class NetworkOutput:
+    """The network and its first two derivatives in ``q`` at ``n`` points.
+
+    Attributes:
+        h: Values, shape ``(n,)`` [m^2].
+        h_q: ``dh/dq``, shape ``(n,)`` [1].
+        h_qq: ``d^2h/dq^2``, shape ``(n,)`` [1/m^2].
+    """
+
+    h: Array
+    h_q: Array
+    h_qq: Array
 
 
 @dataclass(frozen=True, eq=False)
@@ -281,21 +297,27 @@ class NeuralBarrier:
     """Learned position barrier against circles, interchangeable with ``DistanceBarrier``.
 
     Build it with :meth:`load` or :meth:`from_tensors`. Arrays are the folded network
-    (module docstring).
+    (module docstring). On its own it is *uncertified*: the filter uses it through
+    :class:`formula_mpc.barriers.certified.LearnedBarrier`, which holds its certificate,
+    keeps every circle inside the certified domain and the rest on the analytic barrier.
 
     Attributes:
-        w1: First layer weights on ``[p, c, r]`` (input map folded in), shape ``(64, 5)``.
-        b1: First layer bias, shape ``(64,)``.
-        w2: Second layer weights, shape ``(64, 64)``.
-        b2: Second layer bias, shape ``(64,)``.
+        w_q: First-layer weights on ``q = ||p - c||^2`` (input map folded in), shape
+            ``(64,)`` [1/m^2].
+        w_r: First-layer weights on the radius ``r``, shape ``(64,)`` [1/m].
+        b1: First-layer bias, shape ``(64,)``.
+        w2: Second-layer weights, shape ``(64, 64)``.
+        b2: Second-layer bias, shape ``(64,)``.
         w3: Output weights times ``L^2``, shape ``(64,)`` [m^2].
         b3: Output bias times ``L^2`` [m^2].
         robot_radius: Robot radius the barrier was trained for [m].
-        clearance: Surface clearance the barrier's zero level set imitates [m].
+        clearance: Surface clearance of the training target's zero level set [m].
         source: Where the weights came from (a path, or ``"<arrays>"``).
+        sha256: Hex sha256 of the weights file, or ``None`` for arrays.
     """
 
-    w1: Array
+    w_q: Array
+    w_r: Array
     b1: Array
     w2: Array
     b2: Array
@@ -304,47 +326,53 @@ class NeuralBarrier:
     robot_radius: float
     clearance: float
     source: str = "<arrays>"
+    sha256: str | None = None
 
     def __post_init__(self) -> None:
-        # Derived constants (not fields): the input Jacobian J = w1[:, :2] of the first
-        # layer's pre-activation in position is constant, so the second layer's position
-        # Jacobian is d1 @ [J0 * W2^T | J1 * W2^T], one matmul; J_j J_j^T flattened, (64, 4).
-        jac = self.w1[:, :2]
-        w2t = np.ascontiguousarray(self.w2.T)
-        object.__setattr__(self, "_jac", np.ascontiguousarray(jac))
-        object.__setattr__(self, "_w1t", np.ascontiguousarray(self.w1.T))
-        object.__setattr__(self, "_w2t", w2t)
-        object.__setattr__(self, "_w2_jac", np.hstack([jac[:, :1] * w2t, jac[:, 1:] * w2t]))
-        object.__setattr__(self, "_jac_outer", np.einsum("ji,jk->jik", jac, jac).reshape(-1, 4))
-        object.__setattr__(self, "_scratch", threading.local())
+        object.__setattr__(self, "_w2t", np.ascontiguousarray(self.w2.T))
 
     @classmethod
     def from_tensors(
-        cls, tensors: dict[str, Array], metadata: dict[str, str], source: str = "<arrays>"
+        cls,
+        tensors: dict[str, Array],
+        metadata: dict[str, str],
+        source: str = "<arrays>",
+        sha256: str | None = None,
     ) -> NeuralBarrier:
         """Build from the unfolded tensors of a weights file (:data:`TENSOR_SHAPES`).
 
         Raises:
             WeightsError: for wrong keys, shapes, non-finite values or metadata.
         """
-        check_tensors(tensors, source)
         missing = [key for key in METADATA_KEYS if key not in metadata]
         if missing:
             raise WeightsError(f"{source}: metadata lacks {missing}")
-        if metadata["format"] != FORMAT or metadata["version"] != FORMAT_VERSION:
+        if metadata["format"] != FORMAT:
+            raise WeightsError(f"{source}: format {metadata['format']!r}, expected {FORMAT!r}")
+        if metadata["version"] == "1":
             raise WeightsError(
-                f"{source}: format {metadata['format']!r} version {metadata['version']!r}, "
-                f"expected {FORMAT!r} version {FORMAT_VERSION!r}"
+                f"{source}: version 1 weights see the obstacle centre in absolute coordinates "
+                "and fail off their training map (docs/neural_cbf.md); retrain them with "
+                "`formula train`"
             )
+        if metadata["version"] != FORMAT_VERSION:
+            raise WeightsError(
+                f"{source}: version {metadata['version']!r}, expected {FORMAT_VERSION!r}"
+            )
+        check_tensors(tensors, source)
         try:
             robot_radius = float(metadata["robot_radius"])
             clearance = float(metadata["clearance"])
         except ValueError:
             raise WeightsError(f"{source}: robot_radius and clearance must be numbers") from None
+        if not (math.isfinite(robot_radius) and robot_radius > 0 and math.isfinite(clearance)):
+            raise WeightsError(f"{source}: robot_radius must be positive and clearance finite")
         fc1 = tensors["fc1.weight"]
+        w1 = fc1 @ tensors["input_weight"]
         scale = float(tensors["output_scale"][0])
         return cls(
-            w1=fc1 @ tensors["input_weight"],
+            w_q=np.ascontiguousarray(w1[:, 0]),
+            w_r=np.ascontiguousarray(w1[:, 1]),
             b1=fc1 @ tensors["input_bias"] + tensors["fc1.bias"],
             w2=tensors["fc2.weight"].copy(),
             b2=tensors["fc2.bias"].copy(),
@@ -353,33 +381,76 @@ class NeuralBarrier:
             robot_radius=robot_radius,
             clearance=clearance,
             source=source,
+            sha256=sha256,
         )
 
     @classmethod
     def load(cls, path: str | Path | None = None) -> NeuralBarrier:
-        """Load a weights file and check it against its sidecar.
+        """Load a weights file and check it against its sidecar's sha256.
+
+        This checks the file, not the network: :func:`formula_mpc.barriers.certified.load`
+        also re-proves the sidecar's certificate.
 
         Args:
             path: A ``.safetensors`` file with a ``.json`` sidecar of the same stem;
                 ``None`` loads the shipped default (:data:`DEFAULT_WEIGHTS`).
 
         Raises:
-            WeightsError: (a ``ValueError``) with a one-line message for a missing,
-                truncated or mismatched file (wrong keys or shapes, sha256 mismatch).
+            WeightsError: (a ``ValueError``) with a one-line message for a missing, too
+                large, truncated or mismatched file (wrong keys or shapes, sha256).
         """
         weights = DEFAULT_WEIGHTS if path is None else Path(path)
         tensors, metadata = read_safetensors(weights)
-        read_sidecar(weights)
-        return cls.from_tensors(tensors, metadata, source=str(weights))
+        info = read_sidecar(weights)
+        return cls.from_tensors(tensors, metadata, source=str(weights), sha256=info["sha256"])
+
+    def network(self, q: Array, r: Array) -> NetworkOutput:
+        """``h`` and its derivatives in ``q`` at ``n`` points ``(q, r)``.
+
+        Args:
+            q: Squared centre distances ``||p - c||^2``, shape ``(n,)`` [m^2].
+            r: Circle radii, shape ``(n,)`` [m].
+        """
+        q = np.asarray(q, dtype=float).reshape(-1)
+        r = np.asarray(r, dtype=float).reshape(-1)
+        n = len(q)
+        a1 = np.multiply.outer(q, self.w_q)
+        a1 += np.multiply.outer(r, self.w_r)
+        a1 += self.b1
+        s1, d1, dd1 = silu_derivatives(a1)
+        # One product for a2, da2/dq and d2a2/dq2: [silu(a1); silu'(a1) w_q; silu''(a1) w_q^2].
+        stacked = np.empty((3 * n, HIDDEN))
+        stacked[:n] = s1
+        np.multiply(d1, self.w_q, out=stacked[n : 2 * n])
+        np.multiply(dd1, self.w_q * self.w_q, out=stacked[2 * n :])
+        out = np.empty_like(stacked)
+        _matmul_rows(stacked, self._w2t, out)  # type: ignore[attr-defined]
+        a2, g2, k2 = out[:n], out[n : 2 * n], out[2 * n :]
+        a2 += self.b2
+        s2, d2, dd2 = silu_derivatives(a2)
+        h = s2 @ self.w3 + self.b3
+        h_q = (d2 * g2) @ self.w3
+        k2 *= d2
+        g2 *= g2
+        g2 *= dd2
+        g2 += k2
+        return NetworkOutput(h=h, h_q=h_q, h_qq=g2 @ self.w3)
+
+    def value_at(self, q: Array, r: Array) -> Array:
+        """``h`` only at points ``(q, r)``, shape ``(n,)`` [m^2]; cheaper than :meth:`network`."""
+        a1 = np.multiply.outer(np.asarray(q, dtype=float).reshape(-1), self.w_q)
+        a1 += np.multiply.outer(np.asarray(r, dtype=float).reshape(-1), self.w_r)
+        a1 += self.b1
+        s1 = silu(a1)
+        a2 = np.empty_like(s1)
+        _matmul_rows(s1, self._w2t, a2)  # type: ignore[attr-defined]
+        a2 += self.b2
+        return silu(a2) @ self.w3 + self.b3
 
     def value(self, positions: Array, circles: Array) -> Array:
         """Barrier values only, shape ``(n,)`` [m^2]; cheaper than :meth:`evaluate`."""
-        x = _inputs(positions, circles)
-        a1 = x @ self._w1t  # type: ignore[attr-defined]
-        a1 += self.b1
-        a2 = _silu(a1) @ self._w2t  # type: ignore[attr-defined]
-        a2 += self.b2
-        return _silu(a2) @ self.w3 + self.b3
+        delta, circles = _relative(positions, circles)
+        return self.value_at(np.einsum("ni,ni->n", delta, delta), circles[:, 2])
 
     def evaluate(self, positions: Array, circles: Array) -> BarrierValues:
         """Value, gradient and Hessian in position for ``n`` pairs in one batched pass.
@@ -391,75 +462,30 @@ class NeuralBarrier:
         Returns:
             ``h (n,)`` [m^2], ``grad (n, 2)`` [m], ``hess (n, 2, 2)`` [1].
         """
-        x = _inputs(positions, circles)
-        n = len(x)
-        buf = self._buffers(n)
-        a1, s1, d1, dd1 = buf["a1"], buf["s1"], buf["d1"], buf["dd1"]
-        a2, s2, d2, dd2 = buf["a2"], buf["s2"], buf["d2"], buf["dd2"]
-        beta, back, curv, tmp = buf["beta"], buf["back"], buf["curv"], buf["tmp"]
-        jacobian = buf["jacobian"]
-        np.matmul(x, self._w1t, out=a1)  # type: ignore[attr-defined]
-        a1 += self.b1
-        _silu_derivatives_into(a1, s1, d1, dd1, tmp)
-        _matmul_rows(s1, self._w2t, a2)  # type: ignore[attr-defined]
-        a2 += self.b2
-        _silu_derivatives_into(a2, s2, d2, dd2, tmp)
-        h = s2 @ self.w3 + self.b3
-        # D_x, D_y = d a2 / d px, d a2 / d py, each (n, 64), from one matmul.
-        _matmul_rows(d1, self._w2_jac, jacobian)  # type: ignore[attr-defined]
-        d_x, d_y = jacobian[:, :HIDDEN], jacobian[:, HIDDEN:]
-        np.multiply(d2, self.w3, out=beta)
-        _matmul_rows(beta, self.w2, back)  # W2^T (w3' * silu'(a2)), the layer-1 adjoint
-        np.multiply(back, d1, out=tmp)
-        grad = tmp @ self._jac  # type: ignore[attr-defined]
-        np.multiply(dd2, self.w3, out=curv)
-        np.multiply(back, dd1, out=tmp)
-        hess = tmp @ self._jac_outer  # type: ignore[attr-defined]
-        np.multiply(curv, d_x, out=tmp)
-        h_xy = np.einsum("ij,ij->i", tmp, d_y)
-        hess[:, 0] += np.einsum("ij,ij->i", tmp, d_x)
-        hess[:, 1] += h_xy
-        hess[:, 2] += h_xy
-        np.multiply(curv, d_y, out=tmp)
-        hess[:, 3] += np.einsum("ij,ij->i", tmp, d_y)
-        return BarrierValues(h=h, grad=grad, hess=hess.reshape(n, 2, 2))
-
-    def _buffers(self, n: int) -> dict[str, Array]:
-        """Scratch arrays for ``n`` rows, reused between calls (per thread, up to
-        :data:`SCRATCH_ROWS` rows). Allocating a megabyte of temporaries per call makes
-        the allocator hand memory back to the OS and fault it in again on the next call,
-        which tripled the time for 180 pairs on our VM."""
-        if n > SCRATCH_ROWS:
-            return _new_buffers(n)
-        local = self._scratch  # type: ignore[attr-defined]
-        cache: dict[str, Array] | None = getattr(local, "buffers", None)
-        if cache is None or len(cache["a1"]) < n:
-            cache = _new_buffers(max(n, 32))
-            local.buffers = cache
-        return {name: array[:n] for name, array in cache.items()}
+        delta, circles = _relative(positions, circles)
+        out = self.network(np.einsum("ni,ni->n", delta, delta), circles[:, 2])
+        grad = (2.0 * out.h_q)[:, None] * delta
+        hess = (4.0 * out.h_qq)[:, None, None] * (delta[:, :, None] * delta[:, None, :])
+        hess[:, 0, 0] += 2.0 * out.h_q
+        hess[:, 1, 1] += 2.0 * out.h_q
+        return BarrierValues(h=out.h, grad=grad, hess=hess)
 
 
 def _matmul_rows(a: Array, b: Array, out: Array) -> None:
     """``out = a @ b`` in blocks of :data:`GEMM_ROWS` rows.
 
-    OpenBLAS runs a matrix product on several threads above a size threshold. On a busy
-    2-core machine the helper thread waits for a core: a (180 x 64) @ (64 x 128) product
-    took 8 ms instead of 0.09 ms. Blocks of 32 rows stay below the threshold and cost the
-    same as one single-threaded product.
+    OpenBLAS runs a matrix product on several threads above a size threshold; on a busy
+    machine the helper thread waits for a core and a product of a few hundred rows takes
+    milliseconds instead of tens of microseconds (docs/neural_cbf.md, "Timings"). Blocks of
+    32 rows stay below the threshold and cost the same as one single-threaded product.
     """
     for start in range(0, len(a), GEMM_ROWS):
         stop = start + GEMM_ROWS
         np.matmul(a[start:stop], b, out=out[start:stop])
 
 
-def _new_buffers(n: int) -> dict[str, Array]:
-    names = ("a1", "s1", "d1", "dd1", "a2", "s2", "d2", "dd2", "beta", "back", "curv", "tmp")
-    buffers = {name: np.empty((n, HIDDEN)) for name in names}
-    buffers["jacobian"] = np.empty((n, 2 * HIDDEN))
-    return buffers
-
-
-def _inputs(positions: Array, circles: Array) -> Array:
+def _relative(positions: Array, circles: Array) -> tuple[Array, Array]:
+    """``(p - c (n, 2), circles (n, 3))``, the shapes checked."""
     positions = np.asarray(positions, dtype=float)
     circles = np.asarray(circles, dtype=float)
     if positions.ndim != 2 or positions.shape[1] != 2:
@@ -468,19 +494,22 @@ def _inputs(positions: Array, circles: Array) -> Array:
         raise ValueError(
             f"circles must have shape ({len(positions)}, 3) to match positions, got {circles.shape}"
         )
-    return np.concatenate([positions, circles], axis=1)
+    return positions - circles[:, :2], circles
 
 
 __all__ = [
     "DEFAULT_WEIGHTS",
+    "FEATURES",
     "FORMAT",
     "FORMAT_VERSION",
     "TENSOR_SHAPES",
+    "NetworkOutput",
     "NeuralBarrier",
     "WeightsError",
     "read_safetensors",
     "read_sidecar",
     "sha256_file",
+    "silu",
     "silu_derivatives",
     "write_safetensors",
 ]

@@ -89,12 +89,18 @@ class BarrierFilterConfig:
 
 @dataclass(frozen=True)
 class BarrierChoice:
-    """Which position barrier FORMULA's safety filter uses."""
+    """Which position barrier FORMULA's safety filter uses (docs/neural_cbf.md)."""
 
     kind: str = "neural"
     """``"neural"`` (the learned barrier, paper III-B) or ``"analytic"`` (ablation)."""
     weights: str | None = None
     """Weights file of the neural barrier; ``None`` is the shipped default."""
+    sha256: str | None = None
+    """The weights file's sha256, if it must be that one: a run records the sha256 of the
+    weights it used here, so its ``scenario.yaml`` replays with exactly those weights."""
+    allow_uncertified: bool = False
+    """Use the network without a valid certificate, on every circle (no domain guard): an
+    explicit opt-out, recorded in ``scenario.yaml`` and ``metrics.json``."""
 
 
 @dataclass(frozen=True)

@@ -12,30 +12,16 @@ sensing radius.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from enum import IntEnum
 from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from formula_mpc.config import DeadlockConfig
+from formula_mpc.config import BarrierChoice, DeadlockConfig, config_from_dict
 from formula_mpc.deadlock import DeadlockState, choose_turn, resolver_step
+from formula_mpc.safety_filter import FilterResult, FilterStatus, SafetyFilter
 
 Array = NDArray[np.float64]
-
-
-class FilterStatus(IntEnum):
-    """Outcome of the safety filter at one step, as recorded in ``trajectory.csv``."""
-
-    NONE = 0
-    """The method has no safety filter (APF, unfiltered MPC-CLF)."""
-    INACTIVE = 1
-    """The filter returned the nominal input unchanged."""
-    ACTIVE = 2
-    """The filter changed the nominal input and every barrier row holds."""
-    INFEASIBLE = 3
-    """The barrier rows could not all hold within the input bounds; the input is the
-    penalised-slack compromise (counted in ``filter_infeasible``)."""
 
 
 @dataclass(frozen=True)
@@ -79,6 +65,26 @@ def check_param_groups(params: dict[str, Any], allowed: set[str]) -> None:
         raise ValueError(f"unknown parameter group(s) {unknown}; known: {sorted(allowed)}")
 
 
+ANALYTIC_BARRIER = BarrierChoice(kind="analytic")
+"""The barrier choice of the baselines that filter with the analytic barrier."""
+
+
+def analytic_barrier_group(params: dict[str, Any]) -> BarrierChoice:
+    """The ``barrier`` group of a method whose barrier is the analytic one: absent, or
+    exactly :data:`ANALYTIC_BARRIER` (as its runs record it, so that they replay).
+
+    Raises:
+        ValueError: for any other barrier.
+    """
+    choice = config_from_dict(BarrierChoice, params.get("barrier"), base=ANALYTIC_BARRIER)
+    if choice != ANALYTIC_BARRIER:
+        raise ValueError(
+            "this method filters with the analytic barrier only; its barrier group may only "
+            f"be {{kind: analytic}}, got {params.get('barrier')!r}"
+        )
+    return choice
+
+
 def target_distance(spec: RobotSpec, state: Array, x_hat: Array) -> float:
     """Distance to the goal (a leader) or to the unperturbed nominal position [m].
 
@@ -109,6 +115,14 @@ class Observation:
             formation offsets [rad]; ``None`` for a robot outside any formation.
         frame_plan: The leader's planned headings broadcast at the previous step, shape
             ``(H + 1,)``, or ``None``.
+        walls: The workspace walls within the sensing radius, rows ``[nx, ny, offset]``
+            (:func:`formula_mpc.safety_filter.wall_planes`), shape ``(w, 3)``.
+        others_share: Fraction of each robot-robot barrier condition this robot takes,
+            shape ``(q,)``; ``None`` is half of each (every robot cooperating). A robot
+            that did not keep its half at this step (its filter was infeasible, or it has
+            none) gets ``1`` in the step's second round.
+        others_acceleration: Accelerations of the perceived robots known from that round,
+            shape ``(q, 2)`` [m/s^2] (zero where unknown), or ``None``.
     """
 
     t: float
@@ -120,6 +134,26 @@ class Observation:
     others_radius: Array
     frame_heading: float | None = None
     frame_plan: Array | None = None
+    walls: Array = field(default_factory=lambda: np.zeros((0, 3)))
+    others_share: Array | None = None
+    others_acceleration: Array | None = None
+
+
+def certify_observation(
+    safety_filter: SafetyFilter, obs: Observation, u_nominal: Array
+) -> FilterResult:
+    """``safety_filter.certify`` of ``u_nominal`` against everything ``obs`` perceives:
+    obstacles, robots (with their shares and known accelerations) and walls."""
+    return safety_filter.certify(
+        obs.state,
+        u_nominal,
+        obs.obstacles,
+        obs.others,
+        obs.others_radius,
+        walls=obs.walls,
+        others_share=obs.others_share,
+        others_acceleration=obs.others_acceleration,
+    )
 
 
 def guide(spec: RobotSpec, obs: Observation) -> Array | None:
@@ -201,12 +235,15 @@ class StepInfo:
         filter_status: Outcome of the safety filter.
         plan: Planned state trajectory to broadcast, shape ``(H + 1, 4)``, or ``None``.
         extra: Scalar diagnostics (CLF slack, solver iterations, ...).
+        barrier_fallbacks: Circles the filter's learned barrier left to the analytic one
+            (outside its certified domain) at this step.
     """
 
     u_nominal: Array
     filter_status: FilterStatus = FilterStatus.NONE
     plan: Array | None = None
     extra: dict[str, float] = field(default_factory=dict)
+    barrier_fallbacks: int = 0
 
 
 class Controller(Protocol):

@@ -37,7 +37,15 @@ from formula_mpc.config import (
     config_from_dict,
     config_to_dict,
 )
-from formula_mpc.controllers.base import Observation, RobotSpec, StepInfo, check_param_groups
+from formula_mpc.controllers.base import (
+    ANALYTIC_BARRIER,
+    Observation,
+    RobotSpec,
+    StepInfo,
+    analytic_barrier_group,
+    certify_observation,
+    check_param_groups,
+)
 from formula_mpc.dynamics import Unicycle, wrap_angle
 from formula_mpc.formation import nominal_state
 from formula_mpc.reference import leader_nominal
@@ -156,9 +164,7 @@ class ClfCbfQp:
         if self.safety_filter is None:
             u = Unicycle(self.robot).saturate(obs.state, u_nominal, self.sim.dt)
             return u, state, StepInfo(u_nominal=u_nominal, extra=extra)
-        result = self.safety_filter.certify(
-            obs.state, u_nominal, obs.obstacles, obs.others, obs.others_radius
-        )
+        result = certify_observation(self.safety_filter, obs, u_nominal)
         extra["filter_violation"] = result.max_violation
         info = StepInfo(u_nominal=u_nominal, filter_status=result.status, extra=extra)
         return result.u, state, info
@@ -171,6 +177,7 @@ class ClfCbfQp:
         }
         if self.safety is not None:
             out["safety"] = config_to_dict(self.safety)
+            out["barrier"] = config_to_dict(ANALYTIC_BARRIER)
         return out
 
 
@@ -186,8 +193,10 @@ def analytic_filter(
 
 
 def _build(robot: RobotParams, sim: SimConfig, params: dict[str, Any], filtered: bool) -> ClfCbfQp:
-    allowed = {"clf", "leader", "safety"} if filtered else {"clf", "leader"}
+    allowed = {"clf", "leader", "safety", "barrier"} if filtered else {"clf", "leader"}
     check_param_groups(params, allowed)
+    if filtered:
+        analytic_barrier_group(params)
     safety = config_from_dict(BarrierFilterConfig, params.get("safety")) if filtered else None
     return ClfCbfQp(
         robot=robot,

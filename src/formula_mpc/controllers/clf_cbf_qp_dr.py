@@ -36,10 +36,13 @@ from formula_mpc.config import (
     config_to_dict,
 )
 from formula_mpc.controllers.base import (
+    ANALYTIC_BARRIER,
     Observation,
     RobotSpec,
     StepInfo,
     advance_detector,
+    analytic_barrier_group,
+    certify_observation,
     check_param_groups,
 )
 from formula_mpc.controllers.clf_cbf_qp import analytic_filter, clf_input, nominal_target
@@ -89,9 +92,7 @@ class ClfCbfQpDr:
             x_ref = perturb_nominal(self.deadlock, obs.state, x_hat, state.deadlock.turn)
             v_ref = perturb_velocity(self.deadlock, p_hat_dot, state.deadlock.turn)
         u_nominal, V, delta = clf_input(obs.state, x_ref, v_ref, self.robot, self.clf)
-        result = self.safety_filter.certify(
-            obs.state, u_nominal, obs.obstacles, obs.others, obs.others_radius
-        )
+        result = certify_observation(self.safety_filter, obs, u_nominal)
         detector = advance_detector(
             self.deadlock,
             state.deadlock,
@@ -119,6 +120,7 @@ class ClfCbfQpDr:
             "leader": config_to_dict(self.leader),
             "safety": config_to_dict(self.safety),
             "deadlock": config_to_dict(self.deadlock),
+            "barrier": config_to_dict(ANALYTIC_BARRIER),
         }
 
 
@@ -128,8 +130,9 @@ def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> ClfCbfQ
     Raises:
         ValueError: for an unknown parameter group or field.
     """
-    allowed = {"clf", "leader", "safety", "deadlock"}
+    allowed = {"clf", "leader", "safety", "deadlock", "barrier"}
     check_param_groups(params, allowed)
+    analytic_barrier_group(params)
     safety = config_from_dict(BarrierFilterConfig, params.get("safety"))
     return ClfCbfQpDr(
         robot=robot,

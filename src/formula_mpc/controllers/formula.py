@@ -23,8 +23,9 @@ Each step, for each robot, from local information only:
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -47,6 +48,7 @@ from formula_mpc.controllers.base import (
     RobotSpec,
     StepInfo,
     advance_detector,
+    certify_observation,
     check_param_groups,
 )
 from formula_mpc.controllers.mpc_clf import horizon_reference, horizon_references
@@ -148,9 +150,7 @@ class Formula:
     ) -> tuple[Array, FormulaState, StepInfo]:
         """Steps 4-5: the safety filter on the MPC's input, and the detector."""
         resolving = self.deadlock.enabled and state.deadlock.active
-        result = self.safety_filter.certify(
-            obs.state, sol.u, obs.obstacles, obs.others, obs.others_radius
-        )
+        result = certify_observation(self.safety_filter, obs, sol.u)
         detector = advance_detector(
             self.deadlock,
             state.deadlock,
@@ -166,7 +166,13 @@ class Formula:
             "filter_violation": result.max_violation,
             "resolver_active": float(resolving),
         }
-        info = StepInfo(u_nominal=sol.u, filter_status=result.status, plan=sol.states, extra=extra)
+        info = StepInfo(
+            u_nominal=sol.u,
+            filter_status=result.status,
+            plan=sol.states,
+            extra=extra,
+            barrier_fallbacks=result.fallbacks,
+        )
         new_state = FormulaState(spec=state.spec, warm=sol.warm_start, deadlock=detector)
         return result.u, new_state, info
 
@@ -183,31 +189,48 @@ class Formula:
 
 def make_barrier(
     choice: BarrierChoice, robot: RobotParams, sim: SimConfig, safety: BarrierFilterConfig
-) -> Barrier:
-    """The barrier FORMULA filters with: the learned one (default) or the analytic one.
+) -> tuple[Barrier, BarrierChoice]:
+    """The barrier FORMULA filters with, and the choice as the run records it.
+
+    Both barriers keep the clearance ``s + safety.margin``: the analytic one by
+    construction, the learned one through its certificate
+    (:class:`formula_mpc.barriers.certified.LearnedBarrier`). The recorded choice holds
+    the sha256 of the weights used.
 
     Raises:
-        ValueError: for an unknown kind, or (``WeightsError``) an unusable weights file.
+        ValueError: for an unknown kind; ``WeightsError`` / ``CertificateError`` (one line,
+            exit 2 on the command line) for unusable or uncertified weights, or weights
+            other than a pinned ``sha256``.
     """
+    clearance = sim.safety_distance + safety.margin
     if choice.kind == "analytic":
-        return DistanceBarrier(robot.radius, sim.safety_distance + safety.margin)
+        return DistanceBarrier(robot.radius, clearance), replace(choice, sha256=None)
     if choice.kind != "neural":
         raise ValueError(f"barrier.kind must be 'neural' or 'analytic', got {choice.kind!r}")
-    from formula_mpc.barriers.neural import NeuralBarrier
+    from formula_mpc.barriers.certificate import CertificateError
+    from formula_mpc.barriers.certified import LearnedBarrier, certified_barrier
+    from formula_mpc.barriers.neural import NeuralBarrier, WeightsError
 
-    barrier = NeuralBarrier.load(choice.weights)
-    if abs(barrier.robot_radius - robot.radius) > 1e-9:
-        raise ValueError(
-            f"the neural barrier {barrier.source} was trained for robot radius "
-            f"{barrier.robot_radius} m, the scenario's robots have {robot.radius} m; "
-            "retrain it (formula train) or use barrier.kind = analytic"
+    try:
+        barrier = certified_barrier(choice.weights, robot.radius, clearance)
+    except CertificateError as exc:
+        if not choice.allow_uncertified:
+            raise
+        warnings.warn(
+            f"using an uncertified neural barrier (barrier.allow_uncertified): {exc}",
+            UserWarning,
+            stacklevel=2,
         )
-    if barrier.clearance + 1e-9 < sim.safety_distance:
-        raise ValueError(
-            f"the neural barrier {barrier.source} keeps {barrier.clearance} m clearance, "
-            f"less than the scenario's safety distance {sim.safety_distance} m"
+        barrier = LearnedBarrier(NeuralBarrier.load(choice.weights), None, clearance)
+    if choice.sha256 is not None and barrier.sha256 != choice.sha256:
+        raise WeightsError(
+            f"{barrier.network.source}: sha256 {barrier.sha256} differs from the pinned "
+            f"barrier.sha256 {choice.sha256} (the run recorded other weights)"
         )
-    return barrier
+    # The record says what ran: the weights' sha256, and the opt-out only where it was used.
+    return barrier, replace(
+        choice, sha256=barrier.sha256, allow_uncertified=not barrier.certified
+    )
 
 
 def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> Formula:
@@ -220,7 +243,7 @@ def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> Formula
     )
     safety = config_from_dict(BarrierFilterConfig, params.get("safety"))
     choice = config_from_dict(BarrierChoice, params.get("barrier"))
-    barrier = make_barrier(choice, robot, sim, safety)
+    barrier, choice = make_barrier(choice, robot, sim, safety)
     return Formula(
         robot=robot,
         sim=sim,

@@ -27,7 +27,14 @@ from formula_mpc.config import (
     config_from_dict,
     config_to_dict,
 )
-from formula_mpc.controllers.base import Observation, RobotSpec, StepInfo, check_param_groups
+from formula_mpc.controllers.base import (
+    ANALYTIC_BARRIER,
+    Observation,
+    RobotSpec,
+    StepInfo,
+    analytic_barrier_group,
+    check_param_groups,
+)
 from formula_mpc.controllers.mpc_clf import MpcState, horizon_reference
 from formula_mpc.mpc import (
     HorizonSolver,
@@ -99,8 +106,10 @@ class MpcCbf:
 
 
 def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> MpcCbf:
-    """Registry entry ``mpc-cbf``: parameter groups ``mpc`` (``MPCCBFConfig``), ``leader``."""
-    check_param_groups(params, {"mpc", "leader"})
+    """Registry entry ``mpc-cbf``: parameter groups ``mpc`` (``MPCCBFConfig``), ``leader``
+    and ``barrier`` (the analytic one only)."""
+    check_param_groups(params, {"mpc", "leader", "barrier"})
+    analytic_barrier_group(params)
     mpc = config_from_dict(MPCCBFConfig, params.get("mpc"))
     return MpcCbf(
         robot=robot,

@@ -100,6 +100,10 @@ class Workspace(_Frozen):
     """Bottom wall [m]."""
     y_max: Finite
     """Top wall [m]."""
+    walls: StrictBool = True
+    """Whether the edges are walls: the safety filters keep every footprint inside, and a
+    run that leaves the workspace fails (``success``); ``false`` lets robots leave (exits
+    are still counted in ``workspace_exits``)."""
 
     @model_validator(mode="after")
     def _ordered(self) -> Self:

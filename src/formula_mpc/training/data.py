@@ -190,45 +190,40 @@ def _pairs(
 
 
 def uniform_pairs(config: TrainConfig, n: int, rng: np.random.Generator) -> PairData:
-    """Stage-1 samples: circles and positions over the workspace, some near the boundary.
+    """Stage-1 samples: circles over the workspace, robots around them, some near the
+    boundary.
 
-    Circle centres are uniform over the workspace grown by ``workspace_padding`` on every
-    side, radii uniform over ``obstacle_radius_range``. Positions: a fraction
-    ``boundary_fraction`` at a uniform angle around the circle and a surface distance
-    uniform within ``boundary_band`` of the target clearance; a fraction
-    ``local_fraction`` uniform over the disc of surface distance ``local_range`` around the
-    circle; the rest uniform over the grown workspace. Headings are uniform, speeds
-    uniform in ``[v_min, v_max]``, nominal inputs uniform in the input bounds; circles are
-    static.
+    Circle centres are uniform over ``workspace``, radii uniform over
+    ``obstacle_radius_range``. Robot positions: a fraction ``boundary_fraction`` at a
+    uniform angle around the circle and a surface distance uniform within
+    ``boundary_band`` of the target clearance; the rest uniform over the disc of surface
+    distance up to ``max_gap + sample_overshoot`` around the circle (from its centre).
+    Headings are uniform, speeds uniform in ``[v_min, v_max]``, nominal inputs uniform in
+    the input bounds; circles are static.
 
     Args:
-        config: Workspace, radii, band, robot.
+        config: Workspace, radii, band, reach, robot.
         n: Number of samples.
         rng: Source of randomness.
 
     Returns:
         ``n`` pairs in random order.
     """
-    pad = config.workspace_padding
     x0, x1, y0, y1 = config.workspace
-    x0, x1, y0, y1 = x0 - pad, x1 + pad, y0 - pad, y1 + pad
     robot = config.robot
     centres = rng.uniform((x0, y0), (x1, y1), size=(n, 2))
     radii = rng.uniform(*config.obstacle_radius_range, size=n)
     circles = np.column_stack([centres, radii])
-    positions = rng.uniform((x0, y0), (x1, y1), size=(n, 2))
-    kind = rng.random(n)
-    near = kind < config.boundary_fraction
-    local = ~near & (kind < config.boundary_fraction + config.local_fraction)
+    near = rng.random(n) < config.boundary_fraction
     angle = rng.uniform(-np.pi, np.pi, size=n)
     offset = rng.uniform(-config.boundary_band, config.boundary_band, size=n)
+    outer = robot.radius + radii + config.max_gap + config.sample_overshoot
     reach = np.where(
         near,
         np.maximum(robot.radius + radii + config.clearance + offset, 0.0),
-        (robot.radius + radii + config.local_range) * np.sqrt(rng.random(n)),
+        outer * np.sqrt(rng.random(n)),
     )
-    ring = centres + reach[:, None] * np.column_stack([np.cos(angle), np.sin(angle)])
-    positions[near | local] = ring[near | local]
+    positions = centres + reach[:, None] * np.column_stack([np.cos(angle), np.sin(angle)])
     states = np.column_stack(
         [
             positions,

@@ -1,8 +1,9 @@
 """The neural CBF of paper IV-C as a torch module, and its export to a weights file.
 
-``h(p, c, r) = L^2 * MLP(M [p; c; r] + m)`` with the paper's MLP (5 -> 64 -> 64 -> 1,
-SiLU, linear output) and the fixed, invertible input map of :func:`input_map`. The map
-and the output scale are buffers (not trained) stored with the weights, so the run-time
+``h(p, c, r) = L^2 * MLP(M [q; r] + m)`` with ``q = ||p - c||^2``, the paper's MLP
+(hidden layers 64 -> 64, SiLU, linear output) on the two invariant features, and the fixed
+affine map of :func:`input_map`. The map and the output scale are buffers (not trained)
+stored with the weights, so the run-time
 :class:`formula_mpc.barriers.neural.NeuralBarrier` reproduces this module exactly.
 """
 
@@ -17,10 +18,10 @@ from numpy.typing import NDArray
 from torch import nn
 
 from formula_mpc.barriers.neural import (
+    FEATURES,
     FORMAT,
     FORMAT_VERSION,
     HIDDEN,
-    INPUT_DIM,
     write_safetensors,
 )
 from formula_mpc.config import TrainConfig
@@ -29,35 +30,32 @@ Array = NDArray[np.float64]
 
 
 def input_map(config: TrainConfig) -> tuple[Array, Array]:
-    """Fixed affine map ``z = M x + m`` of the inputs ``x = [px, py, cx, cy, r]``.
+    """Fixed affine map ``z = M [q; r] + m`` of the features.
 
-    ``z = [(px - cx) / L, (py - cy) / L, (r - r_mid) / r_half, k (cx - x_mid) / x_half,
-    k (cy - y_mid) / y_half]``: relative position in units of ``L = position_scale``, the
-    radius scaled to [-1, 1] over ``obstacle_radius_range`` and the centre to [-k, k] over
-    the workspace (``k = centre_feature_scale``). ``M`` is invertible, so the network still
-    sees all five inputs.
+    ``z = [2 q / q_max - 1, (r - r_mid) / r_half]`` with ``q_max`` the squared centre
+    distance at the far edge of the domain (``R_rob + r_max + max_gap``)^2 and the radius
+    scaled to [-1, 1] over ``obstacle_radius_range``: both features of order one where the
+    barrier is used.
 
     Returns:
-        ``M`` of shape ``(5, 5)`` and ``m`` of shape ``(5,)``.
+        ``M`` of shape ``(2, 2)`` and ``m`` of shape ``(2,)``.
     """
-    x0, x1, y0, y1 = config.workspace
     r0, r1 = config.obstacle_radius_range
-    scale = config.position_scale
-    M = np.zeros((INPUT_DIM, INPUT_DIM))
-    M[0, 0], M[0, 2] = 1.0 / scale, -1.0 / scale
-    M[1, 1], M[1, 3] = 1.0 / scale, -1.0 / scale
-    M[2, 4] = 2.0 / (r1 - r0)
-    k = config.centre_feature_scale
-    M[3, 2] = 2.0 * k / (x1 - x0)
-    M[4, 3] = 2.0 * k / (y1 - y0)
-    m = np.array(
-        [0.0, 0.0, -(r0 + r1) / (r1 - r0), -k * (x0 + x1) / (x1 - x0), -k * (y0 + y1) / (y1 - y0)]
-    )
+    q_max = (config.robot.radius + r1 + config.max_gap) ** 2
+    M = np.diag([2.0 / q_max, 2.0 / (r1 - r0)])
+    m = np.array([-1.0, -(r0 + r1) / (r1 - r0)])
     return M, m
 
 
+def features(positions: torch.Tensor, circles: torch.Tensor) -> torch.Tensor:
+    """``[q, r]`` per pair, shape ``(B, 2)``: squared centre distance [m^2] and radius [m]."""
+    delta = positions - circles[..., :2]
+    return torch.stack([(delta * delta).sum(-1), circles[..., 2]], dim=-1)
+
+
 class NeuralCBF(nn.Module):
-    """``h(p, c, r)`` [m^2]: the paper's MLP behind a fixed input map and output scale.
+    """``h(p, c, r)`` [m^2]: the paper's MLP on ``(||p - c||^2, r)`` behind a fixed input
+    map and output scale.
 
     Args:
         config: Supplies the input map and ``L``.
@@ -77,7 +75,7 @@ class NeuralCBF(nn.Module):
         self.register_buffer("input_weight", torch.tensor(M, dtype=dtype))
         self.register_buffer("input_bias", torch.tensor(m, dtype=dtype))
         self.register_buffer("output_scale", torch.tensor([config.position_scale**2], dtype=dtype))
-        self.fc1 = nn.Linear(INPUT_DIM, HIDDEN, dtype=dtype)
+        self.fc1 = nn.Linear(FEATURES, HIDDEN, dtype=dtype)
         self.fc2 = nn.Linear(HIDDEN, HIDDEN, dtype=dtype)
         self.fc3 = nn.Linear(HIDDEN, 1, dtype=dtype)
         with torch.no_grad():
@@ -88,8 +86,7 @@ class NeuralCBF(nn.Module):
 
     def forward(self, positions: torch.Tensor, circles: torch.Tensor) -> torch.Tensor:
         """Barrier values, shape ``(B,)``, for positions ``(B, 2)`` and circles ``(B, 3)``."""
-        x = torch.cat([positions, circles], dim=-1)
-        z = x @ self.input_weight.T + self.input_bias
+        z = features(positions, circles) @ self.input_weight.T + self.input_bias
         y = self.fc3(nn.functional.silu(self.fc2(nn.functional.silu(self.fc1(z)))))
         return self.output_scale * y.squeeze(-1)
 
@@ -122,4 +119,11 @@ def weights_metadata(config: TrainConfig) -> dict[str, str]:
     }
 
 
-__all__ = ["NeuralCBF", "export_tensors", "input_map", "save_weights", "weights_metadata"]
+__all__ = [
+    "NeuralCBF",
+    "export_tensors",
+    "features",
+    "input_map",
+    "save_weights",
+    "weights_metadata",
+]

@@ -7,6 +7,12 @@ analytic CLF+CBF-QP controller visited in closed-loop runs of ``paper-2``, ``pap
 ``paper-8``, mixed with a replay fraction of stage-1 samples. Both use Adam (lr 1e-3) on
 mini-batches of 512.
 
+The weights are written only if the certificate of
+:mod:`formula_mpc.barriers.certificate` proves, over the whole declared domain, that the
+network never calls an unsafe point safe (and is not vacuous); otherwise :func:`train`
+writes the report as ``rejected.json``, no weights, and raises
+:class:`~formula_mpc.barriers.certificate.CertificateError`.
+
 Reproducibility: every random draw comes from generators seeded from ``config.seed``
 (``numpy.random.SeedSequence`` for the samples and batch order, a ``torch.Generator`` for
 the initial weights); training runs in float32 with ``torch.use_deterministic_algorithms``
@@ -29,6 +35,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from formula_mpc.barriers.certificate import CertificateError, certify
 from formula_mpc.barriers.neural import NeuralBarrier, read_safetensors, sha256_file
 from formula_mpc.config import TrainConfig, config_to_dict
 from formula_mpc.training.data import PairData, closed_loop_pairs, stage2_pool, uniform_pairs
@@ -44,6 +51,13 @@ DTYPE = torch.float32
 """Training precision; the exported weights are float64."""
 FIGURE_NAME = "neural_cbf_levelsets.png"
 """File name of the level-set figure written next to the weights."""
+REJECTED_NAME = "rejected.json"
+"""File name of the report written instead of the weights when the certificate fails."""
+ARCHITECTURE = (
+    "features (||p - c||^2, r) -> fixed affine map -> 64 -> 64 -> 1 MLP, SiLU, linear "
+    "output, times L^2 (formula_mpc.training.model)"
+)
+"""The network as the sidecar describes it."""
 _POSTFIX_EVERY = 50
 
 
@@ -53,10 +67,12 @@ class TrainReport:
 
     Attributes:
         weights: The safetensors weights file.
-        sidecar: The JSON sidecar (config, seeds, sha256, validation, timings).
+        sidecar: The JSON sidecar (config, seeds, sha256, validation, certificate,
+            timings).
         figure: The level-set PNG.
         sha256: Hex sha256 of the weights file.
         validation: The validation report (:mod:`formula_mpc.training.validation`).
+        certificate: The certificate (:meth:`Certificate.to_dict`), passed.
         timings: Seconds spent per phase (``stage1``, ``stage2``, ``data``, ...) [s].
         losses: Mean unweighted loss terms over the last 10% of each stage's steps.
         data_seeds: Every seed the samples and runs were drawn from.
@@ -67,6 +83,7 @@ class TrainReport:
     figure: Path
     sha256: str
     validation: dict[str, Any]
+    certificate: dict[str, Any]
     timings: dict[str, float]
     losses: dict[str, dict[str, float]]
     data_seeds: dict[str, Any]
@@ -167,7 +184,7 @@ def run_stage(
 
 
 def train(config: TrainConfig, out_dir: str | Path, *, progress: bool = True) -> TrainReport:
-    """Train the neural CBF in two stages and write weights, sidecar and figure.
+    """Train the neural CBF in two stages, certify it, and write weights, sidecar and figure.
 
     Args:
         config: Every setting (:class:`~formula_mpc.config.TrainConfig`).
@@ -176,7 +193,11 @@ def train(config: TrainConfig, out_dir: str | Path, *, progress: bool = True) ->
         progress: Show tqdm progress bars with the running loss terms.
 
     Returns:
-        Paths, sha256, validation figures, timings and final loss terms.
+        Paths, sha256, validation figures, certificate, timings and final loss terms.
+
+    Raises:
+        CertificateError: when the certificate fails; ``rejected.json`` then holds the
+            report and no weights file is written (an earlier one is left as it was).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -245,29 +266,31 @@ def train(config: TrainConfig, out_dir: str | Path, *, progress: bool = True) ->
         timings["stage2"] = time.perf_counter() - tic
 
     weights = out / "default.safetensors"
-    save_weights(model, config, weights)
-    sha = sha256_file(weights)
-    tensors, metadata = read_safetensors(weights)
-    barrier = NeuralBarrier.from_tensors(tensors, metadata, source=str(weights))
+    staged = out / ".default.safetensors.tmp"
+    save_weights(model, config, staged)
+    sha = sha256_file(staged)
+    tensors, metadata = read_safetensors(staged)
+    barrier = NeuralBarrier.from_tensors(tensors, metadata, source=str(weights), sha256=sha)
 
+    tic = time.perf_counter()
+    certificate = certify(barrier, config.domain(), resolution=config.certificate_resolution)
+    timings["certificate"] = time.perf_counter() - tic
     tic = time.perf_counter()
     runs = closed_loop_pairs(config, config.heldout_seeds)
     validation = validation_report(config, barrier, heldout, runs)
     validation["after_stage1"] = after_stage1
-    figure = plot_level_sets(config, barrier, out / FIGURE_NAME)
     timings["validation"] = time.perf_counter() - tic
     timings["total"] = time.perf_counter() - start
 
-    sidecar = weights.with_suffix(".json")
     record = {
         "format": metadata["format"],
         "version": metadata["version"],
         "weights_file": weights.name,
         "sha256": sha,
-        "architecture": "5 -> 64 -> 64 -> 1 MLP, SiLU, linear output; fixed input map "
-        "z = M [p; c; r] + m and output scale L^2 (formula_mpc.training.model)",
+        "architecture": ARCHITECTURE,
         "robot_radius": config.robot.radius,
         "clearance": config.clearance,
+        "certificate": certificate.to_dict(),
         "train_config": config_to_dict(config),
         "data_seeds": seeds,
         "data_sizes": {
@@ -286,7 +309,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, progress: bool = True) ->
         "losses": losses,
         "validation": validation,
         "timings_s": timings,
-        "figure": figure.name,
+        "figure": FIGURE_NAME,
         "environment": {
             "torch": torch.__version__,
             "numpy": np.__version__,
@@ -294,6 +317,18 @@ def train(config: TrainConfig, out_dir: str | Path, *, progress: bool = True) ->
             "machine": platform.machine(),
         },
     }
+    if not certificate.passed:
+        staged.unlink()
+        rejected = out / REJECTED_NAME
+        record["weights_file"] = None
+        rejected.write_text(json.dumps(record, indent=2) + "\n", encoding="utf-8")
+        raise CertificateError(
+            f"trained weights not written: certificate {certificate.reason}; report in {rejected}"
+        )
+    staged.replace(weights)
+    (out / REJECTED_NAME).unlink(missing_ok=True)
+    figure = plot_level_sets(config, barrier, out / FIGURE_NAME, certificate.safe_clearance)
+    sidecar = weights.with_suffix(".json")
     sidecar.write_text(json.dumps(record, indent=2) + "\n", encoding="utf-8")
     return TrainReport(
         weights=weights,
@@ -301,10 +336,20 @@ def train(config: TrainConfig, out_dir: str | Path, *, progress: bool = True) ->
         figure=figure,
         sha256=sha,
         validation=validation,
+        certificate=record["certificate"],
         timings=timings,
         losses=losses,
         data_seeds=seeds,
     )
 
 
-__all__ = ["FIGURE_NAME", "TrainReport", "data_seeds", "deterministic_torch", "run_stage", "train"]
+__all__ = [
+    "ARCHITECTURE",
+    "FIGURE_NAME",
+    "REJECTED_NAME",
+    "TrainReport",
+    "data_seeds",
+    "deterministic_torch",
+    "run_stage",
+    "train",
+]

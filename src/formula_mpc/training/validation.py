@@ -1,4 +1,4 @@
-"""Validation report of a learned barrier (issue 4, item 6) and its level-set figure.
+"""Validation report of a learned barrier and its level-set figure.
 
 Classification uses the analytic label at the training clearance, ``h_true >= 0`` safe.
 A point is **false-safe** when its surface distance to the obstacle is below the safety
@@ -6,11 +6,10 @@ distance ``s`` (inside the unsafe set or within ``s`` of it) and the learned ``h
 The report computes, with the run-time numpy barrier on the exported weights:
 
 * ``heldout``: held-out samples (own seed, the stage-1 distribution), ``all`` of them and
-  those in the ``operating`` domain (circle centre in the workspace, radius from the robot
-  radius, a neighbour, to the largest grid radius);
-* ``grid``: a dense grid over the workspace for each obstacle radius and centre of the
-  config; ``min_gap_where_safe`` is the smallest surface distance of a grid point the
-  network calls safe (false-safe count 0 exactly when it is ``>= s``);
+  those in the certified ``domain`` (radius in ``domain_radius_range``, gap up to
+  ``max_gap``);
+* ``level_set``: the clearance of the learned zero level set for radii across the domain
+  (the barrier depends on ``(||p - c||, r)`` only, so one curve is the whole level set);
 * ``trajectories``: every (robot, circle) pair of held-out CLF+CBF-QP runs (own layout
   seeds), with the learned exponential-CBF row ``A u >= b``: ``infeasible_rate`` (no
   input in the box satisfies it), ``violation_rate`` (the loss's refined input
@@ -18,6 +17,10 @@ The report computes, with the run-time numpy barrier on the exported weights:
   applied input violates it), over all pairs and over pairs within 0.3 m of the boundary;
   the rates of the analytic barrier the controller enforced (clearance ``s + margin``) on
   the same pairs are given for reference.
+
+These are samples; the proof over the whole domain is the certificate
+(:mod:`formula_mpc.barriers.certificate`), which :func:`formula_mpc.training.train`
+computes beside this report.
 """
 
 from __future__ import annotations
@@ -82,35 +85,62 @@ def classification(
     }
 
 
-def grid_report(config: TrainConfig, barrier: NeuralBarrier) -> dict[str, Any]:
-    """Classification on the workspace grid for every radius and centre of the config."""
-    x0, x1, y0, y1 = config.workspace
-    xs = np.arange(x0, x1 + 1e-9, config.grid_spacing)
-    ys = np.arange(y0, y1 + 1e-9, config.grid_spacing)
-    grid = np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
-    cases = []
-    for radius in config.grid_radii:
-        for centre in config.grid_centres:
-            circles = np.broadcast_to([*centre, radius], (len(grid), 3))
-            h = np.concatenate(
-                [
-                    barrier.value(grid[i : i + _CHUNK], circles[i : i + _CHUNK])
-                    for i in range(0, len(grid), _CHUNK)
-                ]
-            )
-            cases.append(
-                {"radius": radius, "centre": list(centre)}
-                | classification(config, h, grid, circles)
-            )
-    points = sum(c["points"] for c in cases)
-    safe_gaps = [c["min_gap_where_safe"] for c in cases if c["min_gap_where_safe"] is not None]
+def zero_level_clearance(
+    barrier: NeuralBarrier, radii: Array, max_gap: float, scan: float = 2.5e-3, refine: int = 16
+) -> Array:
+    """Surface clearance of the learned zero level set for each circle radius.
+
+    The clearance is the outermost gap in ``[-(R + r), max_gap]`` at which ``h`` changes
+    sign from negative to non-negative (so a spurious safe pocket further in would not
+    hide it): a scan in steps of ``scan``, then ``refine`` bisections.
+
+    Args:
+        barrier: The network.
+        radii: Circle radii, shape ``(k,)`` [m].
+        max_gap: Outer end of the scan [m].
+
+    Returns:
+        Clearance per radius, shape ``(k,)`` [m]; ``-(R + r)`` where ``h >= 0`` along the
+        whole scan, ``max_gap`` where ``h < 0`` at its end.
+    """
+    radii = np.asarray(radii, dtype=float).reshape(-1)
+    R = barrier.robot_radius
+
+    def h_at(gaps: Array) -> Array:
+        """``h`` at gaps ``(k, m)`` for the radii (row by row)."""
+        r = np.broadcast_to(radii[:, None], gaps.shape)
+        d = np.maximum(gaps + R + r, 0.0)
+        return barrier.value_at((d * d).ravel(), r.ravel()).reshape(gaps.shape)
+
+    start = -(R + radii.max())
+    gaps = np.arange(start, max_gap + scan / 2, scan)
+    unsafe = h_at(np.broadcast_to(gaps, (len(radii), len(gaps)))) < 0
+    last = len(gaps) - 1 - np.argmax(unsafe[:, ::-1], axis=1)
+    lo = gaps[last]
+    hi = np.minimum(lo + scan, max_gap)
+    for _ in range(refine):
+        mid = 0.5 * (lo + hi)
+        neg = h_at(mid[:, None])[:, 0] < 0
+        lo, hi = np.where(neg, mid, lo), np.where(neg, hi, mid)
+    clearance = np.where(unsafe[:, -1], max_gap, hi)
+    return np.where(unsafe.any(axis=1), clearance, -(R + radii))
+
+
+def level_set_report(
+    config: TrainConfig, barrier: NeuralBarrier, points: int = 201
+) -> dict[str, Any]:
+    """The learned zero level set's clearance over the domain's radii: its extremes, and
+    its values at the figure's radii."""
+    r0, r1 = config.domain_radius_range
+    radii = np.linspace(r0, r1, points)
+    clearance = zero_level_clearance(barrier, radii, config.max_gap)
+    at = zero_level_clearance(barrier, np.array(config.grid_radii), config.max_gap)
     return {
-        "spacing": config.grid_spacing,
-        "points": points,
-        "accuracy": sum(c["accuracy"] * c["points"] for c in cases) / points,
-        "false_safe": sum(c["false_safe"] for c in cases),
-        "min_gap_where_safe": min(safe_gaps) if safe_gaps else None,
-        "cases": cases,
+        "radii": points,
+        "min_clearance": float(clearance.min()),
+        "max_clearance": float(clearance.max()),
+        "radius_of_min": float(radii[np.argmin(clearance)]),
+        "at_radii": {f"{r:g}": float(c) for r, c in zip(config.grid_radii, at, strict=True)},
     }
 
 
@@ -171,113 +201,62 @@ def trajectory_report(
     }
 
 
-def operating_domain(config: TrainConfig, data: PairData) -> PairData:
-    """Pairs whose circle lies in the workspace with a radius from the robot radius (a
-    neighbour) to the largest grid radius: where the barrier is used."""
-    x0, x1, y0, y1 = config.workspace
-    c = data.circles
-    keep = (
-        (c[:, 0] >= x0)
-        & (c[:, 0] <= x1)
-        & (c[:, 1] >= y0)
-        & (c[:, 1] <= y1)
-        & (c[:, 2] >= config.robot.radius)
-        & (c[:, 2] <= max(config.grid_radii))
-    )
-    return data.take(keep)
+def in_domain(config: TrainConfig, data: PairData) -> PairData:
+    """Pairs inside the certified domain: radius in ``domain_radius_range``, gap up to
+    ``max_gap``."""
+    r0, r1 = config.domain_radius_range
+    radius = data.circles[:, 2]
+    gap = surface_gap(data.positions, data.circles, config.robot.radius)
+    return data.take((radius >= r0) & (radius <= r1) & (gap <= config.max_gap))
 
 
 def heldout_report(config: TrainConfig, barrier: NeuralBarrier, heldout: PairData) -> dict:
-    """Classification of the held-out samples: all, and those in the operating domain."""
-    inside = operating_domain(config, heldout)
+    """Classification of the held-out samples: all, and those in the certified domain."""
+    inside = in_domain(config, heldout)
     return {
         name: classification(
             config, barrier.value(data.positions, data.circles), data.positions, data.circles
         )
-        for name, data in (("all", heldout), ("operating", inside))
+        for name, data in (("all", heldout), ("domain", inside))
     }
 
 
 def classification_summary(
     config: TrainConfig, barrier: NeuralBarrier, heldout: PairData
 ) -> dict[str, Any]:
-    """Held-out and grid classification only (the report after stage 1)."""
-    grid = grid_report(config, barrier)
+    """Held-out classification and the level set only (the report after stage 1)."""
     return {
         "heldout": heldout_report(config, barrier, heldout),
-        "grid": {k: grid[k] for k in ("points", "accuracy", "false_safe", "min_gap_where_safe")},
+        "level_set": level_set_report(config, barrier),
     }
 
 
 def validation_report(
     config: TrainConfig, barrier: NeuralBarrier, heldout: PairData, runs: PairData
 ) -> dict[str, Any]:
-    """The full report: ``heldout``, ``grid`` and ``trajectories`` (module docstring)."""
+    """The full report: ``heldout``, ``level_set`` and ``trajectories`` (module docstring)."""
     return {
         "heldout": heldout_report(config, barrier, heldout),
-        "grid": grid_report(config, barrier),
+        "level_set": level_set_report(config, barrier),
         "trajectories": trajectory_report(config, barrier, runs),
     }
-
-
-def zero_level_clearance(
-    barrier: NeuralBarrier,
-    centre: tuple[float, float],
-    radius: float,
-    robot_radius: float,
-    angles: Array,
-    reach: float = 0.5,
-    scan: float = 5.0e-3,
-    refine: int = 14,
-) -> Array:
-    """Surface clearance of the learned zero level set along rays from a circle's centre.
-
-    Along each ray the clearance is the outermost surface distance in ``[-r, reach]`` at
-    which ``h`` changes sign from negative to non-negative (so a spurious safe pocket
-    further in would not hide it): a scan in steps of ``scan``, then ``refine`` bisections.
-
-    Returns:
-        Clearance per angle, shape ``(len(angles),)`` [m]; ``-r`` where ``h >= 0`` along the
-        whole ray, ``reach`` where ``h < 0`` at its end.
-    """
-    direction = np.column_stack([np.cos(angles), np.sin(angles)])
-
-    def h_at(gaps: Array) -> Array:
-        """``h`` at surface distances ``gaps`` (n_angles, k) along each ray."""
-        dist = robot_radius + radius + gaps
-        points = (np.asarray(centre) + direction[:, None, :] * dist[..., None]).reshape(-1, 2)
-        circles = np.broadcast_to([*centre, radius], (len(points), 3))
-        return barrier.value(points, circles).reshape(gaps.shape)
-
-    gaps = np.arange(-radius, reach + scan / 2, scan)
-    unsafe = h_at(np.broadcast_to(gaps, (len(angles), len(gaps)))) < 0
-    if not unsafe.any():
-        return np.full(len(angles), -radius)
-    last = len(gaps) - 1 - np.argmax(unsafe[:, ::-1], axis=1)
-    lo = gaps[last]
-    hi = np.minimum(lo + scan, reach)
-    for _ in range(refine):
-        mid = 0.5 * (lo + hi)
-        neg = h_at(mid[:, None])[:, 0] < 0
-        lo, hi = np.where(neg, mid, lo), np.where(neg, hi, mid)
-    clearance = np.where(unsafe[:, -1], reach, hi)
-    return np.where(unsafe.any(axis=1), clearance, -radius)
 
 
 def plot_level_sets(
     config: TrainConfig,
     barrier: NeuralBarrier,
     path: Path,
-    centre: tuple[float, float] = (5.0, 2.25),
+    safe_clearance: float | None = None,
 ) -> Path:
-    """Learned zero level set over the analytic one, and its clearance around the circle.
+    """Learned zero level set over the analytic one, and its clearance across radii.
 
-    Top row, one panel per ``grid_radii`` entry at ``centre``: the obstacle, the false-safe
-    limit at ``s`` (dotted), the analytic barrier's ``h = 0`` at the training clearance
-    (dashed) and the learned ``h = 0`` (solid). Bottom: the surface clearance of the
-    learned zero level set against the direction from the circle's centre, for every
-    radius and grid centre, with ``s``, the analytic filter's clearance ``s + margin`` and
-    the training target.
+    Top row, one panel per ``grid_radii`` entry (circle at the origin; the barrier is the
+    same wherever the circle is): the obstacle, the false-safe limit at ``s`` (dotted),
+    the analytic barrier's ``h = 0`` at the training clearance (dashed) and the learned
+    ``h = 0`` (solid). Bottom: the surface clearance of the learned zero level set against
+    the circle radius over the sampled radii, with ``s``, the filter's ``s + margin``, the
+    training target, the certified domain's radii (shaded) and the certificate's proved
+    clearance (``safe_clearance``, when given).
     """
     from matplotlib.figure import Figure
 
@@ -286,14 +265,14 @@ def plot_level_sets(
     fig = Figure(figsize=(max(3.6 * len(radii), 9.0), 7.6))
     grid = fig.add_gridspec(2, len(radii), height_ratios=(1.0, 0.8))
     span = np.linspace(-0.9, 0.9, 241)
-    gx, gy = np.meshgrid(centre[0] + span, centre[1] + span)
+    gx, gy = np.meshgrid(span, span)
     points = np.column_stack([gx.ravel(), gy.ravel()])
     angle = np.linspace(0.0, 2.0 * np.pi, 361)
     first = None
     for k, radius in enumerate(radii):
         ax = fig.add_subplot(grid[0, k])
         first = first or ax
-        circles = np.broadcast_to([*centre, radius], (len(points), 3))
+        circles = np.broadcast_to([0.0, 0.0, radius], (len(points), 3))
         h = barrier.value(points, circles).reshape(gx.shape)
         ax.contour(gx, gy, h, levels=[0.0], colors="C0", linewidths=1.8)
         for reach, style, label in (
@@ -302,8 +281,8 @@ def plot_level_sets(
             (radius + robot + config.clearance, "--", "analytic h = 0 (target)"),
         ):
             ax.plot(
-                centre[0] + reach * np.cos(angle),
-                centre[1] + reach * np.sin(angle),
+                reach * np.cos(angle),
+                reach * np.sin(angle),
                 style,
                 color="k" if label != "obstacle" else "0.4",
                 lw=1.0,
@@ -311,35 +290,34 @@ def plot_level_sets(
             )
         ax.plot([], [], "-", color="C0", lw=1.8, label="learned h = 0")
         ax.set_aspect("equal")
-        ax.set_title(f"r = {radius:.2f} m, centre {centre}")
-        ax.set_xlabel("x [m]")
+        ax.set_title(f"r = {radius:.2f} m")
+        ax.set_xlabel("x - c_x [m]")
         if k == len(radii) - 1:
             ax.legend(loc="upper right", fontsize=7)
     if first is not None:
-        first.set_ylabel("y [m] (robot centre)")
+        first.set_ylabel("y - c_y [m] (robot centre)")
     ax = fig.add_subplot(grid[1, :])
-    rays = np.linspace(-np.pi, np.pi, 361)
-    for k, radius in enumerate(radii):
-        for j, c in enumerate(config.grid_centres):
-            clearance = zero_level_clearance(barrier, c, radius, robot, rays)
-            ax.plot(
-                np.degrees(rays),
-                100.0 * clearance,
-                color=f"C{k}",
-                ls=("-", "--", "-.", ":")[j % 4],
-                lw=1.0,
-                label=f"r = {radius:.2f} m, centre {tuple(c)}",
-            )
-    for value, style, label in (
+    r_all = np.linspace(*config.obstacle_radius_range, 241)
+    ax.plot(
+        r_all,
+        100.0 * zero_level_clearance(barrier, r_all, config.max_gap),
+        "C0",
+        lw=1.6,
+        label="learned h = 0",
+    )
+    ax.axvspan(*config.domain_radius_range, color="C2", alpha=0.12, label="certified radii")
+    lines = [
         (config.safety_distance, ":", "s: false-safe limit"),
-        (config.safety_distance + config.filter.margin, "--", "analytic filter s + margin"),
+        (config.safety_distance + config.filter.margin, "--", "filter s + margin"),
         (config.clearance, "-", "training target"),
-    ):
+    ]
+    if safe_clearance is not None:
+        lines.append((safe_clearance, "-.", "proved: called safe only above"))
+    for value, style, label in lines:
         ax.axhline(100.0 * value, color="k", ls=style, lw=0.8, label=label)
-    ax.set_xlim(-180, 180)
-    ax.set_xlabel("direction from the circle's centre [deg]")
+    ax.set_xlabel("circle radius r [m]")
     ax.set_ylabel("clearance of learned h = 0 [cm]")
-    ax.legend(fontsize=6, ncol=3, loc="lower center")
+    ax.legend(fontsize=7, ncol=3, loc="lower center")
     fig.suptitle(f"Neural CBF zero level set (robot radius {robot:.2f} m)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -351,9 +329,9 @@ __all__ = [
     "classification",
     "classification_summary",
     "condition_rates",
-    "grid_report",
     "heldout_report",
-    "operating_domain",
+    "in_domain",
+    "level_set_report",
     "plot_level_sets",
     "trajectory_report",
     "validation_report",

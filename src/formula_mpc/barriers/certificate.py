@@ -1,0 +1,501 @@
+"""A proof over the whole declared domain that the learned barrier never calls an unsafe
+point safe (and is not vacuous), by interval bound propagation over a box partition.
+
+The learned barrier is a function of two numbers only, the surface gap between robot and
+circle ``g = ||p - c|| - R_rob - r`` (through ``q = ||p - c||^2``) and the radius ``r``
+(:mod:`formula_mpc.barriers.neural`). So a statement over every robot position and every
+circle of the domain is a statement over the rectangle
+
+    g in [-(R_rob + r_max), max_gap],   r in [r_min, r_max]
+
+(``g = -(R_rob + r)`` is the circle's centre). :func:`certify` covers that rectangle with
+boxes; for each box, interval arithmetic through the network (exact for the first affine
+layer, then the centre-radius form for each affine layer and the exact range of SiLU on an
+interval) bounds ``h`` from below and above. A box with ``h < 0`` everywhere is *called
+unsafe*, one with ``h > 0`` *called safe*; a box with both signs in its bounds is split in
+four until its sides reach ``resolution``. At every split the network is evaluated at the
+box centres, so a counterexample ends the search at once. What it proves:
+
+* ``safe_clearance``: every point the network may call safe (``h >= 0``) has surface
+  clearance ``g >= safe_clearance``. The domain's requirement is
+  ``safe_clearance >= s + margin``: no false-safe point, with ``margin`` to spare.
+* ``unsafe_clearance``: every point the network may call unsafe has ``g <=
+  unsafe_clearance``. The requirement ``unsafe_clearance <= live_clearance`` refuses a
+  network that calls everything unsafe (random, or barely trained, weights): a robot
+  with that barrier could never move.
+
+Both bounds are sound for the float64 arithmetic of the run-time barrier up to the slack
+:data:`FLOAT_SLACK` on ``h``; the partition is deterministic, so the same weights and
+domain give the same certificate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formula_mpc.barriers.neural import NeuralBarrier, WeightsError, silu, silu_derivatives
+
+Array = NDArray[np.float64]
+
+SILU_ARGMIN = -1.278464542761074
+"""Where ``silu`` has its minimum (``1 + a (1 - s(a)) = 0``)."""
+SILU_MIN = -0.27846454276107385
+"""``silu(SILU_ARGMIN)``."""
+SILU_SLOPE_ARGMAX = 2.3993572805154675
+"""Where ``silu'`` has its maximum; its minimum is at the negative of it."""
+SILU_SLOPE_MAX = 1.0998393201288668
+"""``silu'(SILU_SLOPE_ARGMAX)``."""
+SILU_SLOPE_MIN = -0.09983932012886691
+"""``silu'(-SILU_SLOPE_ARGMAX)``."""
+FLOAT_SLACK = 1.0e-9
+"""A box is proved negative only if its upper bound is below ``-FLOAT_SLACK`` (and
+positive only above ``+FLOAT_SLACK``), absorbing float64 round-off [m^2]."""
+ROOT_CELL = 0.04
+"""Side of the first boxes [m]."""
+CHUNK = 16_384
+"""Boxes bounded per vectorised pass (memory: about 10 arrays of ``CHUNK x 64`` floats)."""
+
+
+class CertificateError(WeightsError):
+    """Weights whose certificate is missing, fails, or does not cover the run; one line."""
+
+
+@dataclass(frozen=True)
+class Domain:
+    """Where a learned barrier is trained, certified and used.
+
+    Attributes:
+        robot_radius: Radius of the robot the barrier protects [m].
+        safety_distance: The safety distance ``s`` [m].
+        margin: Clearance beyond ``s`` the certificate must prove at the least [m].
+        radius_range: ``(r_min, r_max)`` of the circles covered [m].
+        max_gap: Largest surface gap covered; farther pairs are outside the domain [m].
+        live_clearance: Every point with clearance at least this must be called safe [m].
+    """
+
+    robot_radius: float
+    safety_distance: float
+    margin: float
+    radius_range: tuple[float, float]
+    max_gap: float
+    live_clearance: float
+
+    def __post_init__(self) -> None:
+        r0, r1 = self.radius_range
+        values = (self.robot_radius, self.safety_distance, self.margin, r0, r1, self.max_gap)
+        if not all(math.isfinite(v) for v in (*values, self.live_clearance)):
+            raise ValueError(f"Domain: every field must be finite, got {self}")
+        if not (self.robot_radius > 0 and 0 < r0 < r1 and self.safety_distance >= 0):
+            raise ValueError(f"Domain: need robot_radius > 0, 0 < r_min < r_max, s >= 0: {self}")
+        if not (self.margin >= 0 and self.required < self.live_clearance <= self.max_gap):
+            raise ValueError(
+                f"Domain: need margin >= 0 and s + margin < live_clearance <= max_gap: {self}"
+            )
+
+    @property
+    def required(self) -> float:
+        """``s + margin``: the least clearance a point called safe may have [m]."""
+        return self.safety_distance + self.margin
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data for the sidecar."""
+        data = asdict(self)
+        data["radius_range"] = list(self.radius_range)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: Any) -> Domain:
+        """The domain a sidecar records.
+
+        Raises:
+            ValueError: for a missing, unknown or non-numeric field.
+        """
+        if not isinstance(data, dict):
+            raise ValueError(f"domain must be a mapping, got {type(data).__name__}")
+        names = {
+            "robot_radius",
+            "safety_distance",
+            "margin",
+            "radius_range",
+            "max_gap",
+            "live_clearance",
+        }
+        if set(data) != names:
+            raise ValueError(f"domain must have exactly the fields {sorted(names)}")
+        try:
+            lo, hi = (float(v) for v in data["radius_range"])
+            values = {k: float(data[k]) for k in names - {"radius_range"}}
+        except (TypeError, ValueError):
+            raise ValueError("domain fields must be numbers") from None
+        return cls(radius_range=(lo, hi), **values)
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """What :func:`certify` proved about one network on one domain.
+
+    Attributes:
+        domain: The domain.
+        passed: ``safe_clearance >= s + margin`` and ``unsafe_clearance <=
+            live_clearance``, both proved.
+        safe_clearance: Every point called safe has at least this clearance [m].
+        unsafe_clearance: Every point called unsafe has at most this clearance [m].
+        boxes: Boxes of the final partition.
+        bounded: Boxes bounded in all (the partition's refinements included).
+        resolution: Smallest box side [m].
+        counterexample: A point that refutes the certificate, ``{"kind", "gap", "radius",
+            "h"}`` (``kind``: ``"false-safe"`` or ``"never-safe"``), or ``None``.
+        reason: One line: what was proved, or why it failed.
+        sha256: The weights file the certificate is for (``None`` for arrays).
+    """
+
+    domain: Domain
+    passed: bool
+    safe_clearance: float
+    unsafe_clearance: float
+    boxes: int
+    bounded: int
+    resolution: float
+    counterexample: dict[str, Any] | None
+    reason: str
+    sha256: str | None = None
+
+    @property
+    def proved_margin(self) -> float:
+        """``safe_clearance - s``: the clearance beyond ``s`` proved [m]."""
+        return self.safe_clearance - self.domain.safety_distance
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data for the sidecar (``certificate``)."""
+        data = asdict(self)
+        data["domain"] = self.domain.to_dict()
+        data["proved_margin"] = self.proved_margin
+        return data
+
+
+def silu_interval(lower: Array, upper: Array) -> tuple[Array, Array]:
+    """The exact range of ``silu`` over each interval ``[lower, upper]`` (elementwise)."""
+    at_lower, at_upper = silu(lower), silu(upper)
+    low = np.where(
+        upper <= SILU_ARGMIN, at_upper, np.where(lower >= SILU_ARGMIN, at_lower, SILU_MIN)
+    )
+    return low, np.maximum(at_lower, at_upper)
+
+
+def silu_slope_interval(lower: Array, upper: Array) -> tuple[Array, Array]:
+    """The exact range of ``silu'`` over each interval ``[lower, upper]`` (elementwise):
+    ``silu'`` falls, rises and falls again, with its extremes at ``-+SILU_SLOPE_ARGMAX``."""
+    _, at_lower, _ = silu_derivatives(lower)
+    _, at_upper, _ = silu_derivatives(upper)
+    low = np.minimum(at_lower, at_upper)
+    high = np.maximum(at_lower, at_upper)
+    low = np.where(
+        (lower <= -SILU_SLOPE_ARGMAX) & (upper >= -SILU_SLOPE_ARGMAX), SILU_SLOPE_MIN, low
+    )
+    high = np.where(
+        (lower <= SILU_SLOPE_ARGMAX) & (upper >= SILU_SLOPE_ARGMAX), SILU_SLOPE_MAX, high
+    )
+    return low, high
+
+
+def _product(a: tuple[Array, Array], b: tuple[Array, Array]) -> tuple[Array, Array]:
+    """The interval product ``a * b`` (elementwise)."""
+    corners = np.stack([a[0] * b[0], a[0] * b[1], a[1] * b[0], a[1] * b[1]])
+    return corners.min(axis=0), corners.max(axis=0)
+
+
+def _affine(interval: tuple[Array, Array], weight: Array) -> tuple[Array, Array]:
+    """``interval @ weight`` in centre-radius form (``weight`` of shape ``(k, m)`` or
+    ``(k,)``)."""
+    mid = 0.5 * (interval[0] + interval[1]) @ weight
+    spread = 0.5 * (interval[1] - interval[0]) @ np.abs(weight)
+    return mid - spread, mid + spread
+
+
+def slope_bounds(
+    barrier: NeuralBarrier, q: tuple[Array, Array], r: tuple[Array, Array]
+) -> tuple[tuple[Array, Array], tuple[Array, Array]]:
+    """Bounds of ``dh/dq`` and ``dh/dr`` over boxes of ``(q, r)`` (forward-mode interval
+    arithmetic through the network).
+
+    Returns:
+        ``((h_q_lo, h_q_hi), (h_r_lo, h_r_hi))``, each array of shape ``(n,)``.
+    """
+    a1 = _first_layer(barrier, q, r)
+    slope1 = silu_slope_interval(*a1)
+    a2 = _affine(silu_interval(*a1), barrier.w2.T)
+    a2 = (a2[0] + barrier.b2, a2[1] + barrier.b2)
+    slope2 = silu_slope_interval(*a2)
+    out = []
+    for weight in (barrier.w_q, barrier.w_r):
+        scaled = slope1[0] * weight, slope1[1] * weight  # d(silu(a1))/dq, bounds unordered
+        first = np.minimum(*scaled), np.maximum(*scaled)
+        second = _product(slope2, _affine(first, barrier.w2.T))
+        out.append(_affine(second, barrier.w3))
+    return out[0], out[1]
+
+
+def _first_layer(
+    barrier: NeuralBarrier, q: tuple[Array, Array], r: tuple[Array, Array]
+) -> tuple[Array, Array]:
+    """The exact range of the first layer's pre-activation ``w_q q + w_r r + b1`` over
+    boxes, each ``(n, 64)``."""
+    q_mid, q_rad = 0.5 * (q[0] + q[1]), 0.5 * (q[1] - q[0])
+    r_mid, r_rad = 0.5 * (r[0] + r[1]), 0.5 * (r[1] - r[0])
+    centre = np.multiply.outer(q_mid, barrier.w_q) + np.multiply.outer(r_mid, barrier.w_r)
+    centre += barrier.b1
+    radius = np.multiply.outer(q_rad, np.abs(barrier.w_q))
+    radius += np.multiply.outer(r_rad, np.abs(barrier.w_r))
+    return centre - radius, centre + radius
+
+
+def interval_bounds(
+    barrier: NeuralBarrier, q: tuple[Array, Array], r: tuple[Array, Array]
+) -> tuple[Array, Array]:
+    """Lower and upper bounds of ``h`` over boxes of ``(q, r)``.
+
+    Args:
+        barrier: The network.
+        q: ``(q_lo, q_hi)`` per box, each shape ``(n,)`` [m^2].
+        r: ``(r_lo, r_hi)`` per box, each shape ``(n,)`` [m].
+
+    Returns:
+        ``(h_lo, h_hi)``, each shape ``(n,)`` [m^2].
+    """
+    a2 = _affine(silu_interval(*_first_layer(barrier, q, r)), barrier.w2.T)
+    a2 = (a2[0] + barrier.b2, a2[1] + barrier.b2)
+    low, high = _affine(silu_interval(*a2), barrier.w3)
+    return low + barrier.b3, high + barrier.b3
+
+
+def box_bounds(
+    barrier: NeuralBarrier, q: tuple[Array, Array], r: tuple[Array, Array]
+) -> tuple[Array, Array]:
+    """Bounds of ``h`` over boxes of ``(q, r)``, tightened by monotonicity.
+
+    Where the slope bounds prove ``h`` monotone in ``q`` (and in ``r``), its extremes over
+    the box lie on the box's edges (corners): the bounds there replace the interval bounds
+    of the whole box, which are then exact at the corners. Away from the zero level set
+    the plain interval bounds settle the box anyway.
+
+    Returns:
+        ``(h_lo, h_hi)``, each shape ``(n,)`` [m^2].
+    """
+    low, high = interval_bounds(barrier, q, r)
+    (hq_lo, hq_hi), (hr_lo, hr_hi) = slope_bounds(barrier, q, r)
+    up_q, down_q = hq_lo > 0.0, hq_hi < 0.0
+    up_r, down_r = hr_lo > 0.0, hr_hi < 0.0
+    in_q = up_q | down_q
+    if not in_q.any():
+        return low, high
+    # Along q the extremes sit at q_lo / q_hi: bound h on those two edges (r free).
+    q_min = np.where(up_q, q[0], q[1])
+    q_max = np.where(up_q, q[1], q[0])
+    r_both = up_r | down_r
+    r_min = np.where(up_r, r[0], r[1])
+    r_max = np.where(up_r, r[1], r[0])
+    edge_low, _ = interval_bounds(
+        barrier, (q_min, q_min), (np.where(r_both, r_min, r[0]), np.where(r_both, r_min, r[1]))
+    )
+    _, edge_high = interval_bounds(
+        barrier, (q_max, q_max), (np.where(r_both, r_max, r[0]), np.where(r_both, r_max, r[1]))
+    )
+    return np.where(in_q, np.maximum(low, edge_low), low), np.where(
+        in_q, np.minimum(high, edge_high), high
+    )
+
+
+def _bounds(barrier: NeuralBarrier, boxes: Array, robot_radius: float) -> tuple[Array, Array]:
+    """:func:`box_bounds` of boxes ``[g_lo, g_hi, r_lo, r_hi]`` (shape ``(n, 4)``), in chunks."""
+    lows, highs = [], []
+    for start in range(0, len(boxes), CHUNK):
+        g_lo, g_hi, r_lo, r_hi = boxes[start : start + CHUNK].T
+        d_lo = np.maximum(g_lo + robot_radius + r_lo, 0.0)
+        d_hi = np.maximum(g_hi + robot_radius + r_hi, 0.0)
+        low, high = box_bounds(barrier, (d_lo * d_lo, d_hi * d_hi), (r_lo, r_hi))
+        lows.append(low)
+        highs.append(high)
+    return np.concatenate(lows), np.concatenate(highs)
+
+
+def _points(
+    barrier: NeuralBarrier, gap: Array, radius: Array, robot_radius: float
+) -> tuple[Array, Array]:
+    """``(gap, h)`` at points ``(gap, radius)``; a gap below the circle's centre is moved to
+    it (``-(R + r)``), so every point is a real (robot, circle) placement."""
+    gap = np.maximum(gap, -(robot_radius + radius))
+    distance = gap + robot_radius + radius
+    return gap, barrier.value_at(distance * distance, radius)
+
+
+def _counterexample(
+    barrier: NeuralBarrier,
+    domain: Domain,
+    boxes: Array,
+    negative: NDArray[np.bool_],
+    positive: NDArray[np.bool_],
+) -> dict[str, Any] | None:
+    """A point of these boxes that refutes the certificate, if one is found.
+
+    Boxes proved safe are refuted at their lowest gap when it lies below ``s + margin``,
+    boxes proved unsafe at their highest gap when it reaches ``live_clearance``; the
+    others are tried at their centres."""
+    R = domain.robot_radius
+    radius = 0.5 * (boxes[:, 2] + boxes[:, 3])
+    at = np.where(
+        positive, boxes[:, 0], np.where(negative, boxes[:, 1], 0.5 * (boxes[:, 0] + boxes[:, 1]))
+    )
+    gap, h = _points(barrier, at, radius, R)
+    for kind, found in (
+        ("false-safe", (h >= 0.0) & (gap < domain.required)),
+        ("never-safe", (h < 0.0) & (gap >= domain.live_clearance)),
+    ):
+        if found.any():
+            index = np.flatnonzero(found)
+            k = int(
+                index[np.argmin(gap[index])]
+                if kind == "false-safe"
+                else index[np.argmax(gap[index])]
+            )
+            return {
+                "kind": kind,
+                "gap": float(gap[k]),
+                "radius": float(radius[k]),
+                "h": float(h[k]),
+            }
+    return None
+
+
+def _split(boxes: Array, resolution: float) -> Array:
+    """Each box halved along every side longer than ``resolution`` (2 or 4 children)."""
+    g_lo, g_hi, r_lo, r_hi = boxes.T
+    g_mid = np.where(g_hi - g_lo > resolution, 0.5 * (g_lo + g_hi), g_hi)
+    r_mid = np.where(r_hi - r_lo > resolution, 0.5 * (r_lo + r_hi), r_hi)
+    children = [
+        np.column_stack([g_lo, g_mid, r_lo, r_mid]),
+        np.column_stack([g_mid, g_hi, r_lo, r_mid]),
+        np.column_stack([g_lo, g_mid, r_mid, r_hi]),
+        np.column_stack([g_mid, g_hi, r_mid, r_hi]),
+    ]
+    out = np.concatenate(children)
+    return out[(out[:, 1] > out[:, 0]) & (out[:, 3] > out[:, 2])]
+
+
+def certify(
+    barrier: NeuralBarrier,
+    domain: Domain,
+    *,
+    resolution: float = 5.0e-4,
+    max_bounded: int = 2_000_000,
+) -> Certificate:
+    """Prove the two clearances of the module docstring over ``domain``.
+
+    Args:
+        barrier: The network (its ``robot_radius`` must be the domain's).
+        domain: The declared domain.
+        resolution: Boxes whose sign the bounds cannot settle are split down to this
+            side [m]; the clearances are then proved to within about this much.
+        max_bounded: Give up (not passed) after bounding this many boxes.
+
+    Returns:
+        The certificate; ``passed`` says whether it holds.
+    """
+    if abs(barrier.robot_radius - domain.robot_radius) > 1e-12:
+        raise ValueError(
+            f"the network is for robot radius {barrier.robot_radius} m, the domain for "
+            f"{domain.robot_radius} m"
+        )
+    R = domain.robot_radius
+    r_min, r_max = domain.radius_range
+    g_min = -(R + r_max)
+    g_edges = np.linspace(
+        g_min, domain.max_gap, max(2, math.ceil((domain.max_gap - g_min) / ROOT_CELL) + 1)
+    )
+    r_edges = np.linspace(r_min, r_max, max(2, math.ceil((r_max - r_min) / ROOT_CELL) + 1))
+    gg, rr = np.meshgrid(np.arange(len(g_edges) - 1), np.arange(len(r_edges) - 1), indexing="ij")
+    gg, rr = gg.ravel(), rr.ravel()
+    boxes = np.column_stack([g_edges[gg], g_edges[gg + 1], r_edges[rr], r_edges[rr + 1]])
+    safe_clearance, unsafe_clearance = math.inf, -math.inf
+    leaves = bounded = 0
+    counterexample: dict[str, Any] | None = None
+    while len(boxes):
+        bounded += len(boxes)
+        if bounded > max_bounded:
+            break
+        low, high = _bounds(barrier, boxes, R)
+        negative = high < -FLOAT_SLACK
+        positive = low > FLOAT_SLACK
+        counterexample = _counterexample(barrier, domain, boxes, negative, positive)
+        if counterexample is not None:
+            break
+        mixed = ~(negative | positive)
+        if negative.any():
+            unsafe_clearance = max(unsafe_clearance, float(boxes[negative, 1].max()))
+        if positive.any():
+            safe_clearance = min(safe_clearance, float(boxes[positive, 0].min()))
+        leaves += int(negative.sum() + positive.sum())
+        open_boxes = boxes[mixed]
+        small = (open_boxes[:, 1] - open_boxes[:, 0] <= resolution) & (
+            open_boxes[:, 3] - open_boxes[:, 2] <= resolution
+        )
+        if small.any():
+            safe_clearance = min(safe_clearance, float(open_boxes[small, 0].min()))
+            unsafe_clearance = max(unsafe_clearance, float(open_boxes[small, 1].max()))
+            leaves += int(small.sum())
+        boxes = _split(open_boxes[~small], resolution)
+    unsafe_clearance = max(unsafe_clearance, g_min)
+    safe_clearance = min(safe_clearance, domain.max_gap)
+    if counterexample is not None:
+        what = (
+            "calls a point safe"
+            if counterexample["kind"] == "false-safe"
+            else "calls a point unsafe"
+        )
+        reason = (
+            f"refuted: the network {what} at clearance {counterexample['gap']:.4f} m, radius "
+            f"{counterexample['radius']:.4f} m (h = {counterexample['h']:.3g} m^2)"
+        )
+        passed = False
+    elif len(boxes):
+        reason = f"undecided: more than {max_bounded} boxes without a proof"
+        passed = False
+    else:
+        passed = safe_clearance >= domain.required and unsafe_clearance <= domain.live_clearance
+        reason = (
+            f"proved: called safe only at clearance >= {safe_clearance:.4f} m (need >= "
+            f"{domain.required:.4f}), called unsafe only at clearance <= "
+            f"{unsafe_clearance:.4f} m (need <= {domain.live_clearance:.4f})"
+        )
+        if not passed:
+            reason = "not proved: " + reason.split(": ", 1)[1]
+    return Certificate(
+        domain=domain,
+        passed=bool(passed),
+        safe_clearance=float(safe_clearance),
+        unsafe_clearance=float(unsafe_clearance),
+        boxes=leaves,
+        bounded=bounded,
+        resolution=resolution,
+        counterexample=counterexample,
+        reason=reason,
+        sha256=barrier.sha256,
+    )
+
+
+__all__ = [
+    "FLOAT_SLACK",
+    "Certificate",
+    "CertificateError",
+    "Domain",
+    "box_bounds",
+    "certify",
+    "interval_bounds",
+    "silu_interval",
+    "silu_slope_interval",
+    "slope_bounds",
+]
