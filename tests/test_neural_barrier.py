@@ -47,7 +47,7 @@ def _random_tensors(seed: int = 3) -> dict[str, np.ndarray]:
 
 METADATA = {
     "format": "formula-mpc-neural-cbf",
-    "version": "1",
+    "version": "2",
     "robot_radius": "0.1",
     "clearance": "0.07",
 }
@@ -291,9 +291,12 @@ def test_wrong_keys_and_shapes(tmp_path: Path) -> None:
 def test_wrong_metadata(tmp_path: Path) -> None:
     with pytest.raises(WeightsError, match="metadata lacks"):
         NeuralBarrier.load(_write(tmp_path, _random_tensors(), metadata={"format": "x"}))
-    wrong = dict(METADATA, version="2")
-    with pytest.raises(WeightsError, match="version '2'"):
+    wrong = dict(METADATA, version="3")
+    with pytest.raises(WeightsError, match="version '3'"):
         NeuralBarrier.load(_write(tmp_path, _random_tensors(), metadata=wrong))
+    old = dict(METADATA, version="1")
+    with pytest.raises(WeightsError, match="absolute coordinates"):
+        NeuralBarrier.load(_write(tmp_path, _random_tensors(), metadata=old))
 
 
 def test_sha_mismatch(tmp_path: Path) -> None:
@@ -312,8 +315,10 @@ def test_sha_mismatch(tmp_path: Path) -> None:
 def test_shipped_sidecar_matches_and_records_the_training() -> None:
     info = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
     assert info["sha256"] == sha256_file(DEFAULT_WEIGHTS)
-    assert info["validation"]["grid"]["false_safe"] == 0
-    assert {"stage1", "stage2"} <= set(info["timings_s"])
+    assert info["validation"]["heldout"]["domain"]["false_safe"] == 0
+    assert info["certificate"]["passed"] and info["certificate"]["sha256"] == info["sha256"]
+    assert info["certificate"]["domain"] == TrainConfig().domain().to_dict()
+    assert {"stage1", "stage2", "certificate"} <= set(info["timings_s"])
     # The shipped weights come from the current default config: changing a default of
     # TrainConfig means retraining (docs/neural_cbf.md, "Retraining the default").
     assert TrainConfig.from_dict(info["train_config"]) == TrainConfig()

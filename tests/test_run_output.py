@@ -83,10 +83,11 @@ def test_scenario_yaml_records_controller_and_every_parameter(run_dir: Path) -> 
 
 
 def test_metrics_match_an_independent_recomputation_from_the_csv(run_dir: Path) -> None:
-    scenario, _ = _load(run_dir)
+    scenario, controller = _load(run_dir)
     stored = json.loads((run_dir / "metrics.json").read_text())
     trajectory = read_trajectory_csv(run_dir / "trajectory.csv")
-    assert compute_metrics(trajectory, scenario) == stored
+    assert compute_metrics(trajectory, scenario, controller["params"]) == stored
+    assert stored["barrier_kind"] == "analytic" and stored["barrier_sha256"] is None
 
     # Independent, loop-based recomputation of the headline metrics.
     radius = scenario.robot_params().radius

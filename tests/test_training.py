@@ -12,6 +12,8 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from formula_mpc.barriers import DistanceBarrier  # noqa: E402
+from formula_mpc.barriers.certificate import CertificateError  # noqa: E402
+from formula_mpc.barriers.certified import load_certified  # noqa: E402
 from formula_mpc.barriers.neural import NeuralBarrier, sha256_file  # noqa: E402
 from formula_mpc.config import BarrierFilterConfig, TrainConfig  # noqa: E402
 from formula_mpc.safety_filter import cbf_rows as filter_rows  # noqa: E402
@@ -31,14 +33,17 @@ from formula_mpc.training.loss import (  # noqa: E402
     project_one_row,
 )
 from formula_mpc.training.model import NeuralCBF  # noqa: E402
-from formula_mpc.training.trainer import _tensors, deterministic_torch  # noqa: E402
+from formula_mpc.training.trainer import (  # noqa: E402
+    REJECTED_NAME,
+    _tensors,
+    deterministic_torch,
+)
 
 SMALL = TrainConfig.small()
 
-# Stated bounds for the small() retrain. Measured on the 2-core development VM
-# (2026-12-12): grid accuracy 99.988%, held-out accuracy in the operating domain 99.54%,
-# grid false-safe 0 with the smallest clearance called safe 7.7 cm (docs/neural_cbf.md).
-SMALL_GRID_ACCURACY = 0.995
+# Stated bound for the small() retrain. Measured on the 2-core development VM
+# (2026-12-20): held-out accuracy in the certified domain 99.6 %, no false-safe sample,
+# certificate passed with safe clearance 7.1 cm (docs/neural_cbf.md).
 SMALL_HELDOUT_ACCURACY = 0.98
 
 
@@ -215,17 +220,31 @@ TINY = dataclasses.replace(
     stage2_steps=10,
     max_duration=1.0,
     heldout_samples=2000,
-    grid_spacing=0.25,
     grid_radii=(0.2,),
 )
 
 
+def _refused(config: TrainConfig, out: Path) -> dict:
+    with pytest.raises(CertificateError, match="trained weights not written"):
+        train(config, out, progress=False)
+    assert not (out / "default.safetensors").exists()
+    assert not list(out.glob(".*.tmp"))
+    return json.loads((out / REJECTED_NAME).read_text())
+
+
+def test_under_trained_weights_are_refused_and_not_written(tmp_path: Path) -> None:
+    record = _refused(TINY, tmp_path)
+    assert record["weights_file"] is None
+    assert record["certificate"]["passed"] is False
+    assert record["certificate"]["reason"]
+
+
 def test_training_is_bit_for_bit_reproducible(tmp_path: Path) -> None:
-    first = train(TINY, tmp_path / "a", progress=False)
-    second = train(TINY, tmp_path / "b", progress=False)
-    assert first.weights.read_bytes() == second.weights.read_bytes()
-    other = train(dataclasses.replace(TINY, seed=1), tmp_path / "c", progress=False)
-    assert other.sha256 != first.sha256
+    first = _refused(TINY, tmp_path / "a")
+    second = _refused(TINY, tmp_path / "b")
+    assert first["sha256"] == second["sha256"]
+    other = _refused(dataclasses.replace(TINY, seed=1), tmp_path / "c")
+    assert other["sha256"] != first["sha256"]
 
 
 @pytest.fixture(scope="module")
@@ -239,17 +258,29 @@ def test_small_training_writes_weights_sidecar_and_figure(small_report) -> None:
     assert info["sha256"] == sha256_file(small_report.weights) == small_report.sha256
     assert TrainConfig.from_dict(info["train_config"]) == SMALL
     assert info["data_seeds"]["stage2_layouts"] == {"paper-2": [0]}
+    assert info["certificate"]["sha256"] == small_report.sha256
     barrier = NeuralBarrier.load(small_report.weights)
     assert barrier.clearance == pytest.approx(SMALL.clearance)
 
 
+def test_small_training_is_certified_and_reloads_with_its_certificate(small_report) -> None:
+    certificate = small_report.certificate
+    assert certificate["passed"]
+    assert certificate["safe_clearance"] >= SMALL.safety_distance
+    assert certificate["unsafe_clearance"] <= SMALL.live_clearance
+    network, proof = load_certified(small_report.weights)
+    assert proof.safe_clearance == pytest.approx(certificate["safe_clearance"], abs=1e-12)
+    assert network.sha256 == small_report.sha256
+
+
 def test_small_training_meets_the_stated_validation_bounds(small_report) -> None:
-    grid = small_report.validation["grid"]
-    assert grid["false_safe"] == 0
-    assert grid["min_gap_where_safe"] >= SMALL.safety_distance
-    assert grid["accuracy"] >= SMALL_GRID_ACCURACY
-    heldout = small_report.validation["heldout"]["operating"]
+    heldout = small_report.validation["heldout"]["domain"]
+    assert heldout["false_safe"] == 0
+    assert heldout["min_gap_where_safe"] >= SMALL.safety_distance
     assert heldout["accuracy"] >= SMALL_HELDOUT_ACCURACY
+    level = small_report.validation["level_set"]
+    # The certificate's box bound is within one root cell's slope of the sampled level set.
+    assert small_report.certificate["safe_clearance"] <= level["min_clearance"] + 1e-9
     runs = small_report.validation["trajectories"]
     assert runs["pairs"] > 0
     assert 0.0 <= runs["all"]["infeasible_rate"] <= 0.05

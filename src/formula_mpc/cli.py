@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -13,6 +14,9 @@ from formula_mpc._version import __version__
 from formula_mpc.errors import InputError
 
 EXIT_BAD_INPUT = 2
+"""Exit status for bad input (a one-line message)."""
+EXIT_TRAINING_REFUSED = 1
+"""Exit status of ``formula train`` when the certificate refuses the trained weights."""
 
 _METRIC_ROWS = (
     ("safety_rate", "safety rate"),
@@ -129,7 +133,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
             config = replace(config, seed=args.seed)
         except ValueError as exc:
             raise InputError(f"--seed: {exc}") from exc
-    report = train(config, Path(args.out), progress=not args.quiet)
+    from formula_mpc.barriers.certificate import CertificateError
+
+    try:
+        report = train(config, Path(args.out), progress=not args.quiet)
+    except CertificateError as exc:
+        print(f"formula: error: {exc}", file=sys.stderr)
+        return EXIT_TRAINING_REFUSED
     validation = report.validation
     print(
         f"wrote {report.weights} (sha256 {report.sha256[:16]}...), {report.sidecar}, "
@@ -239,16 +249,30 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line_warning(
+    message: Warning | str,
+    category: type[Warning],
+    filename: str,
+    lineno: int,
+    line: str | None = None,
+) -> str:
+    """Warnings on the command line: one line each, no source location."""
+    return f"formula: warning: {message}\n"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the process exit code: 2 for bad input (:class:`InputError`,
     a missing file), reported in one line; any other exception is a bug and keeps its
     traceback."""
     args = build_parser().parse_args(argv)
+    formatwarning, warnings.formatwarning = warnings.formatwarning, _one_line_warning
     try:
         return int(args.func(args))
     except (InputError, FileNotFoundError) as exc:
         print(f"formula: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    finally:
+        warnings.formatwarning = formatwarning
 
 
 if __name__ == "__main__":

@@ -14,6 +14,14 @@ robot-obstacle distance.
 * ``collisions``: number of states with ``d_min < 0`` (overlapping footprints).
 * ``goal_reached``: every robot with a goal ends within the goal tolerance of it.
 * ``filter_infeasible``: number of (step, robot) pairs whose filter was infeasible.
+* ``infeasible_start``: indices of the robots whose filter was infeasible at the first
+  step: a start that no admissible input keeps safe (e.g. at speed just in front of an
+  obstacle), which the filter reports rather than hides.
+* ``barrier_fallbacks``: (step, robot, circle) triples that a learned barrier left to the
+  analytic one because they lay outside its certified domain (docs/neural_cbf.md).
+* ``barrier_kind`` / ``barrier_sha256`` / ``barrier_uncertified``: which barrier ran
+  (``neural`` or ``analytic``; ``None`` without a filter), the sha256 of its weights, and
+  whether the network ran without a valid certificate by explicit opt-out.
 * ``control_time_ms_median`` / ``_p95``: per robot and step, the time of one ``act`` call.
 
 Deadlock and mission metrics (docs/deadlock.md):
@@ -26,7 +34,8 @@ Deadlock and mission metrics (docs/deadlock.md):
   within ``goal_tolerance`` of its goal; a follower within ``goal_tolerance`` of its
   nominal position while its leader is at its goal); ``None`` if never.
 * ``workspace_exits``: number of recorded states at which some footprint crosses a wall.
-* ``success``: no collision, no workspace exit, and every team arrived within the run:
+* ``success``: no collision, no workspace exit (where the workspace has walls), and every
+  team arrived within the run:
   each robot outside a formation reached its goal, and each formation had one recorded
   state at which its leader and all its followers had arrived at once.
 """
@@ -194,7 +203,11 @@ def mission_metrics(trajectory: Trajectory, scenario: Scenario) -> dict[str, Any
         "time_in_deadlock_s": round(float(flags.sum() * dt), 9),
         "time_to_goal_s": time_to_goal,
         "workspace_exits": exits,
-        "success": bool(teams_arrived and exits == 0 and not np.any(d_min < 0.0)),
+        "success": bool(
+            teams_arrived
+            and (exits == 0 or not scenario.workspace.walls)
+            and not np.any(d_min < 0.0)
+        ),
     }
 
 
@@ -202,11 +215,19 @@ def _finite_or_none(value: float) -> float | None:
     return float(value) if np.isfinite(value) else None
 
 
-def compute_metrics(trajectory: Trajectory, scenario: Scenario) -> dict[str, Any]:
+def compute_metrics(
+    trajectory: Trajectory, scenario: Scenario, params: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """Every metric of ``metrics.json`` from a trajectory and its scenario.
 
     Only quantities stored in ``trajectory.csv`` and ``scenario.yaml`` are used, so the
     metrics of a run can be recomputed from its files.
+
+    Args:
+        trajectory: The recorded run.
+        scenario: Its scenario.
+        params: The method's parameters as ``scenario.yaml`` records them
+            (``controller.params``); their ``barrier`` group names the barrier that ran.
     """
     sim = scenario.sim_config()
     radius = scenario.robot_params().radius
@@ -248,7 +269,23 @@ def compute_metrics(trajectory: Trajectory, scenario: Scenario) -> dict[str, Any
         )
         if trajectory.filter_status.size
         else 0.0,
+        "infeasible_start": infeasible[0].nonzero()[0].tolist() if len(infeasible) else [],
+        "barrier_fallbacks": int(trajectory.fallbacks().sum()),
+        **barrier_record(params),
         "control_time_ms_median": float(np.median(control_ms)) if control_ms.size else 0.0,
         "control_time_ms_p95": float(np.percentile(control_ms, 95)) if control_ms.size else 0.0,
         **mission_metrics(trajectory, scenario),
+    }
+
+
+def barrier_record(params: dict[str, Any] | None) -> dict[str, Any]:
+    """``barrier_kind``, ``barrier_sha256`` and ``barrier_uncertified`` from a method's
+    recorded ``barrier`` parameter group (all ``None`` for a method without a barrier)."""
+    group = (params or {}).get("barrier")
+    if not isinstance(group, dict):
+        return {"barrier_kind": None, "barrier_sha256": None, "barrier_uncertified": None}
+    return {
+        "barrier_kind": group.get("kind"),
+        "barrier_sha256": group.get("sha256"),
+        "barrier_uncertified": bool(group.get("allow_uncertified", False)),
     }

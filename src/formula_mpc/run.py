@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -72,7 +73,9 @@ def run(
         params = _replayed(recorded.params) if recorded is not None and replay else {}
     method = make_controller(controller, resolved.robot_params(), resolved.sim_config(), params)
     trajectory = simulate(resolved, method, progress=progress)
-    metrics = compute_metrics(trajectory, resolved)
+    parameters = method.parameters()
+    metrics = compute_metrics(trajectory, resolved, parameters)
+    warn_fallbacks(metrics)
     paths: dict[str, Path] = {}
     if out is not None:
         if plots:
@@ -80,9 +83,7 @@ def run(
 
             title = f"{resolved.name} / {controller} / seed {resolved.seed}"
             paths.update(save_run_plots(trajectory, resolved, Path(out), title=title))
-        paths.update(
-            write_run(Path(out), resolved, controller, method.parameters(), trajectory, metrics)
-        )
+        paths.update(write_run(Path(out), resolved, controller, parameters, trajectory, metrics))
     return RunResult(
         scenario=resolved,
         controller=controller,
@@ -90,6 +91,19 @@ def run(
         metrics=metrics,
         paths=paths,
     )
+
+
+def warn_fallbacks(metrics: dict[str, Any]) -> None:
+    """Warn once per run when a learned barrier left circles to the analytic one."""
+    count = metrics.get("barrier_fallbacks", 0)
+    if count:
+        warnings.warn(
+            f"the learned barrier left {count} (step, robot, circle) evaluations outside its "
+            "certified domain to the analytic barrier (barrier_fallbacks in metrics.json; "
+            "docs/neural_cbf.md)",
+            UserWarning,
+            stacklevel=3,
+        )
 
 
 def _replayed(params: dict[str, Any]) -> dict[str, Any]:

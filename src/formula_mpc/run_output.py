@@ -7,12 +7,15 @@ complete and an interrupted run never leaves a half-written file that looks fini
 ``trajectory.csv`` has one row per robot per recorded state, time-major, with columns::
 
     t, robot, role, px, py, theta, v, a, omega, a_nominal, omega_nominal,
-    filter_status, control_time_ms
+    filter_status, control_time_ms, barrier_fallbacks
 
 ``a, omega`` are the inputs applied from ``t`` to ``t + dt``; the final state of each robot
 has no input and its input columns are empty. ``filter_status`` is the integer code of
 :class:`formula_mpc.controllers.base.FilterStatus` (0 none, 1 inactive, 2 active,
-3 infeasible). Floats are written with 17 significant digits, so reading the file back
+3 infeasible). ``barrier_fallbacks`` counts the circles the robot's learned barrier left
+to the analytic one at that step (outside its certified domain; 0 for every other
+barrier); files written before it existed lack the column and read back as zeros. Floats
+are written with 17 significant digits, so reading the file back
 reproduces the arrays bit for bit.
 """
 
@@ -48,7 +51,10 @@ CSV_COLUMNS = (
     "omega_nominal",
     "filter_status",
     "control_time_ms",
+    "barrier_fallbacks",
 )
+REQUIRED_COLUMNS = CSV_COLUMNS[:-1]
+"""The columns every readable ``trajectory.csv`` has (``barrier_fallbacks`` came later)."""
 
 
 def write_atomic(path: Path, text: str | bytes) -> None:
@@ -78,6 +84,7 @@ def trajectory_to_csv(trajectory: Trajectory, roles: tuple[str, ...]) -> str:
     writer = csv.writer(buffer, lineterminator="\n")
     writer.writerow(CSV_COLUMNS)
     n_steps = trajectory.n_steps
+    fallbacks = trajectory.fallbacks()
     for k, t in enumerate(trajectory.times):
         for i, role in enumerate(roles):
             x = trajectory.states[k, i]
@@ -88,9 +95,10 @@ def trajectory_to_csv(trajectory: Trajectory, roles: tuple[str, ...]) -> str:
                     *(_num(value) for value in trajectory.nominal_inputs[k, i]),
                     int(trajectory.filter_status[k, i]),
                     _num(trajectory.control_time[k, i] * 1e3),
+                    int(fallbacks[k, i]),
                 ]
             else:
-                row += ["", "", "", "", "", ""]
+                row += ["", "", "", "", "", "", ""]
             writer.writerow(row)
     return buffer.getvalue()
 
@@ -104,8 +112,9 @@ def read_trajectory_csv(path: Path) -> Trajectory:
     with open(path, newline="") as handle:
         reader = csv.reader(handle)
         header = tuple(next(reader, ()))
-        if header[: len(CSV_COLUMNS)] != CSV_COLUMNS:
-            raise ValueError(f"{path}: header {header} does not start with {CSV_COLUMNS}")
+        if header[: len(REQUIRED_COLUMNS)] != REQUIRED_COLUMNS:
+            raise ValueError(f"{path}: header {header} does not start with {REQUIRED_COLUMNS}")
+        with_fallbacks = header[: len(CSV_COLUMNS)] == CSV_COLUMNS
         rows = list(reader)
     robots = sorted({int(row[1]) for row in rows})
     n = len(robots)
@@ -115,6 +124,10 @@ def read_trajectory_csv(path: Path) -> Trajectory:
     table = np.array([[float(v) if v != "" else np.nan for v in row[3:13]] for row in rows])
     table = table.reshape(n_states, n, 10)
     times = np.array([float(rows[k * n][0]) for k in range(n_states)])
+    fallbacks = None
+    if with_fallbacks:
+        counts = [int(row[13]) if row[13] != "" else 0 for row in rows]
+        fallbacks = np.array(counts, dtype=np.int64).reshape(n_states, n)[:-1].copy()
     return Trajectory(
         times=times,
         states=table[:, :, 0:4].copy(),
@@ -122,6 +135,7 @@ def read_trajectory_csv(path: Path) -> Trajectory:
         nominal_inputs=table[:-1, :, 6:8].copy(),
         filter_status=table[:-1, :, 8].astype(np.int8),
         control_time=table[:-1, :, 9] * 1e-3,
+        barrier_fallbacks=fallbacks,
     )
 
 

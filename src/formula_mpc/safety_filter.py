@@ -32,6 +32,10 @@ a circle violates it while ``h > 0``. For such a row the filter raises ``alpha1`
 while the rows hold, and a state that no admissible input can keep safe shows up as an
 infeasible QP at once, not as an unsafe step reported feasible.
 
+**Unsafe starts.** A robot that begins a step already closer than ``s`` to something it
+perceives (or across a wall) is outside every safe set; the filter still returns its best
+input, but reports ``INFEASIBLE``: no step that starts unsafe is recorded as feasible.
+
 **Walls.** The workspace's edges enter as linear barriers ``h = offset - n . p - R -
 margin`` (outward normal ``n``; :func:`wall_planes`), with the same rows (``H = 0``),
 for the walls within the sensing radius.
@@ -63,6 +67,7 @@ Array = NDArray[np.float64]
 NEIGHBOUR_SHARE = 0.5
 """Fraction of a robot-robot barrier condition each robot of the pair enforces."""
 
+_SAFETY_TOL = 1e-9  # round-off allowed against s, as in the metrics [m]
 _ROW_TOL = 1e-7  # accepted violation of a row by a QP answer, relative to the row scale
 _DAQP_OPTIMAL = (1, 2)  # daqp exit flags: optimal, optimal with soft constraints
 _sum = np.add.reduce  # ufunc reductions without the ndarray-method wrappers
@@ -79,8 +84,9 @@ class FilterStatus(IntEnum):
     ACTIVE = 2
     """The filter changed the nominal input and every barrier row holds."""
     INFEASIBLE = 3
-    """The barrier rows could not all hold within the input bounds; the input is the
-    penalised-slack compromise (counted in ``filter_infeasible``)."""
+    """The barrier rows could not all hold within the input bounds (the input is the
+    penalised-slack compromise), or the step started from an unsafe state; counted in
+    ``filter_infeasible``."""
 
 
 COOPERATING = frozenset({FilterStatus.INACTIVE, FilterStatus.ACTIVE})
@@ -378,6 +384,7 @@ class _Pairs:
         acceleration: Its known acceleration, ``(P, 2)`` [m/s^2], or ``None`` (all zero).
         share: Fraction of the condition the robot enforces, ``(P,)``.
         fallback: Pairs on the analytic fallback of a learned barrier, ``(P,)``.
+        unsafe: Pairs already closer than the safety distance (a wall: crossed), ``(P,)``.
         sizes: Pairs per robot, ``(B,)``.
     """
 
@@ -389,6 +396,7 @@ class _Pairs:
     acceleration: Array | None
     share: Array
     fallback: NDArray[np.bool_]
+    unsafe: NDArray[np.bool_]
     sizes: NDArray[np.intp]
 
 
@@ -401,12 +409,17 @@ class SafetyFilter:
         dynamics: The robot model, for the input box.
         config: Barrier rates, margin, slack weight and input weights.
         dt: Control step, for the speed-aware input box [s].
+        safety_distance: The safety distance ``s`` [m]. When set, a robot that starts its
+            step closer than ``s`` to a circle it perceives, or across a wall, is reported
+            ``INFEASIBLE`` whatever its QP: the barrier's guarantee holds only from a safe
+            state, and the run's records must not call the step safe.
     """
 
     barrier: Barrier
     dynamics: Unicycle
     config: BarrierFilterConfig
     dt: float
+    safety_distance: float | None = None
 
     def certify(
         self,
@@ -517,6 +530,7 @@ class SafetyFilter:
         else:
             A, b = np.zeros((0, 2)), np.zeros(0)
         fallbacks = np.bincount(pairs.owner[pairs.fallback], minlength=count)
+        unsafe_start = np.bincount(pairs.owner[pairs.unsafe], minlength=count) > 0
         boxes = [input_box(state, self.dynamics.params, self.dt) for state in states]
         screened = self._screen(u_refs, boxes, A, b, ends - pairs.sizes, pairs.sizes)
         results = []
@@ -534,6 +548,8 @@ class SafetyFilter:
                     self.config.slack_weight,
                 )
             u, status, violation = answer
+            if unsafe_start[i]:
+                status = FilterStatus.INFEASIBLE
             results.append(
                 FilterResult(
                     u=u,
@@ -578,6 +594,7 @@ class SafetyFilter:
         hess = np.zeros((total, 2, 2))
         velocity, share = np.zeros((total, 2)), np.ones(total)
         fallback = np.zeros(total, dtype=bool)
+        unsafe = np.zeros(total, dtype=bool)
         acceleration = None
         circle = kind < 2
         if circle.any():
@@ -611,8 +628,13 @@ class SafetyFilter:
                             for x, q in zip(others_acceleration, heard, strict=True)
                         ]
                     )
-            values = self.barrier.evaluate(states[owner[circle], :2], circles)
+            at_robot = states[owner[circle], :2]
+            values = self.barrier.evaluate(at_robot, circles)
             h[circle], grad[circle], hess[circle] = values.h, values.grad, values.hess
+            if self.safety_distance is not None:
+                centre = np.hypot(at_robot[:, 0] - circles[:, 0], at_robot[:, 1] - circles[:, 1])
+                surface = centre - self.dynamics.params.radius - circles[:, 2]
+                unsafe[circle] = surface < self.safety_distance - _SAFETY_TOL
             if values.fallback is not None:
                 fallback[circle] = values.fallback
         wall = kind == 2
@@ -621,6 +643,8 @@ class SafetyFilter:
             gaps = planes[:, 2] - np.einsum("ij,ij->i", planes[:, :2], states[owner[wall], :2])
             h[wall] = gaps - (self.dynamics.params.radius + self.config.margin)
             grad[wall] = -planes[:, :2]
+            if self.safety_distance is not None:
+                unsafe[wall] = gaps - self.dynamics.params.radius < -_SAFETY_TOL
         return _Pairs(
             owner,
             h,
@@ -630,6 +654,7 @@ class SafetyFilter:
             acceleration,
             share,
             fallback,
+            unsafe,
             n_seen + n_heard + n_walls,
         )
 

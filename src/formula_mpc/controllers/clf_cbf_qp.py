@@ -189,7 +189,7 @@ def analytic_filter(
     barrier = DistanceBarrier(
         robot_radius=robot.radius, clearance=sim.safety_distance + safety.margin
     )
-    return SafetyFilter(barrier, Unicycle(robot), safety, sim.dt)
+    return SafetyFilter(barrier, Unicycle(robot), safety, sim.dt, sim.safety_distance)
 
 
 def _build(robot: RobotParams, sim: SimConfig, params: dict[str, Any], filtered: bool) -> ClfCbfQp:

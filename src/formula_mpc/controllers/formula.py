@@ -228,9 +228,7 @@ def make_barrier(
             f"barrier.sha256 {choice.sha256} (the run recorded other weights)"
         )
     # The record says what ran: the weights' sha256, and the opt-out only where it was used.
-    return barrier, replace(
-        choice, sha256=barrier.sha256, allow_uncertified=not barrier.certified
-    )
+    return barrier, replace(choice, sha256=barrier.sha256, allow_uncertified=not barrier.certified)
 
 
 def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> Formula:
@@ -254,5 +252,5 @@ def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> Formula
         barrier_choice=choice,
         barrier=barrier,
         solver=make_solver(mpc),
-        safety_filter=SafetyFilter(barrier, Unicycle(robot), safety, sim.dt),
+        safety_filter=SafetyFilter(barrier, Unicycle(robot), safety, sim.dt, sim.safety_distance),
     )

@@ -102,7 +102,11 @@ class MpcCbf:
 
     def parameters(self) -> dict[str, Any]:
         """Every parameter of the method, for ``scenario.yaml``."""
-        return {"mpc": config_to_dict(self.mpc), "leader": config_to_dict(self.leader)}
+        return {
+            "mpc": config_to_dict(self.mpc),
+            "leader": config_to_dict(self.leader),
+            "barrier": config_to_dict(ANALYTIC_BARRIER),
+        }
 
 
 def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> MpcCbf:

@@ -22,7 +22,7 @@ from formula_mpc.barriers import BarrierValues, DistanceBarrier
 from formula_mpc.config import TrainConfig
 from formula_mpc.controllers import make_controller
 from formula_mpc.dynamics import Unicycle
-from formula_mpc.safety_filter import NEIGHBOUR_SHARE
+from formula_mpc.safety_filter import NEIGHBOUR_SHARE, pair_rows
 from formula_mpc.scenarios import Scenario, load_scenario
 from formula_mpc.simulate import Trajectory, perceive, simulate
 
@@ -108,7 +108,8 @@ def cbf_rows_batch(
     alpha1: float,
     alpha2: float,
 ) -> tuple[Array, Array]:
-    """Exponential-CBF rows ``A u >= b`` of ``n`` pairs (``safety_filter.cbf_rows``, batched).
+    """Exponential-CBF rows ``A u >= b`` of ``n`` pairs: the filter's own
+    :func:`~formula_mpc.safety_filter.pair_rows` (adaptive ``alpha1`` included).
 
     Args:
         values: Barrier values and derivatives of the pairs.
@@ -122,19 +123,18 @@ def cbf_rows_batch(
     Returns:
         ``A`` of shape ``(n, 2)`` and ``b`` of shape ``(n,)``.
     """
-    direction = np.column_stack([np.cos(heading), np.sin(heading)])
-    normal = np.column_stack([-direction[:, 1], direction[:, 0]])
-    q = speed[:, None] * direction - other_velocity
-    h_dot = np.einsum("ni,ni->n", values.grad, q)
-    curvature = np.einsum("ni,nij,nj->n", q, values.hess, q)
-    A = np.column_stack(
-        [
-            np.einsum("ni,ni->n", values.grad, direction),
-            speed * np.einsum("ni,ni->n", values.grad, normal),
-        ]
+    return pair_rows(
+        np.cos(heading),
+        np.sin(heading),
+        speed,
+        values.h,
+        values.grad,
+        values.hess,
+        other_velocity,
+        share,
+        alpha1,
+        alpha2,
     )
-    b = -share * (curvature + (alpha1 + alpha2) * h_dot + alpha1 * alpha2 * values.h)
-    return A, b
 
 
 def best_margin(A: Array, b: Array, lower: Array, upper: Array) -> Array:
@@ -196,8 +196,11 @@ def uniform_pairs(config: TrainConfig, n: int, rng: np.random.Generator) -> Pair
     Circle centres are uniform over ``workspace``, radii uniform over
     ``obstacle_radius_range``. Robot positions: a fraction ``boundary_fraction`` at a
     uniform angle around the circle and a surface distance uniform within
-    ``boundary_band`` of the target clearance; the rest uniform over the disc of surface
-    distance up to ``max_gap + sample_overshoot`` around the circle (from its centre).
+    ``boundary_band`` of the target clearance; the rest at a centre distance uniform up to
+    a surface distance of ``max_gap + sample_overshoot``. Uniform in distance, not in area:
+    the certificate covers the ``(gap, radius)`` rectangle from the circle's centre out,
+    and area-uniform samples leave the circle's interior nearly empty (a network free
+    to call it safe).
     Headings are uniform, speeds uniform in ``[v_min, v_max]``, nominal inputs uniform in
     the input bounds; circles are static.
 
@@ -221,7 +224,7 @@ def uniform_pairs(config: TrainConfig, n: int, rng: np.random.Generator) -> Pair
     reach = np.where(
         near,
         np.maximum(robot.radius + radii + config.clearance + offset, 0.0),
-        outer * np.sqrt(rng.random(n)),
+        outer * rng.random(n),
     )
     positions = centres + reach[:, None] * np.column_stack([np.cos(angle), np.sin(angle)])
     states = np.column_stack(

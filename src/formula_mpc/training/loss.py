@@ -133,7 +133,10 @@ def cbf_rows(
     h_dot = (grad * q).sum(-1)
     curvature = torch.einsum("bi,bij,bj->b", q, hess, q)
     A = torch.stack([(grad * heading).sum(-1), batch.speed * (grad * normal).sum(-1)], dim=-1)
-    b = -batch.share * (curvature + (alpha1 + alpha2) * h_dot + alpha1 * alpha2 * h)
+    # alpha1 raised to -h_dot / h where psi1 < 0 and h > 0, as the filter does.
+    raise_rate = (h > 0) & (h_dot + alpha1 * h < 0)
+    rate = torch.where(raise_rate, -h_dot / torch.where(raise_rate, h, 1.0), alpha1)
+    b = -batch.share * (curvature + (rate + alpha2) * h_dot + rate * alpha2 * h)
     return A, b
 
 
