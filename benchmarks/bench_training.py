@@ -1,4 +1,4 @@
-"""Time both training stages of the neural CBF at the default size (target <= 10 min).
+"""Time training and certifying the neural CBF at the default size (target <= 15 min).
 
 Run on demand (not a test)::
 
@@ -6,10 +6,12 @@ Run on demand (not a test)::
     python benchmarks/bench_training.py --small          # the test preset
     python benchmarks/bench_training.py --out weights/   # keep the files
 
-Prints the seconds of each phase (closed-loop data generation, stage 1, stage 2,
-validation), the steps per second of each stage, the machine, and whether stage 1 plus
-stage 2 plus the data they need fit the 10-minute target on this machine (issue 4). Other
-processes on the machine slow the stages down: record the load average with the numbers.
+Prints the seconds of each phase (closed-loop data generation, stage 1, stage 2, the
+certificate, validation), the steps per second of each stage, the machine, and whether the
+whole of ``train`` (train, certify, validate, write) fits the 15-minute target on this
+machine (issue 16), as a ratio to the target. Other processes on the machine slow the
+stages down: record the load average with the numbers. Exit status 1 when the target is
+missed or the certificate refuses the weights.
 """
 
 from __future__ import annotations
@@ -20,10 +22,11 @@ import platform
 import tempfile
 from pathlib import Path
 
+from formula_mpc.barriers.certificate import CertificateError
 from formula_mpc.config import TrainConfig
 from formula_mpc.training import train
 
-TARGET_S = 600.0
+TARGET_S = 900.0
 
 
 def main() -> int:
@@ -35,9 +38,12 @@ def main() -> int:
     config = TrainConfig.small() if args.small else TrainConfig()
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out if args.out is not None else Path(tmp)
-        report = train(config, out, progress=not args.no_progress)
+        try:
+            report = train(config, out, progress=not args.no_progress)
+        except CertificateError as exc:
+            print(f"refused: {exc}")
+            return 1
     t = report.timings
-    training = t["data"] + t["stage1"] + t["stage2"]
     load = os.getloadavg()
     print(
         f"# {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
@@ -52,13 +58,18 @@ def main() -> int:
         f"stage 2 ({config.stage2_steps} steps):      {t['stage2']:7.1f} s  "
         f"({config.stage2_steps / max(t['stage2'], 1e-9):.0f} steps/s)"
     )
-    print(f"validation:                       {t['validation']:7.1f} s")
+    cert = report.certificate
     print(
-        f"data + both stages:               {training:7.1f} s "
-        f"(target <= {TARGET_S:.0f} s: {'met' if training <= TARGET_S else 'missed'})"
+        f"certificate:                      {t['certificate']:7.1f} s  ({cert['boxes']} boxes, "
+        f"safe clearance {cert['safe_clearance']:.4f} m, unsafe {cert['unsafe_clearance']:.4f} m)"
     )
-    print(f"total:                            {t['total']:7.1f} s, sha256 {report.sha256[:16]}")
-    return 0 if training <= TARGET_S else 1
+    print(f"validation:                       {t['validation']:7.1f} s")
+    met = t["total"] <= TARGET_S
+    print(
+        f"total:                            {t['total']:7.1f} s = {t['total'] / TARGET_S:.2f} x "
+        f"the {TARGET_S:.0f} s target ({'met' if met else 'missed'}), sha256 {report.sha256[:16]}"
+    )
+    return 0 if met else 1
 
 
 if __name__ == "__main__":

@@ -357,3 +357,34 @@ def test_results_csv_round_trips(serial_out: Path) -> None:
     rows = read_results_csv(serial_out / "results.csv")
     assert results_csv(rows) == (serial_out / "results.csv").read_text()
     assert isinstance(rows[0]["goal_reached"], bool) and isinstance(rows[0]["steps"], int)
+
+
+def test_evaluation_seeds_are_apart_from_the_barriers_training_seeds() -> None:
+    from formula_mpc.config import TrainConfig
+    from formula_mpc.experiments.presets import PRESETS, Preset
+
+    config = TrainConfig()
+    trained = set(config.stage2_seeds) | set(config.heldout_seeds)
+    for name in PRESETS:
+        preset = Preset.named(name)
+        evaluated = set(range(preset.first_seed, preset.first_seed + preset.seeds))
+        evaluated |= set(range(preset.first_seed, preset.first_seed + preset.deadlock_seeds))
+        assert not evaluated & trained, name
+        assert set(preset.scenarios) & set(config.stage2_scenarios)  # same worlds, other seeds
+
+
+def test_ablation_table_pairs_the_two_barriers_by_layout() -> None:
+    from formula_mpc.experiments.ablation import paired, render_ablation
+    from formula_mpc.experiments.presets import Preset
+
+    rows = [
+        {"scenario": "paper-2", "method": m, "seed": k, "status": "ok", "avg_formation_error": v}
+        for m, base in (("formula", 0.10), ("formula-analytic", 0.12))
+        for k, v in enumerate(base + 0.01 * k for k in range(5))
+    ]
+    rows.append({"scenario": "paper-2", "method": "formula", "seed": 9, "status": "ok"})
+    pairs = paired(rows, "paper-2", "formula", "formula-analytic", "avg_formation_error")
+    assert len(pairs) == 5
+    assert all(b - a == pytest.approx(0.02) for a, b in pairs)
+    text = render_ablation(rows, Preset.quick())
+    assert text is not None and "0.0200 ± 0.0000" in text

@@ -28,7 +28,8 @@ def _safe(metrics: dict) -> None:
 
 
 @pytest.mark.parametrize(
-    ("shift", "turns"), [((30.0, 30.0), 0), ((-1000.0, 1000.0), 0), ((0.0, 0.0), 1), ((7.0, -3.0), 3)]
+    ("shift", "turns"),
+    [((30.0, 30.0), 0), ((-1000.0, 1000.0), 0), ((0.0, 0.0), 1), ((7.0, -3.0), 3)],
 )
 def test_a_moved_or_turned_world_behaves_the_same(shift: tuple[float, float], turns: int) -> None:
     data = worlds.document("paper-4", seed=0)

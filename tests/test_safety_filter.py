@@ -50,7 +50,8 @@ def _second_derivative_by_finite_differences(state, u, circle, eps=1e-4):
 
 
 def test_cbf_row_is_the_exact_second_time_derivative_of_h() -> None:
-    # The row encodes h_ddot + k1 h_dot + k0 h = A u - b/share; compare with the flow.
+    # The row encodes h_ddot + (r + a2) h_dot + r a2 h = A u - b/share, with r = alpha1
+    # raised to -h_dot / h where psi1 < 0 (module docstring); compare with the flow.
     for _ in range(10):
         state = np.array(
             [*RNG.uniform(-1, 1, 2), RNG.uniform(-np.pi, np.pi), RNG.uniform(0.1, 1.0)]
@@ -68,9 +69,31 @@ def test_cbf_row_is_the_exact_second_time_derivative_of_h() -> None:
             alpha1=0.0,
             alpha2=0.0,
         )
-        h_ddot = (A @ u - b)[0]
+        h, h_dot = (
+            values.h[0],
+            values.grad[0] @ (state[3] * np.array([np.cos(state[2]), np.sin(state[2])])),
+        )
+        rate = -h_dot / h if h > 0 and h_dot < 0 else 0.0
+        h_ddot = (A @ u - b)[0] - rate * h_dot
         expected = _second_derivative_by_finite_differences(state, u, circle)
         np.testing.assert_allclose(h_ddot, expected, rtol=1e-3, atol=1e-4)
+
+
+def _obstacle_rows(state: np.ndarray, obstacles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The filter's rows for static obstacles, as :func:`cbf_rows` builds them."""
+    values = BARRIER.evaluate(np.repeat(state[None, :2], len(obstacles), axis=0), obstacles)
+    m = len(obstacles)
+    cfg = FILTER.config
+    return cbf_rows(
+        state,
+        values.h,
+        values.grad,
+        values.hess,
+        np.zeros((m, 2)),
+        np.ones(m),
+        cfg.alpha1,
+        cfg.alpha2,
+    )
 
 
 def test_filter_returns_reference_input_when_no_row_is_active() -> None:
@@ -114,7 +137,7 @@ def test_certified_input_satisfies_every_row_and_the_box(
     lower, upper = FILTER.dynamics.input_bounds(state, FILTER.dt)
     assert np.all(np.isfinite(result.u))
     assert np.all(result.u >= lower - 1e-12) and np.all(result.u <= upper + 1e-12)
-    A, b = FILTER.rows(state, obstacles, np.zeros((0, 4)), np.zeros(0))
+    A, b = _obstacle_rows(state, obstacles)
     if result.status != FilterStatus.INFEASIBLE:
         assert np.all(A @ result.u >= b - 1e-6 * (1 + np.abs(b)))
 
@@ -124,7 +147,7 @@ def test_filter_is_optimal_against_a_brute_force_grid() -> None:
     obstacles = np.array([[0.7, 0.2, 0.25], [0.5, -0.45, 0.2]])
     u_ref = np.array([0.8, 0.0])
     result = FILTER.certify(state, u_ref, obstacles, np.zeros((0, 4)), np.zeros(0))
-    A, b = FILTER.rows(state, obstacles, np.zeros((0, 4)), np.zeros(0))
+    A, b = _obstacle_rows(state, obstacles)
     lower, upper = FILTER.dynamics.input_bounds(state, FILTER.dt)
     grid = np.stack(
         np.meshgrid(np.linspace(lower[0], upper[0], 401), np.linspace(lower[1], upper[1], 401)), -1
@@ -170,8 +193,8 @@ def test_head_on_pair_each_take_half_and_together_satisfy_the_condition() -> Non
     h = d @ d - (0.2 + 0.07) ** 2
     h_dot = 2 * d @ (vl - vr)
     h_ddot = 2 * (vl - vr) @ (vl - vr) + 2 * d @ (al - ar)
-    k1, k0 = cfg.alpha1 + cfg.alpha2, cfg.alpha1 * cfg.alpha2
-    assert h_ddot + k1 * h_dot + k0 * h >= -1e-9
+    rate = max(cfg.alpha1, -h_dot / h)  # alpha1 raised where psi1 < 0 (module docstring)
+    assert h_ddot + (rate + cfg.alpha2) * h_dot + rate * cfg.alpha2 * h >= -1e-9
     assert ul[0] < 0 and ur[0] < 0  # symmetric: both brake
     np.testing.assert_allclose(ul, ur, atol=1e-9)
 

@@ -53,9 +53,13 @@ MPC_CBF = MethodSpec("mpc-cbf", "mpc-cbf", paper_name="MPC-CBF")
 CLF_CBF_QP = MethodSpec("clf-cbf-qp", "clf-cbf-qp", paper_name="CLF+CBF-QP")
 FORMULA = MethodSpec("formula", "formula", paper_name="Proposed")
 FORMULA_NO_DEADLOCK = MethodSpec("formula-no-deadlock", "formula", {"deadlock": {"enabled": False}})
+FORMULA_ANALYTIC = MethodSpec("formula-analytic", "formula", {"barrier": {"kind": "analytic"}})
+"""FORMULA with the analytic distance barrier in place of the learned one (ablation)."""
 
 PAPER_METHODS = (APF, MPC_CBF, CLF_CBF_QP, FORMULA)
 """The four methods of the paper's Table I, in its row order."""
+TEAM_METHODS = (*PAPER_METHODS, FORMULA_ANALYTIC)
+"""The presets' team methods: the paper's four, and FORMULA with the analytic barrier."""
 DEADLOCK_METHODS = (FORMULA, FORMULA_NO_DEADLOCK)
 """FORMULA with and without its deadlock resolver (paper IV-E, Fig. 8)."""
 TEAM_SCENARIOS = ("paper-2", "paper-4", "paper-8")
@@ -87,12 +91,14 @@ class Preset:
         plot_seed: Seed whose runs also write their PNG figures (``None``: none do).
         representative: ``(scenario, seed)`` of Fig. 7a/b.
         representative_methods: Method labels tried in order for Fig. 7a/b.
+        ablation: Labels ``(method, variant)`` of ``ablation.md``, paired by layout
+            (:mod:`formula_mpc.experiments.ablation`); ``None``: none.
     """
 
     name: str
     seeds: int
     scenarios: tuple[str, ...] = TEAM_SCENARIOS
-    methods: tuple[MethodSpec, ...] = PAPER_METHODS
+    methods: tuple[MethodSpec, ...] = TEAM_METHODS
     deadlock_scenarios: tuple[str, ...] = DEADLOCK_SCENARIOS
     deadlock_methods: tuple[MethodSpec, ...] = DEADLOCK_METHODS
     deadlock_seeds: int = 1
@@ -101,6 +107,7 @@ class Preset:
     plot_seed: int | None = 0
     representative: tuple[str, int] = ("paper-4", 0)
     representative_methods: tuple[str, ...] = ("formula", "clf-cbf-qp", "apf")
+    ablation: tuple[str, str] | None = ("formula", "formula-analytic")
 
     def __post_init__(self) -> None:
         if self.seeds < 1 or self.deadlock_seeds < 1:
@@ -190,6 +197,8 @@ class Preset:
             for key in ("scenarios", "deadlock_scenarios", "representative_methods"):
                 if key in values:
                     values[key] = tuple(values[key])
+            if values.get("ablation") is not None:
+                values["ablation"] = tuple(values["ablation"])
             if "representative" in values:
                 scenario, seed = values["representative"]
                 values["representative"] = (str(scenario), int(seed))

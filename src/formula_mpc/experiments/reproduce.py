@@ -26,6 +26,7 @@ from typing import Any
 
 from formula_mpc._version import __version__
 from formula_mpc.errors import InputError
+from formula_mpc.experiments.ablation import render_ablation
 from formula_mpc.experiments.presets import Preset
 from formula_mpc.experiments.results import write_results_csv
 from formula_mpc.experiments.sweep import Plan, SweepError, default_workers, run_sweep
@@ -63,7 +64,7 @@ class ReproduceResult:
 def write_reports(
     out: Path, rows: tuple[dict[str, Any], ...], preset: Preset, plan: Plan, figures: bool = True
 ) -> dict[str, Path]:
-    """Write ``results.csv``, ``table1.md``, ``deadlock.md`` and the figures.
+    """Write ``results.csv``, ``table1.md``, ``deadlock.md``, ``ablation.md`` and the figures.
 
     Args:
         out: The sweep's output folder.
@@ -84,6 +85,10 @@ def write_reports(
     if deadlock is not None:
         write_atomic(out / "deadlock.md", deadlock)
         paths["deadlock.md"] = out / "deadlock.md"
+    ablation = render_ablation(rows, preset)
+    if ablation is not None:
+        write_atomic(out / "ablation.md", ablation)
+        paths["ablation.md"] = out / "ablation.md"
     if figures:
         from formula_mpc.experiments.figures import save_figures
 

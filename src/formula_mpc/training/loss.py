@@ -121,7 +121,8 @@ def cbf_rows(
     alpha1: float,
     alpha2: float,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Exponential-CBF rows ``A u >= b`` (torch twin of ``safety_filter.cbf_rows``).
+    """Exponential-CBF rows ``A u >= b`` with the fixed rates ``alpha1, alpha2`` (torch twin
+    of ``safety_filter.cbf_rows`` wherever ``psi1 = h_dot + alpha1 h >= 0``).
 
     Returns:
         ``A`` of shape ``(B, 2)`` and ``b`` of shape ``(B,)``.
@@ -133,10 +134,10 @@ def cbf_rows(
     h_dot = (grad * q).sum(-1)
     curvature = torch.einsum("bi,bij,bj->b", q, hess, q)
     A = torch.stack([(grad * heading).sum(-1), batch.speed * (grad * normal).sum(-1)], dim=-1)
-    # alpha1 raised to -h_dot / h where psi1 < 0 and h > 0, as the filter does.
-    raise_rate = (h > 0) & (h_dot + alpha1 * h < 0)
-    rate = torch.where(raise_rate, -h_dot / torch.where(raise_rate, h, 1.0), alpha1)
-    b = -batch.share * (curvature + (rate + alpha2) * h_dot + rate * alpha2 * h)
+    # The fixed rates of the paper's condition. The run-time filter raises alpha1 to
+    # -h_dot / h where psi1 < 0; in the loss that term, -h_dot^2 / h, rewards raising h
+    # without bound near the boundary and drives the zero level set into the obstacle.
+    b = -batch.share * (curvature + (alpha1 + alpha2) * h_dot + alpha1 * alpha2 * h)
     return A, b
 
 
