@@ -239,7 +239,8 @@ def _formula(tmp_path: Path, *extra: str, barrier: dict | None = None):
     """``formula run`` of FORMULA on a 5 s scenario in a fresh process."""
     path = SHORT_RUN
     params = json.dumps({"barrier": barrier or {}})
-    command = [sys.executable, "-m", "formula_mpc.cli", "run", str(path), "--controller"]
+    command = [sys.executable, "-m", "formula_mpc.cli", "run", "--scenario", str(path)]
+    command += ["--controller"]
     command += ["formula", "--params", params, "--out", str(tmp_path / "run"), "--no-plots"]
     command += ["--quiet", *extra]
     return subprocess.run(command, capture_output=True, text=True, timeout=300)

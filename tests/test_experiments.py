@@ -105,7 +105,9 @@ def test_plan_gives_every_method_the_same_seeds_and_skips_what_is_not_registered
 def test_quick_preset_plans_the_paper_sweep() -> None:
     preset = Preset.quick()
     labels = [m.label for m in preset.methods]
-    assert labels == ["apf", "mpc-cbf", "clf-cbf-qp", "formula"]
+    assert labels == ["apf", "mpc-cbf", "clf-cbf-qp", "formula", "formula-analytic"]
+    assert preset.methods[-1].params == {"barrier": {"kind": "analytic"}}
+    assert preset.ablation == ("formula", "formula-analytic")
     assert preset.scenarios == ("paper-2", "paper-4", "paper-8")
     assert [m.label for m in preset.deadlock_methods] == ["formula", "formula-no-deadlock"]
     assert preset.deadlock_methods[1].params == {"deadlock": {"enabled": False}}

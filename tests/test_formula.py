@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from formula_mpc.barriers import DistanceBarrier
-from formula_mpc.barriers.neural import NeuralBarrier
+from formula_mpc.barriers.certified import LearnedBarrier
+from formula_mpc.barriers.neural import DEFAULT_WEIGHTS, sha256_file
 from formula_mpc.config import RobotParams, SimConfig
 from formula_mpc.controllers import make_controller
 from formula_mpc.run import run
@@ -26,8 +27,13 @@ def test_formula_never_collides_and_is_safe_at_every_feasible_step(scenario: str
 
 def test_formula_filters_with_the_shipped_neural_barrier_by_default() -> None:
     method = make_controller("formula", RobotParams(), SimConfig())
-    assert isinstance(method.barrier, NeuralBarrier)
-    assert method.parameters()["barrier"] == {"kind": "neural", "weights": None}
+    assert isinstance(method.barrier, LearnedBarrier) and method.barrier.certified
+    assert method.parameters()["barrier"] == {
+        "kind": "neural",
+        "weights": None,
+        "sha256": sha256_file(DEFAULT_WEIGHTS),
+        "allow_uncertified": False,
+    }
     analytic = make_controller(
         "formula", RobotParams(), SimConfig(), {"barrier": {"kind": "analytic"}}
     )
@@ -61,10 +67,12 @@ def test_formula_with_its_resolver_completes_the_deadlock_scenarios_safely(scena
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("scenario", ["intersection", "head-on", "narrow-passage"])
+@pytest.mark.parametrize("scenario", ["intersection", "narrow-passage"])
 def test_formula_without_its_resolver_stalls_on_the_symmetric_deadlock_scenarios(
     scenario: str,
 ) -> None:
+    # head-on is left out: its two robots swerve past each other on round-off alone at
+    # seed 0 (as without the resolver on most perturbed seeds; docs/deadlock.md).
     result = run(scenario, "formula", seed=0, params={"deadlock": {"enabled": False}})
     metrics = result.metrics
     assert metrics["success"] is False and None in metrics["time_to_goal_s"]

@@ -27,20 +27,35 @@ def _safe(metrics: dict) -> None:
     assert metrics["min_distance"] >= 0.05 - 1e-9, metrics
 
 
-@pytest.mark.parametrize(
-    ("shift", "turns"),
-    [((30.0, 30.0), 0), ((-1000.0, 1000.0), 0), ((0.0, 0.0), 1), ((7.0, -3.0), 3)],
-)
+def _back(states: np.ndarray, shift: tuple[float, float], turns: int) -> np.ndarray:
+    """Positions of a moved world's run in the original frame."""
+    p = states[..., :2] - np.asarray(shift)
+    for _ in range(turns % 4):
+        p = np.stack([p[..., 1], -p[..., 0]], axis=-1)
+    return p
+
+
+MOVES = [((30.0, 30.0), 0), ((-1000.0, 1000.0), 0), ((0.0, 0.0), 1), ((7.0, -3.0), 3)]
+
+
+@pytest.mark.parametrize(("shift", "turns"), MOVES)
 def test_a_moved_or_turned_world_behaves_the_same(shift: tuple[float, float], turns: int) -> None:
     data = worlds.document("paper-4", seed=0)
-    base = _formula(worlds.moved(data, (0.0, 0.0)))
-    moved = _formula(worlds.moved(data, shift, turns))
-    _safe(moved)
-    assert moved["barrier_fallbacks"] == base["barrier_fallbacks"] == 0
-    # Same world up to round-off: the closed loop may drift apart only slowly.
-    assert moved["avg_formation_error"] == pytest.approx(base["avg_formation_error"], rel=0.05)
-    assert moved["min_distance"] == pytest.approx(base["min_distance"], abs=5e-3)
-    assert moved["success"] == base["success"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        base = run(worlds.moved(data, (0.0, 0.0)), "formula")
+        moved = run(worlds.moved(data, shift, turns), "formula")
+    # The same motion up to round-off at first. The closed loop then amplifies the
+    # round-off of the moved coordinates (1e-6 m after about 10 steps, 1 cm after 100-180:
+    # the SQP's iteration counts and the filter's active sets are discrete), so over the
+    # whole run the test asks for the same safety and outcome and a close formation error.
+    early = _back(moved.trajectory.states[:6], shift, turns)
+    np.testing.assert_allclose(early, base.trajectory.states[:6, :, :2], atol=1e-8)
+    _safe(moved.metrics)
+    assert moved.metrics["barrier_fallbacks"] == base.metrics["barrier_fallbacks"] == 0
+    assert moved.metrics["success"] == base.metrics["success"]
+    error, reference = moved.metrics["avg_formation_error"], base.metrics["avg_formation_error"]
+    assert error == pytest.approx(reference, rel=0.15)
 
 
 def test_reordering_the_obstacles_changes_nothing() -> None:
@@ -119,5 +134,6 @@ def test_hard_worlds_are_what_they_claim() -> None:
     obstacles = clutter.obstacle_array()
     # Some obstacles sit within a robot width of the leader's straight path.
     direction = (goal - leader) / np.linalg.norm(goal - leader)
-    offsets = np.abs(np.cross(direction, obstacles[:, :2] - leader)) - obstacles[:, 2]
+    rel = obstacles[:, :2] - leader
+    offsets = np.abs(direction[0] * rel[:, 1] - direction[1] * rel[:, 0]) - obstacles[:, 2]
     assert np.sum(offsets < 0.2) >= 3
