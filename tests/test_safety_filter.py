@@ -11,7 +11,7 @@ from formula_mpc.barriers import DistanceBarrier
 from formula_mpc.config import BarrierFilterConfig, RobotParams
 from formula_mpc.controllers.base import FilterStatus
 from formula_mpc.dynamics import Unicycle, rk4_step
-from formula_mpc.safety_filter import SafetyFilter, cbf_rows, project
+from formula_mpc.safety_filter import SafetyFilter, cbf_rows, project, wall_gaps, wall_planes
 
 RNG = np.random.default_rng(3)
 BARRIER = DistanceBarrier(robot_radius=0.1, clearance=0.07)
@@ -302,3 +302,61 @@ def test_certify_team_rejects_mismatched_team_sizes() -> None:
     states, u_refs, obstacles, others, radii = _team_scene(np.random.default_rng(1), 3)
     with pytest.raises(ValueError, match="one entry per robot"):
         FILTER.certify_team(states, u_refs[:2], obstacles, others, radii)
+
+
+def test_a_wall_ahead_is_a_barrier_row_that_brakes_the_robot() -> None:
+    walls = wall_planes(0.0, 2.0, -1.0, 1.0)
+    state = np.array([1.5, 0.0, 0.0, 0.4])  # 0.4 m of surface clearance to x = 2
+    result = FILTER.certify(
+        state, np.array([1.0, 0.0]), np.zeros((0, 3)), np.zeros((0, 4)), 0.1, walls=walls
+    )
+    assert result.n_rows == 4 and result.status == FilterStatus.ACTIVE
+    # h = 0.4 - margin = 0.38, h_dot = -0.4: -a + 6 h_dot + 8 h >= 0, so a <= 0.64.
+    np.testing.assert_allclose(result.u, [0.64, 0.0], atol=1e-9)
+    free = FILTER.certify(state, np.array([1.0, 0.0]), np.zeros((0, 3)), np.zeros((0, 4)), 0.1)
+    assert free.status == FilterStatus.INACTIVE
+    np.testing.assert_allclose(wall_gaps(state, walls, 0.1), [1.4, 0.4, 0.9, 0.9])
+
+
+def test_a_neighbour_that_cannot_cooperate_leaves_this_robot_the_whole_condition() -> None:
+    # The right robot drives on at full speed (its filter failed): with share 1 and its
+    # known acceleration the left robot alone keeps the pair condition.
+    left = np.array([0.0, 0.0, 0.0, 0.3])
+    right = np.array([0.7, 0.0, np.pi, 0.3])
+    a_right = np.array([0.0, 0.0])  # constant velocity
+    cfg = FILTER.config
+    ul = FILTER.certify(
+        left,
+        np.array([0.5, 0.0]),
+        np.zeros((0, 3)),
+        right[None],
+        np.array([0.1]),
+        others_share=np.array([1.0]),
+        others_acceleration=a_right[None],
+    ).u
+    d = left[:2] - right[:2]
+    vl = left[3] * np.array([np.cos(left[2]), np.sin(left[2])])
+    vr = right[3] * np.array([np.cos(right[2]), np.sin(right[2])])
+    cl = np.array([np.cos(left[2]), np.sin(left[2])])
+    al = ul[0] * cl + left[3] * ul[1] * np.array([-cl[1], cl[0]])
+    h = d @ d - (0.2 + 0.07) ** 2
+    h_dot = 2 * d @ (vl - vr)
+    h_ddot = 2 * (vl - vr) @ (vl - vr) + 2 * d @ (al - a_right)
+    rate = max(cfg.alpha1, -h_dot / h)
+    assert h_ddot + (rate + cfg.alpha2) * h_dot + rate * cfg.alpha2 * h >= -1e-9
+    half = FILTER.certify(
+        left, np.array([0.5, 0.0]), np.zeros((0, 3)), right[None], np.array([0.1])
+    ).u
+    assert ul[0] < half[0]  # taking the whole condition brakes harder than half of it
+
+
+def test_a_step_that_starts_inside_the_safety_distance_is_reported_infeasible() -> None:
+    robot = RobotParams()
+    guarded = SafetyFilter(BARRIER, Unicycle(robot), BarrierFilterConfig(), 0.05, 0.05)
+    obstacle = np.array([[0.4, 0.0, 0.25]])  # surface clearance 0.01 m < s
+    state = np.array([0.04, 0.0, np.pi, 0.0])  # facing away: the QP itself is feasible
+    result = guarded.certify(state, np.zeros(2), obstacle, np.zeros((0, 4)), 0.1)
+    assert result.status == FilterStatus.INFEASIBLE
+    assert FILTER.certify(state, np.zeros(2), obstacle, np.zeros((0, 4)), 0.1).status != (
+        FilterStatus.INFEASIBLE
+    )
