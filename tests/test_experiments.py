@@ -390,3 +390,22 @@ def test_ablation_table_pairs_the_two_barriers_by_layout() -> None:
     assert all(b - a == pytest.approx(0.02) for a, b in pairs)
     text = render_ablation(rows, Preset.quick())
     assert text is not None and "0.0200 ± 0.0000" in text
+
+
+def test_a_formula_task_id_names_the_weights_it_loads(tmp_path: Path) -> None:
+    import shutil
+
+    from formula_mpc.barriers.neural import DEFAULT_WEIGHTS
+    from formula_mpc.experiments.presets import FORMULA_ANALYTIC, MethodSpec
+    from formula_mpc.experiments.sweep import Task
+
+    copy = tmp_path / "w.safetensors"
+    shutil.copy(DEFAULT_WEIGHTS, copy)
+    method = MethodSpec("formula", "formula", {"barrier": {"weights": str(copy)}})
+    before = Task("paper-2", method, 0, "team", 2, 3).task_id
+    copy.write_bytes(copy.read_bytes()[:-8] + bytes(8))  # retrained: same path, other bytes
+    after = Task("paper-2", method, 0, "team", 2, 3).task_id
+    assert after != before
+    analytic = Task("paper-2", FORMULA_ANALYTIC, 0, "team", 2, 3).task_id
+    copy.unlink()
+    assert Task("paper-2", FORMULA_ANALYTIC, 0, "team", 2, 3).task_id == analytic

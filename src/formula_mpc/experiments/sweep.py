@@ -105,6 +105,9 @@ class Task:
         arithmetic = _arithmetic(self.method)
         if arithmetic != "numpy":  # (numpy runs keep the ids they had before it existed)
             identity["arithmetic"] = arithmetic
+        weights = _learned_weights(self.method)
+        if weights is not None:
+            identity["barrier_sha256"] = weights
         text = json.dumps(identity, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -125,6 +128,22 @@ def _arithmetic(method: MethodSpec) -> str:
     from formula_mpc.mpc.sqp import resolve_kernels
 
     return resolve_kernels(str(mpc.get("kernels", "auto")))
+
+
+def _learned_weights(method: MethodSpec) -> str | None:
+    """sha256 of the learned barrier's weights file a FORMULA method will load (``None``
+    for every other method): part of a task's identity, so that a sweep resumed after
+    retraining does not reuse runs made with other weights."""
+    if method.controller != "formula":
+        return None
+    choice = method.params.get("barrier") or {}
+    if choice.get("kind", "neural") != "neural":
+        return None
+    from formula_mpc.barriers.certified import weights_path
+    from formula_mpc.barriers.neural import sha256_file
+
+    path = weights_path(choice.get("weights"))
+    return sha256_file(path) if path.is_file() else f"missing:{path}"
 
 
 @dataclass(frozen=True)
