@@ -14,6 +14,7 @@ from typing import Any
 
 from formula_mpc.experiments.presets import Preset
 from formula_mpc.experiments.results import cell_rows, mean_ci, total
+from formula_mpc.experiments.table1 import md_row
 
 ABLATION_METRICS = (
     ("safety_rate", "Safety rate", 4),
@@ -64,7 +65,7 @@ def render_ablation(rows: Sequence[dict[str, Any]], preset: Preset) -> str | Non
         "",
     ]
     header = ["Scenario", "Metric", "n", first, second, "difference (paired)"]
-    lines += [_md_row(header), _md_row(["---"] * len(header))]
+    lines += [md_row(header), md_row(["---"] * len(header))]
     for scenario in preset.scenarios:
         for key, title, digits in ABLATION_METRICS:
             pairs = paired(rows, scenario, first, second, key)
@@ -74,7 +75,7 @@ def render_ablation(rows: Sequence[dict[str, Any]], preset: Preset) -> str | Non
             b = mean_ci(p[1] for p in pairs)
             diff = mean_ci(p[1] - p[0] for p in pairs)
             lines.append(
-                _md_row(
+                md_row(
                     [
                         scenario,
                         title,
@@ -97,10 +98,6 @@ def render_ablation(rows: Sequence[dict[str, Any]], preset: Preset) -> str | Non
         + ".",
     ]
     return "\n".join(lines) + "\n"
-
-
-def _md_row(cells: Sequence[str]) -> str:
-    return "| " + " | ".join(str(c).replace("|", "\\|") for c in cells) + " |"
 
 
 __all__ = ["ABLATION_METRICS", "paired", "render_ablation"]

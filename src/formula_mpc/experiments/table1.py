@@ -139,7 +139,7 @@ def render_table1(
     header = ["Followers", "Method", "n"]
     for _, title in PAPER_COLUMNS:
         header += [f"{title} ours", "paper"]
-    lines += [_md_row(header), _md_row(["---"] * len(header))]
+    lines += [md_row(header), md_row(["---"] * len(header))]
     for scenario, followers, method, cell in cells:
         ok = [r for r in cell if r.get("status") == "ok"]
         shown = "?" if followers is None else str(followers)
@@ -152,7 +152,7 @@ def render_table1(
             else:
                 ours = _why_missing(method, scenario, skipped, cell) if index == 0 else "-"
             row += [ours, "-" if paper is None else f"{paper:.3f}"]
-        lines.append(_md_row(row))
+        lines.append(md_row(row))
     lines += ["", "## Details per cell", ""]
     detail = [
         "Followers",
@@ -165,14 +165,14 @@ def render_table1(
         "Goal reached",
         "Control time per step, median [ms]",
     ]
-    lines += [_md_row(detail), _md_row(["---"] * len(detail))]
+    lines += [md_row(detail), md_row(["---"] * len(detail))]
     for _, followers, method, cell in cells:
         ok = [r for r in cell if r.get("status") == "ok"]
         errors = len(cell) - len(ok)
         shown = "?" if followers is None else str(followers)
         if not ok:
             lines.append(
-                _md_row([shown, method.label, f"0 / {errors}"] + ["-"] * (len(detail) - 3))
+                md_row([shown, method.label, f"0 / {errors}"] + ["-"] * (len(detail) - 3))
             )
             continue
         collisions = total(ok, "collisions")
@@ -180,7 +180,7 @@ def render_table1(
         infeasible = total(ok, "filter_infeasible")
         control = median(ok, "control_time_ms_median")
         lines.append(
-            _md_row(
+            md_row(
                 [
                     shown,
                     method.label,
@@ -277,8 +277,8 @@ def render_deadlock_table(
         f"Preset `{preset.name}`: mean ± 95% CI half-width (Student t) over n runs; "
         "`(n=1)` for a single run. A scenario without a seeded layout or perturbation runs once.",
         "",
-        _md_row(header),
-        _md_row(["---"] * len(header)),
+        md_row(header),
+        md_row(["---"] * len(header)),
     ]
     for scenario in preset.deadlock_scenarios:
         for method in preset.deadlock_methods:
@@ -288,7 +288,7 @@ def render_deadlock_table(
                 if any(f"{scenario!r}" in m for m in skipped):
                     continue
                 reason = _why_missing(method, scenario, skipped)
-                lines.append(_md_row([scenario, method.label, "0", reason]))
+                lines.append(md_row([scenario, method.label, "0", reason]))
                 continue
             failed = len(cell) - len(ok)
             row = [scenario, method.label, f"{len(ok)}" + (f" (+{failed} error)" if failed else "")]
@@ -307,9 +307,10 @@ def render_deadlock_table(
                     row.append(mean_ci(times).format(digits))
                     continue
                 row.append(mean_ci(values(ok, key)).format(digits))
-            lines.append(_md_row(row))
+            lines.append(md_row(row))
     return "\n".join(lines) + "\n"
 
 
-def _md_row(cells: Sequence[str]) -> str:
+def md_row(cells: Sequence[str]) -> str:
+    """One markdown table row of ``cells`` (``|`` inside a cell escaped)."""
     return "| " + " | ".join(str(c).replace("|", "\\|") for c in cells) + " |"
