@@ -278,3 +278,10 @@ def test_every_run_records_the_barrier_it_used(tmp_path: Path) -> None:
     assert metrics["barrier_uncertified"] is False
     recorded = yaml.safe_load((tmp_path / "run" / "scenario.yaml").read_text())
     assert recorded["controller"]["params"]["barrier"]["sha256"] == metrics["barrier_sha256"]
+
+
+def test_a_safety_distance_beyond_the_certified_radii_is_refused() -> None:
+    # s + margin = 0.6 m would grow the neighbour circles (0.1 m) by 0.53 m: out of range.
+    with pytest.raises(CertificateError, match="certified radii"):
+        certified_barrier(None, robot_radius=0.1, clearance=0.6)
+    assert certified_barrier(None, robot_radius=0.1, clearance=0.2).shift > 0

@@ -290,3 +290,18 @@ def test_small_training_meets_the_stated_validation_bounds(small_report) -> None
     runs = small_report.validation["trajectories"]
     assert runs["pairs"] > 0
     assert 0.0 <= runs["all"]["infeasible_rate"] <= 0.05
+
+
+def test_formula_train_exits_1_with_one_line_when_the_certificate_refuses(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import formula_mpc.training as training
+    from formula_mpc.cli import main
+
+    monkeypatch.setattr(
+        training, "train", lambda config, out, progress: train(TINY, out, progress=False)
+    )
+    assert main(["train", "--out", str(tmp_path), "--quiet"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "trained weights not written" in err[0]
+    assert (tmp_path / REJECTED_NAME).is_file() and not (tmp_path / "default.safetensors").exists()
