@@ -11,7 +11,10 @@ batched call: ``numpy`` is :meth:`formula_mpc.barriers.neural.NeuralBarrier.eval
 float64 with autograd (forward, ``autograd.grad`` with ``create_graph=True``, then one
 backward pass per gradient component for the Hessian), the in-run reference. The two run
 in alternating blocks of 100 calls, so both see the same machine load; the table gives
-medians and the ratio. Target (issue 4): numpy <= 0.4 ms for 180 pairs.
+medians and the ratio. ``guarded`` is what the safety filter calls: the certified
+:class:`~formula_mpc.barriers.certified.LearnedBarrier` (domain check, the run's shift,
+the analytic barrier outside the domain) on the same pairs, timed in the same blocks.
+Target (issue 4): numpy <= 0.4 ms for 180 pairs, for both.
 
 numpy's BLAS threads (``OPENBLAS_NUM_THREADS``) matter on a shared 2-core machine: with
 another busy process, a multi-threaded (180 x 64) @ (64 x 64) product can wait for a core
@@ -29,6 +32,7 @@ import time
 
 import numpy as np
 
+from formula_mpc.barriers.certified import certified_barrier
 from formula_mpc.barriers.neural import DEFAULT_WEIGHTS, NeuralBarrier, read_safetensors
 
 BLOCK = 100
@@ -51,6 +55,7 @@ def main() -> int:
 
     torch.set_num_threads(1)
     barrier = NeuralBarrier.load()
+    guarded = certified_barrier(None, barrier.robot_radius, 0.07)
     tensors, _ = read_safetensors(DEFAULT_WEIGHTS)
     model = NeuralCBF(TrainConfig(), torch.Generator().manual_seed(0), dtype=torch.float64)
     model.load_state_dict({k: torch.tensor(v) for k, v in tensors.items()})
@@ -61,19 +66,25 @@ def main() -> int:
         f"{os.getloadavg()[0]:.2f}, numpy {np.__version__} (OPENBLAS_NUM_THREADS={blas}), "
         f"torch {torch.__version__} (1 thread), {args.repeats} repeats"
     )
-    print(f"{'pairs':>6} {'numpy ms':>9} {'torch ms':>9} {'ratio':>6}  max |diff|")
+    print(
+        f"{'pairs':>6} {'numpy ms':>9} {'guarded ms':>10} {'torch ms':>9} {'ratio':>6}  max |diff|"
+    )
     failed = False
     for n in args.pairs:
         centres = rng.uniform((0.0, 0.0), (10.0, 4.5), size=(n, 2))
         circles = np.column_stack([centres, rng.uniform(0.1, 0.35, size=n)])
         positions = centres + rng.normal(0.0, 0.7, size=(n, 2))
         p_t, c_t = torch.tensor(positions), torch.tensor(circles)
-        numpy_times, torch_times = [], []
+        numpy_times, guarded_times, torch_times = [], [], []
         for _ in range(max(1, args.repeats // BLOCK)):
             for _ in range(BLOCK):
                 tic = time.perf_counter()
                 values = barrier.evaluate(positions, circles)
                 numpy_times.append(time.perf_counter() - tic)
+            for _ in range(BLOCK):
+                tic = time.perf_counter()
+                guarded.evaluate(positions, circles)
+                guarded_times.append(time.perf_counter() - tic)
             for _ in range(BLOCK):
                 tic = time.perf_counter()
                 h, grad, hess = barrier_derivatives(model, p_t, c_t)
@@ -84,13 +95,17 @@ def main() -> int:
             np.abs(values.hess - hess.detach().numpy()).max(),
         )
         t_np = 1e3 * statistics.median(numpy_times)
+        t_guarded = 1e3 * statistics.median(guarded_times)
         t_torch = 1e3 * statistics.median(torch_times)
-        print(f"{n:>6} {t_np:>9.3f} {t_torch:>9.3f} {t_torch / t_np:>6.1f}  {diff:.1e}")
-        if n == TARGET_PAIRS and t_np > TARGET_MS:
+        print(
+            f"{n:>6} {t_np:>9.3f} {t_guarded:>10.3f} {t_torch:>9.3f} {t_torch / t_np:>6.1f}  "
+            f"{diff:.1e}"
+        )
+        if n == TARGET_PAIRS and max(t_np, t_guarded) > TARGET_MS:
             failed = True
     if TARGET_PAIRS in args.pairs:
         print(
-            f"target: numpy <= {TARGET_MS} ms for {TARGET_PAIRS} pairs: "
+            f"target: numpy and guarded <= {TARGET_MS} ms for {TARGET_PAIRS} pairs: "
             f"{'missed' if failed else 'met'}"
         )
     return 1 if failed else 0
