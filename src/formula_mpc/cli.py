@@ -28,6 +28,9 @@ _METRIC_ROWS = (
     ("goal_reached", "goal reached"),
     ("steps", "steps"),
     ("filter_infeasible", "filter infeasible [robot-steps]"),
+    ("workspace_exits", "workspace exits [states]"),
+    ("barrier_kind", "barrier"),
+    ("barrier_fallbacks", "barrier fallbacks [evaluations]"),
     ("control_time_ms_median", "control time median [ms]"),
 )
 
