@@ -51,7 +51,12 @@ def test_a_moved_or_turned_world_behaves_the_same(shift: tuple[float, float], tu
     # whole run the test asks for the same safety and outcome and a close formation error.
     early = _back(moved.trajectory.states[:6], shift, turns)
     np.testing.assert_allclose(early, base.trajectory.states[:6, :, :2], atol=1e-8)
+    _safe(base.metrics)
     _safe(moved.metrics)
+    for key in ("safety_rate", "collisions", "unsafe_feasible_steps", "workspace_exits"):
+        assert moved.metrics[key] == base.metrics[key], key
+    # The closest approach is where the filter holds s + margin: equal to well within 1 mm.
+    assert moved.metrics["min_distance"] == pytest.approx(base.metrics["min_distance"], abs=1e-3)
     assert moved.metrics["barrier_fallbacks"] == base.metrics["barrier_fallbacks"] == 0
     assert moved.metrics["success"] == base.metrics["success"]
     error, reference = moved.metrics["avg_formation_error"], base.metrics["avg_formation_error"]
