@@ -285,3 +285,46 @@ def test_a_safety_distance_beyond_the_certified_radii_is_refused() -> None:
     with pytest.raises(CertificateError, match="certified radii"):
         certified_barrier(None, robot_radius=0.1, clearance=0.6)
     assert certified_barrier(None, robot_radius=0.1, clearance=0.2).shift > 0
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("max_gap", 1e12, "undecided"),
+        ("safe_clearance", float("nan"), "claims clearances"),
+        ("radius_range", [0.05, "x"], "invalid certificate"),
+    ],
+)
+def test_hostile_sidecar_certificates_are_one_line_refusals(
+    tmp_path: Path, field: str, value: object, match: str
+) -> None:
+    path = _copy_default(tmp_path)
+    info = json.loads(path.with_suffix(".json").read_text())
+    if field in info["certificate"]["domain"]:
+        info["certificate"]["domain"][field] = value
+    else:
+        info["certificate"][field] = value
+    path.with_suffix(".json").write_text(json.dumps(info))
+    with pytest.raises(CertificateError, match=match) as exc:
+        load_certified(path)
+    assert "\n" not in str(exc.value)
+
+
+def test_the_analytic_barrier_is_never_recorded_as_uncertified() -> None:
+    from formula_mpc.config import RobotParams, SimConfig
+    from formula_mpc.controllers import make_controller
+    from formula_mpc.metrics import barrier_record
+
+    params = {"barrier": {"kind": "analytic", "allow_uncertified": True}}
+    method = make_controller("formula", RobotParams(), SimConfig(), params)
+    assert barrier_record(method.parameters())["barrier_uncertified"] is False
+
+
+def test_the_opt_out_does_not_cover_another_robot_radius(tmp_path: Path) -> None:
+    from formula_mpc.barriers.neural import WeightsError
+    from formula_mpc.config import RobotParams, SimConfig
+    from formula_mpc.controllers import make_controller
+
+    params = {"barrier": {"allow_uncertified": True}}
+    with pytest.raises(WeightsError, match="another robot"):
+        make_controller("formula", RobotParams(radius=0.2), SimConfig(), params)

@@ -88,3 +88,12 @@ def test_a_removed_field_of_an_old_run_is_dropped_with_a_warning() -> None:
     assert leader == LeaderConfig(cruise_speed=0.2)
     with pytest.raises(ValueError, match="unknown LeaderConfig"):
         config_from_dict(LeaderConfig, {"look_ahead": 0.4})
+
+
+def test_training_refuses_a_certificate_resolution_the_loader_would_refuse() -> None:
+    from formula_mpc.config import TrainConfig
+
+    with pytest.raises(ValueError, match="certificate_resolution"):
+        TrainConfig(certificate_resolution=5e-6)
+    with pytest.raises(ValueError, match="certificate_resolution"):
+        TrainConfig(certificate_resolution=0.02)

@@ -204,3 +204,12 @@ def test_a_run_folder_scenario_replays_the_same_run(run_dir: Path, tmp_path: Pat
     assert (tmp_path / "replay" / "scenario.yaml").read_text() == (
         run_dir / "scenario.yaml"
     ).read_text()
+
+
+def test_a_truncated_csv_row_is_a_clear_error(run_dir: Path, tmp_path: Path) -> None:
+    lines = (run_dir / "trajectory.csv").read_text().splitlines()
+    lines[5] = ",".join(lines[5].split(",")[:9])
+    damaged = tmp_path / "trajectory.csv"
+    damaged.write_text("\n".join(lines) + "\n")
+    with pytest.raises(ValueError, match="row 6 has 9 of 14 columns"):
+        read_trajectory_csv(damaged)

@@ -116,6 +116,10 @@ def read_trajectory_csv(path: Path) -> Trajectory:
             raise ValueError(f"{path}: header {header} does not start with {REQUIRED_COLUMNS}")
         with_fallbacks = header[: len(CSV_COLUMNS)] == CSV_COLUMNS
         rows = list(reader)
+    width = len(CSV_COLUMNS) if with_fallbacks else len(REQUIRED_COLUMNS)
+    short = next((k for k, row in enumerate(rows) if len(row) < width), None)
+    if short is not None:
+        raise ValueError(f"{path}: row {short + 2} has {len(rows[short])} of {width} columns")
     robots = sorted({int(row[1]) for row in rows})
     n = len(robots)
     if n == 0 or len(rows) % n:

@@ -24,9 +24,9 @@ box centres, so a counterexample ends the search at once. What it proves:
   network that calls everything unsafe (random, or barely trained, weights): a robot
   with that barrier could never move.
 
-Both bounds are sound for the float64 arithmetic of the run-time barrier up to the slack
-:data:`FLOAT_SLACK` on ``h``; the partition is deterministic, so the same weights and
-domain give the same certificate.
+Both bounds are sound for the float64 arithmetic of the run-time barrier up to a slack on
+``h`` (:data:`FLOAT_SLACK`, scaled with the output weights); the partition is
+deterministic, so the same weights and domain give the same certificate.
 """
 
 from __future__ import annotations
@@ -53,8 +53,12 @@ SILU_SLOPE_MAX = 1.0998393201288668
 SILU_SLOPE_MIN = -0.09983932012886691
 """``silu'(-SILU_SLOPE_ARGMAX)``."""
 FLOAT_SLACK = 1.0e-9
-"""A box is proved negative only if its upper bound is below ``-FLOAT_SLACK`` (and
-positive only above ``+FLOAT_SLACK``), absorbing float64 round-off [m^2]."""
+"""A box is proved negative only if its upper bound is below ``-slack`` (and positive only
+above ``+slack``), with ``slack = FLOAT_SLACK * max(1, sum |w3| + |b3|)``: float64
+round-off of the output layer's sums, scaled with the output weights [m^2]."""
+RESOLUTION_RANGE = (1.0e-5, 0.01)
+"""Smallest box sides a certificate may use [m]: finer costs unbounded time, coarser
+proves little."""
 ROOT_CELL = 0.04
 """Side of the first boxes [m]."""
 CHUNK = 16_384
@@ -413,10 +417,24 @@ def certify(
     R = domain.robot_radius
     r_min, r_max = domain.radius_range
     g_min = -(R + r_max)
-    g_edges = np.linspace(
-        g_min, domain.max_gap, max(2, math.ceil((domain.max_gap - g_min) / ROOT_CELL) + 1)
-    )
-    r_edges = np.linspace(r_min, r_max, max(2, math.ceil((r_max - r_min) / ROOT_CELL) + 1))
+    n_g = max(1, math.ceil((domain.max_gap - g_min) / ROOT_CELL))
+    n_r = max(1, math.ceil((r_max - r_min) / ROOT_CELL))
+    if n_g * n_r > max_bounded:  # a domain too large to partition: refuse before allocating
+        return Certificate(
+            domain=domain,
+            passed=False,
+            safe_clearance=g_min,
+            unsafe_clearance=domain.max_gap,
+            boxes=0,
+            bounded=0,
+            resolution=resolution,
+            counterexample=None,
+            reason=f"undecided: the domain needs {n_g * n_r} first boxes, more than {max_bounded}",
+            sha256=barrier.sha256,
+        )
+    slack = FLOAT_SLACK * max(1.0, float(np.abs(barrier.w3).sum() + abs(barrier.b3)))
+    g_edges = np.linspace(g_min, domain.max_gap, n_g + 1)
+    r_edges = np.linspace(r_min, r_max, n_r + 1)
     gg, rr = np.meshgrid(np.arange(len(g_edges) - 1), np.arange(len(r_edges) - 1), indexing="ij")
     gg, rr = gg.ravel(), rr.ravel()
     boxes = np.column_stack([g_edges[gg], g_edges[gg + 1], r_edges[rr], r_edges[rr + 1]])
@@ -428,8 +446,8 @@ def certify(
         if bounded > max_bounded:
             break
         low, high = _bounds(barrier, boxes, R)
-        negative = high < -FLOAT_SLACK
-        positive = low > FLOAT_SLACK
+        negative = high < -slack
+        positive = low > slack
         counterexample = _counterexample(barrier, domain, boxes, negative, positive)
         if counterexample is not None:
             break
@@ -489,6 +507,7 @@ def certify(
 
 __all__ = [
     "FLOAT_SLACK",
+    "RESOLUTION_RANGE",
     "Certificate",
     "CertificateError",
     "Domain",

@@ -39,7 +39,13 @@ from numpy.typing import NDArray
 
 from formula_mpc.barriers.analytic import DistanceBarrier
 from formula_mpc.barriers.base import BarrierValues
-from formula_mpc.barriers.certificate import Certificate, CertificateError, Domain, certify
+from formula_mpc.barriers.certificate import (
+    RESOLUTION_RANGE,
+    Certificate,
+    CertificateError,
+    Domain,
+    certify,
+)
 from formula_mpc.barriers.neural import (
     DEFAULT_WEIGHTS,
     NeuralBarrier,
@@ -175,20 +181,26 @@ def _load_certified(path: str, size: int, mtime_ns: int) -> tuple[NeuralBarrier,
         claimed = float(record["safe_clearance"]), float(record["unsafe_clearance"])
     except (KeyError, TypeError, ValueError) as exc:
         raise CertificateError(f"{path}: invalid certificate in the sidecar ({exc})") from None
-    if not (math.isfinite(resolution) and 1e-5 <= resolution <= 0.01):
+    low, high = RESOLUTION_RANGE
+    if not (math.isfinite(resolution) and low <= resolution <= high):
         raise CertificateError(
-            f"{path}: certificate resolution {resolution} m is not in [1e-5, 0.01]"
+            f"{path}: certificate resolution {resolution} m is not in [{low}, {high}]"
         )
     if abs(domain.robot_radius - network.robot_radius) > 1e-12:
         raise CertificateError(
             f"{path}: the certificate is for robot radius {domain.robot_radius} m, the "
             f"weights for {network.robot_radius} m"
         )
-    proof = certify(network, domain, resolution=resolution)
+    try:
+        proof = certify(network, domain, resolution=resolution)
+    except (ValueError, MemoryError) as exc:
+        raise CertificateError(
+            f"{path}: the sidecar's certificate cannot be checked ({exc})"
+        ) from None
     if not proof.passed:
         raise CertificateError(f"{path}: certificate {proof.reason}")
     proved = proof.safe_clearance, proof.unsafe_clearance
-    if any(abs(a - b) > CLEARANCE_TOLERANCE for a, b in zip(claimed, proved, strict=True)):
+    if not all(abs(a - b) <= CLEARANCE_TOLERANCE for a, b in zip(claimed, proved, strict=True)):
         raise CertificateError(
             f"{path}: the sidecar claims clearances {claimed[0]:.6f} / {claimed[1]:.6f} m, the "
             f"re-proof gives {proved[0]:.6f} / {proved[1]:.6f} m (edited sidecar?)"

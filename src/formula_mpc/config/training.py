@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from formula_mpc.barriers.certificate import Domain
+from formula_mpc.barriers.certificate import RESOLUTION_RANGE, Domain
 from formula_mpc.config.core import BarrierFilterConfig, RobotParams, config_from_dict
 
 
@@ -144,8 +144,9 @@ class TrainConfig:
             raise ValueError("safety_distance, target_margin and certify_margin must be >= 0")
         if not (self.max_gap > 0 and self.sample_overshoot >= 0):
             raise ValueError("max_gap must be > 0 and sample_overshoot >= 0")
-        if not 0 < self.certificate_resolution <= 0.01:
-            raise ValueError("certificate_resolution must lie in (0, 0.01] m")
+        low, high = RESOLUTION_RANGE
+        if not low <= self.certificate_resolution <= high:
+            raise ValueError(f"certificate_resolution must lie in [{low}, {high}] m")
         if self.batch_size < 2 or min(self.stage1_steps, self.stage2_steps) < 0:
             raise ValueError("batch_size >= 2 and non-negative step counts are required")
         if self.stage1_samples < self.batch_size:

@@ -204,7 +204,8 @@ def make_barrier(
     """
     clearance = sim.safety_distance + safety.margin
     if choice.kind == "analytic":
-        return DistanceBarrier(robot.radius, clearance), replace(choice, sha256=None)
+        analytic = replace(choice, sha256=None, allow_uncertified=False)
+        return DistanceBarrier(robot.radius, clearance), analytic
     if choice.kind != "neural":
         raise ValueError(f"barrier.kind must be 'neural' or 'analytic', got {choice.kind!r}")
     from formula_mpc.barriers.certificate import CertificateError
@@ -216,12 +217,19 @@ def make_barrier(
     except CertificateError as exc:
         if not choice.allow_uncertified:
             raise
+        network = NeuralBarrier.load(choice.weights)
+        if abs(network.robot_radius - robot.radius) > 1e-9:
+            raise WeightsError(
+                f"{network.source}: trained for robot radius {network.robot_radius} m, the "
+                f"scenario's robots have {robot.radius} m (barrier.allow_uncertified does not "
+                "cover another robot)"
+            ) from None
         warnings.warn(
             f"using an uncertified neural barrier (barrier.allow_uncertified): {exc}",
             UserWarning,
             stacklevel=2,
         )
-        barrier = LearnedBarrier(NeuralBarrier.load(choice.weights), None, clearance)
+        barrier = LearnedBarrier(network, None, clearance)
     if choice.sha256 is not None and barrier.sha256 != choice.sha256:
         raise WeightsError(
             f"{barrier.network.source}: sha256 {barrier.sha256} differs from the pinned "

@@ -171,9 +171,7 @@ def render_table1(
         errors = len(cell) - len(ok)
         shown = "?" if followers is None else str(followers)
         if not ok:
-            lines.append(
-                md_row([shown, method.label, f"0 / {errors}"] + ["-"] * (len(detail) - 3))
-            )
+            lines.append(md_row([shown, method.label, f"0 / {errors}"] + ["-"] * (len(detail) - 3)))
             continue
         collisions = total(ok, "collisions")
         hit = sum(1 for r in ok if (r.get("collisions") or 0) > 0)
