@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -213,3 +214,38 @@ def test_a_truncated_csv_row_is_a_clear_error(run_dir: Path, tmp_path: Path) -> 
     damaged.write_text("\n".join(lines) + "\n")
     with pytest.raises(ValueError, match="row 6 has 9 of 14 columns"):
         read_trajectory_csv(damaged)
+
+
+def test_output_files_get_the_users_umask(run_dir: Path) -> None:
+    for name in ("metrics.json", "trajectory.csv", "scenario.yaml"):
+        mode = (run_dir / name).stat().st_mode & 0o777
+        assert mode == 0o666 & ~_current_umask(), (name, oct(mode))
+
+
+def _current_umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+@pytest.mark.parametrize("where", ["file", "under-file", "empty"])
+def test_a_bad_out_folder_is_refused_before_the_run(
+    tmp_path: Path,
+    where: str,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import formula_mpc.run as run_module
+
+    def never(*args: object, **kwargs: object) -> None:
+        raise AssertionError("simulated although --out is unusable")
+
+    monkeypatch.setattr(run_module, "simulate", never)
+    monkeypatch.chdir(tmp_path)
+    blocker = tmp_path / "taken"
+    blocker.write_text("x")
+    out = {"file": str(blocker), "under-file": str(blocker / "run"), "empty": ""}[where]
+    assert main(["run", "--scenario", "paper-2", "--out", out, "--quiet"]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "--out" in lines[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["taken"]

@@ -72,7 +72,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         args.scenario,
         args.controller,
         seed=args.seed,
-        out=Path(args.out),
+        out=args.out,
         params=params,
         plots=not args.no_plots,
         progress=not args.quiet,
@@ -139,7 +139,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from formula_mpc.barriers.certificate import CertificateError
 
     try:
-        report = train(config, Path(args.out), progress=not args.quiet)
+        report = train(config, args.out, progress=not args.quiet)
     except CertificateError as exc:
         print(f"formula: error: {exc}", file=sys.stderr)
         return EXIT_TRAINING_REFUSED

@@ -11,7 +11,7 @@ from typing import Any
 from formula_mpc.config import MPCConfig
 from formula_mpc.controllers import make_controller
 from formula_mpc.metrics import compute_metrics
-from formula_mpc.run_output import write_run
+from formula_mpc.run_output import output_dir, write_run
 from formula_mpc.scenarios import Scenario, load_scenario
 from formula_mpc.simulate import Trajectory, simulate
 
@@ -42,7 +42,7 @@ def run(
     controller: str | None = None,
     *,
     seed: int | None = None,
-    out: Path | None = None,
+    out: str | Path | None = None,
     params: dict[str, Any] | None = None,
     plots: bool = True,
     progress: bool = False,
@@ -72,18 +72,19 @@ def run(
         replay = recorded is not None and recorded.name == controller
         params = _replayed(recorded.params) if recorded is not None and replay else {}
     method = make_controller(controller, resolved.robot_params(), resolved.sim_config(), params)
+    folder = None if out is None else output_dir(out)  # refused before simulating, not after
     trajectory = simulate(resolved, method, progress=progress)
     parameters = method.parameters()
     metrics = compute_metrics(trajectory, resolved, parameters)
     warn_fallbacks(metrics)
     paths: dict[str, Path] = {}
-    if out is not None:
+    if folder is not None:
         if plots:
             from formula_mpc.viz import save_run_plots
 
             title = f"{resolved.name} / {controller} / seed {resolved.seed}"
-            paths.update(save_run_plots(trajectory, resolved, Path(out), title=title))
-        paths.update(write_run(Path(out), resolved, controller, parameters, trajectory, metrics))
+            paths.update(save_run_plots(trajectory, resolved, folder, title=title))
+        paths.update(write_run(folder, resolved, controller, parameters, trajectory, metrics))
     return RunResult(
         scenario=resolved,
         controller=controller,

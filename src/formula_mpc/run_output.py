@@ -22,6 +22,7 @@ reproduces the arrays bit for bit.
 from __future__ import annotations
 
 import csv
+import functools
 import io
 import json
 import os
@@ -32,6 +33,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import yaml
 
+from formula_mpc.errors import InputError
 from formula_mpc.simulate import Trajectory
 
 if TYPE_CHECKING:
@@ -57,13 +59,48 @@ REQUIRED_COLUMNS = CSV_COLUMNS[:-1]
 """The columns every readable ``trajectory.csv`` has (``barrier_fallbacks`` came later)."""
 
 
+def output_dir(path: str | Path, what: str = "--out") -> Path:
+    """An output folder, checked before any work is done: created if missing.
+
+    Raises:
+        InputError: (one line) for an empty path, a path that is a file or lies under
+            one, or a folder that cannot be created or written.
+    """
+    text = str(path)
+    if not text.strip():
+        raise InputError(f"{what}: the output folder must not be empty")
+    folder = Path(text)
+    if folder.exists() and not folder.is_dir():
+        raise InputError(f"{what}: {folder} exists and is not a folder")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{what}: cannot create {folder} ({exc.strerror or exc})") from None
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise InputError(f"{what}: {folder} is not writable")
+    return folder
+
+
+@functools.cache
+def _umask() -> int:
+    """The process's file-mode creation mask, read once (reading it means setting it)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def write_atomic(path: Path, text: str | bytes) -> None:
-    """Write ``text`` to ``path`` through a temporary file and a rename."""
+    """Write ``text`` to ``path`` through a temporary file and a rename.
+
+    The file gets the mode an ordinary ``open`` would give it (``0o666`` less the umask,
+    0644 under the usual 022), not the temporary file's private 0600.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     data = text.encode() if isinstance(text, str) else text
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as handle:
             handle.write(data)
             handle.flush()

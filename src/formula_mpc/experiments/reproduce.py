@@ -31,7 +31,7 @@ from formula_mpc.experiments.presets import Preset
 from formula_mpc.experiments.results import write_results_csv
 from formula_mpc.experiments.sweep import Plan, SweepError, default_workers, run_sweep
 from formula_mpc.experiments.table1 import render_deadlock_table, render_table1
-from formula_mpc.run_output import write_atomic
+from formula_mpc.run_output import output_dir, write_atomic
 
 
 @dataclass(frozen=True)
@@ -138,8 +138,7 @@ def reproduce(
     n_workers = default_workers() if workers is None else workers
     if n_workers < 1:
         raise SweepError(f"workers must be >= 1, got {n_workers}")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_dir(out)
     outcome = run_sweep(
         preset,
         out,

@@ -38,6 +38,7 @@ from tqdm import tqdm
 from formula_mpc.barriers.certificate import CertificateError, certify
 from formula_mpc.barriers.neural import NeuralBarrier, read_safetensors, sha256_file
 from formula_mpc.config import TrainConfig, config_to_dict
+from formula_mpc.run_output import output_dir
 from formula_mpc.training.data import PairData, closed_loop_pairs, stage2_pool, uniform_pairs
 from formula_mpc.training.loss import LOSS_TERMS, Batch, loss_terms, total_loss
 from formula_mpc.training.model import NeuralCBF, export_tensors, save_weights, weights_metadata
@@ -199,8 +200,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, progress: bool = True) ->
         CertificateError: when the certificate fails; ``rejected.json`` then holds the
             report and no weights file is written (an earlier one is left as it was).
     """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_dir(out_dir)
     seeds = data_seeds(config)
     timings: dict[str, float] = {}
     losses: dict[str, dict[str, float]] = {}
