@@ -97,3 +97,38 @@ def test_training_refuses_a_certificate_resolution_the_loader_would_refuse() -> 
         TrainConfig(certificate_resolution=5e-6)
     with pytest.raises(ValueError, match="certificate_resolution"):
         TrainConfig(certificate_resolution=0.02)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("horizon_steps", 10**6),
+        ("horizon_steps", 0),
+        ("max_iterations", 10**7),
+        ("step_tolerance", -1.0),
+        ("step_tolerance", float("nan")),
+        ("qp_tolerance", 0.0),
+        ("reference_max_iterations", 0),
+        ("input_weights", ("a", 1.0)),
+    ],
+)
+def test_mpc_settings_that_ask_for_unbounded_work_are_refused(field: str, value: object) -> None:
+    from formula_mpc.config import MPCCBFConfig, MPCConfig
+
+    for cls in (MPCConfig, MPCCBFConfig):
+        with pytest.raises(ValueError, match=field):
+            cls(**{field: value})
+    with pytest.raises(ValueError, match="error_weights"):
+        MPCConfig(error_weights=(1.0, float("inf"), 1.0, 1.0))
+
+
+def test_a_huge_horizon_from_the_command_line_is_one_line(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from formula_mpc.cli import main
+
+    params = '{"mpc": {"horizon_steps": 100000000}}'
+    code = main(["run", "--scenario", "paper-2", "--controller", "formula", "--params", params])
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "horizon_steps" in err[0]

@@ -2,7 +2,55 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import Any
+
+MAX_HORIZON_STEPS = 200
+"""Longest MPC horizon accepted [steps]: 10 s at the default 0.05 s, beyond any use here,
+and the QP's memory (quadratic in the horizon) stays a few MB per robot."""
+MAX_ITERATIONS = 1000
+"""Most SQP iterations per solve accepted (the defaults use 1-50) [1]."""
+MAX_REFERENCE_ITERATIONS = 100_000
+"""Most IPOPT iterations per solve accepted for the reference solver [1]."""
+
+
+def check_solver_limits(cfg: Any) -> None:
+    """Bounds shared by both MPC configurations: the horizon, the iteration limits and the
+    tolerances, so that no setting asks for unbounded memory or time, and the weight
+    tuples hold finite numbers.
+
+    Raises:
+        ValueError: naming the class, the field and the value.
+    """
+    name = type(cfg).__name__
+    if not 1 <= cfg.horizon_steps <= MAX_HORIZON_STEPS:
+        raise ValueError(
+            f"{name}.horizon_steps must lie in [1, {MAX_HORIZON_STEPS}], got {cfg.horizon_steps}"
+        )
+    for field in ("max_iterations", "cold_start_iterations"):
+        if not 1 <= getattr(cfg, field) <= MAX_ITERATIONS:
+            raise ValueError(
+                f"{name}.{field} must lie in [1, {MAX_ITERATIONS}], got {getattr(cfg, field)}"
+            )
+    if not 1 <= cfg.reference_max_iterations <= MAX_REFERENCE_ITERATIONS:
+        raise ValueError(
+            f"{name}.reference_max_iterations must lie in [1, {MAX_REFERENCE_ITERATIONS}], "
+            f"got {cfg.reference_max_iterations}"
+        )
+    for field in ("step_tolerance", "qp_tolerance", "reference_tolerance"):
+        value = getattr(cfg, field)
+        if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+            raise ValueError(f"{name}.{field} must be finite and positive, got {value!r}")
+    for field in ("error_weights", "input_weights"):
+        values = getattr(cfg, field, None)
+        if values is None:
+            continue
+        if not all(
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            for v in values
+        ):
+            raise ValueError(f"{name}.{field} must hold finite numbers, got {list(values)!r}")
 
 
 @dataclass(frozen=True)
@@ -80,8 +128,7 @@ class MPCConfig:
     costs and MPC-CBF always run in numpy (docs/mpc.md, "Compiled kernels")."""
 
     def __post_init__(self) -> None:
-        if self.horizon_steps < 1:
-            raise ValueError(f"horizon_steps must be >= 1, got {self.horizon_steps}")
+        check_solver_limits(self)
         if not self.beta >= 0:
             raise ValueError(f"beta must be >= 0, got {self.beta}")
         if len(self.error_weights) != 4 or min(self.error_weights) < 0:
@@ -197,8 +244,7 @@ class MPCCBFConfig:
     """IPOPT iteration limit of the reference solver [1]."""
 
     def __post_init__(self) -> None:
-        if self.horizon_steps < 1:
-            raise ValueError(f"horizon_steps must be >= 1, got {self.horizon_steps}")
+        check_solver_limits(self)
         for name in ("gamma", "neighbor_gamma"):
             if not 0 < getattr(self, name) <= 1:
                 raise ValueError(f"{name} must lie in (0, 1], got {getattr(self, name)}")
