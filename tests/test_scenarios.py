@@ -90,6 +90,16 @@ BAD_INPUTS = [
     ("v_min >= v_max", _with("robot", {"v_min": 0.5, "v_max": 0.5}), "robot: v_min must be below"),
     ("inf in a list", _with("robots.0.start", [1.5, math.inf, 0.0]), "robots.0.start.1: Input"),
     ("start of 2 numbers", _with("robots.0.start", [1.5, 1.5]), "robots.0: start: expected"),
+    (
+        "start above v_max",
+        _with("robots.0.start", [1.5, 1.5, 0.0, 3.0]),
+        "robots.0.start: speed 3.0 m/s of 'L' is outside the robot's limits",
+    ),
+    (
+        "start below v_min",
+        _with("robots.0.start", [1.5, 1.5, 0.0, -0.2]),
+        "robots.0.start: speed -0.2 m/s",
+    ),
     ("inf wall", _with("workspace.x_max", math.inf), "workspace.x_max: Input should be a finite"),
     ("walls reversed", _with("workspace.x_max", -1.0), "workspace: x_min must be below x_max"),
     ("dt zero", _with("dt", 0.0), "dt: Input should be greater than 0"),

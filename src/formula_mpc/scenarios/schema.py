@@ -308,6 +308,7 @@ class Scenario(_Frozen):
         _check_steps(self)
         _check_team(self)
         _check_geometry(self)
+        _check_start_speeds(self)
         return self
 
     # -- accessors ------------------------------------------------------------------
@@ -495,6 +496,18 @@ def _check_anchored(robots: tuple[RobotEntry, ...], leader: int) -> None:
             raise _invalid(
                 f"robots.{i}.neighbors: follower {r.name!r} has no chain of heard robots to the "
                 f"leader {robots[leader].name!r}"
+            )
+
+
+def _check_start_speeds(s: Scenario) -> None:
+    """A start speed outside ``[v_min, v_max]`` is a state the robot cannot be in (the
+    integrator would clip it in one step, a jump the metrics cannot see)."""
+    lo, hi = s.robot.v_min, s.robot.v_max
+    for i, r in enumerate(s.robots):
+        if r.start is not None and len(r.start) == 4 and not lo <= r.start[3] <= hi:
+            raise _invalid(
+                f"robots.{i}.start: speed {r.start[3]} m/s of {r.name!r} is outside the "
+                f"robot's limits [{lo}, {hi}] m/s"
             )
 
 
