@@ -119,6 +119,14 @@ def perceived_robots(
     return np.flatnonzero(seen)
 
 
+def perceived_obstacles(
+    state: Array, obstacles: Array, radius: float, sensing_radius: float
+) -> Array:
+    """The obstacles ``[x, y, r]`` (shape ``(m, 3)``) within ``sensing_radius`` of a robot."""
+    gap = np.linalg.norm(obstacles[:, :2] - state[:2], axis=1) - obstacles[:, 2] - radius
+    return obstacles[gap <= sensing_radius]
+
+
 def perceived_walls(state: Array, walls: Array, radius: float, sensing_radius: float) -> Array:
     """The walls ``[nx, ny, offset]`` (shape ``(w, 3)``) within ``sensing_radius`` of a robot."""
     return walls[wall_gaps(state, walls, radius) <= sensing_radius]
@@ -139,10 +147,9 @@ def perceive(
     Returns:
         ``(obstacles (m, 3), other_states (q, 4), other_radii (q,))``.
     """
-    p = states[index, :2]
-    obstacle_gap = np.linalg.norm(obstacles[:, :2] - p, axis=1) - obstacles[:, 2] - radius
     seen = perceived_robots(index, states, radius, sensing_radius)
-    return obstacles[obstacle_gap <= sensing_radius], states[seen], np.full(len(seen), radius)
+    nearby = perceived_obstacles(states[index], obstacles, radius, sensing_radius)
+    return nearby, states[seen], np.full(len(seen), radius)
 
 
 def goals_reached(scenario: Scenario, states: Array) -> bool:
@@ -212,10 +219,8 @@ def simulate(
         observations = []
         heard: list[NDArray[np.intp]] = []
         for i, spec in enumerate(specs):
-            seen_obstacles, others, others_radius = perceive(
-                i, x, radius, obstacles, sim.sensing_radius
-            )
-            heard.append(perceived_robots(i, x, radius, sim.sensing_radius))
+            seen = perceived_robots(i, x, radius, sim.sensing_radius)
+            heard.append(seen)
             src = list(spec.sources)
             src_plans = [plans[j] for j in src]
             observations.append(
@@ -226,9 +231,9 @@ def simulate(
                     source_plans=None
                     if not src or any(p is None for p in src_plans)
                     else np.stack(src_plans),  # type: ignore[arg-type]
-                    obstacles=seen_obstacles,
-                    others=others,
-                    others_radius=others_radius,
+                    obstacles=perceived_obstacles(x[i], obstacles, radius, sim.sensing_radius),
+                    others=x[seen],
+                    others_radius=np.full(len(seen), radius),
                     frame_heading=None if leader is None or i == leader else float(x[leader, 2]),
                     frame_plan=None
                     if leader is None or i == leader or plans[leader] is None

@@ -419,25 +419,16 @@ def certify(
     g_min = -(R + r_max)
     n_g = max(1, math.ceil((domain.max_gap - g_min) / ROOT_CELL))
     n_r = max(1, math.ceil((r_max - r_min) / ROOT_CELL))
-    if n_g * n_r > max_bounded:  # a domain too large to partition: refuse before allocating
-        return Certificate(
-            domain=domain,
-            passed=False,
-            safe_clearance=g_min,
-            unsafe_clearance=domain.max_gap,
-            boxes=0,
-            bounded=0,
-            resolution=resolution,
-            counterexample=None,
-            reason=f"undecided: the domain needs {n_g * n_r} first boxes, more than {max_bounded}",
-            sha256=barrier.sha256,
-        )
+    too_large = n_g * n_r > max_bounded  # refused before anything is allocated
     slack = FLOAT_SLACK * max(1.0, float(np.abs(barrier.w3).sum() + abs(barrier.b3)))
-    g_edges = np.linspace(g_min, domain.max_gap, n_g + 1)
-    r_edges = np.linspace(r_min, r_max, n_r + 1)
-    gg, rr = np.meshgrid(np.arange(len(g_edges) - 1), np.arange(len(r_edges) - 1), indexing="ij")
-    gg, rr = gg.ravel(), rr.ravel()
-    boxes = np.column_stack([g_edges[gg], g_edges[gg + 1], r_edges[rr], r_edges[rr + 1]])
+    if too_large:
+        boxes = np.zeros((0, 4))
+    else:
+        g_edges = np.linspace(g_min, domain.max_gap, n_g + 1)
+        r_edges = np.linspace(r_min, r_max, n_r + 1)
+        gg, rr = np.meshgrid(np.arange(n_g), np.arange(n_r), indexing="ij")
+        gg, rr = gg.ravel(), rr.ravel()
+        boxes = np.column_stack([g_edges[gg], g_edges[gg + 1], r_edges[rr], r_edges[rr + 1]])
     safe_clearance, unsafe_clearance = math.inf, -math.inf
     leaves = bounded = 0
     counterexample: dict[str, Any] | None = None
@@ -468,7 +459,10 @@ def certify(
         boxes = _split(open_boxes[~small], resolution)
     unsafe_clearance = max(unsafe_clearance, g_min)
     safe_clearance = min(safe_clearance, domain.max_gap)
-    if counterexample is not None:
+    if too_large:
+        reason = f"undecided: the domain needs {n_g * n_r} first boxes, more than {max_bounded}"
+        passed = False
+    elif counterexample is not None:
         what = (
             "calls a point safe"
             if counterexample["kind"] == "false-safe"
