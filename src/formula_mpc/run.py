@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import dataclasses
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from formula_mpc.config import MPCConfig
 from formula_mpc.controllers import make_controller
 from formula_mpc.metrics import compute_metrics
 from formula_mpc.run_output import output_dir, write_run
@@ -108,12 +106,10 @@ def warn_fallbacks(metrics: dict[str, Any]) -> None:
 
 
 def _replayed(params: dict[str, Any]) -> dict[str, Any]:
-    """A recorded run's parameters, for its replay. A record written before
-    ``MPCConfig.kernels`` existed holds every other ``MPCConfig`` field but not that one:
-    its run used the numpy arithmetic, which the replay keeps (``"auto"`` could pick the
-    compiled one, whose trajectory parts from it after a while)."""
+    """A recorded run's parameters, for its replay. Records from versions that named the
+    fast solver's arithmetic (``mpc.kernels``) replay with that key dropped: the
+    arithmetic is an implementation detail, not part of the method."""
     mpc = params.get("mpc")
-    older = {f.name for f in dataclasses.fields(MPCConfig)} - {"kernels"}
-    if isinstance(mpc, dict) and "kernels" not in mpc and older <= mpc.keys():
-        return {**params, "mpc": {**mpc, "kernels": "numpy"}}
+    if isinstance(mpc, dict) and "kernels" in mpc:
+        return {**params, "mpc": {k: v for k, v in mpc.items() if k != "kernels"}}
     return params

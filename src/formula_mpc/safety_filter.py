@@ -59,7 +59,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formula_mpc.barriers.base import Barrier
-from formula_mpc.config import BarrierFilterConfig, RobotParams
+from formula_mpc.config import BarrierFilterConfig
 from formula_mpc.dynamics import Unicycle
 
 Array = NDArray[np.float64]
@@ -342,24 +342,6 @@ def _violation(A: Array, b: Array, u: Array) -> float:
     return float(np.max(b - A @ u)) if len(b) else -np.inf
 
 
-def input_box(state: Array, robot: RobotParams, dt: float) -> tuple[Array, Array]:
-    """``Unicycle(robot).input_bounds(state, dt)`` for one state, in Python floats.
-
-    The same arithmetic (``solution.saturate`` does the same), at a fraction of the
-    cost; a non-finite speed or step goes through ``Unicycle.input_bounds`` itself.
-
-    Returns:
-        ``(lower, upper)``, each of shape ``(2,)`` [m/s^2, rad/s].
-    """
-    v = float(state[3])
-    if not (math.isfinite(v) and dt > 0):
-        return Unicycle(robot).input_bounds(state, dt)
-    a_lo = min(max(robot.a_min, (robot.v_min - v) / dt), robot.a_max)
-    a_hi = min(robot.a_max, (robot.v_max - v) / dt)
-    a_hi = max(a_hi, max(a_lo, robot.a_min))
-    return np.array((a_lo, float(robot.omega_min))), np.array((a_hi, float(robot.omega_max)))
-
-
 def _per_robot(values: Array | float | None, count: int, default: float, width: int = 0) -> Array:
     """``values`` for ``count`` robots (``count`` of them in any shape, or one for all, or
     ``None`` for ``default``), shape ``(count,)`` or ``(count, width)``."""
@@ -423,48 +405,6 @@ class SafetyFilter:
 
     def certify(
         self,
-        state: Array,
-        u_ref: Array,
-        obstacles: Array,
-        others: Array,
-        others_radius: Array | float,
-        *,
-        walls: Array | None = None,
-        others_share: Array | None = None,
-        others_acceleration: Array | None = None,
-    ) -> FilterResult:
-        """Closest admissible input to ``u_ref`` that satisfies every barrier row.
-
-        Args:
-            state: The robot's state, shape ``(4,)``.
-            u_ref: Nominal input ``[a, omega]``, shape ``(2,)``.
-            obstacles: Perceived obstacles ``[x, y, r]``, shape ``(m, 3)`` [m].
-            others: Perceived robots' states, shape ``(q, 4)``.
-            others_radius: Their radii, shape ``(q,)`` (or one for all) [m].
-            walls: Perceived walls ``[nx, ny, offset]``, shape ``(w, 3)``
-                (:func:`wall_planes`); ``None``: none.
-            others_share: Fraction of each robot-robot condition this robot takes, shape
-                ``(q,)``; ``None``: :data:`NEIGHBOUR_SHARE` for every robot.
-            others_acceleration: Known accelerations of the perceived robots, shape
-                ``(q, 2)`` [m/s^2], entering the rows whose whole condition this robot
-                takes; ``None``: zero.
-
-        Returns:
-            The certified input and the filter status; never raises on infeasibility.
-        """
-        return self.certify_team(
-            np.asarray(state, dtype=float).reshape(1, 4),
-            np.asarray(u_ref, dtype=float).reshape(1, 2),
-            [obstacles],
-            [others],
-            [others_radius],
-            walls=None if walls is None else [walls],
-            others_share=None if others_share is None else [others_share],
-            others_acceleration=None if others_acceleration is None else [others_acceleration],
-        )[0]
-
-    def certify_team(
-        self,
         states: Array,
         u_refs: Array,
         obstacles: Sequence[Array],
@@ -475,13 +415,12 @@ class SafetyFilter:
         others_share: Sequence[Array | None] | None = None,
         others_acceleration: Sequence[Array | None] | None = None,
     ) -> list[FilterResult]:
-        """:meth:`certify` for ``B`` robots, their barrier rows built in one batch.
+        """Closest admissible inputs to ``u_refs`` that satisfy every barrier row, for
+        ``B`` robots (a robot alone is a batch of one).
 
-        The barrier is evaluated once for every (robot, circle) pair of the team and the
+        The barrier is evaluated once for every (robot, circle) pair of the batch and the
         rows of :func:`pair_rows` are built for all pairs at once; each robot's QP is then
-        solved on its own. A learned barrier's matrix products round differently for other
-        batch sizes, so a robot certified in a team and alone agree to rounding
-        (``tests/test_safety_filter.py``).
+        solved on its own. Never raises on infeasibility.
 
         Args:
             states: The robots' states, shape ``(B, 4)``.
@@ -490,8 +429,11 @@ class SafetyFilter:
             others: Per robot, the robots it perceives, shape ``(q_i, 4)``.
             others_radius: Their radii, shape ``(q_i,)`` [m].
             walls: Per robot, its perceived walls (or ``None``); ``None``: no walls.
-            others_share: Per robot, the shares of :meth:`certify` (or ``None``).
-            others_acceleration: Per robot, the known accelerations (or ``None``).
+            others_share: Per robot, the fraction of each robot-robot condition it takes,
+                shape ``(q_i,)`` (or ``None``: :data:`NEIGHBOUR_SHARE` for every robot).
+            others_acceleration: Per robot, the known accelerations of the robots it
+                perceives, shape ``(q_i, 2)`` [m/s^2], entering the rows whose whole
+                condition it takes (or ``None``: zero).
 
         Returns:
             One :class:`FilterResult` per robot, in order.
@@ -503,7 +445,7 @@ class SafetyFilter:
         sizes_given = {len(u_refs), len(obstacles), len(others), len(others_radius)}
         if sizes_given | {len(g) for g in optional} != {count}:
             raise ValueError(
-                f"certify_team needs one entry per robot: {count} states, {len(u_refs)} "
+                f"certify needs one entry per robot: {count} states, {len(u_refs)} "
                 f"inputs, {len(obstacles)} obstacle sets, {len(others)} neighbour sets, "
                 f"{len(others_radius)} radius sets"
             )
@@ -531,7 +473,8 @@ class SafetyFilter:
             A, b = np.zeros((0, 2)), np.zeros(0)
         fallbacks = np.bincount(pairs.owner[pairs.fallback], minlength=count)
         unsafe_start = np.bincount(pairs.owner[pairs.unsafe], minlength=count) > 0
-        boxes = [input_box(state, self.dynamics.params, self.dt) for state in states]
+        lowers, uppers = self.dynamics.input_bounds(states, self.dt)
+        boxes = list(zip(lowers, uppers, strict=True))
         screened = self._screen(u_refs, boxes, A, b, ends - pairs.sizes, pairs.sizes)
         results = []
         for i, (lower, upper) in enumerate(boxes):

@@ -45,9 +45,9 @@ class Trajectory:
         inputs: Applied inputs from ``t_k`` to ``t_k + dt``, shape ``(T, N, 2)``.
         nominal_inputs: Inputs before the safety filter, shape ``(T, N, 2)``.
         filter_status: :class:`FilterStatus` codes, shape ``(T, N)``.
-        control_time: Wall-clock time of each robot's ``act`` call, shape ``(T, N)`` [s]
-            (with ``simulate(..., team_step=True)``, the team's step time divided by the
-            number of robots).
+        control_time: Each robot's control time, shape ``(T, N)`` [s]: its share of the
+            team's batched step (the step's time divided by the number of robots), or
+            its own ``act`` call's time with ``simulate(..., team_step=False)``.
         barrier_fallbacks: Circles each robot's learned barrier left to the analytic one
             (outside its certified domain), shape ``(T, N)``; ``None`` reads as zeros.
         extras: Per-step scalar diagnostics by name, each of shape ``(T, N)`` (NaN where
@@ -167,7 +167,7 @@ def simulate(
     *,
     progress: bool = False,
     stop_when_settled: bool = True,
-    team_step: bool = False,
+    team_step: bool = True,
 ) -> Trajectory:
     """Run ``controller`` on every robot of ``scenario``.
 
@@ -177,11 +177,11 @@ def simulate(
         progress: Show a progress bar over steps.
         stop_when_settled: End early once every goal is reached and every follower sits
             within the goal tolerance of its nominal position.
-        team_step: Compute every robot's step at once where the controller can
-            (``act_team``: FORMULA and MPC-CLF solve the team's MPCs in one batch, the
-            same trajectories bit for bit, faster). Each robot's ``control_time`` is then
-            the step's time divided by the number of robots; by default every robot's
-            ``act`` is timed on its own, as on its own computer.
+        team_step: Compute every robot's step in one batched call where the controller
+            can (``act_team``: FORMULA and MPC-CLF build and solve the team's MPCs and
+            filters in batches); each robot's ``control_time`` is then its share, the
+            step's time divided by the number of robots. ``False``: every robot's ``act``
+            (the same code, a batch of one) timed on its own, as on its own computer.
 
     Returns:
         The recorded trajectory.

@@ -119,13 +119,6 @@ class MPCConfig:
     """IPOPT convergence tolerance of the reference solver [1]."""
     reference_max_iterations: int = 500
     """IPOPT iteration limit of the reference solver [1]."""
-    kernels: str = "auto"
-    """Arithmetic of the fast solver's warm-started MPC-CLF solves, alone and in a team
-    (``simulate(..., team_step=True)``): ``"numba"`` (compiled loops, the ``fast``
-    extra; faster, with plans equal to the numpy path's up to round-off), ``"numpy"``
-    (runs without numba), or ``"auto"`` (numba where it is installed; a run's
-    ``scenario.yaml`` records the choice made). Cold starts (a run's first step), tracking
-    costs and MPC-CBF always run in numpy (docs/mpc.md, "Compiled kernels")."""
 
     def __post_init__(self) -> None:
         check_solver_limits(self)
@@ -145,8 +138,6 @@ class MPCConfig:
             raise ValueError(f"restart_cost must be None or >= 0, got {self.restart_cost}")
         if self.solver not in ("fast", "reference"):
             raise ValueError(f"solver must be 'fast' or 'reference', got {self.solver!r}")
-        if self.kernels not in ("auto", "numpy", "numba"):
-            raise ValueError(f"kernels must be 'auto', 'numpy' or 'numba', got {self.kernels!r}")
         if self.clf_curvature not in ("lagrangian", "rows", "none"):
             raise ValueError(
                 f"clf_curvature must be 'lagrangian', 'rows' or 'none', got {self.clf_curvature!r}"

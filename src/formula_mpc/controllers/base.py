@@ -11,6 +11,7 @@ sensing radius.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
@@ -139,20 +140,21 @@ class Observation:
     others_acceleration: Array | None = None
 
 
-def certify_observation(
-    safety_filter: SafetyFilter, obs: Observation, u_nominal: Array
-) -> FilterResult:
-    """``safety_filter.certify`` of ``u_nominal`` against everything ``obs`` perceives:
-    obstacles, robots (with their shares and known accelerations) and walls."""
+def certify_observations(
+    safety_filter: SafetyFilter, observations: Sequence[Observation], u_nominal: Array
+) -> list[FilterResult]:
+    """``safety_filter.certify`` of each robot's ``u_nominal`` (shape ``(B, 2)``) against
+    everything its observation perceives: obstacles, robots (with their shares and known
+    accelerations) and walls; one batch."""
     return safety_filter.certify(
-        obs.state,
-        u_nominal,
-        obs.obstacles,
-        obs.others,
-        obs.others_radius,
-        walls=obs.walls,
-        others_share=obs.others_share,
-        others_acceleration=obs.others_acceleration,
+        np.array([o.state for o in observations], dtype=float).reshape(-1, 4),
+        np.asarray(u_nominal, dtype=float).reshape(-1, 2),
+        [o.obstacles for o in observations],
+        [o.others for o in observations],
+        [o.others_radius for o in observations],
+        walls=[o.walls for o in observations],
+        others_share=[o.others_share for o in observations],
+        others_acceleration=[o.others_acceleration for o in observations],
     )
 
 

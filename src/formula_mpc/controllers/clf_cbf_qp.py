@@ -43,7 +43,7 @@ from formula_mpc.controllers.base import (
     RobotSpec,
     StepInfo,
     analytic_barrier_group,
-    certify_observation,
+    certify_observations,
     check_param_groups,
 )
 from formula_mpc.dynamics import Unicycle, wrap_angle
@@ -164,7 +164,7 @@ class ClfCbfQp:
         if self.safety_filter is None:
             u = Unicycle(self.robot).saturate(obs.state, u_nominal, self.sim.dt)
             return u, state, StepInfo(u_nominal=u_nominal, extra=extra)
-        result = certify_observation(self.safety_filter, obs, u_nominal)
+        result = certify_observations(self.safety_filter, [obs], u_nominal)[0]
         extra["filter_violation"] = result.max_violation
         info = StepInfo(u_nominal=u_nominal, filter_status=result.status, extra=extra)
         return result.u, state, info

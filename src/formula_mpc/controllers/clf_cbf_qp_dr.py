@@ -42,7 +42,7 @@ from formula_mpc.controllers.base import (
     StepInfo,
     advance_detector,
     analytic_barrier_group,
-    certify_observation,
+    certify_observations,
     check_param_groups,
 )
 from formula_mpc.controllers.clf_cbf_qp import analytic_filter, clf_input, nominal_target
@@ -92,7 +92,7 @@ class ClfCbfQpDr:
             x_ref = perturb_nominal(self.deadlock, obs.state, x_hat, state.deadlock.turn)
             v_ref = perturb_velocity(self.deadlock, p_hat_dot, state.deadlock.turn)
         u_nominal, V, delta = clf_input(obs.state, x_ref, v_ref, self.robot, self.clf)
-        result = certify_observation(self.safety_filter, obs, u_nominal)
+        result = certify_observations(self.safety_filter, [obs], u_nominal)[0]
         detector = advance_detector(
             self.deadlock,
             state.deadlock,

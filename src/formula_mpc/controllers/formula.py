@@ -48,23 +48,20 @@ from formula_mpc.controllers.base import (
     RobotSpec,
     StepInfo,
     advance_detector,
-    certify_observation,
+    certify_observations,
     check_param_groups,
 )
-from formula_mpc.controllers.mpc_clf import horizon_reference, horizon_references
+from formula_mpc.controllers.mpc_clf import horizon_references
 from formula_mpc.deadlock import DeadlockState, perturb_nominal
 from formula_mpc.dynamics import Unicycle
 from formula_mpc.mpc import (
-    HorizonProblem,
     HorizonSolver,
     MPCSolution,
     WarmStart,
-    clf_problem,
     make_solver,
-    solve_clf_team,
-    with_kernels_resolved,
+    solve_clf,
 )
-from formula_mpc.safety_filter import SafetyFilter
+from formula_mpc.safety_filter import FilterResult, SafetyFilter
 
 Array = NDArray[np.float64]
 
@@ -99,16 +96,15 @@ class Formula:
         return FormulaState(spec=spec)
 
     def act(self, obs: Observation, state: FormulaState) -> tuple[Array, FormulaState, StepInfo]:
-        """One FORMULA step (module docstring)."""
-        x_hat, problem = self._problem(obs, state)
-        return self._finish(obs, state, x_hat, self.solver.solve(problem, state.warm))
+        """One robot's step: :meth:`act_team` for a team of one."""
+        return self.act_team([obs], [state])[0]
 
     def act_team(
         self, observations: Sequence[Observation], states: Sequence[FormulaState]
     ) -> list[tuple[Array, FormulaState, StepInfo]]:
-        """:meth:`act` for every robot of a team, the nominal trajectories, problems and
-        MPCs in batches (the same answers: ``horizon_references``,
-        :func:`formula_mpc.mpc.solve_clf_team`)."""
+        """Every robot's FORMULA step (module docstring): the nominal trajectories
+        (``horizon_references``), perturbed while resolving, and the MPCs in one batch
+        (:func:`formula_mpc.mpc.solve_clf`); then each robot's filter and detector."""
         dt = self.sim.dt
         x_hats = horizon_references(
             [s.spec for s in states], observations, self.mpc.horizon_steps, dt, self.leader
@@ -117,7 +113,7 @@ class Formula:
             self._perturbed(o, s, x_hat)
             for o, s, x_hat in zip(observations, states, x_hats, strict=True)
         ]
-        solutions = solve_clf_team(
+        solutions = solve_clf(
             self.solver,
             np.array([o.state for o in observations]),
             x_refs,
@@ -126,18 +122,15 @@ class Formula:
             dt,
             [s.warm for s in states],
         )
+        results = certify_observations(
+            self.safety_filter, observations, np.array([sol.u for sol in solutions])
+        )
         return [
-            self._finish(o, s, x_hat, sol)
-            for o, s, x_hat, sol in zip(observations, states, x_hats, solutions, strict=True)
+            self._finish(o, s, x_hat, sol, result)
+            for o, s, x_hat, sol, result in zip(
+                observations, states, x_hats, solutions, results, strict=True
+            )
         ]
-
-    def _problem(self, obs: Observation, state: FormulaState) -> tuple[Array, HorizonProblem]:
-        """Steps 1-2: the nominal trajectory, perturbed while resolving, and its problem."""
-        dt = self.sim.dt
-        x_hat = horizon_reference(state.spec, obs, self.mpc.horizon_steps, dt, self.leader)
-        x_ref = self._perturbed(obs, state, x_hat)
-        warm = None if state.warm is None else state.warm.inputs
-        return x_hat, clf_problem(obs.state, x_ref, self.robot, self.mpc, dt, warm)
 
     def _perturbed(self, obs: Observation, state: FormulaState, x_hat: Array) -> Array:
         """The nominal trajectory the MPC tracks: ``x_hat``, turned aside while resolving."""
@@ -146,11 +139,15 @@ class Formula:
         return x_hat
 
     def _finish(
-        self, obs: Observation, state: FormulaState, x_hat: Array, sol: MPCSolution
+        self,
+        obs: Observation,
+        state: FormulaState,
+        x_hat: Array,
+        sol: MPCSolution,
+        result: FilterResult,
     ) -> tuple[Array, FormulaState, StepInfo]:
-        """Steps 4-5: the safety filter on the MPC's input, and the detector."""
+        """Step 5 after the filter's ``result`` on the MPC's input: the detector."""
         resolving = self.deadlock.enabled and state.deadlock.active
-        result = certify_observation(self.safety_filter, obs, sol.u)
         detector = advance_detector(
             self.deadlock,
             state.deadlock,
@@ -244,9 +241,7 @@ def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> Formula
     ``barrier``."""
     allowed = {"mpc", "leader", "safety", "deadlock", "barrier"}
     check_param_groups(params, allowed)
-    mpc = with_kernels_resolved(
-        config_from_dict(MPCConfig, params.get("mpc"), base=MPCConfig.formula())
-    )
+    mpc = config_from_dict(MPCConfig, params.get("mpc"), base=MPCConfig.formula())
     safety = config_from_dict(BarrierFilterConfig, params.get("safety"))
     choice = config_from_dict(BarrierChoice, params.get("barrier"))
     barrier, choice = make_barrier(choice, robot, sim, safety)

@@ -13,6 +13,7 @@ filter, so ``filter_status`` is ``NONE`` and the CBF slack is reported in ``extr
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -36,16 +37,20 @@ from formula_mpc.controllers.base import (
     check_param_groups,
 )
 from formula_mpc.controllers.mpc_clf import MpcState, horizon_reference
+from formula_mpc.dynamics import Unicycle
 from formula_mpc.mpc import (
     HorizonSolver,
+    cbf_problem,
     circles_over_horizon,
     constant_velocity_plan,
     make_solver,
-    solve_cbf,
 )
-from formula_mpc.mpc.solution import saturate
 
 Array = NDArray[np.float64]
+
+
+FAR = 1.0e4
+"""Distance of the padding circles from their robot [m]."""
 
 
 @dataclass(frozen=True)
@@ -64,10 +69,52 @@ class MpcCbf:
         return MpcState(spec=spec)
 
     def act(self, obs: Observation, state: MpcState) -> tuple[Array, MpcState, StepInfo]:
-        """Track the nominal trajectory subject to the perceived circles' CBF rows."""
+        """One robot's step: :meth:`act_team` for a team of one."""
+        return self.act_team([obs], [state])[0]
+
+    def act_team(
+        self, observations: Sequence[Observation], states: Sequence[MpcState]
+    ) -> list[tuple[Array, MpcState, StepInfo]]:
+        """Every robot tracks its nominal trajectory subject to the CBF rows of the circles
+        it perceives; the team's problems solved in one batch (each robot's circles padded
+        to the team's largest number with circles :data:`FAR` away, whose rows provably
+        cannot bind: ``problem.cbf_rows_that_may_bind`` leaves them out of every QP)."""
         dt, n = self.sim.dt, self.mpc.horizon_steps
-        x_ref = horizon_reference(state.spec, obs, n, dt, self.leader)
-        others = constant_velocity_plan(np.asarray(obs.others, dtype=float).reshape(-1, 4), n, dt)
+        circles = [self._circles(obs) for obs in observations]
+        widest = max(len(gammas) for _, _, gammas in circles)
+        problems = []
+        for obs, state, (centers, radii, gammas) in zip(observations, states, circles, strict=True):
+            pad = widest - len(gammas)
+            if pad:
+                far = np.asarray(obs.state[:2], dtype=float) + FAR
+                centers = np.concatenate([centers, np.broadcast_to(far, (n + 1, pad, 2))], 1)
+                radii = np.concatenate([radii, np.zeros((n + 1, pad))], axis=1)
+                gammas = np.concatenate([gammas, np.full(pad, self.mpc.gamma)])
+            x_ref = horizon_reference(state.spec, obs, n, dt, self.leader)
+            warm = None if state.warm is None else state.warm.inputs
+            problems.append(
+                cbf_problem(
+                    obs.state, x_ref, centers, radii, gammas, self.robot, self.mpc, dt, warm
+                )
+            )
+        solutions = self.solver.solve_batch(problems, [s.warm for s in states])
+        own = np.array([o.state for o in observations], dtype=float)
+        applied = Unicycle(self.robot).saturate(own, np.array([s.u for s in solutions]), dt)
+        out = []
+        for u, state, sol in zip(applied, states, solutions, strict=True):
+            extra = sol.summary()
+            extra["cbf_slack_first_step"] = float(sol.evaluation.cbf_slack[0].max(initial=0.0))
+            info = StepInfo(u_nominal=sol.u, plan=sol.states, extra=extra)
+            out.append((u, MpcState(spec=state.spec, warm=sol.warm_start), info))
+        return out
+
+    def _circles(self, obs: Observation) -> tuple[Array, Array, Array]:
+        """The circles a robot perceives along the horizon: centres ``(H + 1, m, 2)``,
+        keep-out radii ``(H + 1, m)`` and CBF decays ``(m,)``."""
+        n = self.mpc.horizon_steps
+        others = constant_velocity_plan(
+            np.asarray(obs.others, dtype=float).reshape(-1, 4), n, self.sim.dt
+        )
         centers, radii = circles_over_horizon(
             obs.obstacles,
             others,
@@ -82,23 +129,7 @@ class MpcCbf:
                 np.full(len(others), self.mpc.neighbor_gamma),
             ]
         )
-        sol = solve_cbf(
-            self.solver,
-            obs.state,
-            x_ref,
-            centers,
-            radii,
-            gammas,
-            self.robot,
-            self.mpc,
-            dt,
-            state.warm,
-        )
-        u = saturate(obs.state, sol.u, self.robot, dt)
-        extra = sol.summary()
-        extra["cbf_slack_first_step"] = float(sol.evaluation.cbf_slack[0].max(initial=0.0))
-        info = StepInfo(u_nominal=sol.u, plan=sol.states, extra=extra)
-        return u, MpcState(spec=state.spec, warm=sol.warm_start), info
+        return centers, radii, gammas
 
     def parameters(self) -> dict[str, Any]:
         """Every parameter of the method, for ``scenario.yaml``."""

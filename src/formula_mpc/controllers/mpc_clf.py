@@ -37,22 +37,18 @@ from formula_mpc.config import (
     config_to_dict,
 )
 from formula_mpc.controllers.base import Observation, RobotSpec, StepInfo, check_param_groups
+from formula_mpc.dynamics import Unicycle
 from formula_mpc.formation import circular_mean
 from formula_mpc.mpc import (
-    HorizonProblem,
     HorizonSolver,
-    MPCSolution,
     WarmStart,
-    clf_problem,
     frame_headings,
     make_solver,
     nominal_trajectory,
     shift_plan,
-    solve_clf_team,
+    solve_clf,
     source_trajectories,
-    with_kernels_resolved,
 )
-from formula_mpc.mpc.solution import saturate
 from formula_mpc.reference import leader_reference_trajectory
 
 Array = NDArray[np.float64]
@@ -202,45 +198,32 @@ class MpcClf:
         return MpcState(spec=spec)
 
     def act(self, obs: Observation, state: MpcState) -> tuple[Array, MpcState, StepInfo]:
-        """Solve the horizon problem from the shifted previous plan; apply its first input."""
-        return self._finish(obs, state, self.solver.solve(self._problem(obs, state), state.warm))
+        """One robot's step: :meth:`act_team` for a team of one."""
+        return self.act_team([obs], [state])[0]
 
     def act_team(
         self, observations: Sequence[Observation], states: Sequence[MpcState]
     ) -> list[tuple[Array, MpcState, StepInfo]]:
-        """:meth:`act` for every robot of a team, the nominal trajectories, problems and
-        MPCs in batches (the same answers: :func:`horizon_references`,
-        :func:`formula_mpc.mpc.solve_clf_team`)."""
+        """Every robot's step: the nominal trajectories (:func:`horizon_references`) and
+        the horizon problems from the shifted previous plans, solved in one batch
+        (:func:`formula_mpc.mpc.solve_clf`); each applies its plan's first input."""
         dt = self.sim.dt
         references = horizon_references(
             [s.spec for s in states], observations, self.mpc.horizon_steps, dt, self.leader
         )
-        solutions = solve_clf_team(
-            self.solver,
-            np.array([o.state for o in observations]),
-            references,
-            self.robot,
-            self.mpc,
-            dt,
-            [s.warm for s in states],
+        own = np.array([o.state for o in observations])
+        solutions = solve_clf(
+            self.solver, own, references, self.robot, self.mpc, dt, [s.warm for s in states]
         )
+        applied = Unicycle(self.robot).saturate(own, np.array([s.u for s in solutions]), dt)
         return [
-            self._finish(o, s, sol)
-            for o, s, sol in zip(observations, states, solutions, strict=True)
+            (
+                u,
+                MpcState(spec=s.spec, warm=sol.warm_start),
+                StepInfo(u_nominal=sol.u, plan=sol.states, extra=sol.summary()),
+            )
+            for u, s, sol in zip(applied, states, solutions, strict=True)
         ]
-
-    def _problem(self, obs: Observation, state: MpcState) -> HorizonProblem:
-        dt = self.sim.dt
-        x_hat = horizon_reference(state.spec, obs, self.mpc.horizon_steps, dt, self.leader)
-        warm = None if state.warm is None else state.warm.inputs
-        return clf_problem(obs.state, x_hat, self.robot, self.mpc, dt, warm)
-
-    def _finish(
-        self, obs: Observation, state: MpcState, sol: MPCSolution
-    ) -> tuple[Array, MpcState, StepInfo]:
-        u = saturate(obs.state, sol.u, self.robot, self.sim.dt)
-        info = StepInfo(u_nominal=sol.u, plan=sol.states, extra=sol.summary())
-        return u, MpcState(spec=state.spec, warm=sol.warm_start), info
 
     def parameters(self) -> dict[str, Any]:
         """Every parameter of the method, for ``scenario.yaml``."""
@@ -250,7 +233,7 @@ class MpcClf:
 def build(robot: RobotParams, sim: SimConfig, params: dict[str, Any]) -> MpcClf:
     """Registry entry ``mpc-clf``: parameter groups ``mpc`` (``MPCConfig``) and ``leader``."""
     check_param_groups(params, {"mpc", "leader"})
-    mpc = with_kernels_resolved(config_from_dict(MPCConfig, params.get("mpc")))
+    mpc = config_from_dict(MPCConfig, params.get("mpc"))
     return MpcClf(
         robot=robot,
         sim=sim,

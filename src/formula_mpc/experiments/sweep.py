@@ -102,32 +102,11 @@ class Task:
             "seed": self.seed,
             "duration": self.duration,
         }
-        arithmetic = _arithmetic(self.method)
-        if arithmetic != "numpy":  # (numpy runs keep the ids they had before it existed)
-            identity["arithmetic"] = arithmetic
         weights = _learned_weights(self.method)
         if weights is not None:
             identity["barrier_sha256"] = weights
         text = json.dumps(identity, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-_MPC_CLF_METHODS = frozenset({"mpc-clf", "formula"})
-"""Controllers whose MPC-CLF runs in ``MPCConfig.kernels``' arithmetic."""
-
-
-def _arithmetic(method: MethodSpec) -> str:
-    """The arithmetic a method's runs will use (``MPCConfig.kernels`` resolved on this
-    machine): part of a task's identity, so that a sweep does not mix the results of
-    both in one table (as it would after installing numba, or on a mixed cluster)."""
-    if method.controller not in _MPC_CLF_METHODS:
-        return "numpy"
-    mpc = method.params.get("mpc") or {}
-    if mpc.get("solver", "fast") != "fast":
-        return "numpy"
-    from formula_mpc.mpc.sqp import resolve_kernels
-
-    return resolve_kernels(str(mpc.get("kernels", "auto")))
 
 
 def _learned_weights(method: MethodSpec) -> str | None:

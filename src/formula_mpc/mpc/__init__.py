@@ -3,14 +3,16 @@
 Pure functions over arrays, with the solver state explicit::
 
     solver = make_solver(MPCConfig())            # "fast" SQP/RTI, or "reference" (IPOPT)
-    sol = solve_clf(solver, x0, x_hat, robot, cfg, dt, warm=None)
-    u, plan, warm = sol.u, sol.states, sol.warm_start   # apply u, broadcast plan
+    sols = solve_clf(solver, states, x_hats, robot, cfg, dt, warms)   # one per robot
+    u, plan, warm = sols[i].u, sols[i].states, sols[i].warm_start     # apply, broadcast
 
 Layout: ``model`` (RK4 rollout and analytic sensitivities), ``problem`` (the NLP as
 data and its evaluation), ``terms`` (its linearisation as QP data), ``sqp`` (the fast
-solver), ``reference`` (CasADi + IPOPT, imported lazily), ``plans`` (communicated plans,
-nominal trajectories, moving circles), ``solution`` (results, warm starts, fallback),
-``team`` (a team's MPC-CLF problems in one batch, the same answers as one by one).
+solver, over a batch), ``reference`` (CasADi + IPOPT, imported lazily), ``plans``
+(communicated plans, nominal trajectories, moving circles), ``solution`` (results, warm
+starts, fallback),
+``qp`` (the QP layout and daqp). Everything is batch-first: a robot alone is a batch of
+one.
 """
 
 from __future__ import annotations
@@ -40,23 +42,29 @@ from formula_mpc.mpc.problem import (
     evaluate,
 )
 from formula_mpc.mpc.solution import MPCSolution, SolveStatus, WarmStart
-from formula_mpc.mpc.sqp import SQPOptions, solve_sqp, with_kernels_resolved, with_restart
-from formula_mpc.mpc.team import solve_alone, solve_sqp_team
+from formula_mpc.mpc.sqp import SQPOptions, solve_batch, solve_sqp
 
 Array = NDArray[np.float64]
 
 
 class HorizonSolver(Protocol):
-    """Anything that solves a :class:`HorizonProblem` from a warm start."""
+    """Anything that solves a batch of :class:`HorizonProblem` from warm starts."""
+
+    def solve_batch(
+        self, problems: Sequence[HorizonProblem], warms: Sequence[WarmStart | None]
+    ) -> list[MPCSolution]:
+        """Return each robot's plan and diagnostics, in order; never raises on a failed
+        solve."""
+        ...
 
     def solve(self, problem: HorizonProblem, warm: WarmStart | None) -> MPCSolution:
-        """Return the plan and its diagnostics; never raises on a failed solve."""
+        """One robot: a batch of one."""
         ...
 
 
 @dataclass(frozen=True)
 class FastSolver:
-    """The condensed SQP / real-time iteration with daqp (``sqp.py``).
+    """The condensed SQP / real-time iteration with daqp (``sqp.py``), batch-first.
 
     Attributes:
         options: Iteration settings.
@@ -64,38 +72,15 @@ class FastSolver:
 
     options: SQPOptions
 
-    def solve(self, problem: HorizonProblem, warm: WarmStart | None) -> MPCSolution:
-        """Solve ``problem`` from ``warm`` (see :func:`~formula_mpc.mpc.sqp.solve_sqp`),
-        from a cold start too where ``options.restart_cost`` asks for it
-        (:func:`~formula_mpc.mpc.sqp.with_restart`)."""
-        first = solve_alone(problem, warm, self.options)  # solve_sqp, or compiled
-        return with_restart(problem, warm, first, self.options)
-
-    def solve_team(
+    def solve_batch(
         self, problems: Sequence[HorizonProblem], warms: Sequence[WarmStart | None]
     ) -> list[MPCSolution]:
-        """Every robot's problem in one batch, with the answers of :meth:`solve`
-        (:func:`~formula_mpc.mpc.team.solve_sqp_team`; cold restarts one by one)."""
-        firsts = solve_sqp_team(problems, warms, self.options)
-        if self.options.restart_cost is None:
-            return firsts
-        return [
-            with_restart(problem, warm, first, self.options)
-            for problem, warm, first in zip(problems, warms, firsts, strict=True)
-        ]
+        """Every robot's problem in lockstep batches (:func:`~formula_mpc.mpc.sqp.solve_batch`)."""
+        return solve_batch(problems, warms, self.options)
 
-
-def solve_all(
-    solver: HorizonSolver,
-    problems: Sequence[HorizonProblem],
-    warms: Sequence[WarmStart | None],
-) -> list[MPCSolution]:
-    """Solve a team's problems: in one batch where the solver can (the fast solver's
-    ``solve_team``, the same answers), else one by one."""
-    team = getattr(solver, "solve_team", None)
-    if team is not None:
-        return list(team(problems, warms))
-    return [solver.solve(p, w) for p, w in zip(problems, warms, strict=True)]
+    def solve(self, problem: HorizonProblem, warm: WarmStart | None) -> MPCSolution:
+        """One robot: a batch of one."""
+        return solve_batch([problem], [warm], self.options)[0]
 
 
 def make_solver(cfg: MPCConfig | MPCCBFConfig, solver: str | None = None) -> HorizonSolver:
@@ -107,53 +92,20 @@ def make_solver(cfg: MPCConfig | MPCCBFConfig, solver: str | None = None) -> Hor
 
     Raises:
         ValueError: for an unknown solver name.
-        ImportError: for ``"reference"`` without CasADi installed, or
-            ``kernels="numba"`` without numba.
+        ImportError: for ``"reference"`` without CasADi installed.
     """
     name = cfg.solver if solver is None else solver
     if name == "fast":
-        fast = FastSolver(SQPOptions.from_config(cfg))
-        if fast.options.kernels == "numba":  # compile outside any timed solve
-            from formula_mpc.mpc.compiled import warm_up
-
-            warm_up()
-        return fast
+        return FastSolver(SQPOptions.from_config(cfg))
     if name == "reference":
-        from formula_mpc.mpc.reference import ReferenceSolver, _import_casadi
+        from formula_mpc.mpc.reference import ReferenceSolver, import_casadi
 
-        _import_casadi()
+        import_casadi()
         return ReferenceSolver.from_config(cfg)
     raise ValueError(f"unknown MPC solver {name!r}; choose 'fast' or 'reference'")
 
 
 def solve_clf(
-    solver: HorizonSolver,
-    x0: Array,
-    x_hat: Array,
-    robot: RobotParams,
-    cfg: MPCConfig,
-    dt: float,
-    warm: WarmStart | None = None,
-) -> MPCSolution:
-    """One MPC-CLF step (paper eq. 3) for one robot.
-
-    Args:
-        solver: From :func:`make_solver`.
-        x0: Own state, shape ``(4,)``.
-        x_hat: Nominal states over the horizon, shape ``(H + 1, 4)``.
-        robot: Limits.
-        cfg: MPC-CLF configuration.
-        dt: Control step [s].
-        warm: Previous solution's ``warm_start``, or ``None``.
-
-    Returns:
-        The :class:`MPCSolution` (apply ``u``, broadcast ``states``, keep ``warm_start``).
-    """
-    problem = clf_problem(x0, x_hat, robot, cfg, dt, None if warm is None else warm.inputs)
-    return solver.solve(problem, warm)
-
-
-def solve_clf_team(
     solver: HorizonSolver,
     states: Array,
     x_hats: Sequence[Array],
@@ -162,9 +114,8 @@ def solve_clf_team(
     dt: float,
     warms: Sequence[WarmStart | None],
 ) -> list[MPCSolution]:
-    """:func:`solve_clf` for every robot of a team, the same answers: the problems built in
-    a few batched calls (:func:`clf_problems`) and solved in one batch where the solver
-    can (:func:`solve_all`).
+    """One MPC-CLF step (paper eq. 3) for every robot of a team: the problems built in a
+    few batched calls (:func:`clf_problems`) and solved in one batch.
 
     Args:
         solver: From :func:`make_solver`.
@@ -176,10 +127,11 @@ def solve_clf_team(
         warms: Each robot's previous ``warm_start``, or ``None``.
 
     Returns:
-        One :class:`MPCSolution` per robot, in order.
+        One :class:`MPCSolution` per robot, in order (apply ``u``, broadcast ``states``,
+        keep ``warm_start``).
     """
     inputs = [None if warm is None else warm.inputs for warm in warms]
-    return solve_all(solver, clf_problems(states, x_hats, robot, cfg, dt, inputs), warms)
+    return solver.solve_batch(clf_problems(states, x_hats, robot, cfg, dt, inputs), warms)
 
 
 def solve_cbf(
@@ -239,13 +191,9 @@ __all__ = [
     "make_solver",
     "nominal_trajectory",
     "shift_plan",
-    "solve_all",
+    "solve_batch",
     "solve_cbf",
     "solve_clf",
-    "solve_clf_team",
     "solve_sqp",
-    "solve_sqp_team",
     "source_trajectories",
-    "with_kernels_resolved",
-    "with_restart",
 ]

@@ -8,8 +8,6 @@ unwrapped towards the warm start's predicted headings (:func:`unwrap_reference`)
 
 from __future__ import annotations
 
-import functools
-import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -43,61 +41,56 @@ def unwrap_reference(x_ref: Array, headings: Array) -> Array:
     return out
 
 
-def predicted_headings(x0: Array, inputs: Array | None, n: int, dt: float) -> Array:
-    """Headings ``theta_0 .. theta_H`` of an input sequence (constant without one) [rad]."""
-    headings = np.full(n + 1, float(x0[2]))
-    if inputs is not None:
-        headings[1:] += dt * np.add.accumulate(np.asarray(inputs, dtype=float)[:, 1])
+def predicted_headings(
+    x0: Array, inputs: Sequence[Array | None] | Array | None, n: int, dt: float
+) -> Array:
+    """Headings ``theta_0 .. theta_H`` of input sequences (constant without one) [rad].
+
+    Args:
+        x0: States, shape ``(..., 4)``.
+        inputs: One robot's inputs ``(H, 2)`` or ``None``; for a batch ``(B, 4)`` of
+            states, one entry per robot (each ``(H, 2)`` or ``None``).
+        n: Horizon ``H``.
+        dt: Step [s].
+
+    Returns:
+        Headings, shape ``(..., H + 1)``.
+    """
+    x0 = np.asarray(x0, dtype=float)
+    headings = np.empty((*x0.shape[:-1], n + 1))
+    headings[...] = x0[..., 2:3]
+    if x0.ndim == 1:
+        inputs = [inputs]  # type: ignore[list-item]
+    flat = headings.reshape(-1, n + 1)
+    warm = [r for r, u in enumerate(inputs) if u is not None]  # type: ignore[union-attr, arg-type]
+    if warm:
+        turns = np.array([np.asarray(inputs[r], dtype=float)[:, 1] for r in warm])  # type: ignore[index]
+        flat[warm, 1:] += dt * np.add.accumulate(turns, axis=1)
     return headings
 
 
-@functools.lru_cache(maxsize=16)
 def _tracking_weights(
     stage: tuple[float, float, float, float], terminal: float, n: int, dt: float
 ) -> Array:
-    """``Q_k dt`` for ``k = 1..H``, the last times ``terminal``; shape ``(n, 4)``
-    (memoised, read-only)."""
-    weights = np.tile(stage, (n, 1)) * dt
+    """``Q_k dt`` for ``k = 1..H``, the last times ``terminal``; shape ``(n, 4)``."""
+    weights = np.tile(np.asarray(stage, dtype=float), (n, 1)) * dt
     weights[-1] *= terminal
-    weights.flags.writeable = False
     return weights
 
 
-@functools.lru_cache(maxsize=16)
-def _no_tracking(n: int) -> Array:
-    """Zero tracking weights, shape ``(n, 4)`` (memoised, read-only)."""
-    zeros = np.zeros((n, 4))
-    zeros.flags.writeable = False
-    return zeros
-
-
-def _constant(values: tuple[float, ...]) -> Array:
-    """``np.array(values, dtype=float)``, memoised and read-only: the weights and input
-    bounds that every problem of a configuration shares (one array, so that the team solve
-    compares them by identity)."""
-    return _constant_of(_key(values))
-
-
-def _key(values: Sequence[float]) -> tuple[str, ...]:
-    """A memo key of numbers that tells -0.0 from 0.0 (and NaN from NaN)."""
-    return tuple(float(v).hex() for v in values)
-
-
-@functools.lru_cache(maxsize=64)
-def _constant_of(key: tuple[str, ...]) -> Array:
-    out = np.array([float.fromhex(v) for v in key])
-    out.flags.writeable = False
-    return out
+def _pair(values: Sequence[float]) -> Array:
+    return np.array([float(v) for v in values])
 
 
 def _bounds(x0: Array, robot: RobotParams, n: int, dt: float) -> dict[str, Array]:
-    v0 = float(x0[3])
-    if not math.isfinite(v0):
-        v0 = 0.0
+    """Input box and speed band of robots at states ``x0`` (``(..., 4)``); the band from
+    each robot's speed, 0 where it is not finite."""
+    v0 = np.array(x0[..., 3:4], dtype=float)
+    v0[~np.isfinite(v0)] = 0.0
     v_lower, v_upper = speed_band(v0, n, robot.v_min, robot.v_max, robot.a_min, robot.a_max, dt)
     return {
-        "u_lower": _constant((robot.a_min, robot.omega_min)),
-        "u_upper": _constant((robot.a_max, robot.omega_max)),
+        "u_lower": _pair((robot.a_min, robot.omega_min)),
+        "u_upper": _pair((robot.a_max, robot.omega_max)),
         "v_lower": v_lower,
         "v_upper": v_upper,
     }
@@ -118,7 +111,8 @@ def clf_problem(
     dt: float,
     warm_inputs: Array | None = None,
 ) -> HorizonProblem:
-    """MPC-CLF problem of paper eq. (3) for one robot.
+    """MPC-CLF problem of paper eq. (3) for one robot: :func:`clf_problems` for a batch of
+    one.
 
     Args:
         x0: Current state, shape ``(4,)``.
@@ -133,37 +127,19 @@ def clf_problem(
         The :class:`HorizonProblem` (non-finite entries are kept, to be reported by the
         solver as ``INVALID_INPUT``).
     """
-    n = cfg.horizon_steps
-    x0 = np.asarray(x0, dtype=float).reshape(4)
-    x_hat = _check_trajectory("x_hat", x_hat, n)
-    headings = predicted_headings(x0, warm_inputs, n, dt)
-    return HorizonProblem(
-        x0=x0,
-        x_ref=unwrap_reference(x_hat, headings),
-        dt=float(dt),
-        input_weights=_constant(tuple(cfg.input_weights)),
-        tracking_weights=_no_tracking(n),
-        clf=_clf_rows(cfg, float(dt)),
-        **_bounds(x0, robot, n, dt),
-    )
+    return clf_problems(
+        np.asarray(x0, dtype=float).reshape(1, 4), [x_hat], robot, cfg, dt, [warm_inputs]
+    )[0]
 
 
 def _clf_rows(cfg: MPCConfig, dt: float) -> ClfRows:
-    """The CLF rows' data of a configuration, shared by its problems (memoised on the
-    numbers: a configuration read from a file may hold lists, which do not hash)."""
-    return _clf_rows_of(
-        _key(cfg.error_weights),
+    """The CLF rows' data of a configuration."""
+    return ClfRows(
+        _pair(cfg.error_weights),
         1.0 - cfg.beta * dt,
         float(cfg.slack_weight),
         float(cfg.slack_quadratic_weight),
     )
-
-
-@functools.lru_cache(maxsize=16)
-def _clf_rows_of(
-    error_weights: tuple[str, ...], decay: float, slack_weight: float, slack_quadratic_weight: float
-) -> ClfRows:
-    return ClfRows(_constant_of(error_weights), decay, slack_weight, slack_quadratic_weight)
 
 
 def clf_problems(
@@ -174,7 +150,7 @@ def clf_problems(
     dt: float,
     warm_inputs: Sequence[Array | None],
 ) -> list[HorizonProblem]:
-    """:func:`clf_problem` for ``B`` robots, bit for bit, in a few batched calls.
+    """MPC-CLF problems of paper eq. (3) for ``B`` robots, in a few batched calls.
 
     Args:
         states: Current states, shape ``(B, 4)``.
@@ -196,36 +172,23 @@ def clf_problems(
             f"trajectories, {len(warm_inputs)} warm starts"
         )
     x_hat = np.array([_check_trajectory("x_hat", x, n) for x in x_hats]).reshape(count, n + 1, 4)
-    # predicted_headings, for the batch
-    headings = np.empty((count, n + 1))
-    headings[:] = x0[:, 2:3]
-    warm = [r for r, inputs in enumerate(warm_inputs) if inputs is not None]
-    if warm:
-        turns = np.array([np.asarray(warm_inputs[r], dtype=float)[:, 1] for r in warm])
-        headings[warm, 1:] += dt * np.add.accumulate(turns, axis=1)
-    x_ref = unwrap_reference(x_hat, headings)
-    # _bounds: the speed band from each robot's speed (0 where it is not finite)
-    v0 = x0[:, 3].copy()
-    v0[~np.isfinite(v0)] = 0.0
-    v_lower, v_upper = speed_band(
-        v0[:, None], n, robot.v_min, robot.v_max, robot.a_min, robot.a_max, dt
-    )
-    u_lower = _constant((robot.a_min, robot.omega_min))
-    u_upper = _constant((robot.a_max, robot.omega_max))
-    input_weights = _constant(tuple(cfg.input_weights))
+    x_ref = unwrap_reference(x_hat, predicted_headings(x0, warm_inputs, n, dt))
+    bounds = _bounds(x0, robot, n, dt)
+    input_weights = _pair(cfg.input_weights)
     clf = _clf_rows(cfg, float(dt))
+    no_tracking = np.zeros((n, 4))
     return [
         HorizonProblem(
             x0=x0[r],
             x_ref=x_ref[r],
             dt=float(dt),
             input_weights=input_weights,
-            tracking_weights=_no_tracking(n),
+            tracking_weights=no_tracking,
             clf=clf,
-            u_lower=u_lower,
-            u_upper=u_upper,
-            v_lower=v_lower[r],
-            v_upper=v_upper[r],
+            u_lower=bounds["u_lower"],
+            u_upper=bounds["u_upper"],
+            v_lower=bounds["v_lower"][r],
+            v_upper=bounds["v_upper"][r],
         )
         for r in range(count)
     ]
@@ -281,7 +244,7 @@ def cbf_problem(
         x0=x0,
         x_ref=unwrap_reference(x_ref, headings),
         dt=float(dt),
-        input_weights=_constant(tuple(cfg.input_weights)),
+        input_weights=_pair(cfg.input_weights),
         tracking_weights=weights,
         cbf=CbfRows(
             centers=centers,

@@ -156,16 +156,18 @@ def sensitivities(sums: Array, n: int, dt: float) -> Array:
     """The condensed Jacobian ``S`` from the Simpson sums of :func:`rollout_sums`.
 
     Args:
-        sums: ``simpson @ grid``, shape ``(2 H + 1, 4)``.
+        sums: ``simpson @ grid``, shape ``(..., 2 H + 1, 4)``.
         n: Horizon ``H``.
         dt: Step length [s].
 
     Returns:
-        ``S``, shape ``(H + 1, 4, 2 H)`` (see :func:`rollout_with_sensitivities`).
+        ``S``, shape ``(..., H + 1, 4, 2 H)`` (see :func:`rollout_with_sensitivities`).
     """
-    sens = _operators(n, dt).sens_template.copy()
-    position_sensitivities(sums, n, dt, sens[:, :2])
-    return sens.reshape(n + 1, 4, 2 * n)
+    lead = sums.shape[:-2]
+    sens = np.empty((*lead, n + 1, 4, n, 2))
+    sens[...] = _operators(n, dt).sens_template
+    position_sensitivities(sums, n, dt, sens[..., :2, :, :])
+    return sens.reshape(*lead, n + 1, 4, 2 * n)
 
 
 def position_sensitivities(sums: Array, n: int, dt: float, out: Array) -> None:
@@ -235,7 +237,7 @@ def project_inputs(
     v_upper: Array,
     dt: float,
 ) -> Array:
-    """Clip an input sequence into the input box and the speed band along the horizon.
+    """Clip input sequences into the input box and the speed band along the horizon.
 
     The same rule as the simulator's saturation (``Unicycle.input_bounds``), applied step by
     step: ``a_k`` is clipped so that ``v_{k+1} = v_k + a_k dt`` lies in
@@ -243,32 +245,39 @@ def project_inputs(
     speed constraints whenever those bands are reachable (see ``speed_band``).
 
     Args:
-        x0: Initial state, shape ``(4,)``.
-        inputs: Inputs to project, shape ``(H, 2)``.
+        x0: Initial states, shape ``(..., 4)``.
+        inputs: Inputs to project, shape ``(..., H, 2)``.
         u_lower: Lower input bounds, shape ``(2,)`` [m/s^2, rad/s].
         u_upper: Upper input bounds, shape ``(2,)`` [m/s^2, rad/s].
-        v_lower: Lower speed bound of ``v_1 .. v_H``, shape ``(H,)`` [m/s].
-        v_upper: Upper speed bound of ``v_1 .. v_H``, shape ``(H,)`` [m/s].
+        v_lower: Lower speed bounds of ``v_1 .. v_H``, shape ``(..., H)`` [m/s].
+        v_upper: Upper speed bounds of ``v_1 .. v_H``, shape ``(..., H)`` [m/s].
         dt: Step length [s].
 
     Returns:
-        Projected inputs, shape ``(H, 2)``.
+        Projected inputs, shape ``(..., H, 2)``.
     """
     out = np.minimum(np.maximum(inputs, u_lower), u_upper)
-    speeds = x0[3] + dt * _accumulate(out[:, 0])
-    if (speeds >= v_lower).all() and (speeds <= v_upper).all():
+    speeds = x0[..., None, 3] + dt * _accumulate(out[..., 0], axis=-1)
+    outside = ~((speeds >= v_lower) & (speeds <= v_upper)).all(axis=-1)
+    if not outside.any():
         return out
     a_lo, a_hi = float(u_lower[0]), float(u_upper[0])
-    accel = out[:, 0].tolist()
-    lo, hi = v_lower.tolist(), v_upper.tolist()
-    v = float(x0[3])
-    for k, a in enumerate(accel):
-        a = min(max(a, (lo[k] - v) / dt, a_lo), a_hi)
-        a = max(min(a, (hi[k] - v) / dt), a_lo)
-        accel[k] = a
-        v += a * dt
-    out[:, 0] = accel
-    return out
+    n = inputs.shape[-2]
+    flat = out.reshape(-1, n, 2)
+    starts = np.broadcast_to(x0[..., 3], outside.shape).reshape(-1)
+    lowers = np.broadcast_to(v_lower, (*outside.shape, n)).reshape(-1, n)
+    uppers = np.broadcast_to(v_upper, (*outside.shape, n)).reshape(-1, n)
+    for r in np.flatnonzero(outside.reshape(-1)).tolist():
+        v = float(starts[r])
+        lo, hi = lowers[r].tolist(), uppers[r].tolist()
+        accel = flat[r, :, 0].tolist()
+        for k, a in enumerate(accel):
+            a = min(max(a, (lo[k] - v) / dt, a_lo), a_hi)
+            a = max(min(a, (hi[k] - v) / dt), a_lo)
+            accel[k] = a
+            v += a * dt
+        flat[r, :, 0] = accel
+    return flat.reshape(out.shape)
 
 
 def speed_band(

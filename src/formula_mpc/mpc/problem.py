@@ -17,6 +17,11 @@ and the discrete CBF rows with ``h_j(p) = ||p - c_j||^2 - r_j^2`` for circles ``
 that may move along the horizon. Both solvers (``sqp.py``, ``reference.py``) read the same
 :class:`HorizonProblem`, and :func:`evaluate` scores any input sequence against it.
 
+Batches: :func:`stack` puts ``B`` problems of one structure (:func:`structure`) into one
+:class:`HorizonProblem` whose per-robot fields carry a leading batch dimension (``x0`` of
+shape ``(B, 4)`` and so on). Every equation of this module and of ``terms.py`` is written
+once over such leading dimensions, so that one robot and a batch run the same lines.
+
 Headings: ``x_ref``'s headings are unwrapped at construction so that ``theta_k -
 x_ref_k`` equals the wrapped heading error ``wrap(theta_k - theta_hat_k)`` at the warm
 start's prediction; the problem is then smooth and both solvers see the same one.
@@ -30,7 +35,7 @@ from __future__ import annotations
 
 import functools
 import math
-import operator
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -41,12 +46,6 @@ from formula_mpc.mpc.model import rollout
 
 Array = NDArray[np.float64]
 
-# Direct ufunc reductions: the ``ndarray.sum``/``max`` methods go through a Python wrapper
-# that costs about a microsecond per call, and the solver makes dozens per solve.
-_sum = np.add.reduce
-_max = np.maximum.reduce
-_min = np.minimum.reduce
-
 
 def all_finite(*arrays: Array, extra: float = 0.0) -> bool:
     """Whether every entry of ``arrays`` (and ``extra``) is finite.
@@ -54,7 +53,7 @@ def all_finite(*arrays: Array, extra: float = 0.0) -> bool:
     One sum over all entries: a sum is finite only if all its terms are (NaN and inf
     propagate, and the solver's numbers are far too small to overflow).
     """
-    return bool(math.isfinite(_sum(np.concatenate(arrays, axis=None)) + extra))
+    return bool(math.isfinite(np.concatenate(arrays, axis=None).sum() + extra))
 
 
 @dataclass(frozen=True)
@@ -79,9 +78,9 @@ class CbfRows:
     """Softened discrete CBF rows ``h_j(p_{k+1}) >= decay_j h_j(p_k) - sigma_kj``.
 
     Attributes:
-        centers: Circle centres along the horizon, shape ``(H + 1, m, 2)`` [m].
-        radii: Keep-out radii ``R_rob + R_j + s + margin``, shape ``(H + 1, m)`` [m].
-        decay: ``1 - gamma_j`` per circle, shape ``(m,)`` [1].
+        centers: Circle centres along the horizon, shape ``(..., H + 1, m, 2)`` [m].
+        radii: Keep-out radii ``R_rob + R_j + s + margin``, shape ``(..., H + 1, m)`` [m].
+        decay: ``1 - gamma_j`` per circle, shape ``(..., m)`` [1].
         slack_weight: Linear penalty on each row's slack ``sigma_kj`` [1/m^2].
         slack_quadratic_weight: Quadratic penalty on each ``sigma_kj`` [1/m^4].
     """
@@ -95,45 +94,27 @@ class CbfRows:
     @property
     def n_circles(self) -> int:
         """Number of circles ``m``."""
-        return int(self.radii.shape[1])
-
-    @functools.cached_property
-    def radii_squared(self) -> Array:
-        """``radii ** 2``, shape ``(H + 1, m)`` [m^2]."""
-        return self.radii * self.radii
-
-
-_SHAPED_FIELDS = (
-    "x0",
-    "x_ref",
-    "u_lower",
-    "u_upper",
-    "v_upper",
-    "input_weights",
-    "tracking_weights",
-)
-_shaped_fields = operator.attrgetter(*_SHAPED_FIELDS)
-"""The values of ``_SHAPED_FIELDS`` of a problem, in that order."""
+        return int(self.radii.shape[-1])
 
 
 @dataclass(frozen=True)
 class HorizonProblem:
-    """One robot's horizon NLP (see the module docstring).
+    """One robot's horizon NLP (see the module docstring), or a batch of them (:func:`stack`).
 
     Attributes:
-        x0: Current state, shape ``(4,)``.
+        x0: Current state, shape ``(4,)`` (``(B, 4)`` for a batch).
         x_ref: Reference (nominal) states ``x_ref_0 .. x_ref_H`` with unwrapped headings,
-            shape ``(H + 1, 4)``.
+            shape ``(H + 1, 4)`` (``(B, H + 1, 4)``).
         dt: Step of the horizon, equal to the simulator's [s].
         u_lower: Lower input bounds ``(a_min, omega_min)``, shape ``(2,)``.
         u_upper: Upper input bounds ``(a_max, omega_max)``, shape ``(2,)``.
-        v_lower: Lower bounds of ``v_1 .. v_H``, shape ``(H,)`` [m/s].
-        v_upper: Upper bounds of ``v_1 .. v_H``, shape ``(H,)`` [m/s].
+        v_lower: Lower bounds of ``v_1 .. v_H``, shape ``(H,)`` (``(B, H)``) [m/s].
+        v_upper: Upper bounds of ``v_1 .. v_H``, shape ``(H,)`` (``(B, H)``) [m/s].
         input_weights: Diagonal of ``R``, shape ``(2,)``.
         tracking_weights: Diagonal of ``Q_k`` for ``k = 1..H`` (``dt`` and the terminal
             factor included), shape ``(H, 4)``; zeros for MPC-CLF.
         clf: CLF rows, or ``None``.
-        cbf: CBF rows, or ``None``.
+        cbf: CBF rows (per-robot circles, with the batch dimension), or ``None``.
     """
 
     x0: Array
@@ -149,31 +130,29 @@ class HorizonProblem:
     cbf: CbfRows | None = None
 
     def __post_init__(self) -> None:
-        n = len(self.v_lower)
-        shaped = _shaped_fields(self)
-        try:  # the fields are arrays: their shapes without a call per field
-            got = tuple([value.shape for value in shaped])
-        except AttributeError:  # lists or tuples: np.shape
-            got = tuple(np.shape(value) for value in shaped)
-        if got != ((4,), (n + 1, 4), (2,), (2,), (n,), (2,), (n, 4)):
-            expected = {
-                "x0": (4,),
-                "x_ref": (n + 1, 4),
-                "u_lower": (2,),
-                "u_upper": (2,),
-                "v_upper": (n,),
-                "input_weights": (2,),
-                "tracking_weights": (n, 4),
-            }
-            for name, shape in expected.items():
-                if np.shape(getattr(self, name)) != shape:
-                    raise ValueError(
-                        f"HorizonProblem.{name} must have shape {shape}, got "
-                        f"{np.shape(getattr(self, name))}"
-                    )
+        n = np.shape(self.v_lower)[-1] if np.ndim(self.v_lower) else -1
+        lead = np.shape(self.x0)[:-1]
+        expected = {
+            "x0": (*lead, 4),
+            "x_ref": (*lead, n + 1, 4),
+            "u_lower": (2,),
+            "u_upper": (2,),
+            "v_lower": (*lead, n),
+            "v_upper": (*lead, n),
+            "input_weights": (2,),
+            "tracking_weights": (n, 4),
+        }
+        got = [np.shape(getattr(self, name)) for name in expected]
+        if got != list(expected.values()):
+            for (name, shape), actual in zip(expected.items(), got, strict=True):
+                if actual != shape:
+                    raise ValueError(f"HorizonProblem.{name} must have shape {shape}, got {actual}")
         if self.cbf is not None:
             m = self.cbf.n_circles
-            if np.shape(self.cbf.centers) != (n + 1, m, 2) or np.shape(self.cbf.decay) != (m,):
+            if np.shape(self.cbf.centers) != (*lead, n + 1, m, 2) or np.shape(self.cbf.decay) != (
+                *lead,
+                m,
+            ):
                 raise ValueError(
                     f"CbfRows: centers {np.shape(self.cbf.centers)}, radii "
                     f"{np.shape(self.cbf.radii)}, decay {np.shape(self.cbf.decay)} do not "
@@ -183,30 +162,17 @@ class HorizonProblem:
     @property
     def horizon_steps(self) -> int:
         """Horizon length ``H``."""
-        return len(self.v_lower)
+        return int(np.shape(self.v_lower)[-1])
 
-    @functools.cached_property
-    def effort_diagonal(self) -> Array:
-        """Hessian diagonal ``2 R dt`` of the effort over ``u.reshape(-1)``, ``(2 H,)``."""
-        out = np.empty((self.horizon_steps, 2))
-        out[:] = self.input_weights
-        out *= 2.0 * self.dt
-        return out.reshape(-1)
+    @property
+    def n_circles(self) -> int:
+        """Number of CBF circles ``m`` (0 without CBF rows)."""
+        return 0 if self.cbf is None else self.cbf.n_circles
 
     @functools.cached_property
     def has_tracking(self) -> bool:
         """Whether the tracking cost is present (any ``tracking_weights`` non-zero)."""
-        return bool(self.tracking_weights.any())
-
-    @functools.cached_property
-    def tracking_root(self) -> Array:
-        """``sqrt(tracking_weights)``, shape ``(H, 4)``."""
-        return np.sqrt(self.tracking_weights)
-
-    @functools.cached_property
-    def cbf_candidates(self) -> Array:
-        """CBF rows that may bind, shape ``(H, m)`` (bool); see :func:`cbf_rows_that_may_bind`."""
-        return cbf_rows_that_may_bind(self)
+        return bool(np.any(self.tracking_weights))
 
     def is_finite(self, extra: tuple[Array, ...] = ()) -> bool:
         """Whether every number of the problem (and of ``extra``, a warm start's arrays)
@@ -229,6 +195,84 @@ class HorizonProblem:
         if self.cbf is not None:
             arrays += [self.cbf.centers, self.cbf.radii, self.cbf.decay]
         return all_finite(*arrays, extra=total)
+
+
+def structure(problem: HorizonProblem) -> Hashable:
+    """What problems must share to be solved as one batch: the horizon, the step, the
+    input bounds and weights, the tracking weights, the CLF rows' data and the number of
+    circles with their slack weights. Compared by value."""
+    clf, cbf = problem.clf, problem.cbf
+    return (
+        problem.horizon_steps,
+        problem.dt,
+        np.asarray(problem.u_lower, float).tobytes(),
+        np.asarray(problem.u_upper, float).tobytes(),
+        np.asarray(problem.input_weights, float).tobytes(),
+        np.asarray(problem.tracking_weights, float).tobytes(),
+        None
+        if clf is None
+        else (
+            np.asarray(clf.error_weights, float).tobytes(),
+            clf.decay,
+            clf.slack_weight,
+            clf.slack_quadratic_weight,
+        ),
+        None if cbf is None else (cbf.n_circles, cbf.slack_weight, cbf.slack_quadratic_weight),
+    )
+
+
+def stack(problems: Sequence[HorizonProblem]) -> HorizonProblem:
+    """``B`` problems of one :func:`structure` as one batched problem (the first's shared
+    data, the per-robot fields stacked along a new leading dimension)."""
+    first = problems[0]
+    cbf = first.cbf
+    if cbf is not None:
+        cbf = CbfRows(
+            centers=np.array([p.cbf.centers for p in problems]),  # type: ignore[union-attr]
+            radii=np.array([p.cbf.radii for p in problems]),  # type: ignore[union-attr]
+            decay=np.array([p.cbf.decay for p in problems]),  # type: ignore[union-attr]
+            slack_weight=cbf.slack_weight,
+            slack_quadratic_weight=cbf.slack_quadratic_weight,
+        )
+    return HorizonProblem(
+        x0=np.array([p.x0 for p in problems], dtype=float),
+        x_ref=np.array([p.x_ref for p in problems], dtype=float),
+        dt=first.dt,
+        u_lower=np.asarray(first.u_lower, dtype=float),
+        u_upper=np.asarray(first.u_upper, dtype=float),
+        v_lower=np.array([p.v_lower for p in problems], dtype=float),
+        v_upper=np.array([p.v_upper for p in problems], dtype=float),
+        input_weights=np.asarray(first.input_weights, dtype=float),
+        tracking_weights=np.asarray(first.tracking_weights, dtype=float),
+        clf=first.clf,
+        cbf=cbf,
+    )
+
+
+def take(batch: HorizonProblem, rows: NDArray[np.intp]) -> HorizonProblem:
+    """The robots ``rows`` of a batched problem, as a batched problem."""
+    cbf = batch.cbf
+    if cbf is not None:
+        cbf = CbfRows(
+            cbf.centers[rows],
+            cbf.radii[rows],
+            cbf.decay[rows],
+            cbf.slack_weight,
+            cbf.slack_quadratic_weight,
+        )
+    return HorizonProblem(
+        x0=batch.x0[rows],
+        x_ref=batch.x_ref[rows],
+        dt=batch.dt,
+        u_lower=batch.u_lower,
+        u_upper=batch.u_upper,
+        v_lower=batch.v_lower[rows],
+        v_upper=batch.v_upper[rows],
+        input_weights=batch.input_weights,
+        tracking_weights=batch.tracking_weights,
+        clf=batch.clf,
+        cbf=cbf,
+    )
 
 
 @dataclass(frozen=True)
@@ -261,30 +305,40 @@ class Evaluation:
     @property
     def slack_total(self) -> float:
         """Sum of all slacks."""
-        cbf = _sum(self.cbf_slack, axis=None) if self.cbf_slack.size else 0.0  # 0.0: an empty sum
-        return float(_sum(self.clf_slack, axis=None) + cbf)
+        return float(self.clf_slack.sum() + self.cbf_slack.sum())
 
     @property
     def slack_max(self) -> float:
         """Largest slack."""
-        cbf = _max(self.cbf_slack, axis=None, initial=0.0) if self.cbf_slack.size else 0.0
-        return float(max(_max(self.clf_slack, axis=None, initial=0.0), cbf))
+        return float(max(self.clf_slack.max(initial=0.0), self.cbf_slack.max(initial=0.0)))
+
+
+def lyapunov(err: Array, weights: Array) -> Array:
+    """``V(e_k) = e_k^T W e_k`` along the horizon, shape ``(..., H + 1)``."""
+    return (err * err) @ weights
 
 
 def clf_excess(problem: HorizonProblem, states: Array) -> Array:
-    """``V(e_{k+1}) - decay V(e_k)`` for ``k = 0..H-1``, shape ``(H,)`` (paper eq. 3)."""
+    """``V(e_{k+1}) - decay V(e_k)`` for ``k = 0..H-1``, shape ``(..., H)`` (paper eq. 3)."""
     assert problem.clf is not None
-    err = states - problem.x_ref
-    lyap = (err * err) @ problem.clf.error_weights
-    return lyap[1:] - problem.clf.decay * lyap[:-1]
+    lyap = lyapunov(states - problem.x_ref, problem.clf.error_weights)
+    return lyap[..., 1:] - problem.clf.decay * lyap[..., :-1]
+
+
+def barrier_values(problem: HorizonProblem, states: Array) -> tuple[Array, Array]:
+    """``h_j(p_k) = ||p_k - c_jk||^2 - r_jk^2`` and ``p_k - c_jk`` along the horizon, shapes
+    ``(..., H + 1, m)`` and ``(..., H + 1, m, 2)``."""
+    cbf = problem.cbf
+    assert cbf is not None
+    diff = states[..., :, None, :2] - cbf.centers
+    return (diff * diff).sum(axis=-1) - cbf.radii * cbf.radii, diff
 
 
 def cbf_excess(problem: HorizonProblem, states: Array) -> Array:
-    """``decay_j h_j(p_k) - h_j(p_{k+1})`` for every step and circle, shape ``(H, m)``."""
+    """``decay_j h_j(p_k) - h_j(p_{k+1})`` for every step and circle, shape ``(..., H, m)``."""
     assert problem.cbf is not None
-    diff = states[:, None, :2] - problem.cbf.centers
-    barrier = _sum(diff * diff, axis=-1) - problem.cbf.radii_squared
-    return problem.cbf.decay * barrier[:-1] - barrier[1:]
+    barrier = barrier_values(problem, states)[0]
+    return problem.cbf.decay[..., None, :] * barrier[..., :-1, :] - barrier[..., 1:, :]
 
 
 def cbf_rows_that_may_bind(problem: HorizonProblem) -> Array:
@@ -307,170 +361,153 @@ def cbf_rows_that_may_bind(problem: HorizonProblem) -> Array:
     which this test accounts for.)
 
     Args:
-        problem: A problem with CBF rows.
+        problem: A problem with CBF rows (one robot, or a batch).
 
     Returns:
-        ``may_bind[k, j]`` for row ``k`` (steps ``k -> k + 1``) of circle ``j``, shape
-        ``(H, m)``; all true where the data are not finite.
+        ``may_bind[..., k, j]`` for row ``k`` (steps ``k -> k + 1``) of circle ``j``, shape
+        ``(..., H, m)``; all true where the data are not finite.
     """
     cbf = problem.cbf
     assert cbf is not None
     n, dt = problem.horizon_steps, problem.dt
-    v_bar = max(
-        abs(float(problem.x0[3])),
-        -float(_min(problem.v_lower)),
-        float(_max(problem.v_upper)),
-        float(_max(problem.v_lower)),
-        -float(_min(problem.v_upper)),
+    v_bar = np.maximum(
+        np.abs(problem.x0[..., 3]),
+        np.maximum(np.abs(problem.v_lower), np.abs(problem.v_upper)).max(axis=-1),
     )
-    gamma = 1.0 - cbf.decay  # (m,)
+    decay = cbf.decay[..., None, :]  # (..., 1, m)
+    gamma = 1.0 - decay
     centers = cbf.centers
-    step = v_bar * dt
-    away = centers[:-1] - problem.x0[:2]
-    reach = np.hypot(away[..., 0], away[..., 1])  # |p_0 - c_jk|, (H, m)
-    reach -= _step_counts(n) * step  # l_k
-    moved = centers[1:] - centers[:-1]
-    delta = np.hypot(moved[..., 0], moved[..., 1])
-    delta += step  # delta_k, (H, m)
-    squared = cbf.radii_squared
+    step = (v_bar * dt)[..., None, None]
+    away = centers[..., :-1, :, :] - problem.x0[..., None, None, :2]
+    reach = np.hypot(away[..., 0], away[..., 1])  # |p_0 - c_jk|, (..., H, m)
+    reach -= np.arange(n, dtype=float)[:, None] * step  # l_k
+    moved = centers[..., 1:, :, :] - centers[..., :-1, :, :]
+    delta = np.hypot(moved[..., 0], moved[..., 1]) + step  # delta_k, (..., H, m)
+    squared = cbf.radii * cbf.radii
     g = (gamma * reach - 2.0 * delta) * reach + delta * delta
-    g -= squared[1:] - cbf.decay * squared[:-1]
+    g -= squared[..., 1:, :] - decay * squared[..., :-1, :]
     return ~((reach * gamma >= delta) & (g >= 0.0))
 
 
-@functools.lru_cache(maxsize=16)
-def _step_counts(n: int) -> Array:
-    """``0 .. n - 1`` as a column, shape ``(n, 1)`` (memoised, read-only)."""
-    counts = np.arange(n, dtype=float)[:, None]
-    counts.flags.writeable = False
-    return counts
-
-
 class CostParts(NamedTuple):
-    """The objective of an input sequence, term by term, with its optimal slacks."""
+    """The objective of input sequences, term by term, with their optimal slacks; each
+    entry has the problem's leading (batch) dimensions."""
 
-    effort: float
-    tracking: float
-    slack_cost: float
+    effort: Array
+    tracking: Array
+    slack_cost: Array
     clf_slack: Array
     cbf_slack: Array
 
     @property
-    def total(self) -> float:
+    def total(self) -> Array:
         """The objective (the exact-penalty merit)."""
         return self.effort + self.tracking + self.slack_cost
 
 
 def cost_parts(problem: HorizonProblem, inputs: Array, states: Array) -> CostParts:
-    """Objective terms and optimal slacks of ``inputs`` (shape ``(H, 2)``) with their
-    rollout ``states`` (shape ``(H + 1, 4)``)."""
-    effort = problem.dt * float(_sum(inputs * inputs, 0) @ problem.input_weights)
-    tracking = 0.0
+    """Objective terms and optimal slacks of ``inputs`` (shape ``(..., H, 2)``) with their
+    rollout ``states`` (shape ``(..., H + 1, 4)``)."""
+    lead = inputs.shape[:-2]
+    n = problem.horizon_steps
+    effort = problem.dt * ((inputs * inputs).sum(axis=-2) @ problem.input_weights)
+    tracking = np.zeros(lead)
     if problem.has_tracking:
-        err = states[1:] - problem.x_ref[1:]
-        tracking = float(_sum(err * err * problem.tracking_weights, axis=None))
-    slack_cost = 0.0
+        err = states[..., 1:, :] - problem.x_ref[..., 1:, :]
+        tracking = (err * err * problem.tracking_weights).sum(axis=(-2, -1))
+    slack_cost = np.zeros(lead)
     clf, cbf = problem.clf, problem.cbf
+    clf_slack = np.zeros((*lead, n))
     if clf is not None:
         clf_slack = np.maximum(clf_excess(problem, states), 0.0)
-        slack_cost += float(
-            clf.slack_weight * _sum(clf_slack)
-            + clf.slack_quadratic_weight * (clf_slack @ clf_slack)
+        slack_cost = slack_cost + (
+            clf.slack_weight * clf_slack.sum(axis=-1)
+            + clf.slack_quadratic_weight * (clf_slack * clf_slack).sum(axis=-1)
         )
-    else:
-        clf_slack = _zeros(problem.horizon_steps, None)
+    cbf_slack = np.zeros((*lead, n, 0))
     if cbf is not None and cbf.n_circles:
         cbf_slack = np.maximum(cbf_excess(problem, states), 0.0)
-        slack_cost += float(
-            cbf.slack_weight * _sum(cbf_slack, axis=None)
-            + cbf.slack_quadratic_weight * _sum(cbf_slack * cbf_slack, axis=None)
+        slack_cost = slack_cost + (
+            cbf.slack_weight * cbf_slack.sum(axis=(-2, -1))
+            + cbf.slack_quadratic_weight * (cbf_slack * cbf_slack).sum(axis=(-2, -1))
         )
-    else:
-        cbf_slack = _zeros(problem.horizon_steps, 0)
     return CostParts(effort, tracking, slack_cost, clf_slack, cbf_slack)
 
 
-@functools.lru_cache(maxsize=16)
-def _zeros(n: int, columns: int | None) -> Array:
-    """Zeros of shape ``(n,)`` or ``(n, columns)`` (memoised, read-only): absent slacks."""
-    zeros = np.zeros(n if columns is None else (n, columns))
-    zeros.flags.writeable = False
-    return zeros
-
-
 def merit(problem: HorizonProblem, inputs: Array, states: Array) -> float:
-    """Cost of an input sequence with its optimal slacks (the exact-penalty merit).
+    """Cost of one robot's input sequence with its optimal slacks (the exact-penalty merit).
 
     Args:
         problem: The horizon problem.
         inputs: Inputs, shape ``(H, 2)``.
         states: Their rollout, shape ``(H + 1, 4)``.
     """
-    return cost_parts(problem, inputs, states).total
+    return float(cost_parts(problem, inputs, states).total)
 
 
-def bound_violations(
-    inputs: Array, speeds: Array, u_lower: Array, u_upper: Array, v_lower: Array, v_upper: Array
-) -> tuple[Array, Array]:
-    """Largest excursions outside the input box and the speed band, for a batch.
+def bound_violations(problem: HorizonProblem, inputs: Array, states: Array) -> tuple[Array, Array]:
+    """Largest excursions outside the input box and the speed band.
 
     Args:
-        inputs: Inputs, shape ``(B, H, 2)``.
-        speeds: Their predicted speeds ``v_1 .. v_H``, shape ``(B, H)`` [m/s].
-        u_lower: Lower input bounds, shape ``(2,)``.
-        u_upper: Upper input bounds, shape ``(2,)``.
-        v_lower: Lower speed bounds, shape ``(B, H)`` or ``(H,)`` [m/s].
-        v_upper: Upper speed bounds, shape ``(B, H)`` or ``(H,)`` [m/s].
+        problem: The horizon problem (one robot, or a batch).
+        inputs: Inputs, shape ``(..., H, 2)``.
+        states: Their rollout, shape ``(..., H + 1, 4)``.
 
     Returns:
-        ``(input_violation, speed_violation)``, each ``(B,)``, zero where within bounds.
+        ``(input_violation, speed_violation)``, each with the leading dimensions, zero
+        where within bounds.
     """
-    inputs_out = _max(np.maximum(inputs - u_upper, u_lower - inputs), axis=(1, 2))
-    speeds_out = _max(np.maximum(speeds - v_upper, v_lower - speeds), axis=1)
-    # Python's max(x, 0.0), element by element (it keeps x when x is -0.0 or NaN).
-    return (
-        np.where(inputs_out < 0.0, 0.0, inputs_out),
-        np.where(speeds_out < 0.0, 0.0, speeds_out),
-    )
+    speeds = states[..., 1:, 3]
+    inputs_out = np.maximum(inputs - problem.u_upper, problem.u_lower - inputs).max(axis=(-2, -1))
+    speeds_out = np.maximum(speeds - problem.v_upper, problem.v_lower - speeds).max(axis=-1)
+    return np.maximum(inputs_out, 0.0), np.maximum(speeds_out, 0.0)
 
 
-def evaluate(
-    problem: HorizonProblem,
-    inputs: Array,
-    states: Array | None = None,
-    parts: CostParts | None = None,
-) -> Evaluation:
-    """Score an input sequence: cost with optimal slacks, slacks, hard-bound violations.
+def evaluations(
+    problem: HorizonProblem, inputs: Array, states: Array, parts: CostParts
+) -> list[Evaluation]:
+    """:class:`Evaluation` of every robot of a batched problem, in order.
 
     Args:
-        problem: The horizon problem.
+        problem: A batched problem (:func:`stack`).
+        inputs: Inputs, shape ``(B, H, 2)``.
+        states: Their rollouts, shape ``(B, H + 1, 4)``.
+        parts: Their :func:`cost_parts`.
+    """
+    input_violation, speed_violation = bound_violations(problem, inputs, states)
+    totals = parts.total.tolist()
+    efforts, trackings = parts.effort.tolist(), parts.tracking.tolist()
+    inputs_out, speeds_out = input_violation.tolist(), speed_violation.tolist()
+    return [
+        Evaluation(
+            states=states[r].copy(),
+            cost=totals[r],
+            effort_cost=efforts[r],
+            tracking_cost=trackings[r],
+            clf_slack=parts.clf_slack[r].copy(),
+            cbf_slack=parts.cbf_slack[r].copy(),
+            input_violation=inputs_out[r],
+            speed_violation=speeds_out[r],
+        )
+        for r in range(len(inputs))
+    ]
+
+
+def evaluate(problem: HorizonProblem, inputs: Array, states: Array | None = None) -> Evaluation:
+    """Score one robot's input sequence: cost with optimal slacks, slacks, hard-bound
+    violations.
+
+    Args:
+        problem: The horizon problem (one robot).
         inputs: Inputs, shape ``(H, 2)``.
         states: Their rollout, shape ``(H + 1, 4)``, if already computed.
-        parts: Their :func:`cost_parts`, if already computed.
 
     Returns:
         The :class:`Evaluation`.
     """
+    inputs = np.asarray(inputs, dtype=float)
     if states is None:
         states = rollout(problem.x0, inputs, problem.dt)
-    if parts is None:
-        parts = cost_parts(problem, inputs, states)
-    effort, tracking, slack_cost, clf_slack, cbf_slack = parts
-    input_violation, speed_violation = bound_violations(
-        inputs[None],
-        states[None, 1:, 3],
-        problem.u_lower,
-        problem.u_upper,
-        problem.v_lower,
-        problem.v_upper,
-    )
-    return Evaluation(
-        states=states,
-        cost=effort + tracking + slack_cost,
-        effort_cost=effort,
-        tracking_cost=tracking,
-        clf_slack=clf_slack,
-        cbf_slack=cbf_slack,
-        input_violation=float(input_violation[0]),
-        speed_violation=float(speed_violation[0]),
-    )
+    batch = stack([problem])
+    parts = cost_parts(batch, inputs[None], states[None])
+    return evaluations(batch, inputs[None], states[None], parts)[0]

@@ -40,7 +40,7 @@ _SUCCESS = {
 }
 
 
-def _import_casadi() -> Any:
+def import_casadi() -> Any:
     try:
         import casadi
     except ImportError as exc:  # pragma: no cover - depends on the environment
@@ -103,7 +103,7 @@ def _build(
     CLF rows, CBF rows)``. Eliminating the states gives exactly the condensed problem of
     ``problem.py``; keeping them makes IPOPT's derivatives sparse and cheap.
     """
-    ca = _import_casadi()
+    ca = import_casadi()
     n, m = structure.horizon, structure.circles
     n_slack = n * structure.clf + n * m
     w = ca.SX.sym("w", 2 * n + 4 * n + n_slack)

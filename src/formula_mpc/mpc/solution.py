@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import Any
@@ -10,8 +9,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from formula_mpc.config import RobotParams
-from formula_mpc.dynamics import Unicycle
 from formula_mpc.mpc.model import project_inputs
 from formula_mpc.mpc.problem import Evaluation, HorizonProblem, all_finite, evaluate
 
@@ -138,31 +135,6 @@ def shift(inputs: Array, multipliers: Array | None, rows_per_step: int = 1) -> W
         r = rows_per_step
         mult = np.concatenate([multipliers[r:], multipliers[len(multipliers) - r :]])
     return WarmStart(inputs=shifted, multipliers=mult)
-
-
-def saturate(state: Array, u: Array, robot: RobotParams, dt: float) -> Array:
-    """The simulator's saturation of one robot's input (``Unicycle.saturate``), in floats.
-
-    The same arithmetic as ``Unicycle.input_bounds`` and ``np.clip`` on Python floats,
-    which gives the same bits for finite numbers at a tenth of the cost; anything else goes
-    through ``Unicycle.saturate`` itself.
-
-    Args:
-        state: The robot's state, shape ``(4,)``.
-        u: Input ``[a, omega]``, shape ``(2,)``.
-        robot: Input and speed limits.
-        dt: Control step [s].
-
-    Returns:
-        The saturated input, shape ``(2,)``.
-    """
-    v, a, omega = float(state[3]), float(u[0]), float(u[1])
-    if not (math.isfinite(v) and math.isfinite(a) and math.isfinite(omega) and dt > 0):
-        return Unicycle(robot).saturate(state, u, dt)
-    a_lo = min(max(robot.a_min, (robot.v_min - v) / dt), robot.a_max)
-    a_hi = min(robot.a_max, (robot.v_max - v) / dt)
-    a_hi = max(a_hi, max(a_lo, robot.a_min))
-    return np.array((min(max(a, a_lo), a_hi), min(max(omega, robot.omega_min), robot.omega_max)))
 
 
 def braking_inputs(problem: HorizonProblem) -> Array:
