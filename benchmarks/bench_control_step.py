@@ -93,7 +93,7 @@ class FilteredMpc:
         """The team's MPCs in one batch (``MpcClf.act_team``), then the filters, their
         barrier rows built in one batch (``SafetyFilter.certify_team``, the same answers)."""
         solved = self.mpc.act_team(observations, states)
-        results = self.safety.certify_team(
+        results = self.safety.certify(
             np.array([obs.state for obs in observations]),
             np.array([u for u, _, _ in solved]),
             [obs.obstacles for obs in observations],
@@ -108,7 +108,7 @@ class FilteredMpc:
     def _filter(
         self, obs: Observation, u: np.ndarray, state: Any, info: StepInfo
     ) -> tuple[np.ndarray, Any, StepInfo]:
-        result = self.safety.certify(obs.state, u, obs.obstacles, obs.others, obs.others_radius)
+        result = self.safety.certify_one(obs.state, u, obs.obstacles, obs.others, obs.others_radius)
         return self._step(u, state, info, result)
 
     @staticmethod

@@ -269,7 +269,7 @@ def main() -> None:
             out[f"{key}.u_mpc"] = u
             out[f"{key}.plan"] = info.plan
             out[f"{key}.iterations"] = np.int64(info.extra["iterations"])
-            result = stack.safety.certify(
+            result = stack.safety.certify_one(
                 obs.state, u, obs.obstacles, obs.others, obs.others_radius
             )
             out[f"{key}.u_filter"] = result.u
@@ -291,7 +291,7 @@ def main() -> None:
         )
         radius = rng.uniform(0.05, 0.15, q)
         u_ref = rng.uniform(-2.0, 2.0, 2)
-        result = stack.safety.certify(state, u_ref, obstacles, others, radius)
+        result = stack.safety.certify_one(state, u_ref, obstacles, others, radius)
         key = f"filter{i}"
         out[f"{key}.state"], out[f"{key}.u_ref"] = state, u_ref
         out[f"{key}.obstacles"], out[f"{key}.others"] = obstacles, others

@@ -1,5 +1,5 @@
-"""Fixtures shared by the MPC tests: the solver's two arithmetics (``MPCConfig.kernels``)
-and warm-started MPC-CLF instances."""
+"""Fixtures shared by the MPC tests: the SQP's iteration paths and warm-started MPC-CLF
+instances."""
 
 from __future__ import annotations
 
@@ -11,25 +11,8 @@ import pytest
 
 from formula_mpc.config import MPCConfig, RobotParams
 from formula_mpc.mpc import clf_problem, make_solver
-from formula_mpc.mpc.sqp import resolve_kernels
 
 ROBOT, DT = RobotParams(), 0.05
-
-NUMBA = resolve_kernels("auto") == "numba"
-"""Whether the compiled kernels import here (numba installed and working)."""
-
-needs_numba = pytest.mark.skipif(not NUMBA, reason="numba is not installed (the fast extra)")
-
-
-@pytest.fixture(
-    params=[
-        "numpy",
-        pytest.param("numba", marks=needs_numba),
-    ]
-)
-def kernels(request: pytest.FixtureRequest) -> str:
-    """The arithmetic under test: ``"numpy"``, and ``"numba"`` where it is installed."""
-    return str(request.param)
 
 
 @pytest.fixture(
@@ -48,13 +31,11 @@ def iteration_change(request: pytest.FixtureRequest) -> dict[str, Any]:
     return dict(request.param)
 
 
-def make_warm_problems(
-    count: int, seed: int = 0, kernels: str = "numpy"
-) -> tuple[MPCConfig, list[Any], list[Any]]:
+def make_warm_problems(count: int, seed: int = 0) -> tuple[MPCConfig, list[Any], list[Any]]:
     """``count`` robots 0.3-1 m off a slot moving along +x at 0.3 m/s, each with the
     one-step-old plan of a cold solve as its warm start: ``(config, problems, warms)``."""
     rng = np.random.default_rng(seed)
-    cfg = MPCConfig(kernels=kernels)
+    cfg = MPCConfig()
     solver = make_solver(cfg)
     problems, warms = [], []
     for _ in range(count):

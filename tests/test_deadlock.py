@@ -389,7 +389,7 @@ def test_resolving_robot_gets_exactly_the_filters_answer_to_the_perturbed_nomina
     assert info.u_nominal[1] < 0.0  # the perturbed nominal turns the robot to its right
     barrier = DistanceBarrier(robot_radius=0.1, clearance=0.05 + controller.safety.margin)
     same_filter = SafetyFilter(barrier, Unicycle(controller.robot), controller.safety, DT)
-    expected = same_filter.certify(obs.state, info.u_nominal, obs.obstacles, other, [0.1])
+    expected = same_filter.certify_one(obs.state, info.u_nominal, obs.obstacles, other, [0.1])
     np.testing.assert_array_equal(u, expected.u)
     assert not np.array_equal(u, u_plain)
 

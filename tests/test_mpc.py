@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import subprocess
 import sys
+from typing import NamedTuple
 
 import daqp
 import numpy as np
@@ -37,12 +38,52 @@ from formula_mpc.mpc import (
 from formula_mpc.mpc import qp as qp_module
 from formula_mpc.mpc import sqp as sqp_module
 from formula_mpc.mpc.model import rollout, rollout_with_sensitivities
-from formula_mpc.mpc.problem import cbf_excess, clf_excess
+from formula_mpc.mpc.problem import HorizonProblem, cbf_excess, clf_excess, stack
+from formula_mpc.mpc.qp import QPLayout, solve_dense, warm_sense
 from formula_mpc.mpc.solution import shift
-from formula_mpc.mpc.sqp import SQPOptions, build_qp, shift_duals, solve_qp
+from formula_mpc.mpc.sqp import SQPOptions, build_qps, layout_of
 
 ROBOT = RobotParams()
 DT = 0.05
+
+
+class OneQP(NamedTuple):
+    """One robot's QP of ``sqp.build_qps`` (a batch of one) with its layout."""
+
+    P: np.ndarray
+    q: np.ndarray
+    A: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    layout: QPLayout
+
+    @property
+    def soft_linear(self) -> np.ndarray:
+        return self.layout.soft_linear
+
+    @property
+    def soft_rho(self) -> np.ndarray:
+        return self.layout.soft_rho
+
+
+def build_qp(
+    problem: HorizonProblem, lin: terms.Linearization, mult: np.ndarray, mode: str
+) -> OneQP:
+    qps = build_qps(
+        stack([problem]), terms.Linearization(*(a[None] for a in lin)), mult[None], mode
+    )
+    return OneQP(qps.P[0], qps.q[0], qps.A[0], qps.lower[0], qps.upper[0], layout_of(problem))
+
+
+def solve_qp(qp: OneQP, tolerance: float, duals: np.ndarray | None = None):
+    sense = warm_sense(qp.layout.sense, duals)
+    return solve_dense(qp.P, qp.q, qp.A, qp.lower, qp.upper, sense, qp.layout, tolerance)
+
+
+def shift_duals(problem: HorizonProblem, duals: np.ndarray) -> np.ndarray:
+    return duals[layout_of(problem).dual_shift]
+
+
 PAPER_V = (1.0, 1.0, 1.0, 1.0)
 """The paper's ``V = e^T e`` (``MPCConfig``'s default), pinned in the tests that compare
 the fast solver with IPOPT. ``MPCConfig.formula()`` weighs the heading error 0.1, which
@@ -365,7 +406,7 @@ def test_qp_failure_falls_back_to_the_warm_start(monkeypatch):
     problem = random_clf_instance(np.random.default_rng(5), MPCConfig())
     warm = WarmStart(inputs=np.tile([[0.5, 3.0]], (20, 1)))  # omega outside the box
     monkeypatch.setattr(
-        sqp_module, "solve_qp", lambda qp, tol, duals=None: (np.zeros(40), np.zeros(100), -1, 0)
+        sqp_module, "solve_dense", lambda *args: (np.zeros(40), np.zeros(100), -1, 0)
     )
     sol = solve_sqp(problem, warm, SQPOptions.from_config(MPCConfig()))
     assert sol.status == SolveStatus.SOLVER_FAILED

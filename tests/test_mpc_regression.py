@@ -6,9 +6,8 @@ speed work on these paths must not change the numerics beyond round-off. Checked
 inputs within ``1e-9``, the same SQP, daqp and line-search counts and status; the
 controller's nominal trajectory, input and plan; the filter's input and status.
 
-The answers were recorded in the numpy arithmetic; the compiled one (``MPCConfig.kernels``)
-is held to the same tolerances, except on the instances where the numpy answer itself does
-not survive a change of the data in its last bit (see :func:`_ill_conditioned`).
+Instances where the recorded answer itself does not survive a change of the data in its
+last bit (see :func:`_ill_conditioned`) are held to validity instead (:func:`_check_valid`).
 """
 
 from __future__ import annotations
@@ -162,17 +161,17 @@ def check_solution(family: str, i: int, name: str, sol: Any) -> None:
             np.testing.assert_allclose(got_array, want, rtol=1e-6, atol=1e-6, err_msg=where)
 
 
-def _ill_conditioned(numpy_solver: HorizonSolver, family: str, i: int, name: str) -> bool:
-    """Whether the numpy solve of instance ``i`` leaves the recorded plan by more than
+def _ill_conditioned(solver: HorizonSolver, family: str, i: int, name: str) -> bool:
+    """Whether the solve of instance ``i`` leaves the recorded plan by more than
     ``INPUT_TOL`` when the reference ``x_ref`` is scaled by ``1 + 1e-15`` (its last bits).
 
     Such an answer is not an answer to round-off: on some instances the converged SQP
     stalls, rejecting steps, and a change in the 15th digit of the data moves its plan by
     up to 0.3 (15 of the 50 recorded instances with ``MPCConfig.converged()``, measured
-    2026-12-13); another arithmetic's round-off moves it likewise."""
+    2026-12-13); a change of the arithmetic's round-off moves it likewise."""
     p = problem(family, i)
     nudged = dataclasses.replace(p, x_ref=p.x_ref * (1.0 + 1e-15))
-    plan = numpy_solver.solve(nudged, warm(family, i)).inputs
+    plan = solver.solve(nudged, warm(family, i)).inputs
     return bool(np.abs(plan - need(family, i, f"{name}.inputs")).max() > INPUT_TOL)
 
 
@@ -189,23 +188,22 @@ def _check_valid(family: str, i: int, sol: Any) -> None:
     assert np.all(sol.inputs >= p.u_lower - 1e-12) and np.all(sol.inputs <= p.u_upper + 1e-12)
     speeds = sol.states[1:, 3]
     assert np.all(speeds >= p.v_lower - 1e-9) and np.all(speeds <= p.v_upper + 1e-9)
-    assert w is not None  # a cold start is solved in numpy in either arithmetic
+    assert w is not None
     first = project_inputs(p.x0, w.inputs, p.u_lower, p.u_upper, p.v_lower, p.v_upper, p.dt)
     assert sol.cost <= evaluate(p, first, rollout(p.x0, first, p.dt)).cost * (1 + 1e-12)
 
 
 @pytest.mark.parametrize("name", ["default", "rti", "converged", "gauss_newton", "rows"])
-def test_fast_clf_solver_keeps_its_recorded_answers(name: str, kernels: str) -> None:
-    config = MPCConfig(**{**_tuples(meta()["clf_configs"][name]), "kernels": kernels})
+def test_fast_clf_solver_keeps_its_recorded_answers(name: str) -> None:
+    config = MPCConfig(**_tuples(meta()["clf_configs"][name]))
     solver = make_solver(config)
-    numpy_solver = make_solver(dataclasses.replace(config, kernels="numpy"))
     exempt = []
     for i in range(count("clf")):
         sol = solver.solve(problem("clf", i), warm("clf", i))
         try:
             check_solution("clf", i, name, sol)
         except AssertionError:
-            if kernels == "numpy" or not _ill_conditioned(numpy_solver, "clf", i, name):
+            if not _ill_conditioned(solver, "clf", i, name):
                 raise
             _check_valid("clf", i, sol)
             exempt.append(i)
@@ -251,11 +249,11 @@ def _observation(i: int) -> Observation:
     )
 
 
-def _stack(kernels: str = "numpy") -> tuple[MpcClf, SafetyFilter]:
+def _stack() -> tuple[MpcClf, SafetyFilter]:
     m = meta()
     robot = RobotParams(**m["robot"])
     sim = SimConfig(**m["sim"])
-    mpc = MPCConfig(**{**_tuples(m["mpc"]), "kernels": kernels})
+    mpc = MPCConfig(**_tuples(m["mpc"]))
     controller = MpcClf(
         robot=robot, sim=sim, mpc=mpc, leader=LeaderConfig(**m["leader"]), solver=make_solver(mpc)
     )
@@ -264,8 +262,8 @@ def _stack(kernels: str = "numpy") -> tuple[MpcClf, SafetyFilter]:
     return controller, SafetyFilter(barrier, Unicycle(robot), config, sim.dt)
 
 
-def test_mpc_clf_control_step_keeps_its_recorded_answers(kernels: str) -> None:
-    controller, safety = _stack(kernels)
+def test_mpc_clf_control_step_keeps_its_recorded_answers() -> None:
+    controller, safety = _stack()
     for i in range(count("step")):
         obs, spec = _observation(i), _spec(i)
         state = MpcState(spec=spec, warm=warm("step", i))
@@ -277,7 +275,7 @@ def test_mpc_clf_control_step_keeps_its_recorded_answers(kernels: str) -> None:
         assert int(info.extra["iterations"]) == int(need("step", i, "iterations")), i
         np.testing.assert_allclose(u, need("step", i, "u_mpc"), rtol=0, atol=INPUT_TOL)
         np.testing.assert_allclose(info.plan, need("step", i, "plan"), rtol=0, atol=STATE_TOL)
-        result = safety.certify(obs.state, u, obs.obstacles, obs.others, obs.others_radius)
+        result = safety.certify_one(obs.state, u, obs.obstacles, obs.others, obs.others_radius)
         np.testing.assert_allclose(result.u, need("step", i, "u_filter"), rtol=0, atol=INPUT_TOL)
         status, _, n_rows = need("step", i, "filter")
         assert (int(result.status), result.n_rows) == (int(status), int(n_rows)), i
@@ -286,7 +284,7 @@ def test_mpc_clf_control_step_keeps_its_recorded_answers(kernels: str) -> None:
 def test_safety_filter_keeps_its_recorded_answers() -> None:
     _, safety = _stack()
     for i in range(count("filter")):
-        result = safety.certify(
+        result = safety.certify_one(
             need("filter", i, "state"),
             need("filter", i, "u_ref"),
             need("filter", i, "obstacles"),

@@ -1,10 +1,8 @@
-"""Cold restarts of the fast MPC solver (``MPCConfig.restart_cost``, ``sqp.with_restart``).
+"""Cold restarts of the fast MPC solver (``MPCConfig.restart_cost``, ``sqp.with_restarts``).
 
 A warm-started solve that ends above ``restart_cost`` is solved again from zero inputs and
 the cheaper plan is kept: checked against the two solves it chooses between, in a team
 batch as alone, and in a closed loop, where it must lower the start-up formation error.
-The solvers here use the numpy arithmetic (``kernels="numpy"``), whose warm-started solve
-is ``solve_sqp`` bit for bit; the rule does not depend on the arithmetic.
 """
 
 from __future__ import annotations
@@ -17,7 +15,7 @@ import pytest
 from formula_mpc.config import MPCConfig, RobotParams, config_from_dict
 from formula_mpc.mpc import SolveStatus, WarmStart, clf_problem, make_solver, solve_sqp
 from formula_mpc.mpc.solution import fallback_solution
-from formula_mpc.mpc.sqp import with_restart
+from formula_mpc.mpc.sqp import SQPOptions, with_restarts
 from formula_mpc.run import run
 
 ROBOT, DT = RobotParams(), 0.05
@@ -44,16 +42,25 @@ def _converged(cfg: MPCConfig):
     return plan, _problem(plan.inputs, cfg)
 
 
+def _plain(options: SQPOptions) -> SQPOptions:
+    """``options`` without restarts: the warm-started solve alone."""
+    return dataclasses.replace(options, restart_cost=None)
+
+
+def with_restart(problem, warm, first, options):  # one robot
+    return with_restarts([problem], [warm], [first], options)[0]
+
+
 def _assert_same_plan(a, b) -> None:
     np.testing.assert_array_equal(a.inputs, b.inputs)
     assert a.cost == b.cost and a.iterations == b.iterations and a.info == b.info
 
 
 def test_a_restart_keeps_the_cold_plan_where_it_is_cheaper() -> None:
-    cfg = MPCConfig(kernels="numpy", restart_cost=0.0)
+    cfg = MPCConfig(restart_cost=0.0)
     solver = make_solver(cfg)
     problem, warm = _problem(SPINNING, cfg), WarmStart(inputs=SPINNING)
-    first = solve_sqp(problem, warm, solver.options)
+    first = solve_sqp(problem, warm, _plain(solver.options))
     cold = solve_sqp(problem, None, solver.options)
     got = with_restart(problem, warm, first, solver.options)
     assert cold.cost < 0.9 * first.cost  # the bad start's RTI stays far from the optimum
@@ -70,11 +77,11 @@ def test_a_restart_keeps_the_cold_plan_where_it_is_cheaper() -> None:
 
 def test_a_restart_keeps_the_warm_plan_where_it_is_cheaper() -> None:
     # A one-iteration cold start from zero inputs cannot match a converged plan.
-    cfg = MPCConfig(kernels="numpy", restart_cost=0.0, cold_start_iterations=1)
+    cfg = MPCConfig(restart_cost=0.0, cold_start_iterations=1)
     solver = make_solver(cfg)
     plan, problem = _converged(cfg)
     warm = dataclasses.replace(plan.warm_start, inputs=plan.inputs)
-    first = solve_sqp(problem, warm, solver.options)
+    first = solve_sqp(problem, warm, _plain(solver.options))
     cold = solve_sqp(problem, None, solver.options)
     got = solver.solve(problem, warm)
     assert first.cost < cold.cost
@@ -87,9 +94,7 @@ def test_a_restart_keeps_the_warm_plan_where_it_is_cheaper() -> None:
 def test_a_failed_warm_solve_is_replaced_by_a_successful_cold_one() -> None:
     # The fallback holds a converged plan, cheaper than a one-iteration cold start: the
     # cold plan is kept all the same, because the fallback is no solution.
-    cfg = MPCConfig(
-        kernels="numpy", restart_cost=1.0e9, cold_start_iterations=1
-    )  # a failure restarts
+    cfg = MPCConfig(restart_cost=1.0e9, cold_start_iterations=1)  # a failure restarts
     solver = make_solver(cfg)
     plan, problem = _converged(cfg)
     warm = WarmStart(inputs=plan.inputs)
@@ -102,28 +107,28 @@ def test_a_failed_warm_solve_is_replaced_by_a_successful_cold_one() -> None:
 
 
 def test_a_nan_warm_start_is_replaced_and_a_nan_problem_is_not_retried() -> None:
-    cfg = MPCConfig(kernels="numpy", restart_cost=0.0)
+    cfg = MPCConfig(restart_cost=0.0)
     solver = make_solver(cfg)
     problem = _problem(np.zeros((N, 2)), cfg)
     warm = WarmStart(inputs=np.full((N, 2), np.nan))
     got = solver.solve(problem, warm)
     assert got.ok and got.info["restarted"] == 1.0
     broken = dataclasses.replace(problem, x0=np.array([np.nan, 0.0, 0.0, 0.0]))
-    first = solve_sqp(broken, WarmStart(inputs=np.zeros((N, 2))), solver.options)
+    first = solve_sqp(broken, WarmStart(inputs=np.zeros((N, 2))), _plain(solver.options))
     assert first.status == SolveStatus.INVALID_INPUT
     assert with_restart(broken, WarmStart(inputs=np.zeros((N, 2))), first, solver.options) is first
 
 
 def test_no_restart_at_or_below_the_cost_or_without_a_warm_start() -> None:
-    cfg = MPCConfig(kernels="numpy", restart_cost=1.0e9)
+    cfg = MPCConfig(restart_cost=1.0e9)
     solver = make_solver(cfg)
     problem, warm = _problem(SPINNING, cfg), WarmStart(inputs=SPINNING)
-    got, plain = solver.solve(problem, warm), solve_sqp(problem, warm, solver.options)
+    got, plain = solver.solve(problem, warm), solve_sqp(problem, warm, _plain(solver.options))
     np.testing.assert_array_equal(got.inputs, plain.inputs)
     assert got.iterations == plain.iterations and "restarted" not in got.info
     at_limit = dataclasses.replace(solver.options, restart_cost=plain.cost)
     assert with_restart(problem, warm, plain, at_limit) is plain
-    cold_cfg = MPCConfig(kernels="numpy", restart_cost=0.0)
+    cold_cfg = MPCConfig(restart_cost=0.0)
     cold = make_solver(cold_cfg).solve(_problem(SPINNING, cold_cfg), None)
     assert "restarted" not in cold.info  # a cold start is not started again
 
@@ -140,13 +145,13 @@ def test_restart_cost_must_be_none_or_non_negative() -> None:
 
 
 def test_team_restarts_give_each_robots_solve() -> None:
-    cfg = MPCConfig(kernels="numpy", restart_cost=0.0)
+    cfg = MPCConfig(restart_cost=0.0)
     solver = make_solver(cfg)
     rng = np.random.default_rng(5)
     starts = [SPINNING, np.zeros((N, 2)), rng.uniform(-1.0, 1.0, (N, 2)), SPINNING[::-1]]
     problems = [_problem(inputs, cfg) for inputs in starts]
     warms = [WarmStart(inputs=inputs) for inputs in starts]
-    team = solver.solve_team(problems, warms)
+    team = solver.solve_batch(problems, warms)
     restarted = []
     for problem, warm, got in zip(problems, warms, team, strict=True):
         alone = solver.solve(problem, warm)

@@ -166,9 +166,9 @@ def test_safety_filter_accepts_the_neural_barrier() -> None:
     robot = RobotParams()
     filt = SafetyFilter(NeuralBarrier.load(), Unicycle(robot), BarrierFilterConfig(), 0.05)
     state = np.array([0.0, 0.0, 0.0, 0.5])
-    far = filt.certify(state, np.zeros(2), np.array([[3.0, 0.0, 0.2]]), np.zeros((0, 4)), [])
+    far = filt.certify_one(state, np.zeros(2), np.array([[3.0, 0.0, 0.2]]), np.zeros((0, 4)), [])
     assert far.status == FilterStatus.INACTIVE
-    near = filt.certify(state, np.zeros(2), np.array([[0.6, 0.0, 0.2]]), np.zeros((0, 4)), [])
+    near = filt.certify_one(state, np.zeros(2), np.array([[0.6, 0.0, 0.2]]), np.zeros((0, 4)), [])
     assert near.status in (FilterStatus.ACTIVE, FilterStatus.INFEASIBLE)
     assert np.all(np.isfinite(near.u)) and near.u[0] < 0  # brakes towards the obstacle
 

@@ -88,7 +88,7 @@ def _park_beside_the_goal(leader: LeaderConfig, seconds: float = 12.0) -> float:
     warm = None
     for _ in range(round(seconds / DT)):
         x_ref = leader_reference_trajectory(x[:2], START, GOAL, leader, DT, mpc.horizon_steps)
-        sol = solve_clf(solver, x, x_ref, robot, mpc, DT, warm)
+        sol = solve_clf(solver, x[None], [x_ref], robot, mpc, DT, [warm])[0]
         x, warm = dynamics.step(x, sol.u, DT), sol.warm_start
     return float(np.linalg.norm(x[:2] - GOAL))
 

@@ -100,7 +100,7 @@ def test_filter_returns_reference_input_when_no_row_is_active() -> None:
     state = np.array([0.0, 0.0, 0.0, 0.3])
     u_ref = np.array([0.2, -0.4])
     far = np.array([[5.0, 5.0, 0.3]])
-    result = FILTER.certify(state, u_ref, far, np.zeros((0, 4)), np.zeros(0))
+    result = FILTER.certify_one(state, u_ref, far, np.zeros((0, 4)), np.zeros(0))
     assert result.status == FilterStatus.INACTIVE
     np.testing.assert_array_equal(result.u, u_ref)
 
@@ -108,7 +108,7 @@ def test_filter_returns_reference_input_when_no_row_is_active() -> None:
 def test_filter_brakes_in_front_of_a_close_obstacle() -> None:
     state = np.array([0.0, 0.0, 0.0, 0.5])
     ahead = np.array([[0.75, 0.0, 0.2]])
-    result = FILTER.certify(state, np.array([0.5, 0.0]), ahead, np.zeros((0, 4)), np.zeros(0))
+    result = FILTER.certify_one(state, np.array([0.5, 0.0]), ahead, np.zeros((0, 4)), np.zeros(0))
     assert result.status in (FilterStatus.ACTIVE, FilterStatus.INFEASIBLE)
     assert result.u[0] < 0.0
 
@@ -133,7 +133,7 @@ def test_certified_input_satisfies_every_row_and_the_box(
     clearance = np.linalg.norm(obstacles[:, :2] - state[:2], axis=1) - obstacles[:, 2] - 0.17
     obstacles = obstacles[clearance > 0.05]
     u_ref = np.array([a_ref, w_ref])
-    result = FILTER.certify(state, u_ref, obstacles, np.zeros((0, 4)), np.zeros(0))
+    result = FILTER.certify_one(state, u_ref, obstacles, np.zeros((0, 4)), np.zeros(0))
     lower, upper = FILTER.dynamics.input_bounds(state, FILTER.dt)
     assert np.all(np.isfinite(result.u))
     assert np.all(result.u >= lower - 1e-12) and np.all(result.u <= upper + 1e-12)
@@ -146,7 +146,7 @@ def test_filter_is_optimal_against_a_brute_force_grid() -> None:
     state = np.array([0.0, 0.0, 0.3, 0.4])
     obstacles = np.array([[0.7, 0.2, 0.25], [0.5, -0.45, 0.2]])
     u_ref = np.array([0.8, 0.0])
-    result = FILTER.certify(state, u_ref, obstacles, np.zeros((0, 4)), np.zeros(0))
+    result = FILTER.certify_one(state, u_ref, obstacles, np.zeros((0, 4)), np.zeros(0))
     A, b = _obstacle_rows(state, obstacles)
     lower, upper = FILTER.dynamics.input_bounds(state, FILTER.dt)
     grid = np.stack(
@@ -182,8 +182,8 @@ def test_head_on_pair_each_take_half_and_together_satisfy_the_condition() -> Non
     right = np.array([0.6, 0.0, np.pi, 0.4])
     radius = np.array([0.1])
     cfg = FILTER.config
-    ul = FILTER.certify(left, np.array([0.0, 0.0]), np.zeros((0, 3)), right[None], radius).u
-    ur = FILTER.certify(right, np.array([0.0, 0.0]), np.zeros((0, 3)), left[None], radius).u
+    ul = FILTER.certify_one(left, np.array([0.0, 0.0]), np.zeros((0, 3)), right[None], radius).u
+    ur = FILTER.certify_one(right, np.array([0.0, 0.0]), np.zeros((0, 3)), left[None], radius).u
     # Pair condition on h(p_l - p_r): h_ddot + k1 h_dot + k0 h >= 0 with both inputs.
     d = left[:2] - right[:2]
     vl = left[3] * np.array([np.cos(left[2]), np.sin(left[2])])
@@ -222,16 +222,16 @@ def test_a_team_is_certified_as_each_robot_alone_bit_for_bit() -> None:
     statuses = set()
     for robots in (1, 3, 9, 14):
         scene = _team_scene(rng, robots)
-        team = FILTER.certify_team(*scene)
+        team = FILTER.certify(*scene)
         for i, got in enumerate(team):
-            alone = FILTER.certify(*(part[i] for part in scene))
+            alone = FILTER.certify_one(*(part[i] for part in scene))
             np.testing.assert_array_equal(got.u, alone.u)
             assert got.status == alone.status and got.n_rows == alone.n_rows
             np.testing.assert_array_equal(got.max_violation, alone.max_violation)
             np.testing.assert_array_equal(got.bounds, alone.bounds)
             statuses.add(got.status)
     assert statuses >= {FilterStatus.INACTIVE, FilterStatus.ACTIVE}
-    assert FILTER.certify_team(np.zeros((0, 4)), np.zeros((0, 2)), [], [], []) == []
+    assert FILTER.certify(np.zeros((0, 4)), np.zeros((0, 2)), [], [], []) == []
 
 
 def test_a_robot_with_non_finite_data_brakes_alone_in_a_team() -> None:
@@ -241,9 +241,9 @@ def test_a_robot_with_non_finite_data_brakes_alone_in_a_team() -> None:
     u_refs[3] = [np.inf, 0.0]  # a non-finite nominal input (inside the box once clipped)
     obstacles[4], others[4], radii[4] = np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0)
     u_refs[4] = [np.nan, 0.0]  # and one without any row
-    team = FILTER.certify_team(states, u_refs, obstacles, others, radii)
+    team = FILTER.certify(states, u_refs, obstacles, others, radii)
     for i, got in enumerate(team):
-        alone = FILTER.certify(states[i], u_refs[i], obstacles[i], others[i], radii[i])
+        alone = FILTER.certify_one(states[i], u_refs[i], obstacles[i], others[i], radii[i])
         np.testing.assert_array_equal(got.u, alone.u)
         assert got.status == alone.status
         np.testing.assert_array_equal(got.max_violation, alone.max_violation)
@@ -257,9 +257,9 @@ def test_a_robot_with_non_finite_data_brakes_alone_in_a_team() -> None:
 def test_a_team_takes_neighbour_radii_in_any_shape_certify_does() -> None:
     states, u_refs, obstacles, others, radii = _team_scene(np.random.default_rng(6), 5)
     radii = [0.1 if k % 2 else np.full((1, len(r)), 0.1) for k, r in enumerate(radii)]
-    team = FILTER.certify_team(states, u_refs, obstacles, others, radii)
+    team = FILTER.certify(states, u_refs, obstacles, others, radii)
     for i, got in enumerate(team):
-        alone = FILTER.certify(states[i], u_refs[i], obstacles[i], others[i], radii[i])
+        alone = FILTER.certify_one(states[i], u_refs[i], obstacles[i], others[i], radii[i])
         np.testing.assert_array_equal(got.u, alone.u)
         assert got.status == alone.status and got.n_rows == alone.n_rows
 
@@ -292,8 +292,8 @@ def test_a_team_with_the_neural_barrier_is_certified_as_alone_to_rounding() -> N
     rng = np.random.default_rng(12)
     for robots in (3, 9):
         scene = _team_scene(rng, robots)
-        for i, got in enumerate(neural.certify_team(*scene)):
-            alone = neural.certify(*(part[i] for part in scene))
+        for i, got in enumerate(neural.certify(*scene)):
+            alone = neural.certify_one(*(part[i] for part in scene))
             np.testing.assert_allclose(got.u, alone.u, rtol=0, atol=1e-9)
             assert got.n_rows == alone.n_rows
 
@@ -301,19 +301,19 @@ def test_a_team_with_the_neural_barrier_is_certified_as_alone_to_rounding() -> N
 def test_certify_team_rejects_mismatched_team_sizes() -> None:
     states, u_refs, obstacles, others, radii = _team_scene(np.random.default_rng(1), 3)
     with pytest.raises(ValueError, match="one entry per robot"):
-        FILTER.certify_team(states, u_refs[:2], obstacles, others, radii)
+        FILTER.certify(states, u_refs[:2], obstacles, others, radii)
 
 
 def test_a_wall_ahead_is_a_barrier_row_that_brakes_the_robot() -> None:
     walls = wall_planes(0.0, 2.0, -1.0, 1.0)
     state = np.array([1.5, 0.0, 0.0, 0.4])  # 0.4 m of surface clearance to x = 2
-    result = FILTER.certify(
+    result = FILTER.certify_one(
         state, np.array([1.0, 0.0]), np.zeros((0, 3)), np.zeros((0, 4)), 0.1, walls=walls
     )
     assert result.n_rows == 4 and result.status == FilterStatus.ACTIVE
     # h = 0.4 - margin = 0.38, h_dot = -0.4: -a + 6 h_dot + 8 h >= 0, so a <= 0.64.
     np.testing.assert_allclose(result.u, [0.64, 0.0], atol=1e-9)
-    free = FILTER.certify(state, np.array([1.0, 0.0]), np.zeros((0, 3)), np.zeros((0, 4)), 0.1)
+    free = FILTER.certify_one(state, np.array([1.0, 0.0]), np.zeros((0, 3)), np.zeros((0, 4)), 0.1)
     assert free.status == FilterStatus.INACTIVE
     np.testing.assert_allclose(wall_gaps(state, walls, 0.1), [1.4, 0.4, 0.9, 0.9])
 
@@ -325,7 +325,7 @@ def test_a_neighbour_that_cannot_cooperate_leaves_this_robot_the_whole_condition
     right = np.array([0.7, 0.0, np.pi, 0.3])
     a_right = np.array([0.0, 0.0])  # constant velocity
     cfg = FILTER.config
-    ul = FILTER.certify(
+    ul = FILTER.certify_one(
         left,
         np.array([0.5, 0.0]),
         np.zeros((0, 3)),
@@ -344,7 +344,7 @@ def test_a_neighbour_that_cannot_cooperate_leaves_this_robot_the_whole_condition
     h_ddot = 2 * (vl - vr) @ (vl - vr) + 2 * d @ (al - a_right)
     rate = max(cfg.alpha1, -h_dot / h)
     assert h_ddot + (rate + cfg.alpha2) * h_dot + rate * cfg.alpha2 * h >= -1e-9
-    half = FILTER.certify(
+    half = FILTER.certify_one(
         left, np.array([0.5, 0.0]), np.zeros((0, 3)), right[None], np.array([0.1])
     ).u
     assert ul[0] < half[0]  # taking the whole condition brakes harder than half of it
@@ -355,8 +355,8 @@ def test_a_step_that_starts_inside_the_safety_distance_is_reported_infeasible() 
     guarded = SafetyFilter(BARRIER, Unicycle(robot), BarrierFilterConfig(), 0.05, 0.05)
     obstacle = np.array([[0.4, 0.0, 0.25]])  # surface clearance 0.01 m < s
     state = np.array([0.04, 0.0, np.pi, 0.0])  # facing away: the QP itself is feasible
-    result = guarded.certify(state, np.zeros(2), obstacle, np.zeros((0, 4)), 0.1)
+    result = guarded.certify_one(state, np.zeros(2), obstacle, np.zeros((0, 4)), 0.1)
     assert result.status == FilterStatus.INFEASIBLE
-    assert FILTER.certify(state, np.zeros(2), obstacle, np.zeros((0, 4)), 0.1).status != (
+    assert FILTER.certify_one(state, np.zeros(2), obstacle, np.zeros((0, 4)), 0.1).status != (
         FilterStatus.INFEASIBLE
     )

@@ -403,6 +403,31 @@ class SafetyFilter:
     dt: float
     safety_distance: float | None = None
 
+    def certify_one(
+        self,
+        state: Array,
+        u_ref: Array,
+        obstacles: Array,
+        others: Array,
+        others_radius: Array | float,
+        *,
+        walls: Array | None = None,
+        others_share: Array | None = None,
+        others_acceleration: Array | None = None,
+    ) -> FilterResult:
+        """:meth:`certify` for one robot (a batch of one): ``state`` ``(4,)``, ``u_ref``
+        ``(2,)``, and what it perceives, each as one entry of :meth:`certify`'s lists."""
+        return self.certify(
+            np.asarray(state, dtype=float).reshape(1, 4),
+            np.asarray(u_ref, dtype=float).reshape(1, 2),
+            [obstacles],
+            [others],
+            [others_radius],
+            walls=None if walls is None else [walls],
+            others_share=None if others_share is None else [others_share],
+            others_acceleration=None if others_acceleration is None else [others_acceleration],
+        )[0]
+
     def certify(
         self,
         states: Array,

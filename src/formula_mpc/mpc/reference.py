@@ -12,6 +12,7 @@ not to the run-time path.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from time import perf_counter
 from typing import Any
@@ -243,6 +244,12 @@ class ReferenceSolver:
     def from_config(cls, cfg: MPCConfig | MPCCBFConfig) -> ReferenceSolver:
         """Take the reference tolerance and iteration limit of a configuration."""
         return cls(tolerance=cfg.reference_tolerance, max_iterations=cfg.reference_max_iterations)
+
+    def solve_batch(
+        self, problems: Sequence[HorizonProblem], warms: Sequence[WarmStart | None]
+    ) -> list[MPCSolution]:
+        """Each robot's problem by IPOPT, one after the other."""
+        return [self.solve(p, w) for p, w in zip(problems, warms, strict=True)]
 
     def solve(self, problem: HorizonProblem, warm: WarmStart | None) -> MPCSolution:
         """Solve ``problem`` from ``warm`` (the shifted previous plan and IPOPT's duals).

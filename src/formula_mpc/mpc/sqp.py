@@ -280,9 +280,7 @@ def solve_batch(
         solved = _solve_group([problems[i] for i in members], [warms[i] for i in members], options)
         for i, solution in zip(members, solved, strict=True):
             out[i] = solution
-    if options.restart_cost is not None:
-        _restart(problems, warms, out, options)  # type: ignore[arg-type]
-    return out  # type: ignore[return-value]
+    return with_restarts(problems, warms, out, options)  # type: ignore[arg-type]
 
 
 def solve_sqp(problem: HorizonProblem, warm: WarmStart | None, options: SQPOptions) -> MPCSolution:
@@ -290,14 +288,15 @@ def solve_sqp(problem: HorizonProblem, warm: WarmStart | None, options: SQPOptio
     return solve_batch([problem], [warm], options)[0]
 
 
-def _restart(
+def with_restarts(
     problems: Sequence[HorizonProblem],
     warms: Sequence[WarmStart | None],
-    out: list[MPCSolution],
+    firsts: Sequence[MPCSolution],
     options: SQPOptions,
-) -> None:
-    """Solve again from a cold start where a warm-started solve failed or cost more than
-    ``options.restart_cost``, keeping the cheaper plan (in place).
+) -> list[MPCSolution]:
+    """``firsts``, the solves of ``problems`` from ``warms``, each replaced by a solve from
+    a cold start where that one failed or cost more than ``options.restart_cost`` (if set)
+    and the cold plan succeeded and is cheaper.
 
     The cold start is a second start for transients: from rest, or after a large change of
     the nominal trajectory, the NLP can have several local minima, and a warm start stays
@@ -307,7 +306,9 @@ def _restart(
     ``info["restarted"]`` says whether the cold plan was kept.
     """
     limit = options.restart_cost
-    assert limit is not None
+    out = list(firsts)
+    if limit is None:
+        return out
     again = [
         i
         for i, (first, warm) in enumerate(zip(out, warms, strict=True))
@@ -316,7 +317,7 @@ def _restart(
         and not (first.status == SolveStatus.INVALID_INPUT and not problems[i].is_finite())
     ]
     if not again:
-        return
+        return out
     colds = solve_batch([problems[i] for i in again], [None] * len(again), options)
     for i, cold in zip(again, colds, strict=True):
         first = out[i]
@@ -332,6 +333,7 @@ def _restart(
             solve_time=first.solve_time + cold.solve_time,
             info=info,
         )
+    return out
 
 
 class _Iterates:
