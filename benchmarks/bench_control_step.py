@@ -14,14 +14,10 @@ states come from a real closed loop of that stack on ``paper-8`` (seed 0), recor
 each recorded step is then replayed for every robot, so every variant sees exactly the
 same inputs:
 
-* ``MPC-CLF fast + filter``: the default fast solver, the step as the simulator runs it
-  with ``team_step=True``: the team's nominal trajectories, problems and MPCs in batches
-  (``MpcClf.act_team``, ``formula_mpc.mpc.team``), then the filters with their barrier
-  rows built in one batch (``SafetyFilter.certify_team``); the same answers as one by one
-  (the target: median <= 4 ms), in the default arithmetic (``MPCConfig.kernels =
-  "auto"``: the compiled kernels where numba is installed, as by ``make test``);
-* ``MPC-CLF fast + filter, numpy``: the same team step in the numpy arithmetic
-  (``kernels = "numpy"``, what runs without numba);
+* ``MPC-CLF fast + filter``: the default fast solver, the step as the simulator runs it:
+  the team's nominal trajectories, problems and MPCs in one batch (``MpcClf.act_team``,
+  ``formula_mpc.mpc.sqp.solve_batch``), then the filters with their barrier rows built in
+  one batch (``SafetyFilter.certify``);
 * ``MPC-CLF fast + filter, one by one``: the same, every robot's ``act`` in turn;
 * ``MPC-CLF reference + filter``: the same step with the CasADi + IPOPT reference solver
   (``mpc.solver = "reference"``), started from the recorded plan (primal only: the
@@ -33,7 +29,7 @@ same inputs:
 * ``FORMULA``: the registered ``formula`` controller (MPC-CLF with its own configuration,
   the neural-barrier filter, the deadlock resolver), replayed on its own recorded closed
   loop of the same scenario (so on other observations than the rows above), as a team
-  step and one by one.
+  step (the target: median <= 0.15 ms per robot) and one by one.
 
 Variants are interleaved step by step, so that all of them see the same machine load,
 and the whole replay is repeated ``--rounds`` times (IPOPT's too, so that its ratio is
@@ -70,9 +66,9 @@ from formula_mpc.safety_filter import FilterResult, SafetyFilter
 from formula_mpc.scenarios import Scenario, load_scenario
 from formula_mpc.simulate import simulate
 
-TARGET_MS = 4.0
-TARGET = "MPC-CLF fast + filter"
-"""The variant the target is for: the team's step as the simulator runs it (``act_team``)."""
+TARGET_MS_PER_ROBOT = 0.15
+TARGET = "FORMULA (`formula`, own loop)"
+"""The variant the target is for: FORMULA's team step as the simulator runs it."""
 
 
 @dataclass(frozen=True)
@@ -91,7 +87,7 @@ class FilteredMpc:
 
     def act_team(self, observations: list[Observation], states: list[Any]) -> list[Any]:
         """The team's MPCs in one batch (``MpcClf.act_team``), then the filters, their
-        barrier rows built in one batch (``SafetyFilter.certify_team``, the same answers)."""
+        barrier rows built in one batch (``SafetyFilter.certify``)."""
         solved = self.mpc.act_team(observations, states)
         results = self.safety.certify(
             np.array([obs.state for obs in observations]),
@@ -215,15 +211,10 @@ def main() -> None:
         f"{len(recorded)} steps x {args.rounds} rounds"
     )
 
-    arithmetic = fast.mpc.solver.options.kernels
-    print(f"the fast solver's arithmetic: {arithmetic} (MPCConfig.kernels = 'auto')")
     rti = filtered(scenario, {"mpc": {"transient_iterations": 0}})
-    numpy_step = filtered(scenario, {"mpc": {"kernels": "numpy"}})
     variants: dict[str, Step] = {
-        TARGET: team_step_of(fast),
+        "MPC-CLF fast + filter": team_step_of(fast),
         "  of which MPC-CLF": team_step_of(fast.mpc),
-        "MPC-CLF fast + filter, numpy": team_step_of(numpy_step),
-        "  of which MPC-CLF, numpy": team_step_of(numpy_step.mpc),
         "MPC-CLF fast + filter, one by one": step_of(fast),
         "  of which MPC-CLF, one by one": step_of(fast.mpc),
         "MPC-CLF pure RTI + filter": team_step_of(rti),
@@ -248,7 +239,7 @@ def main() -> None:
         own["FORMULA (`formula`, own loop)"] = (team_step_of(formula), formula_steps[:: args.every])
         own["FORMULA, one by one"] = (step_of(formula), formula_steps[:: args.every])
     except (ImportError, ValueError, OSError) as exc:  # not registered, or no weights
-        print(f"(FORMULA variant skipped: {exc})")
+        raise SystemExit(f"the target's variant cannot run: {exc}") from exc
 
     for step in variants.values():  # warm-up: first calls compile and allocate
         for recorded_step in recorded[:3]:
@@ -271,16 +262,18 @@ def main() -> None:
     def column(name: str, index: int) -> list[list[float]]:  # 0: wall, 1: cpu
         return [[t[index] for t in rounds] for rounds in times[name]]
 
-    target_best = float(np.median(fastest(column(TARGET, 1))))
-    target_typical = float(np.median(typical(column(TARGET, 1))))
+    robots = scenario.n_robots
+    target_best = float(np.median(fastest(column(TARGET, 1)))) / robots
+    target_typical = float(np.median(typical(column(TARGET, 1)))) / robots
+    gauge = float(np.median(fastest(column("CLF+CBF-QP", 1))))
     print(
-        f"\nwhole control step, {scenario.n_robots} robots (ms, median over steps; best: each "
-        f"step's fastest of {args.rounds} rounds, typical: its median round; ratio: best cpu "
-        f"/ the fast step's)"
+        f"\nwhole control step, {robots} robots (ms, median over steps; best: each step's "
+        f"fastest of {args.rounds} rounds, typical: its median round; per robot: cpu best / "
+        f"{robots}; ratio: cpu best / CLF+CBF-QP's, measured in the same rounds)"
     )
     print(
         f"{'variant':<36}{'cpu best':>10}{'best p95':>10}{'cpu typ':>10}{'typ p95':>10}"
-        f"{'wall typ':>10}{'ratio':>8}"
+        f"{'wall typ':>10}{'per robot':>11}{'ratio':>8}"
     )
     for name in times:
         best, seen = fastest(column(name, 1)), typical(column(name, 1))
@@ -288,12 +281,14 @@ def main() -> None:
         print(
             f"{name:<36}{np.median(best):>10.2f}{np.percentile(best, 95):>10.2f}"
             f"{np.median(seen):>10.2f}{np.percentile(seen, 95):>10.2f}"
-            f"{np.median(wall):>10.2f}{np.median(best) / target_best:>8.2f}"
+            f"{np.median(wall):>10.2f}{np.median(best) / robots:>11.3f}"
+            f"{np.median(best) / gauge:>8.2f}"
         )
-    verdict = "meets" if target_best <= TARGET_MS else "misses"
+    verdict = "meets" if target_best <= TARGET_MS_PER_ROBOT else "misses"
     print(
-        f"\ntarget: fast step median <= {TARGET_MS} ms: {verdict} it (cpu best "
-        f"{target_best:.2f} ms; typical in this run {target_typical:.2f} ms)"
+        f"\ntarget: FORMULA team step median <= {TARGET_MS_PER_ROBOT} ms per robot: {verdict} "
+        f"it (cpu best {target_best:.3f} ms per robot; typical in this run "
+        f"{target_typical:.3f})"
     )
 
 

@@ -21,9 +21,8 @@ the whole pass repeated ``--rounds`` times:
 
 * ``fast`` (default): the real-time iteration from the recorded shifted plan, with up to
   ``transient_iterations`` more SQP iterations while an iteration still cuts the cost by
-  10 % or more, in the default arithmetic (``MPCConfig.kernels = "auto"``: compiled where
-  numba is installed, as by ``make test``); ``fast (default), numpy`` the same in numpy
-  (what runs without numba); ``fast, pure RTI`` exactly one iteration; ``fast,
+  ``transient_decrease`` or more (a batch of one: ``mpc.sqp.solve_batch``); ``fast,
+  pure RTI`` exactly one iteration; ``fast,
   converged`` the same SQP iterated to convergence; ablations without the CLF curvature
   (plain Gauss-Newton) and with the SPEC's per-row curvature;
 * ``reference``: CasADi + IPOPT (tol 1e-10) on the same NLP, warm-started primal-dual
@@ -64,6 +63,7 @@ from _machine import machine
 from _replay import Wrapper, fastest, typical
 from formula_mpc.config import MPCCBFConfig, MPCConfig
 from formula_mpc.controllers import make_controller
+from formula_mpc.mpc.problem import cbf_rows_that_may_bind
 from formula_mpc.controllers.base import Observation, StepInfo
 from formula_mpc.mpc import (
     HorizonProblem,
@@ -118,9 +118,11 @@ def problem_of(controller: Any, obs: Observation, state: Any) -> HorizonProblem:
 
     @dataclass(frozen=True)
     class Capture:
-        def solve(self, problem: HorizonProblem, warm: WarmStart | None) -> MPCSolution:
-            captured.append(problem)
-            return controller.solver.solve(problem, warm)
+        def solve_batch(
+            self, problems: list[HorizonProblem], warms: list[WarmStart | None]
+        ) -> list[MPCSolution]:
+            captured.extend(problems)
+            return controller.solver.solve_batch(problems, warms)
 
     dataclasses.replace(controller, solver=Capture()).act(obs, state)
     return captured[0]
@@ -369,8 +371,6 @@ def main() -> None:
         parser.error("--rounds must be at least 1")
 
     print(machine_line())
-    arithmetic = make_solver(MPCConfig()).options.kernels  # type: ignore[attr-defined]
-    print(f"the fast solver's arithmetic: {arithmetic} (MPCConfig.kernels = 'auto')")
     started = time.perf_counter()
     recorded = record(args.scenario, "mpc-clf", args.seed)
     clf, primers = windows(recorded, args.windows, args.window_steps)
@@ -379,7 +379,6 @@ def main() -> None:
         primers,
         {
             "fast (default)": fast(make_solver(MPCConfig())),
-            "fast (default), numpy": fast(make_solver(MPCConfig(kernels="numpy"))),
             "fast, pure RTI": fast(make_solver(MPCConfig.rti())),
             "fast, converged SQP": fast(make_solver(MPCConfig.converged())),
             "pure RTI, Gauss-Newton": fast(
@@ -412,7 +411,7 @@ def main() -> None:
         args.rounds,
     )
     rows = np.mean([i.problem.cbf.n_circles for i in cbf]) * MPCCBFConfig().horizon_steps
-    kept = np.mean([np.count_nonzero(i.problem.cbf_candidates) for i in cbf])
+    kept = np.mean([np.count_nonzero(cbf_rows_that_may_bind(i.problem)) for i in cbf])
     title = f"MPC-CBF (paper IV-B ii), {args.scenario} seed {args.seed}"
     print(table(title, results, failed, len(cbf), args.rounds))
     print(f"CBF rows per problem: {rows:.0f}, of which {kept:.0f} may bind and enter the QP")

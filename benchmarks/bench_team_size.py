@@ -11,10 +11,9 @@ neighbours, the robots beside and behind the leader hearing it) in a clutter sca
 the workspace (``paper-8``'s obstacle density and corridor), records a closed loop of
 MPC-CLF and the analytic-barrier QP filter on each, and replays every ``--every``-th
 recorded step of the mission (until the leader reaches its goal) as
-``bench_control_step.py`` does: the team step as the simulator runs it (``act_team``,
-then ``SafetyFilter.certify_team``) in the default arithmetic (compiled where numba is
-installed) and in numpy (``MPCConfig.kernels = "numpy"``), and the CLF+CBF-QP baseline
-on the same observations.
+``bench_control_step.py`` does: the team step as the simulator runs it (``act_team``: the
+team's MPCs in one batch, then ``SafetyFilter.certify`` on the batch), and the CLF+CBF-QP
+baseline on the same observations (the reference of the ratio column).
 Each step is timed in ``--rounds`` interleaved rounds; the table gives, per team size,
 the median over steps of each step's fastest round (process CPU time) and of its median
 round, the time per robot, and the step's share of the control period ``dt`` (50 ms:
@@ -39,6 +38,8 @@ from formula_mpc.scenarios.generators import resolve_scenario
 from formula_mpc.scenarios.schema import scenario_from_dict
 from formula_mpc.simulate import simulate
 
+TARGET_MS = 50.0
+"""The largest team's step must fit one 20-Hz control period on one core [ms]."""
 SPACING = 0.5
 """Grid spacing of the formation, ``paper-8``'s [m]."""
 CLUTTER_DENSITY = 14 / 45.0
@@ -52,8 +53,10 @@ def grid_scenario(size: int, seed: int) -> Scenario:
     ``SPACING`` apart, each hearing its four grid neighbours (the leader's neighbours hear
     the leader). ``size = 3`` is ``paper-8``'s team (slots and hearing; other names and
     order) in its workspace, on its path, with its obstacle counts; larger grids get a
-    workspace wider and longer by the formation's growth, the same 7.5-m path, corridor
-    (0.35 m) and 8 edge obstacles, and clutter at ``paper-8``'s density.
+    workspace wider and longer by the formation's growth, a path longer by the same (so
+    that the stretch between the start and goal footprints, where the 8 edge obstacles
+    stand, stays ``paper-8``'s), the same corridor (0.35 m), clutter at ``paper-8``'s
+    density, and a duration in proportion to the path.
     """
     if size < 3 or size % 2 == 0:
         raise ValueError(f"grid size must be odd and >= 3, got {size}")
@@ -61,7 +64,7 @@ def grid_scenario(size: int, seed: int) -> Scenario:
     depth = (size - 1) * SPACING  # the formation's length behind the leader [m]
     width = depth + 3.5  # paper-8's 4.5 m for 3 x 3
     start_x = depth + 0.5
-    length = 7.5
+    length = 7.5 + depth - SPACING * 2  # paper-8's 7.5 m for 3 x 3
     workspace = {"x_min": 0.0, "x_max": start_x + length + 1.0, "y_min": 0.0, "y_max": width}
     y = width / 2
 
@@ -99,7 +102,7 @@ def grid_scenario(size: int, seed: int) -> Scenario:
             "name": f"grid-{size}x{size}",
             "description": f"Leader and {size * size - 1} followers in a {size}x{size} grid.",
             "workspace": workspace,
-            "duration": 50.0,
+            "duration": round(50.0 * length / 7.5, 1),
             "robots": robots,
             "layout": {
                 "kind": "corridor-clutter",
@@ -129,7 +132,6 @@ def main() -> None:
 
     print(machine())
     rows = []
-    numpy_only = {"mpc": {"kernels": "numpy"}}
     for size in args.sizes:
         scenario = grid_scenario(size, args.seed)
         period_ms = 1e3 * scenario.sim_config().dt  # the control period, the same for all
@@ -161,7 +163,6 @@ def main() -> None:
         baseline = make_controller("clf-cbf-qp", scenario.robot_params(), scenario.sim_config())
         variants = {
             "team": team_step_of(stack),
-            "numpy": team_step_of(filtered(scenario, numpy_only)),
             "clf-cbf-qp": clf_cbf_qp_step(baseline, [state.spec for _, state in steps[0]]),
         }
         for step in variants.values():  # warm-up
@@ -172,27 +173,28 @@ def main() -> None:
                 for name, step in variants.items():
                     cpu[name][k].append(timed(step, recorded)[1])
         best, seen = fastest(cpu["team"]), typical(cpu["team"])
-        numpy_best = float(np.median(fastest(cpu["numpy"])))
         gauge = float(np.median(fastest(cpu["clf-cbf-qp"])))
-        rows.append((scenario.n_robots, len(steps), best, seen, numpy_best, gauge))
+        rows.append((scenario.n_robots, len(steps), best, seen, gauge, metrics["success"]))
 
     print(
         f"\nwhole control step (MPC-CLF team step + filter) by team size; ms, median over "
         f"steps of each step's fastest / median of {args.rounds} rounds; period: dt = "
-        f"{period_ms:.0f} ms; arithmetic: {stack.mpc.solver.options.kernels} (numpy: the "
-        f"same step in numpy, cpu best)"
+        f"{period_ms:.0f} ms; ratio: team step / CLF+CBF-QP's on the same steps)"
     )
     print(
         f"{'robots':>7}{'steps':>7}{'cpu best':>10}{'best p95':>10}{'cpu typ':>10}"
-        f"{'per robot':>11}{'of period':>11}{'numpy':>9}{'CLF+CBF-QP':>12}"
+        f"{'per robot':>11}{'of period':>11}{'CLF+CBF-QP':>12}{'ratio':>8}{'arrived':>9}"
     )
-    for robots, count, best, seen, numpy_best, gauge in rows:
+    for robots, count, best, seen, gauge, arrived in rows:
         median = float(np.median(best))
         print(
             f"{robots:>7}{count:>7}{median:>10.2f}{np.percentile(best, 95):>10.2f}"
             f"{np.median(seen):>10.2f}{median / robots:>11.3f}{median / period_ms:>11.1%}"
-            f"{numpy_best:>9.2f}{gauge:>12.2f}"
+            f"{gauge:>12.2f}{median / gauge:>8.2f}{str(arrived):>9}"
         )
+    worst = max((float(np.median(best)) for _, _, best, *_ in rows), default=0.0)
+    verdict = "meets" if worst <= TARGET_MS else "misses"
+    print(f"\ntarget: every team step median <= {TARGET_MS} ms (20 Hz on one core): {verdict} it")
 
 
 if __name__ == "__main__":
