@@ -63,7 +63,6 @@ from _machine import machine
 from _replay import Wrapper, fastest, typical
 from formula_mpc.config import MPCCBFConfig, MPCConfig
 from formula_mpc.controllers import make_controller
-from formula_mpc.mpc.problem import cbf_rows_that_may_bind
 from formula_mpc.controllers.base import Observation, StepInfo
 from formula_mpc.mpc import (
     HorizonProblem,
@@ -72,6 +71,7 @@ from formula_mpc.mpc import (
     WarmStart,
     make_solver,
 )
+from formula_mpc.mpc.problem import cbf_rows_that_may_bind
 from formula_mpc.run import run as run_scenario
 from formula_mpc.scenarios import load_scenario
 from formula_mpc.simulate import simulate

@@ -190,7 +190,7 @@ def main() -> None:
         print(
             f"{robots:>7}{count:>7}{median:>10.2f}{np.percentile(best, 95):>10.2f}"
             f"{np.median(seen):>10.2f}{median / robots:>11.3f}{median / period_ms:>11.1%}"
-            f"{gauge:>12.2f}{median / gauge:>8.2f}{str(arrived):>9}"
+            f"{gauge:>12.2f}{median / gauge:>8.2f}{arrived!s:>9}"
         )
     worst = max((float(np.median(best)) for _, _, best, *_ in rows), default=0.0)
     verdict = "meets" if worst <= TARGET_MS else "misses"
