@@ -11,7 +11,21 @@ robot-obstacle distance.
   formation error, ``||p_i - p_hat_i||`` [m]; the full 4-vector norm (paper's ``||e_i||``
   mixing m, rad and m/s) is ``avg_formation_error_state``.
 * ``avg_min_distance`` / ``min_distance``: mean / minimum of ``d_min`` [m].
-* ``collisions``: number of states with ``d_min < 0`` (overlapping footprints).
+* ``collisions``: number of states with ``d_min < 0`` (overlapping footprints), plus
+  the number of steps whose swept motion overlaps something between two collision-free
+  states (a step that jumps through an obstacle or another robot).
+* ``min_distance_swept``: the smallest clearance along every step's motion, at and
+  between the recorded states (``<= min_distance``) [m].
+* ``collisions_between_states``: the steps of ``collisions`` found only by the swept check.
+
+The swept check takes each robot's motion from state ``k`` to ``k + 1`` as the straight
+segment between its two recorded positions, travelled at constant speed over the step
+(:func:`swept_clearances`): a robot against a circle is a point-to-segment distance, and a
+pair of robots is the closest approach of two points moving linearly in time, both in
+closed form. The unicycle's true path over a step is an arc that leaves its chord by at
+most ``L * |dtheta| / 8`` (chord length ``L``, heading change ``dtheta``; under 1 mm at the
+default ``dt``), so the check answers for the recorded motion up to that bound whatever
+``dt`` is.
 * ``goal_reached``: every robot with a goal ends within the goal tolerance of it.
 * ``filter_infeasible``: number of (step, robot) pairs whose filter was infeasible.
 * ``infeasible_start``: indices of the robots whose filter was infeasible at the first
@@ -84,13 +98,88 @@ def clearances(states: Array, radius: float, obstacles: Array) -> tuple[Array, A
     return robot_robot, robot_obstacle
 
 
+def closest_approach(start: Array, displacement: Array) -> Array:
+    """Smallest norm of ``start + tau * displacement`` over ``tau`` in ``[0, 1]``.
+
+    The closest approach to the origin of a point moving linearly from ``start`` to
+    ``start + displacement``: ``tau* = clip(-start . displacement / |displacement|^2, 0, 1)``.
+
+    Args:
+        start: Relative positions at the start, shape ``(..., 2)`` [m].
+        displacement: Their change over the step, shape ``(..., 2)`` [m].
+
+    Returns:
+        The minimum distances, shape ``(...)`` [m].
+    """
+    length2 = np.einsum("...i,...i->...", displacement, displacement)
+    along = -np.einsum("...i,...i->...", start, displacement)
+    tau = np.clip(np.divide(along, length2, out=np.zeros_like(along), where=length2 > 0), 0, 1)
+    return np.linalg.norm(start + tau[..., None] * displacement, axis=-1)
+
+
+def swept_clearances(states: Array, radius: float, obstacles: Array) -> tuple[Array, Array]:
+    """Surface-to-surface distances minimised over each step's motion (module docstring).
+
+    Between recorded states ``k`` and ``k + 1`` every robot moves along the segment between
+    its two positions at constant speed; robot-robot distances are the closest approach of
+    the pair's relative motion, robot-obstacle distances the distance from the segment to
+    the circle's centre, both less the radii.
+
+    Args:
+        states: Shape ``(T + 1, N, 4)``.
+        radius: Robot radius [m].
+        obstacles: ``[x, y, r]``, shape ``(M, 3)`` [m].
+
+    Returns:
+        ``(robot_robot, robot_obstacle)`` of shapes ``(T, P)`` and ``(T, N, M)`` [m].
+    """
+    p = states[..., :2]
+    rows, cols = np.triu_indices(states.shape[1], k=1)
+    relative = p[:, rows] - p[:, cols]
+    robot_robot = closest_approach(relative[:-1], np.diff(relative, axis=0)) - 2.0 * radius
+    obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
+    start = p[:-1, :, None, :] - obstacles[None, None, :, :2]
+    motion = np.broadcast_to(np.diff(p, axis=0)[:, :, None, :], start.shape)
+    robot_obstacle = closest_approach(start, motion) - radius - obstacles[:, 2]
+    return robot_robot, robot_obstacle
+
+
+def _team_min(robot_robot: Array, robot_obstacle: Array) -> Array:
+    """The smallest of each row's distances, ``+inf`` where there is none [m]."""
+    n = len(robot_robot)
+    width = int(np.prod(robot_robot.shape[1:])) + int(np.prod(robot_obstacle.shape[1:]))
+    if n == 0 or width == 0:
+        return np.full(n, np.inf)
+    flat = np.concatenate([robot_robot.reshape(n, -1), robot_obstacle.reshape(n, -1)], axis=1)
+    return flat.min(axis=1)
+
+
+def swept_min_clearance(states: Array, radius: float, obstacles: Array) -> Array:
+    """The team's clearance minimised over each step's motion, shape ``(T,)`` [m]."""
+    return _team_min(*swept_clearances(states, radius, obstacles))
+
+
+def collision_count(states: Array, radius: float, obstacles: Array) -> tuple[int, int]:
+    """``(collisions, collisions_between_states)`` of the module docstring.
+
+    Args:
+        states: Shape ``(T + 1, N, 4)``.
+        radius: Robot radius [m].
+        obstacles: ``[x, y, r]``, shape ``(M, 3)`` [m].
+
+    Returns:
+        The states with ``d_min < 0`` plus the steps that overlap something between two
+        collision-free states, and the number of those steps.
+    """
+    at_states = min_clearance(states, radius, obstacles) < 0.0
+    swept = swept_min_clearance(states, radius, obstacles) < 0.0
+    between = int((swept & ~at_states[:-1] & ~at_states[1:]).sum())
+    return int(at_states.sum()) + between, between
+
+
 def min_clearance(states: Array, radius: float, obstacles: Array) -> Array:
     """``d_min(k)``, shape ``(T + 1,)``; ``+inf`` where nothing can be hit [m]."""
-    robot_robot, robot_obstacle = clearances(states, radius, obstacles)
-    flat = np.concatenate(
-        [robot_robot.reshape(len(states), -1), robot_obstacle.reshape(len(states), -1)], axis=1
-    )
-    return flat.min(axis=1) if flat.shape[1] else np.full(len(states), np.inf)
+    return _team_min(*clearances(states, radius, obstacles))
 
 
 def formation_errors(states: Array, formation: Formation | None) -> Array:
@@ -194,7 +283,7 @@ def mission_metrics(trajectory: Trajectory, scenario: Scenario) -> dict[str, Any
     )
     if members:
         teams_arrived &= bool(arrival[:, sorted(members)].all(axis=1).any())
-    d_min = min_clearance(
+    collisions, _ = collision_count(
         trajectory.states, scenario.robot_params().radius, scenario.obstacle_array()
     )
     exits = workspace_exits(trajectory.states, scenario)
@@ -204,9 +293,7 @@ def mission_metrics(trajectory: Trajectory, scenario: Scenario) -> dict[str, Any
         "time_to_goal_s": time_to_goal,
         "workspace_exits": exits,
         "success": bool(
-            teams_arrived
-            and (exits == 0 or not scenario.workspace.walls)
-            and not np.any(d_min < 0.0)
+            teams_arrived and (exits == 0 or not scenario.workspace.walls) and collisions == 0
         ),
     }
 
@@ -232,7 +319,10 @@ def compute_metrics(
     sim = scenario.sim_config()
     radius = scenario.robot_params().radius
     s = sim.safety_distance
-    d_min = min_clearance(trajectory.states, radius, scenario.obstacle_array())
+    obstacles = scenario.obstacle_array()
+    d_min = min_clearance(trajectory.states, radius, obstacles)
+    d_swept = np.concatenate([d_min, swept_min_clearance(trajectory.states, radius, obstacles)])
+    collisions, between = collision_count(trajectory.states, radius, obstacles)
     safe = d_min >= s - SAFETY_TOLERANCE
 
     infeasible = trajectory.filter_status == int(FilterStatus.INFEASIBLE)
@@ -259,7 +349,7 @@ def compute_metrics(
         "max_formation_error": float(position_error.max()) if position_error.size else None,
         "avg_min_distance": _finite_or_none(float(d_min.mean())),
         "min_distance": _finite_or_none(float(d_min.min())),
-        "collisions": int((d_min < 0.0).sum()),
+        "collisions": collisions,
         "goal_reached": bool(goal_reached),
         "steps": int(trajectory.n_steps),
         "duration_s": float(trajectory.n_steps * sim.dt),
@@ -275,6 +365,8 @@ def compute_metrics(
         "control_time_ms_median": float(np.median(control_ms)) if control_ms.size else 0.0,
         "control_time_ms_p95": float(np.percentile(control_ms, 95)) if control_ms.size else 0.0,
         **mission_metrics(trajectory, scenario),
+        "min_distance_swept": _finite_or_none(float(d_swept.min())),
+        "collisions_between_states": between,
     }
 
 
