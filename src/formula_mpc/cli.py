@@ -76,10 +76,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
         params=params,
         plots=not args.no_plots,
         progress=not args.quiet,
+        max_wall_time=args.max_wall_time,
     )
     scenario = result.scenario
     print(f"{scenario.name} (seed {scenario.seed}) with {result.controller}:")
     print(metrics_table(result.metrics))
+    if result.timed_out:
+        print(f"timed out after {args.max_wall_time:g} s: wrote the steps simulated so far")
     print(f"wrote {', '.join(sorted(result.paths))} to {args.out}")
     return 0
 
@@ -203,6 +206,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p_run.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p_run.add_argument("--quiet", action="store_true", help="no progress bar")
+    p_run.add_argument(
+        "--max-wall-time",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="end the run after this wall-clock time, writing the steps so far (timed_out)",
+    )
     p_run.set_defaults(func=_cmd_run)
 
     p_rep = sub.add_parser(

@@ -48,6 +48,9 @@ Deadlock and mission metrics (docs/deadlock.md):
   within ``goal_tolerance`` of its goal; a follower within ``goal_tolerance`` of its
   nominal position while its leader is at its goal); ``None`` if never.
 * ``workspace_exits``: number of recorded states at which some footprint crosses a wall.
+* ``timed_out``: the run ended before its duration without having arrived, which only
+  its wall-clock limit does (``formula run --max-wall-time``); the metrics are then those
+  of the recorded steps.
 * ``success``: no collision, no workspace exit (where the workspace has walls), and every
   team arrived within the run:
   each robot outside a formation reached its goal, and each formation had one recorded
@@ -227,6 +230,19 @@ def arrived(states: Array, scenario: Scenario) -> NDArray[np.bool_]:
     return near
 
 
+def timed_out(trajectory: Trajectory, scenario: Scenario) -> bool:
+    """Whether the run stopped before its duration without every robot having arrived.
+
+    A run ends early on its own only once everything has arrived (``simulate``'s
+    ``stop_when_settled``); any other early end is its wall-clock limit.
+    """
+    sim = scenario.sim_config()
+    planned = round(sim.duration / sim.dt)  # simulate's step count
+    if trajectory.n_steps >= planned:
+        return False
+    return not bool(arrived(trajectory.states[-1:], scenario)[0].all())
+
+
 def deadlock_flags(
     trajectory: Trajectory, scenario: Scenario, cfg: DeadlockConfig | None = None
 ) -> NDArray[np.bool_]:
@@ -367,6 +383,7 @@ def compute_metrics(
         **mission_metrics(trajectory, scenario),
         "min_distance_swept": _finite_or_none(float(d_swept.min())),
         "collisions_between_states": between,
+        "timed_out": timed_out(trajectory, scenario),
     }
 
 

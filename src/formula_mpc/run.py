@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import math
+import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -10,6 +12,7 @@ from typing import Any
 
 from formula_mpc.config import MPCConfig
 from formula_mpc.controllers import make_controller
+from formula_mpc.errors import InputError
 from formula_mpc.metrics import compute_metrics
 from formula_mpc.run_output import output_dir, write_run
 from formula_mpc.scenarios import Scenario, load_scenario
@@ -36,6 +39,11 @@ class RunResult:
     metrics: dict[str, Any]
     paths: dict[str, Path]
 
+    @property
+    def timed_out(self) -> bool:
+        """Whether the wall-clock limit ended the run (``metrics["timed_out"]``)."""
+        return bool(self.metrics.get("timed_out", False))
+
 
 def run(
     scenario: str | Path | Scenario,
@@ -46,6 +54,7 @@ def run(
     params: dict[str, Any] | None = None,
     plots: bool = True,
     progress: bool = False,
+    max_wall_time: float | None = None,
 ) -> RunResult:
     """Simulate ``controller`` on ``scenario`` and write the run folder.
 
@@ -60,10 +69,17 @@ def run(
             parameters when the recorded method is the one that runs.
         plots: Also write ``trajectory.png`` and ``formation_error.png``.
         progress: Show a progress bar.
+        max_wall_time: Wall-clock limit of the run from this call, checked before each
+            step: past it no new step starts, and the steps so far are written with
+            ``timed_out: true`` in the metrics (``None``: no limit) [s].
 
     Returns:
         The scenario, trajectory, metrics and written paths.
+
+    Raises:
+        InputError: for a ``max_wall_time`` that is not a positive finite number.
     """
+    deadline = None if max_wall_time is None else time.monotonic() + wall_limit(max_wall_time)
     resolved = scenario if isinstance(scenario, Scenario) else load_scenario(scenario, seed=seed)
     recorded = resolved.controller
     if controller is None:
@@ -73,7 +89,7 @@ def run(
         params = _replayed(recorded.params) if recorded is not None and replay else {}
     method = make_controller(controller, resolved.robot_params(), resolved.sim_config(), params)
     folder = None if out is None else output_dir(out)  # refused before simulating, not after
-    trajectory = simulate(resolved, method, progress=progress)
+    trajectory = simulate(resolved, method, progress=progress, deadline=deadline)
     parameters = method.parameters()
     metrics = compute_metrics(trajectory, resolved, parameters)
     warn_fallbacks(metrics)
@@ -92,6 +108,23 @@ def run(
         metrics=metrics,
         paths=paths,
     )
+
+
+def wall_limit(seconds: float) -> float:
+    """A wall-clock limit, checked: a positive finite number of seconds [s].
+
+    Raises:
+        InputError: (one line) otherwise.
+    """
+    try:
+        value = float(seconds)
+    except (TypeError, ValueError):
+        raise InputError(f"--max-wall-time: expected seconds, got {seconds!r}") from None
+    if not math.isfinite(value) or value <= 0.0:
+        raise InputError(
+            f"--max-wall-time: must be a positive finite number of seconds, got {value}"
+        )
+    return value
 
 
 def warn_fallbacks(metrics: dict[str, Any]) -> None:

@@ -168,6 +168,7 @@ def simulate(
     progress: bool = False,
     stop_when_settled: bool = True,
     team_step: bool = False,
+    deadline: float | None = None,
 ) -> Trajectory:
     """Run ``controller`` on every robot of ``scenario``.
 
@@ -182,6 +183,8 @@ def simulate(
             same trajectories bit for bit, faster). Each robot's ``control_time`` is then
             the step's time divided by the number of robots; by default every robot's
             ``act`` is timed on its own, as on its own computer.
+        deadline: A :func:`time.monotonic` time after which no new step starts: the run
+            ends there with the steps recorded so far (``None``: no limit) [s].
 
     Returns:
         The recorded trajectory.
@@ -215,6 +218,9 @@ def simulate(
     steps = tqdm(range(n_steps), desc=f"{scenario.name} {controller.name}", disable=not progress)
     last = n_steps
     for k in steps:
+        if deadline is not None and time.monotonic() >= deadline:
+            last = k
+            break
         x = states[k]
         observations = []
         heard: list[NDArray[np.intp]] = []
