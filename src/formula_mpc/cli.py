@@ -99,12 +99,18 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
             seeds=args.seeds,
             progress=not args.quiet,
             retry_errors=args.retry_errors,
+            max_wall_time=args.max_wall_time,
         )
     except KeyboardInterrupt:
         print("formula: interrupted; rerun the same command to resume", file=sys.stderr)
         return 130
     for message in result.plan.skipped:
         print(f"note: {message}")
+    if result.damaged:
+        listed = "; ".join(result.damaged[:5]) + ("; ..." if len(result.damaged) > 5 else "")
+        print(f"reran {len(result.damaged)} damaged runs: {listed}")
+    if result.timed_out:
+        print(f"note: {result.timed_out} runs timed out (status timeout in results.csv)")
     print(
         f"{len(result.rows)} runs ({result.ran} run now, {result.reused} reused, "
         f"{result.errors} with errors) on {result.workers} worker(s) in {result.elapsed_s:.1f} s"
@@ -239,6 +245,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--retry-errors", action="store_true", help="rerun runs whose recorded result is an error"
     )
     p_rep.add_argument("--quiet", action="store_true", help="no progress bar")
+    p_rep.add_argument(
+        "--max-wall-time",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="wall-clock limit of each run; a run that reaches it is recorded as timeout",
+    )
     p_rep.set_defaults(func=_cmd_reproduce)
 
     p_train = sub.add_parser(

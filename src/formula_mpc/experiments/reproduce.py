@@ -13,7 +13,9 @@ Outputs in ``OUT``:
 
 Every file is written atomically; ``results.csv`` and the tables are rebuilt from the
 ``result.json`` files at the end of every call, so a resumed sweep writes the same
-``results.csv`` as an uninterrupted one.
+``results.csv`` as an uninterrupted one. One call at a time works in ``OUT``
+(:mod:`formula_mpc.experiments.outdir`): a second is refused while the first holds the
+folder's lock, and a call first removes the temporary files a killed one left.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from typing import Any
 from formula_mpc._version import __version__
 from formula_mpc.errors import InputError
 from formula_mpc.experiments.ablation import render_ablation
+from formula_mpc.experiments.outdir import locked, remove_temporaries
 from formula_mpc.experiments.presets import Preset
 from formula_mpc.experiments.results import write_results_csv
 from formula_mpc.experiments.sweep import Plan, SweepError, default_workers, run_sweep
@@ -45,9 +48,12 @@ class ReproduceResult:
         paths: Written files by name (``results.csv``, ``table1.md``, figures, ...).
         reused: Tasks that were already complete.
         ran: Tasks run by this call.
-        errors: Rows with ``status = "error"``.
+        errors: Rows whose ``status`` is not ``ok`` (``error`` or ``timeout``).
         elapsed_s: Wall time of this call [s].
         workers: Worker processes used (1: serial, in this process).
+        damaged: Finished runs found damaged and run again, each as
+            ``"<run folder>: <what was wrong>"``.
+        timed_out: Rows with ``status = "timeout"``.
     """
 
     out: Path
@@ -59,6 +65,8 @@ class ReproduceResult:
     errors: int
     elapsed_s: float
     workers: int
+    damaged: tuple[str, ...] = ()
+    timed_out: int = 0
 
 
 def write_reports(
@@ -106,6 +114,7 @@ def reproduce(
     progress: bool = True,
     retry_errors: bool = False,
     figures: bool = True,
+    max_wall_time: float | None = None,
 ) -> ReproduceResult:
     """Run (or resume) the sweep of ``preset`` and write its tables and figures.
 
@@ -118,14 +127,17 @@ def reproduce(
             workers must see ``out`` at the same absolute path.
         seeds: Overrides the preset's seeds per cell.
         progress: Show a progress bar over runs.
-        retry_errors: Rerun tasks whose recorded result is an error.
+        retry_errors: Rerun tasks whose recorded result is an error or a time-out.
         figures: Draw the figures.
+        max_wall_time: Wall-clock limit of each run [s] (``formula run --max-wall-time``);
+            ``None``: none.
 
     Returns:
         What ran and what was written.
 
     Raises:
-        InputError: for an unknown preset name or invalid seeds/workers.
+        InputError: for an unknown preset name, invalid seeds/workers/time limit, or an
+            output folder another live ``reproduce`` holds.
     """
     tic = time.perf_counter()
     try:
@@ -138,32 +150,43 @@ def reproduce(
     n_workers = default_workers() if workers is None else workers
     if n_workers < 1:
         raise SweepError(f"workers must be >= 1, got {n_workers}")
+    if max_wall_time is not None:
+        from formula_mpc.run import wall_limit
+
+        max_wall_time = wall_limit(max_wall_time)
     out = output_dir(out)
-    outcome = run_sweep(
-        preset,
-        out,
-        workers=n_workers,
-        scheduler=scheduler,
-        progress=progress,
-        retry_errors=retry_errors,
-    )
-    paths = write_reports(out, outcome.rows, preset, outcome.plan, figures=figures)
-    errors = sum(1 for r in outcome.rows if r.get("status") != "ok")
-    elapsed = time.perf_counter() - tic
-    summary = {
-        "version": __version__,
-        "preset": preset.to_dict(),
-        "tasks": len(outcome.plan.tasks),
-        "reused": outcome.reused,
-        "ran": outcome.ran,
-        "errors": errors,
-        "skipped": list(outcome.plan.skipped),
-        "workers": n_workers,
-        "scheduler": scheduler,
-        "elapsed_s": elapsed,
-    }
-    write_atomic(out / "sweep.json", json.dumps(summary, indent=2) + "\n")
-    paths["sweep.json"] = out / "sweep.json"
+    with locked(out):
+        remove_temporaries(out)  # of a killed call; nothing else writes here now
+        outcome = run_sweep(
+            preset,
+            out,
+            workers=n_workers,
+            scheduler=scheduler,
+            progress=progress,
+            retry_errors=retry_errors,
+            max_wall_time=max_wall_time,
+        )
+        paths = write_reports(out, outcome.rows, preset, outcome.plan, figures=figures)
+        errors = sum(1 for r in outcome.rows if r.get("status") != "ok")
+        timed_out = sum(1 for r in outcome.rows if r.get("status") == "timeout")
+        elapsed = time.perf_counter() - tic
+        summary = {
+            "version": __version__,
+            "preset": preset.to_dict(),
+            "tasks": len(outcome.plan.tasks),
+            "reused": outcome.reused,
+            "ran": outcome.ran,
+            "errors": errors,
+            "timed_out": timed_out,
+            "damaged": list(outcome.damaged),
+            "max_wall_time": max_wall_time,
+            "skipped": list(outcome.plan.skipped),
+            "workers": n_workers,
+            "scheduler": scheduler,
+            "elapsed_s": elapsed,
+        }
+        write_atomic(out / "sweep.json", json.dumps(summary, indent=2) + "\n")
+        paths["sweep.json"] = out / "sweep.json"
     return ReproduceResult(
         out=out,
         plan=outcome.plan,
@@ -174,4 +197,6 @@ def reproduce(
         errors=errors,
         elapsed_s=elapsed,
         workers=n_workers,
+        damaged=outcome.damaged,
+        timed_out=timed_out,
     )

@@ -9,6 +9,18 @@ parameters, seed, duration), so a rerun of the same command skips every task who
 sweep at any point and rerunning it therefore gives the same ``results.csv`` as an
 uninterrupted run.
 
+A finished record is checked before it is reused (:func:`inspect_result`): its row must
+describe the task and hold every key of the folder's ``metrics.json`` with the same value,
+and ``scenario.yaml``, ``trajectory.csv`` and ``metrics.json`` must match the sha256
+digests ``result.json`` recorded when they were written. A damaged folder (a file
+missing, truncated or edited, a gutted row) is rerun, and the sweep reports it.
+
+A task may have a wall-clock limit (``max_wall_time``, :func:`formula_mpc.run.run`): a run
+that reaches it is recorded with ``status = "timeout"`` and the metrics of its recorded
+steps. The limit is not part of the task's identity, since a run that finishes within it
+is the same whatever the limit; a timed-out record is reused only by a sweep with the same
+limit, and any other sweep runs the task again.
+
 A task that raises is recorded (``status = "error"``, the exception and its traceback in
 ``result.json``) and the sweep goes on; it counts as complete, so a rerun does not
 repeat a deterministic failure unless asked to (``retry_errors``). A task lost to the
@@ -31,7 +43,7 @@ import shutil
 import time
 import traceback
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -41,13 +53,18 @@ from formula_mpc import controllers
 from formula_mpc._version import __version__
 from formula_mpc.errors import InputError
 from formula_mpc.experiments.presets import MethodSpec, Preset
-from formula_mpc.run_output import write_atomic
+from formula_mpc.experiments.results import TASK_COLUMNS
+from formula_mpc.run_output import read_trajectory_csv, write_atomic
 from formula_mpc.scenarios import Scenario, ScenarioError, load_scenario, read_scenario
 
 RESULT_FILE = "result.json"
 """Name of a task's completion marker inside its run folder."""
-RESULT_SCHEMA = 1
-"""Version of the ``result.json`` layout."""
+RESULT_SCHEMA = 2
+"""Version of the ``result.json`` layout (2 adds the files' digests and the time limit)."""
+RUN_FILES = ("scenario.yaml", "trajectory.csv", "metrics.json")
+"""The contract files of a run folder whose digests ``result.json`` records."""
+STATUSES = ("ok", "error", "timeout")
+"""A result row's ``status``: finished, raised, or stopped by its wall-clock limit."""
 TEAM = "team"
 """Task group of the Table I scenarios."""
 DEADLOCK = "deadlock"
@@ -71,6 +88,8 @@ class Task:
         n_robots: Number of robots in the scenario.
         duration: Simulated time override [s]; ``None`` keeps the scenario's.
         plots: Also write the run's PNG figures.
+        max_wall_time: Wall-clock limit of the run [s]; ``None``: none. Not part of
+            :attr:`task_id` (module docstring).
     """
 
     scenario: str
@@ -81,6 +100,7 @@ class Task:
     n_robots: int
     duration: float | None = None
     plots: bool = False
+    max_wall_time: float | None = None
 
     @property
     def relpath(self) -> Path:
@@ -89,7 +109,8 @@ class Task:
 
     @property
     def task_id(self) -> str:
-        """Hash of everything that determines the run's result (not ``plots``).
+        """Hash of everything that determines the run's result (not ``plots`` nor
+        ``max_wall_time``).
 
         The package version is part of it: results of another release are not reused.
         """
@@ -259,6 +280,7 @@ def execute_task(task: Task, out: str | Path) -> dict[str, Any]:
         shutil.rmtree(run_dir)  # an incomplete earlier attempt: start from nothing
     row = _row(task)
     trace = ""
+    files: dict[str, str] = {}
     tic = time.perf_counter()
     try:
         scenario = with_duration(load_scenario(task.scenario, seed=task.seed), task.duration)
@@ -268,34 +290,129 @@ def execute_task(task: Task, out: str | Path) -> dict[str, Any]:
             out=run_dir,
             params=json.loads(json.dumps(task.method.params)),
             plots=task.plots,
+            max_wall_time=task.max_wall_time,
         )
         row.update({k: v for k, v in result.metrics.items() if k not in row})
+        files = {name: _sha256(run_dir / name) for name in RUN_FILES}
+        if result.timed_out:
+            row["status"] = "timeout"
+            row["error"] = (
+                f"timed out after {task.max_wall_time:g} s of wall time "
+                f"({result.metrics['steps']} steps simulated)"
+            )
     except Exception as exc:
         row["status"] = "error"
         row["error"] = " ".join(f"{type(exc).__name__}: {exc}".split())
         trace = traceback.format_exc()
     row["wall_time_s"] = time.perf_counter() - tic
-    record = {"schema": RESULT_SCHEMA, "task_id": task.task_id, "row": row, "traceback": trace}
+    record = {
+        "schema": RESULT_SCHEMA,
+        "task_id": task.task_id,
+        "row": row,
+        "traceback": trace,
+        "files": files,
+        "max_wall_time": task.max_wall_time,
+    }
     text = json.dumps(record, indent=2) + "\n"
     write_atomic(run_dir / RESULT_FILE, text)
     return json.loads(text)["row"]  # exactly what a rerun will read back
 
 
-def load_result(task: Task, out: str | Path) -> dict[str, Any] | None:
-    """The recorded row of a complete task, or ``None`` if it must run (again)."""
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@dataclass(frozen=True)
+class Recorded:
+    """What a task's folder holds.
+
+    Attributes:
+        row: The recorded row when it can be reused, else ``None`` (the task runs).
+        damage: Why a record of this very task cannot be reused (a file missing or not
+            matching, a gutted row); ``None`` when it can, or when there is no record of
+            this task (never run, killed, another configuration or time limit).
+    """
+
+    row: dict[str, Any] | None
+    damage: str | None = None
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path.name} is unreadable ({type(exc).__name__})") from None
+
+
+def _files_damage(record: dict[str, Any], row: dict[str, Any], run_dir: Path) -> str | None:
+    """Why a finished run's files do not back its row, or ``None`` if they do."""
+    try:
+        metrics = _read_json(run_dir / "metrics.json")
+    except FileNotFoundError:
+        return "metrics.json is missing"
+    except ValueError as exc:
+        return str(exc)
+    if not isinstance(metrics, dict):
+        return "metrics.json is not a mapping"
+    for key, value in metrics.items():
+        if key not in TASK_COLUMNS and (key not in row or row[key] != value):
+            return f"result.json's {key} does not match metrics.json"
+    files = record.get("files")
+    if record.get("schema", 1) >= 2:
+        if not isinstance(files, dict) or set(files) != set(RUN_FILES):
+            return "result.json lacks the files' digests"
+        for name in RUN_FILES:
+            try:
+                digest = _sha256(run_dir / name)
+            except OSError:
+                return f"{name} is missing"
+            if digest != files[name]:
+                return f"{name} does not match its digest"
+        return None
+    try:  # an older record, without digests: the trajectory must read back whole
+        trajectory = read_trajectory_csv(run_dir / "trajectory.csv")
+    except (OSError, ValueError, IndexError):
+        return "trajectory.csv is missing or unreadable"
+    if trajectory.n_steps != row.get("steps") or not (run_dir / "scenario.yaml").is_file():
+        return "trajectory.csv does not have the recorded steps"
+    return None
+
+
+def inspect_result(task: Task, out: str | Path) -> Recorded:
+    """The task's recorded row if it can be reused, or why it cannot (module docstring)."""
     run_dir = Path(out) / task.relpath
     try:
-        record = json.loads((run_dir / RESULT_FILE).read_text())
-    except (OSError, ValueError):
-        return None
-    if not isinstance(record, dict) or record.get("task_id") != task.task_id:
-        return None
+        record = _read_json(run_dir / RESULT_FILE)
+    except FileNotFoundError:
+        return Recorded(None)
+    except ValueError as exc:
+        return Recorded(None, str(exc))
+    if not isinstance(record, dict) or "task_id" not in record:
+        return Recorded(None, "result.json has no task id")
+    if record["task_id"] != task.task_id:
+        return Recorded(None)  # another configuration's run: replaced, not damaged
     row = record.get("row")
-    if not isinstance(row, dict):
-        return None
-    if row.get("status") == "ok" and not (run_dir / "metrics.json").is_file():
-        return None
-    return row
+    expected = _row(task)
+    if not isinstance(row, dict) or any(
+        row.get(key) != expected[key] for key in ("scenario", "method", "controller", "seed")
+    ):
+        return Recorded(None, "result.json's row does not describe this task")
+    status = row.get("status")
+    if status not in STATUSES:
+        return Recorded(None, f"result.json's row has status {status!r}")
+    if status == "error":
+        return Recorded(row)
+    if status == "timeout" and record.get("max_wall_time") != task.max_wall_time:
+        return Recorded(None)  # stopped by another limit: run again under this one
+    damage = _files_damage(record, row, run_dir)
+    return Recorded(None, damage) if damage else Recorded(row)
+
+
+def load_result(task: Task, out: str | Path) -> dict[str, Any] | None:
+    """The recorded row of a complete task, or ``None`` if it must run (again)."""
+    return inspect_result(task, out).row
 
 
 def lost_row(task: Task, exc: BaseException) -> dict[str, Any]:
@@ -403,12 +520,15 @@ class SweepOutcome:
         rows: One row per task, in plan order.
         reused: Tasks found complete and skipped.
         ran: Tasks run now.
+        damaged: ``"<run folder>: <what was wrong>"`` for each finished run that was
+            found damaged and ran again.
     """
 
     plan: Plan
     rows: tuple[dict[str, Any], ...]
     reused: int
     ran: int
+    damaged: tuple[str, ...] = ()
 
 
 def run_sweep(
@@ -419,6 +539,7 @@ def run_sweep(
     scheduler: str | None = None,
     progress: bool = True,
     retry_errors: bool = False,
+    max_wall_time: float | None = None,
 ) -> SweepOutcome:
     """Run every incomplete task of ``preset`` and collect every task's row.
 
@@ -428,17 +549,27 @@ def run_sweep(
         workers: 1 runs serially in this process; more use a local Dask cluster.
         scheduler: Address of an existing Dask scheduler (``tcp://HOST:PORT``).
         progress: Show a progress bar over runs.
-        retry_errors: Also rerun tasks whose recorded status is ``error``.
+        retry_errors: Also rerun tasks whose recorded status is ``error`` or ``timeout``.
+        max_wall_time: Wall-clock limit of each task [s]; ``None``: none.
 
     Returns:
-        The plan, the rows in plan order, and how many tasks were reused and run.
+        The plan, the rows in plan order, how many tasks were reused and run, and the
+        damaged runs that ran again.
     """
     out = Path(out)
     the_plan = plan(preset)
+    if max_wall_time is not None:
+        the_plan = replace(
+            the_plan, tasks=tuple(replace(t, max_wall_time=max_wall_time) for t in the_plan.tasks)
+        )
     done: dict[str, dict[str, Any]] = {}
     todo: list[Task] = []
+    damaged: list[str] = []
     for task in the_plan.tasks:
-        row = load_result(task, out)
+        recorded = inspect_result(task, out)
+        row = recorded.row
+        if recorded.damage is not None:
+            damaged.append(f"{task.relpath.as_posix()}: {recorded.damage}")
         if row is None or (retry_errors and row.get("status") != "ok"):
             todo.append(task)
         else:
@@ -464,5 +595,9 @@ def run_sweep(
         bar.close()
     rows = tuple(done[task.task_id] for task in the_plan.tasks)
     return SweepOutcome(
-        plan=the_plan, rows=rows, reused=len(the_plan.tasks) - len(todo), ran=len(todo)
+        plan=the_plan,
+        rows=rows,
+        reused=len(the_plan.tasks) - len(todo),
+        ran=len(todo),
+        damaged=tuple(damaged),
     )
