@@ -5,7 +5,8 @@ call. The kernel releases it when its holder dies, however it dies, so a lock fi
 by a killed sweep never blocks the next one; a live holder's pid is in the file, for the
 message. A call that ends normally removes the file (after checking, on taking the
 lock, that the file it locked is still the one in the folder, so that two processes never
-both hold a lock on different files).
+both hold a lock on different files). ``flock`` is POSIX, as is the rest of the atomic
+writing (:func:`formula_mpc.run_output.write_atomic`).
 """
 
 from __future__ import annotations
