@@ -60,6 +60,7 @@ class QPLayout(NamedTuple):
             block, the last step repeated), shape ``(2 H + r,)``.
         clf_scale: Factor on the CLF rows (:func:`row_scale`).
         cbf_scale: Factor on the CBF rows.
+        key: The numbers the layout is made from (what :func:`layout` was called with).
     """
 
     n: int
@@ -72,6 +73,7 @@ class QPLayout(NamedTuple):
     dual_shift: NDArray[np.intp]
     clf_scale: float
     cbf_scale: float
+    key: tuple
 
     @property
     def size(self) -> int:
@@ -134,6 +136,7 @@ def layout(
         dual_shift,
         row_scale(clf_weights[0]),
         row_scale(cbf_weights[0]),
+        (n, n_clf, n_cbf, clf_weights, cbf_weights),
     )
 
 
@@ -154,24 +157,35 @@ def warm_sense(sense: Array, duals: Array | None) -> NDArray[np.int32]:
 
 
 _models = threading.local()
-"""Per thread, one daqp model per QP size and tolerance, reused through ``Model.update``
-(``Model.setup`` allocates a new workspace on every call). The soft-row flag is part of
-the key: a model set up without soft rows is never updated with some."""
+"""Per thread, one daqp workspace per QP size and tolerance, reused through
+``Model.update`` (``Model.setup`` allocates a new workspace on every call). The soft-row
+flag is part of the key: a model set up without soft rows is never updated with some."""
 
 
-def _model(key: tuple[int, int, bool, float]) -> tuple[daqp.Model, bool]:
-    """The thread's daqp model for QPs of ``key``, and whether it is new (not set up)."""
+class _Workspace:
+    """A daqp model and the :attr:`QPLayout.key` of the soft weights it holds
+    (``Model.update`` keeps them: they are set again only for another layout)."""
+
+    __slots__ = ("model", "soft")
+
+    def __init__(self, tolerance: float) -> None:
+        self.model = daqp.Model()
+        self.model.settings = {"primal_tol": tolerance, "dual_tol": DUAL_TOL}
+        self.soft: tuple | None = None
+
+
+def _workspace(key: tuple[int, int, bool, float]) -> tuple[_Workspace, bool]:
+    """The thread's daqp workspace for QPs of ``key``, and whether it is new (not set up)."""
     cache = getattr(_models, "by_size", None)
     if cache is None:
         cache = _models.by_size = {}
-    model = cache.get(key)
-    if model is not None:
-        return model, False
+    workspace = cache.get(key)
+    if workspace is not None:
+        return workspace, False
     if len(cache) >= 64:  # MPC-CBF sizes vary with its rows: keep the cache small
         cache.clear()
-    model = cache[key] = daqp.Model()
-    model.settings = {"primal_tol": key[3], "dual_tol": DUAL_TOL}
-    return model, True
+    workspace = cache[key] = _Workspace(key[3])
+    return workspace, True
 
 
 def solve_dense(
@@ -202,7 +216,8 @@ def solve_dense(
         (positive for an active upper bound), daqp's exit flag (1 optimal, 2 optimal with
         soft rows relaxed, negative on failure) and its iteration count.
     """
-    model, new = _model((len(q), len(upper), qp_layout.has_soft_rows, tolerance))
+    workspace, new = _workspace((len(q), len(upper), qp_layout.has_soft_rows, tolerance))
+    model = workspace.model
     P, q, A = np.ascontiguousarray(P), np.ascontiguousarray(q), np.ascontiguousarray(A)
     lower, upper = np.ascontiguousarray(lower), np.ascontiguousarray(upper)
     if new:
@@ -212,7 +227,9 @@ def solve_dense(
     if flag < 0:
         _models.by_size.clear()  # a failed set-up leaves the model unusable
         return np.full(len(q), np.nan), np.zeros(len(upper)), -100, 0
-    if qp_layout.has_soft_rows:  # daqp wants writable buffers: copies of the layout's
+    if qp_layout.has_soft_rows and workspace.soft != qp_layout.key:
+        # daqp wants writable buffers: copies of the layout's.
         model.soft_weights(rho_u=qp_layout.soft_rho.copy(), w_u=qp_layout.soft_linear.copy())
+        workspace.soft = qp_layout.key
     z, _, exitflag, info = model.solve()
     return np.asarray(z), np.asarray(info["lam"]), int(exitflag), int(info["iterations"])

@@ -392,6 +392,7 @@ def _solve_group(
         sub = batch if rows is None else take(batch, active)
         lin = it.linearization(sub, rows)
         qps = build_qps(sub, lin, mult[active] if has_clf else None, options.clf_curvature)
+        senses = warm_sense(full.sense, duals[active])  # every unpruned robot's flags
         moving, steps, lams = [], [], []
         for t, r in enumerate(active.tolist()):
             if not qps.finite[t]:
@@ -406,11 +407,11 @@ def _solve_group(
                 continue
             qp_layout, index = pruned[r]
             if index is None:
-                A, lower, upper, start = qps.A[t], qps.lower[t], qps.upper[t], duals[r]
+                A, lower, upper, sense = qps.A[t], qps.lower[t], qps.upper[t], senses[t]
             else:
                 A = qps.A[t][index[nu:] - nu]
-                lower, upper, start = qps.lower[t][index], qps.upper[t][index], duals[r][index]
-            sense = warm_sense(qp_layout.sense, start)
+                lower, upper = qps.lower[t][index], qps.upper[t][index]
+                sense = warm_sense(qp_layout.sense, duals[r][index])
             z, lam, flag, count = solve_dense(
                 qps.P[t], qps.q[t], A, lower, upper, sense, qp_layout, options.qp_tolerance
             )
