@@ -37,11 +37,12 @@ from formula_mpc.mpc import (
 )
 from formula_mpc.mpc import qp as qp_module
 from formula_mpc.mpc import sqp as sqp_module
+from formula_mpc.mpc.assemble import build_qps, layout_of
 from formula_mpc.mpc.model import rollout, rollout_with_sensitivities
 from formula_mpc.mpc.problem import HorizonProblem, cbf_excess, clf_excess, stack
 from formula_mpc.mpc.qp import QPLayout, solve_dense, warm_sense
 from formula_mpc.mpc.solution import shift
-from formula_mpc.mpc.sqp import SQPOptions, build_qps, layout_of
+from formula_mpc.mpc.sqp import SQPOptions
 
 ROBOT = RobotParams()
 DT = 0.05

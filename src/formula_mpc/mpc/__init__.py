@@ -7,11 +7,11 @@ Pure functions over arrays, with the solver state explicit::
     u, plan, warm = sols[i].u, sols[i].states, sols[i].warm_start     # apply, broadcast
 
 Layout: ``model`` (RK4 rollout and analytic sensitivities), ``problem`` (the NLP as
-data and its evaluation), ``terms`` (its linearisation as QP data), ``sqp`` (the fast
-solver, over a batch), ``reference`` (CasADi + IPOPT, imported lazily), ``plans``
-(communicated plans, nominal trajectories, moving circles), ``solution`` (results, warm
-starts, fallback),
-``qp`` (the QP layout and daqp). Everything is batch-first: a robot alone is a batch of
+data), ``evaluation`` (scoring input sequences against it), ``terms`` (its linearisation
+as QP data), ``assemble`` (the QPs of a batch), ``qp`` (the QP layout and daqp), ``sqp``
+(the fast solver, over a batch), ``reference`` (CasADi + IPOPT, imported lazily),
+``plans`` (communicated plans, nominal trajectories, moving circles), ``solution``
+(results, warm starts, fallback). Everything is batch-first: a robot alone is a batch of
 one.
 """
 
@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 
 from formula_mpc.config import MPCCBFConfig, MPCConfig, RobotParams
 from formula_mpc.mpc.builders import cbf_problem, clf_problem, clf_problems
+from formula_mpc.mpc.evaluation import Evaluation, evaluate
 from formula_mpc.mpc.plans import (
     circles_over_horizon,
     constant_velocity_plan,
@@ -34,13 +35,7 @@ from formula_mpc.mpc.plans import (
     shift_plan,
     source_trajectories,
 )
-from formula_mpc.mpc.problem import (
-    CbfRows,
-    ClfRows,
-    Evaluation,
-    HorizonProblem,
-    evaluate,
-)
+from formula_mpc.mpc.problem import CbfRows, ClfRows, HorizonProblem
 from formula_mpc.mpc.solution import MPCSolution, SolveStatus, WarmStart
 from formula_mpc.mpc.sqp import SQPOptions, solve_batch, solve_sqp
 

@@ -21,8 +21,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formula_mpc.config import MPCCBFConfig, MPCConfig
+from formula_mpc.mpc.evaluation import evaluate
 from formula_mpc.mpc.model import project_inputs
-from formula_mpc.mpc.problem import HorizonProblem, cbf_excess, clf_excess, evaluate
+from formula_mpc.mpc.problem import HorizonProblem, cbf_excess, clf_excess
 from formula_mpc.mpc.solution import (
     MPCSolution,
     SolveStatus,

@@ -9,8 +9,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from formula_mpc.mpc.evaluation import Evaluation, evaluate
 from formula_mpc.mpc.model import project_inputs
-from formula_mpc.mpc.problem import Evaluation, HorizonProblem, all_finite, evaluate
+from formula_mpc.mpc.problem import HorizonProblem, all_finite
 
 Array = NDArray[np.float64]
 
