@@ -1,7 +1,7 @@
 # formula-mpc: the two set-up commands of the README, and a few helpers.
 #   make demo   create .venv, install, run the main job: the paper's experiment, quick preset
 #               (writes runs/quick: results.csv, table1.md, deadlock.md, figures/)
-#   make test   create .venv, install with the dev, train, dist and fast extras (torch 2.13.0
+#   make test   create .venv, install with the dev, train and dist extras (torch 2.13.0
 #               CPU first), run ruff and the whole test suite
 PYTHON ?= python3
 VENV   ?= .venv
@@ -20,7 +20,7 @@ demo: $(BIN)/python
 
 test: $(BIN)/python
 	$(BIN)/pip install --quiet $(TORCH)
-	$(BIN)/pip install --quiet -e ".[dev,train,dist,fast]"
+	$(BIN)/pip install --quiet -e ".[dev,train,dist]"
 	$(BIN)/ruff check src tests benchmarks
 	@$(BIN)/python -m pytest -q; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing"; exit 1; fi; exit $$rc
@@ -30,7 +30,7 @@ lint: $(BIN)/python
 	$(BIN)/ruff format --check src tests benchmarks
 
 bench: $(BIN)/python
-	$(BIN)/pip install --quiet -e ".[dev,fast]"
+	$(BIN)/pip install --quiet -e ".[dev]"
 	$(BIN)/python benchmarks/bench_mpc.py
 
 clean:

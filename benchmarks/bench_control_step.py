@@ -139,11 +139,11 @@ class Recorder(Wrapper):
     n_robots: int
     steps: list[list[tuple[Observation, Any]]]
 
-    def act(self, obs: Observation, state: Any) -> tuple[np.ndarray, Any, StepInfo]:
-        if not self.steps or len(self.steps[-1]) == self.n_robots:
-            self.steps.append([])
-        self.steps[-1].append((obs, state))
-        return self.inner.act(obs, state)
+    def act_team(self, observations: list[Observation], states: list[Any]) -> list[Any]:
+        """Record the team's step (what the simulator hands every robot), then take it.
+        A robot's second round (``simulate``'s ``act`` calls) is not recorded."""
+        self.steps.append(list(zip(observations, states, strict=True)))
+        return self.inner.act_team(observations, states)
 
 
 Step = Callable[[list[tuple[Observation, Any]]], None]

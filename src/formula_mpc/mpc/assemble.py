@@ -73,24 +73,21 @@ def build_qps(
         p_track, q_track = terms.tracking_objective(problem, lin)
         P += p_track
         q = q + q_track
-    u_lower, u_upper = terms.input_box(problem, lin)
-    rows, lowers, uppers = [], [u_lower], [u_upper]
-    if problem.clf is not None:
+    n_clf, n_cbf = full.n_clf, full.n_cbf
+    A = np.empty((b, full.size - nu, nu))
+    lower, upper = np.empty((b, full.size)), np.empty((b, full.size))
+    lower[:, nu:] = full.lower[nu:]  # the soft rows' -inf; the speed rows' are set below
+    lower[:, :nu], upper[:, :nu] = terms.input_box(problem, lin)
+    if n_clf:
         jac, rhs = terms.clf_rows(problem, lin)
-        rows.append(full.clf_scale * jac)
-        lowers.append(np.broadcast_to(full.lower[nu : nu + full.n_clf], rhs.shape))
-        uppers.append(full.clf_scale * rhs)
-    if full.n_cbf:
+        np.multiply(jac, full.clf_scale, out=A[:, :n_clf])
+        np.multiply(rhs, full.clf_scale, out=upper[:, nu : nu + n_clf])
+    if n_cbf:
         jac, rhs = terms.cbf_rows(problem, lin)
-        rows.append(full.cbf_scale * jac)
-        lowers.append(np.broadcast_to(full.lower[nu + full.n_clf : -full.n], rhs.shape))
-        uppers.append(full.cbf_scale * rhs)
-    jac, low, high = terms.speed_rows(problem, lin)
-    rows.append(jac)
-    lowers.append(low)
-    uppers.append(high)
-    A = np.concatenate(rows, axis=1)
-    lower, upper = np.concatenate(lowers, axis=1), np.concatenate(uppers, axis=1)
+        np.multiply(jac, full.cbf_scale, out=A[:, n_clf : n_clf + n_cbf])
+        np.multiply(rhs, full.cbf_scale, out=upper[:, nu + n_clf : nu + n_clf + n_cbf])
+    speed = n_clf + n_cbf
+    A[:, speed:], lower[:, nu + speed :], upper[:, nu + speed :] = terms.speed_rows(problem, lin)
     with np.errstate(invalid="ignore", over="ignore"):
         total = P.sum(axis=(1, 2)) + q.sum(axis=1) + A.sum(axis=(1, 2))
         total += lower.sum(axis=1) + upper.sum(axis=1)

@@ -422,7 +422,8 @@ def _line_search(
     rows = idx[taken]
     it.inputs[rows], it.states[rows] = trial[taken], states[taken]
     it.sums[rows], it.cost[rows] = sums[taken], trial_cost[taken]
-    going = taken[np.isin(rows, still)]  # accepted and iterating on: relinearise
+    iterating = set(still)
+    going = [k for k in taken.tolist() if int(idx[k]) in iterating]  # relinearise these
     if len(going):
         it.sens[idx[going]] = sensitivities(sums[going], batch.horizon_steps, batch.dt)
     return np.array(sorted(still), dtype=np.intp)
