@@ -165,7 +165,7 @@ def test_team_restarts_give_each_robots_solve() -> None:
 
 def test_restarts_lower_the_start_up_formation_error() -> None:
     # FORMULA's V (heading weight 0.1) on the obstacle-free paper-4: from rest the warm
-    # start stays on a worse local minimum (docs/mpc.md, "Measured").
+    # start stays on a worse local minimum (docs/mpc.md, "Cold restarts").
     weights = list(MPCConfig.formula().error_weights)
     errors = {}
     for restart in (None, 1.0e-3):

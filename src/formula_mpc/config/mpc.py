@@ -99,7 +99,7 @@ class MPCConfig:
     ``cold_start_iterations``), and the cold plan is kept where it is cheaper or the
     first solve failed: a second start for transients, where the NLP can have several
     local minima and the warm start stays on its previous one. Off by default: each such
-    step pays a cold solve (docs/mpc.md, "Measured") [1]."""
+    step pays a cold solve (docs/mpc.md, "Cold restarts") [1]."""
     line_search: bool = True
     """Backtrack on the exact-penalty merit function when a full SQP step does not decrease
     it."""

@@ -252,8 +252,8 @@ class Controller(Protocol):
     """A control method: pure configuration plus ``init``/``act``.
 
     A method may also offer ``act_team(observations, states) -> [(u, state, info), ...]``,
-    every robot's ``act`` at once with the same answers (FORMULA and MPC-CLF batch their
-    MPCs); ``simulate(..., team_step=True)`` uses it.
+    every robot's step in one batched call (FORMULA, MPC-CLF and MPC-CBF do, and their
+    ``act`` is ``act_team`` for a team of one); ``simulate`` uses it by default.
     """
 
     name: str
