@@ -292,8 +292,8 @@ def _row_scale(A: Array, b: Array) -> Array:
 
 
 def _residual(A: Array, b: Array, a: Array | float, omega: Array | float) -> Array:
-    """``A u - b`` for ``u = (a, omega)``, written out element-wise (so that one robot's and
-    a team's rows, each with its own robot's input, give the same bits), shape ``(m,)``."""
+    """``A u - b`` for ``u = (a, omega)``, each row with its own input (``a`` and ``omega``
+    scalars or one per row), shape ``(m,)``."""
     residual = A[:, 0] * a
     residual += A[:, 1] * omega
     residual -= b
@@ -306,14 +306,8 @@ def _braking(lower: Array, upper: Array) -> Array:
 
 
 def _reference_status(u_box: Array, u_ref: Array) -> FilterStatus:
-    """``INACTIVE`` where ``u_box`` is ``np.allclose`` to ``u_ref``, else ``ACTIVE``.
-
-    ``np.allclose``'s test with its default tolerances, on the two floats.
-    """
-    for got, want in ((float(u_box[0]), float(u_ref[0])), (float(u_box[1]), float(u_ref[1]))):
-        if not abs(got - want) <= 1e-8 + 1e-5 * abs(want):  # np.allclose's default tolerances
-            return FilterStatus.ACTIVE
-    return FilterStatus.INACTIVE
+    """``INACTIVE`` where ``u_box`` is ``np.allclose`` to ``u_ref``, else ``ACTIVE``."""
+    return FilterStatus.INACTIVE if np.allclose(u_box, u_ref) else FilterStatus.ACTIVE
 
 
 def _project_with_slack(

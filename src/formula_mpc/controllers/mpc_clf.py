@@ -86,8 +86,8 @@ def horizon_references(
     dt: float,
     leader: LeaderConfig,
 ) -> list[Array]:
-    """:func:`horizon_reference` for every robot of a team, bit for bit, with the
-    followers' arithmetic done in a few batched calls.
+    """:func:`horizon_reference` for every robot of a team, the followers' arithmetic in
+    a few batched calls.
 
     Every follower's sources' plans are shifted in one :func:`~formula_mpc.mpc.shift_plan`
     call, and :func:`~formula_mpc.mpc.nominal_trajectory` (paper eq. Eq.nominalstate)

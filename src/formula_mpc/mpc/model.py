@@ -147,7 +147,7 @@ def rollout_sums(x0: Array, inputs: Array, dt: float) -> tuple[Array, Array]:
     n = inputs.shape[-2]
     ops = _operators(n, dt)
     fine, grid = _grid(x0, inputs, ops)
-    # One product for the rollout and the sensitivities, so that both give the same bits.
+    # One product for the rollout and the sensitivities.
     sums = ops.simpson @ grid
     return _states(x0, fine, sums[..., : n + 1, 2:]), sums
 

@@ -143,8 +143,7 @@ def nominal_trajectory(
     The same equation as ``formation.nominal_state`` (which it matches to rounding),
     arranged for a horizon: the mean of the rotated offsets is the rotated mean offset,
     ``mean_j R(theta_t) (slot - slot_j) = R(theta_t) (slot - mean_j slot_j)``. Leading
-    batch dimensions ``...`` (robots) are computed element by element, with the
-    arithmetic of one robot.
+    batch dimensions ``...`` (robots) are computed element by element.
 
     Args:
         slot: The robot's slot in the leader's body frame, shape ``(..., 2)`` [m].
@@ -155,12 +154,8 @@ def nominal_trajectory(
         counts: For robots with different numbers of sources in one batch: each one's
             number, shape ``(...,)``, integers between 1 and ``k``; its first ``counts``
             sources are its own and the rest of the ``k`` axis is ignored (those entries,
-            whatever they hold, enter the sums as ``-0.0``, which adds nothing). Each
-            robot then gets the bits of a call with its own sources alone wherever numpy
-            adds the source axis in order, which it does for every horizon of at least
-            one step (``H >= 1``; ``horizon_references`` passes C-ordered arrays); a
-            one-point horizon with 8 or more sources is summed pairwise and can differ in
-            the last bit. ``None``: all ``k`` are every robot's.
+            whatever they hold, enter the sums as zeros). ``None``: all ``k`` are every
+            robot's.
 
     Returns:
         Nominal states ``x_hat_0 .. x_hat_H``, shape ``(..., H + 1, 4)``.
@@ -182,8 +177,8 @@ def nominal_trajectory(
         ):
             raise ValueError(f"counts needs one integer in 1..{k} per robot")
         own = np.arange(k) < number[..., None]
-        trajectories = np.where(own[..., None, None], trajectories, -0.0)
-        source_slots = np.where(own[..., None], source_slots, -0.0)
+        trajectories = np.where(own[..., None, None], trajectories, 0.0)
+        source_slots = np.where(own[..., None], source_slots, 0.0)
         per_slot = number.astype(float)[..., None]
         per_state = per_slot[..., None]
     slot = np.asarray(slot, dtype=float)
@@ -198,7 +193,7 @@ def nominal_trajectory(
     headings_heard = trajectories[..., 2]
     sines, cosines = np.sin(headings_heard), np.cos(headings_heard)
     if own is not None:
-        np.copyto(cosines, -0.0, where=~own[..., None])  # the sines of -0.0 are -0.0
+        np.copyto(cosines, 0.0, where=~own[..., None])  # the sines of 0.0 are 0.0
     out[..., 2] = np.arctan2(_sum(sines, -2), _sum(cosines, -2))
     return out
 
