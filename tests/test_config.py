@@ -132,3 +132,29 @@ def test_a_huge_horizon_from_the_command_line_is_one_line(
     assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "horizon_steps" in err[0]
+
+
+@pytest.mark.parametrize(
+    ("group", "field", "value", "needs"),
+    [
+        ("MPCConfig", "error_weights", "abcd", "a list of 4 finite numbers"),
+        ("MPCConfig", "error_weights", [1.0, 1.0, 1.0], "a list of 4 finite numbers"),
+        ("MPCConfig", "input_weights", [1.0, float("nan")], "got [1.0, NaN]"),
+        ("MPCConfig", "input_weights", [True, 1.0], "a list of 2 finite numbers"),
+        ("MPCCBFConfig", "input_weights", {"a": 1}, "a list of 2 finite numbers"),
+        ("DeadlockConfig", "turn_angle", float("inf"), "a finite number, got inf"),
+    ],
+)
+def test_tuple_and_non_finite_overrides_are_type_checked_in_every_group(
+    group: str, field: str, value: object, needs: str
+) -> None:
+    cls = getattr(config, group)
+    with pytest.raises(ValueError, match=f"{group}.{field} must be") as info:
+        config_from_dict(cls, {field: value})
+    assert needs in str(info.value)
+
+
+def test_a_list_for_a_tuple_field_becomes_a_tuple() -> None:
+    built = config_from_dict(config.MPCConfig, {"input_weights": [2, 0.5]})
+    assert built.input_weights == (2, 0.5)
+    assert isinstance(built.input_weights, tuple)

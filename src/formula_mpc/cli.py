@@ -9,6 +9,7 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
+from typing import NoReturn
 
 from formula_mpc._version import __version__
 from formula_mpc.errors import InputError
@@ -49,9 +50,42 @@ def metrics_table(metrics: dict[str, object]) -> str:
     )
 
 
+MAX_PARAMS_CHARS = 65_536
+"""Longest ``--params`` JSON accepted [characters]."""
+MAX_PARAMS_DEPTH = 8
+"""Deepest nesting of objects and lists accepted in ``--params`` (groups hold fields,
+fields hold at most a list)."""
+
+
+def _json_depth(text: str) -> int:
+    """Deepest bracket nesting of JSON text, counted without parsing (strings skipped)."""
+    depth = deepest = 0
+    in_string = escaped = False
+    for char in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif char == "\\":
+                escaped = True
+            elif char == '"':
+                in_string = False
+        elif char == '"':
+            in_string = True
+        elif char in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif char in "]}":
+            depth -= 1
+    return deepest
+
+
 def _parse_params(text: str | None) -> dict[str, object]:
     if not text:
         return {}
+    if len(text) > MAX_PARAMS_CHARS:
+        raise InputError(f"--params: {len(text)} characters exceed the {MAX_PARAMS_CHARS} limit")
+    if _json_depth(text) > MAX_PARAMS_DEPTH:
+        raise InputError(f"--params: nesting is deeper than {MAX_PARAMS_DEPTH} levels")
     try:
         params = json.loads(text)
     except json.JSONDecodeError as exc:
@@ -67,7 +101,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
     params = _parse_params(args.params) if args.params else None
     if args.no_deadlock:
         params = dict(params or {})
-        params["deadlock"] = {**params.get("deadlock", {}), "enabled": False}
+        group = params.get("deadlock", {})
+        if not isinstance(group, dict):
+            raise InputError(
+                f"--params: deadlock must be a mapping of DeadlockConfig fields, got "
+                f"{type(group).__name__}"
+            )
+        params["deadlock"] = {**group, "enabled": False}
     result = run(
         args.scenario,
         args.controller,
@@ -141,7 +181,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     try:
         report = train(config, args.out, progress=not args.quiet)
     except CertificateError as exc:
-        print(f"formula: error: {exc}", file=sys.stderr)
+        print(f"formula: error: {one_line(exc)}", file=sys.stderr)
         return EXIT_TRAINING_REFUSED
     validation = report.validation
     print(
@@ -168,9 +208,19 @@ def _cmd_controllers(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose usage errors are one line (``formula: error: ...``) with
+    exit status 2, like every other bad input; ``--help`` is unchanged."""
+
+    def error(self, message: str) -> NoReturn:
+        command = self.prog.split(maxsplit=1)[1:]
+        where = f"{command[0]}: " if command else ""
+        self.exit(EXIT_BAD_INPUT, f"formula: error: {where}{one_line(message)}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``formula``."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="formula",
         description="Safe multi-robot formation control: FORMULA and its baselines.",
         epilog="Example: formula run --scenario paper-4 --controller clf-cbf-qp --seed 0 "
@@ -263,16 +313,26 @@ def _one_line_warning(
     return f"formula: warning: {message}\n"
 
 
+def one_line(message: object) -> str:
+    """A message on one line: whitespace runs (newlines included) become one space, and a
+    leading ``formula:`` or ``error:`` (already the prefix of every CLI message) is dropped."""
+    text = " ".join(str(message).split())
+    for prefix in ("formula: ", "error: "):
+        if text.startswith(prefix):
+            text = text[len(prefix) :]
+    return text
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the process exit code: 2 for bad input (:class:`InputError`,
-    a missing file), reported in one line; any other exception is a bug and keeps its
-    traceback."""
+    a missing file, a usage error), reported in exactly one line ``formula: error: ...``;
+    any other exception is a bug and keeps its traceback."""
     args = build_parser().parse_args(argv)
     formatwarning, warnings.formatwarning = warnings.formatwarning, _one_line_warning
     try:
         return int(args.func(args))
     except (InputError, FileNotFoundError) as exc:
-        print(f"formula: error: {exc}", file=sys.stderr)
+        print(f"formula: error: {one_line(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     finally:
         warnings.formatwarning = formatwarning

@@ -232,15 +232,35 @@ def config_from_dict(cls: type[T], data: dict[str, Any] | None, base: T | None =
     annotations = {f.name: str(f.type) for f in fields(cls)}  # type: ignore[arg-type]
     for name, value in data.items():
         _check_type(cls.__name__, name, value, getattr(reference, name), annotations[name])
+    data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
     if base is not None:
         return replace(base, **data)  # type: ignore[type-var]
     return cls(**data)
 
 
+def describe(value: Any) -> str:
+    """A value as an error message shows it: ``NaN``, ``inf`` and ``-inf`` by name, other
+    values as their ``repr`` (shortened past 60 characters)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return "NaN" if math.isnan(value) else ("inf" if value > 0 else "-inf")
+    if isinstance(value, list | tuple):
+        text = (
+            "[" + ", ".join(describe(v) for v in value[:8]) + (", ...]" if len(value) > 8 else "]")
+        )
+    else:
+        text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
 def _check_type(owner: str, name: str, value: Any, default: Any, annotation: str) -> None:
-    """Reject a value whose type does not fit the field's default (bool, int, float, str);
-    a field that defaults to ``None`` takes ``None`` or what its annotation names (a
-    number for ``float | None``, a string for ``str | None``)."""
+    """Reject a value whose type does not fit the field's default (bool, int, float, str,
+    or a tuple of numbers or strings of the default's length, ``tuple[T, ...]`` of any
+    length); a field that defaults to ``None`` takes ``None`` or what its annotation names
+    (a number for ``float | None``, a string for ``str | None``). Numbers must be finite."""
     if default is None:
         if value is None:
             return
@@ -250,15 +270,44 @@ def _check_type(owner: str, name: str, value: Any, default: Any, annotation: str
             default = ""
         else:
             return
+    if isinstance(default, tuple):
+        _check_tuple(owner, name, value, default, annotation)
+        return
     if isinstance(default, bool):
         ok, want = isinstance(value, bool), "true or false"
     elif isinstance(default, int):
         ok, want = isinstance(value, int) and not isinstance(value, bool), "an integer"
     elif isinstance(default, float):
-        ok, want = isinstance(value, int | float) and not isinstance(value, bool), "a number"
+        ok, want = _is_number(value), "a number"
     elif isinstance(default, str):
         ok, want = isinstance(value, str), "a string"
     else:
         return
     if not ok:
-        raise ValueError(f"{owner}.{name} must be {want}, got {value!r}")
+        raise ValueError(f"{owner}.{name} must be {want}, got {describe(value)}")
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ValueError(f"{owner}.{name} must be a finite number, got {describe(value)}")
+
+
+def _check_tuple(
+    owner: str, name: str, value: Any, default: tuple[Any, ...], annotation: str
+) -> None:
+    """A tuple field takes a list (or tuple) of the default's length (any length for
+    ``tuple[T, ...]``) whose entries have the default entries' type."""
+    strings = all(isinstance(v, str) for v in default) and "str" in annotation
+    integers = "int" in annotation and "float" not in annotation
+    kind = "strings" if strings else ("integers" if integers else "finite numbers")
+    variadic = "..." in annotation
+    length = "" if variadic else f"{len(default)} "
+    want = f"a list of {length}{kind}"
+    if not isinstance(value, list | tuple) or (not variadic and len(value) != len(default)):
+        raise ValueError(f"{owner}.{name} must be {want}, got {describe(value)}")
+    for entry in value:
+        if strings:
+            ok = isinstance(entry, str)
+        elif integers:
+            ok = isinstance(entry, int) and not isinstance(entry, bool)
+        else:
+            ok = _is_number(entry) and math.isfinite(entry)
+        if not ok:
+            raise ValueError(f"{owner}.{name} must be {want}, got {describe(value)}")

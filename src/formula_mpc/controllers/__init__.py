@@ -67,7 +67,7 @@ def make_controller(
     except InputError:
         raise
     except ValueError as exc:  # the configuration's own checks of the user's parameters
-        raise InputError(f"{name}: {exc}") from exc
+        raise InputError(f"parameters of {name!r}: {exc}") from exc
 
 
 __all__ = [

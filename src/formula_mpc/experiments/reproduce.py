@@ -29,6 +29,7 @@ from formula_mpc.errors import InputError
 from formula_mpc.experiments.ablation import render_ablation
 from formula_mpc.experiments.presets import Preset
 from formula_mpc.experiments.results import write_results_csv
+from formula_mpc.experiments.scheduler import check_scheduler
 from formula_mpc.experiments.sweep import Plan, SweepError, default_workers, run_sweep
 from formula_mpc.experiments.table1 import render_deadlock_table, render_table1
 from formula_mpc.run_output import output_dir, write_atomic
@@ -125,9 +126,12 @@ def reproduce(
         What ran and what was written.
 
     Raises:
-        InputError: for an unknown preset name or invalid seeds/workers.
+        InputError: for an unknown preset name, invalid seeds/workers, or a malformed or
+            unreachable scheduler address.
     """
     tic = time.perf_counter()
+    if scheduler is not None:
+        scheduler = check_scheduler(scheduler)
     try:
         if isinstance(preset, str):
             preset = Preset.named(preset)
