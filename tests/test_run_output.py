@@ -171,7 +171,7 @@ def test_cli_reports_bad_parameters_as_input_but_a_library_bug_with_its_tracebac
     bad_value = '{"safety": {"alpha1": -1.0}}'
     args = ["run", "--scenario", "head-on", "--controller", "clf-cbf-qp", "--out", out]
     assert main([*args, "--params", bad_value, "--quiet"]) == 2
-    assert "clf-cbf-qp:" in capsys.readouterr().err
+    assert "parameters of 'clf-cbf-qp':" in capsys.readouterr().err
     assert main([*args, "--params", "[1]", "--quiet"]) == 2
     for wrong_type in (
         '{"safety": 1}',

@@ -5,6 +5,8 @@ from __future__ import annotations
 import copy
 import itertools
 import math
+import re
+import time
 from pathlib import Path
 from typing import Any
 
@@ -102,8 +104,11 @@ BAD_INPUTS = [
     ),
     ("inf wall", _with("workspace.x_max", math.inf), "workspace.x_max: Input should be a finite"),
     ("walls reversed", _with("workspace.x_max", -1.0), "workspace: x_min must be below x_max"),
-    ("dt zero", _with("dt", 0.0), "dt: Input should be greater than 0"),
-    ("too many steps", _with("dt", 1e-6), "duration: 40.0 s / dt"),
+    ("dt zero", _with("dt", 0.0), "dt: Input should be greater than or equal to 0.0001"),
+    ("dt tiny", _with("dt", 5e-324), "dt: Input should be greater than or equal to 0.0001"),
+    ("dt huge", _with("dt", 5.0), "dt: Input should be less than or equal to 1"),
+    ("too many steps", _with("duration", 1e5), "duration: 100000.0 s / dt"),
+    ("dt nan", _with("dt", math.nan), "dt: Input should be a finite number, got NaN"),
     (
         "duplicate names",
         _with("robots.2.name", "F1"),
@@ -485,13 +490,72 @@ def test_unresolved_layout_cannot_be_written() -> None:
 def test_generator_reports_an_impossible_request(tmp_path: Path) -> None:
     data = yaml.safe_load(data_dir().joinpath(SCENARIOS["paper-2"].file).read_text())
     crowded = copy.deepcopy(data)
-    crowded["layout"].update(clutter_count=500, max_tries=50)
+    crowded["layout"].update(clutter_count=60, max_tries=50)
     path = tmp_path / "crowded.yaml"
     path.write_text(yaml.safe_dump(crowded))
-    with pytest.raises(ScenarioError, match=r"could not place clutter obstacle \d+ of 500"):
+    with pytest.raises(ScenarioError, match=r"could not place clutter obstacle \d+ of 60"):
         load_scenario(path)
     narrow = copy.deepcopy(data)
     narrow["layout"]["corridor_half_width"] = 0.1
     path.write_text(yaml.safe_dump(narrow))
     with pytest.raises(ScenarioError, match=r"corridor_half_width 0\.1 m is below"):
         load_scenario(path)
+
+
+def test_a_layout_that_cannot_fit_is_refused_before_sampling(tmp_path: Path) -> None:
+    data = yaml.safe_load(data_dir().joinpath(SCENARIOS["paper-2"].file).read_text())
+    data["layout"].update(clutter_count=1500, max_tries=1000)
+    path = tmp_path / "crowded.yaml"
+    path.write_text(yaml.safe_dump(data))
+    tic = time.perf_counter()
+    with pytest.raises(ScenarioError, match=r"obstacles with their gaps need at least"):
+        load_scenario(path)
+    assert time.perf_counter() - tic < 1.0
+    data["layout"].update(clutter_count=1000, edge_count=1001, max_tries=10)
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ScenarioError, match=r"generated exceed 2000 obstacles"):
+        load_scenario(path)
+
+
+def test_a_zero_length_leader_path_is_refused_by_the_corridor_layout(tmp_path: Path) -> None:
+    data = yaml.safe_load(data_dir().joinpath(SCENARIOS["paper-2"].file).read_text())
+    leader = next(r for r in data["robots"] if r["role"] == "leader")
+    leader["goal"] = list(leader["start"][:2])
+    path = tmp_path / "still.yaml"
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ScenarioError, match=r"path from its start to its goal is 0 m long"):
+        load_scenario(path)
+
+
+def test_a_recording_too_large_for_memory_is_refused_before_simulating() -> None:
+    data = read_scenario("head-on").model_dump(mode="json", exclude_none=True)
+    ws = data["workspace"]
+    x, y0 = ws["x_min"] + 0.5, ws["y_min"] + 0.3
+    team = [
+        {"name": f"r{i}", "role": "leader", "start": [x, y0 + 0.3 * i, 0.0], "goal": [x, y0]}
+        for i in range(4)
+    ]
+    data.update(dt=0.001, duration=999.0, robots=team, obstacles=[])
+    with pytest.raises(ScenarioError, match=r"would record about [\d.]+ GiB, above the 2 GiB"):
+        scenario_from_dict(data)
+
+
+@pytest.mark.parametrize(
+    ("text", "problem"),
+    [
+        ("duration: 010", "'010' is ambiguous (YAML 1.1 reads it as 8)"),
+        ("duration: 1:30", "'1:30' is ambiguous (YAML 1.1 reads it as 90)"),
+        ("duration: 1_000", "'1_000' is ambiguous"),
+        ("workspace: {x_min: 0, x_max: 1, y_min: 0, y_max: 1, walls: no}", "'no' is ambiguous"),
+    ],
+)
+def test_ambiguous_yaml_1_1_scalars_are_refused_with_their_line(text: str, problem: str) -> None:
+    with pytest.raises(ScenarioError, match=re.escape(problem)) as info:
+        parse_scenario_yaml(f"name: x\n{text}\n", "x.yaml")
+    assert "(line 2, column" in str(info.value)
+
+
+def test_yaml_1_2_numbers_are_read_as_written() -> None:
+    data = parse_scenario_yaml("a: 1e-3\nb: 0o17\nc: .5\nd: 10\ne: NaN\n", "x.yaml")
+    assert data["a"] == 1e-3 and data["b"] == 15 and data["c"] == 0.5 and data["d"] == 10
+    assert math.isnan(data["e"])

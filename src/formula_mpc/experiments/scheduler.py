@@ -16,7 +16,9 @@ from formula_mpc.errors import InputError
 CONNECT_TIMEOUT_S = 5.0
 """How long the reachability probe waits for the scheduler to accept a connection [s]."""
 
-_ADDRESS = re.compile(r"^(?:(?P<scheme>tcp|tls)://)?(?P<host>\[[0-9A-Fa-f:.]+\]|[^\s/:\[\]]+):(?P<port>\d{1,5})/?$")
+_ADDRESS = re.compile(
+    r"^(?:(?P<scheme>tcp|tls)://)?(?P<host>\[[0-9A-Fa-f:.]+\]|[^\s/:\[\]]+):(?P<port>\d{1,5})/?$"
+)
 
 
 def parse_scheduler(address: str) -> tuple[str, str, int]:
@@ -28,8 +30,7 @@ def parse_scheduler(address: str) -> tuple[str, str, int]:
     match = _ADDRESS.match(address.strip()) if isinstance(address, str) else None
     if match is None:
         raise InputError(
-            f"--scheduler: {address!r} is not a Dask scheduler address; expected "
-            "tcp://HOST:PORT"
+            f"--scheduler: {address!r} is not a Dask scheduler address; expected tcp://HOST:PORT"
         )
     port = int(match["port"])
     if not 1 <= port <= 65535:

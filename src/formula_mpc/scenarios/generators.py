@@ -111,7 +111,7 @@ def rigid_sweep_clearance(scenario: Scenario, step: float = 0.01) -> Array:
     if not len(obstacles):
         return np.full(scenario.n_robots, np.inf)
     length = float(np.linalg.norm(goal - start))
-    direction = (goal - start) / length
+    direction = (goal - start) / length if length > 0 else np.array([1.0, 0.0])
     offsets = scenario.slots() @ rotation(np.asarray(np.arctan2(direction[1], direction[0]))).T
     arcs = np.linspace(0.0, length, max(2, int(np.ceil(length / step)) + 1))
     leader = start + arcs[:, None] * direction  # (K, 2)
@@ -119,6 +119,29 @@ def rigid_sweep_clearance(scenario: Scenario, step: float = 0.01) -> Array:
     centre = np.linalg.norm(positions[:, :, None, :] - obstacles[None, None, :, :2], axis=-1)
     surface = centre - obstacles[None, None, :, 2] - scenario.robot.radius
     return surface.min(axis=(0, 2))
+
+
+MIN_PATH_LENGTH = 1e-3
+"""Shortest leader path a corridor layout accepts [m]."""
+
+
+def _check_packing(scenario: Scenario, layout: Layout, min_gap: float, where: str) -> None:
+    """Refuse, before sampling, obstacle counts that cannot fit: obstacles keep ``min_gap``
+    to each other and to the walls, so discs of radius ``r + min_gap / 2`` around them are
+    disjoint and lie in the workspace shrunk by ``min_gap / 2``; their total area (with
+    the smallest radii) cannot exceed that area."""
+    ws = scenario.workspace
+    area = max(ws.x_max - ws.x_min - min_gap, 0.0) * max(ws.y_max - ws.y_min - min_gap, 0.0)
+    half = min_gap / 2.0
+    need = layout.edge_count * np.pi * (layout.edge_radius[0] + half) ** 2
+    need += layout.clutter_count * np.pi * (layout.clutter_radius[0] + half) ** 2
+    need += sum(np.pi * (o.r + half) ** 2 for o in scenario.obstacles)
+    if need > area:
+        raise ScenarioError(
+            f"{where}: {layout.edge_count + layout.clutter_count} obstacles with their gaps "
+            f"need at least {need:.3g} m^2, the workspace has {area:.3g} m^2; lower the count "
+            "or the radii"
+        )
 
 
 def corridor_clutter(scenario: Scenario, layout: Layout, seed: int) -> Array:
@@ -149,9 +172,15 @@ def corridor_clutter(scenario: Scenario, layout: Layout, seed: int) -> Array:
             f"= {radius + scenario.safety_distance} m, no robot fits"
         )
     min_gap = 2.0 * radius + 2.0 * scenario.safety_distance + layout.gap_margin
+    length = float(np.linalg.norm(goal - start))
+    if not length >= MIN_PATH_LENGTH:
+        raise ScenarioError(
+            f"{where}: the leader's path from its start to its goal is {length:.3g} m long; a "
+            f"corridor needs at least {MIN_PATH_LENGTH} m"
+        )
+    _check_packing(scenario, layout, min_gap, where)
     starts = scenario.start_states()[:, :2]
     goals = goal_footprint(scenario)
-    length = float(np.linalg.norm(goal - start))
     direction = (goal - start) / length
     normal = np.array([-direction[1], direction[0]])
     placed = [tuple(row) for row in scenario.obstacle_array()]

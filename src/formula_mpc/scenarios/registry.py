@@ -1,9 +1,11 @@
 """Scenario files: the guarded YAML reader, the registry of packaged scenarios, loading.
 
 Reading guards: a file is at most :data:`MAX_FILE_BYTES`, is parsed with
-``yaml.safe_load`` only, must have a mapping at the top level, and may nest at most
-:data:`MAX_NESTING_DEPTH` levels (checked iteratively after parsing, with YAML aliases
-followed at most :data:`MAX_EXPANDED_NODES` entries deep). Every failure is a
+:func:`~formula_mpc.scenarios.yaml_loader.load_yaml` only (``yaml.SafeLoader`` with YAML 1.2
+numbers and booleans; ambiguous YAML 1.1 scalars such as ``010`` or ``1:30`` refused),
+must have a mapping at the top level, and may nest at most :data:`MAX_NESTING_DEPTH`
+levels (checked iteratively after parsing, with YAML aliases followed at most
+:data:`MAX_EXPANDED_NODES` entries deep). Every failure is a
 :class:`ScenarioError` with a one-line message.
 
 The registry is an explicit immutable mapping from name to a file in ``scenarios/data``
@@ -25,6 +27,7 @@ import yaml
 
 from formula_mpc.scenarios.generators import resolve_scenario
 from formula_mpc.scenarios.schema import Scenario, ScenarioError, scenario_from_dict
+from formula_mpc.scenarios.yaml_loader import dump_yaml, load_yaml
 
 MAX_FILE_BYTES = 1 << 20
 """Largest scenario file accepted [bytes]."""
@@ -76,7 +79,7 @@ def parse_scenario_yaml(text: str | bytes, source: str) -> dict[str, Any]:
     if n_bytes > MAX_FILE_BYTES:
         raise ScenarioError(f"{source}: file is larger than {MAX_FILE_BYTES} bytes")
     try:
-        data = yaml.safe_load(text)
+        data = load_yaml(text)
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark
         where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark else ""
@@ -114,7 +117,7 @@ def read_scenario_file(path: str | Path) -> Scenario:
 
 def scenario_to_yaml(scenario: Scenario) -> str:
     """The resolved scenario (:meth:`Scenario.to_yaml_dict`) as YAML text."""
-    return yaml.safe_dump(scenario.to_yaml_dict(), sort_keys=False, default_flow_style=None)
+    return dump_yaml(scenario.to_yaml_dict(), default_flow_style=None)
 
 
 class ScenarioEntry(NamedTuple):

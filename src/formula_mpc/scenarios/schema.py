@@ -24,6 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError, 
 from pydantic_core import PydanticCustomError
 
 from formula_mpc.config import RobotParams, SimConfig
+from formula_mpc.config.core import describe
 from formula_mpc.errors import InputError
 from formula_mpc.formation import Formation, rotation
 
@@ -33,8 +34,22 @@ MAX_STEPS = 1_000_000
 """Most simulation steps (duration / dt) a scenario may ask for."""
 MAX_ROBOTS = 512
 """Most robots in one scenario (the validation checks every pair)."""
-MAX_OBSTACLES = 10_000
-"""Most obstacles in one scenario."""
+MAX_OBSTACLES = 2_000
+"""Most obstacles in one scenario, explicit and generated together (the perception of
+every robot at every step checks each one)."""
+MIN_DT = 1e-4
+"""Shortest control and integration step accepted [s]."""
+MAX_DT = 1.0
+"""Longest control and integration step accepted [s]."""
+MAX_RUN_BYTES = 2 << 30
+"""Largest memory estimate of one run's recording accepted, ``robots x (steps + 1) x``
+:data:`BYTES_PER_ROBOT_STEP` [bytes] (2 GiB)."""
+BYTES_PER_ROBOT_STEP = 700
+"""Memory one recorded (robot, step) takes: the trajectory arrays (about 80 bytes) and
+its ``trajectory.csv`` row held as text and as bytes while the file is written [bytes]."""
+MAX_LAYOUT_ATTEMPTS = 2_000_000
+"""Most rejection-sampling attempts a layout may ask for, ``(edge_count +
+clutter_count) x max_tries`` [1]."""
 
 _SIM = SimConfig()
 _ROBOT = RobotParams()
@@ -73,12 +88,14 @@ def format_validation_error(exc: ValidationError, source: str) -> str:
     Returns:
         For example ``paper-4.yaml: robots.2.slot: Field required (+1 more)``.
     """
-    errors = exc.errors(include_url=False, include_input=False)
+    errors = exc.errors(include_url=False, include_input=True)
     if not errors:
         return f"{source}: invalid scenario"
     first = errors[0]
     location = ".".join(str(part) for part in first["loc"])
     message = " ".join(str(first["msg"]).split())
+    if first["type"] == "finite_number":
+        message += f", got {describe(first.get('input'))}"
     line = f"{source}: {location}: {message}" if location else f"{source}: {message}"
     if len(errors) > 1:
         line += f" (+{len(errors) - 1} more)"
@@ -222,7 +239,7 @@ class CorridorClutterLayout(_Frozen):
     gap_margin: NonNegative = 0.05
     """Obstacle-obstacle and obstacle-wall gaps are at least
     ``2 radius + 2 safety_distance + gap_margin``, so a robot fits through every gap [m]."""
-    max_tries: Annotated[int, Field(strict=True, ge=1, le=1_000_000)] = 2000
+    max_tries: Annotated[int, Field(strict=True, ge=1, le=MAX_LAYOUT_ATTEMPTS)] = 2000
     """Rejection-sampling attempts per obstacle before the generator gives up."""
 
     @model_validator(mode="after")
@@ -231,6 +248,12 @@ class CorridorClutterLayout(_Frozen):
             lo, hi = getattr(self, field)
             if lo > hi:
                 raise _invalid(f"{field}: range [{lo}, {hi}] has min above max")
+        attempts = (self.edge_count + self.clutter_count) * self.max_tries
+        if attempts > MAX_LAYOUT_ATTEMPTS:
+            raise _invalid(
+                f"max_tries: (edge_count + clutter_count) x max_tries = {attempts} attempts "
+                f"exceeds {MAX_LAYOUT_ATTEMPTS}"
+            )
         return self
 
 
@@ -276,8 +299,8 @@ class Scenario(_Frozen):
     """One line for listings."""
     workspace: Workspace
     """Walls [m]."""
-    dt: Positive = _SIM.dt
-    """Control and integration step [s]."""
+    dt: Annotated[float, Field(strict=True, allow_inf_nan=False, ge=MIN_DT, le=MAX_DT)] = _SIM.dt
+    """Control and integration step, in [:data:`MIN_DT`, :data:`MAX_DT`] [s]."""
     duration: Positive = _SIM.duration
     """Simulated time [s]."""
     goal_tolerance: Positive = _SIM.goal_tolerance
@@ -306,6 +329,7 @@ class Scenario(_Frozen):
     @model_validator(mode="after")
     def _consistent(self) -> Self:
         _check_steps(self)
+        _check_sizes(self)
         _check_team(self)
         _check_geometry(self)
         _check_start_speeds(self)
@@ -426,6 +450,30 @@ def _check_steps(s: Scenario) -> None:
     if steps > MAX_STEPS:
         raise _invalid(
             f"duration: {s.duration} s / dt {s.dt} s = {steps:.3g} steps exceeds {MAX_STEPS}"
+        )
+
+
+def run_bytes(n_robots: int, n_steps: int) -> int:
+    """Memory estimate of recording ``n_robots`` over ``n_steps`` steps [bytes]."""
+    return n_robots * (n_steps + 1) * BYTES_PER_ROBOT_STEP
+
+
+def _check_sizes(s: Scenario) -> None:
+    """Bounds checked before any work: the recording's memory, and the obstacle count with
+    the layout's obstacles included (refused before generating them)."""
+    steps = round(s.duration / s.dt)
+    need = run_bytes(s.n_robots, steps)
+    if need > MAX_RUN_BYTES:
+        raise _invalid(
+            f"duration: {s.n_robots} robots x {steps} steps would record about "
+            f"{need / 2**30:.3g} GiB, above the {MAX_RUN_BYTES / 2**30:.3g} GiB limit; "
+            "shorten the duration, lengthen dt or use fewer robots"
+        )
+    generated = 0 if s.layout is None else s.layout.edge_count + s.layout.clutter_count
+    if len(s.obstacles) + generated > MAX_OBSTACLES:
+        raise _invalid(
+            f"layout: {len(s.obstacles)} obstacles + {generated} generated exceed "
+            f"{MAX_OBSTACLES} obstacles"
         )
 
 
