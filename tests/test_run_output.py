@@ -4,18 +4,18 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from formula_mpc.cli import main
 from formula_mpc.dynamics import Unicycle
 from formula_mpc.metrics import compute_metrics
 from formula_mpc.run import run
 from formula_mpc.run_output import CSV_COLUMNS, read_trajectory_csv, write_atomic
-from formula_mpc.scenarios import Scenario
+from formula_mpc.scenarios import Scenario, read_scenario_file
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +42,7 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _load(run_dir: Path) -> tuple[Scenario, dict]:
-    scenario = Scenario.model_validate(yaml.safe_load((run_dir / "scenario.yaml").read_text()))
+    scenario = read_scenario_file(run_dir / "scenario.yaml")  # checks the record's digest
     assert scenario.controller is not None
     return scenario, scenario.controller.model_dump()
 
@@ -249,3 +249,84 @@ def test_a_bad_out_folder_is_refused_before_the_run(
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and "--out" in lines[0]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["taken"]
+
+
+SHORT_RUN = Path(__file__).parent / "data" / "short-run.yaml"
+
+
+@pytest.fixture(scope="module")
+def record_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A run folder of a 0.5 s CLF+CBF-QP run."""
+    source = tmp_path_factory.mktemp("record") / "short.yaml"
+    source.write_text(SHORT_RUN.read_text().replace("duration: 5.0", "duration: 0.5"))
+    out = source.parent / "run"
+    args = ["run", "--scenario", str(source), "--controller", "clf-cbf-qp", "--out", str(out)]
+    assert main([*args, "--no-plots", "--quiet"]) == 0
+    return out
+
+
+def _replay(path: Path, out: Path, *extra: str) -> int:
+    return main(
+        ["run", "--scenario", str(path), "--out", str(out), "--no-plots", "--quiet", *extra]
+    )
+
+
+def test_a_run_record_carries_a_digest_and_replays_the_same_trajectory(
+    record_dir: Path, tmp_path: Path
+) -> None:
+    first = (record_dir / "scenario.yaml").read_text()
+    assert first.startswith("record:\n  format: formula-run/1\n")
+    assert re.search(r"^  sha256: [0-9a-f]{64}$", first, re.MULTILINE)
+    assert _replay(record_dir / "scenario.yaml", tmp_path / "again") == 0
+    again = read_trajectory_csv(tmp_path / "again" / "trajectory.csv")
+    original = read_trajectory_csv(record_dir / "trajectory.csv")
+    np.testing.assert_array_equal(again.states, original.states)
+    assert (tmp_path / "again" / "scenario.yaml").read_text() == first
+
+
+@pytest.mark.parametrize("damage", ["value changed", "line deleted", "truncated", "no header"])
+def test_an_edited_or_damaged_record_is_refused_in_one_line(
+    record_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], damage: str
+) -> None:
+    text = (record_dir / "scenario.yaml").read_text()
+    lines = text.splitlines(keepends=True)
+    if damage == "value changed":
+        text = text.replace("alpha1: 2.0", "alpha1: 1.5")
+    elif damage == "line deleted":
+        text = "".join(line for line in lines if "alpha1:" not in line)
+    elif damage == "truncated":
+        text = text[: len(text) * 2 // 3]
+    else:
+        text = "".join(lines[4:])  # the record header's four lines gone
+    folder = tmp_path / "damaged"
+    folder.mkdir()
+    (folder / "scenario.yaml").write_text(text)
+    (folder / "metrics.json").write_text("{}\n")  # a run folder
+    capsys.readouterr()
+    assert _replay(folder / "scenario.yaml", tmp_path / "out") == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("formula: error: scenario.yaml: ")
+    assert "--allow-edited" in err or "invalid YAML" in err
+
+
+def test_an_edited_record_replays_with_allow_edited_and_is_marked(
+    record_dir: Path, tmp_path: Path
+) -> None:
+    edited = tmp_path / "edited.yaml"
+    text = (record_dir / "scenario.yaml").read_text()
+    edited.write_text(text.replace("alpha1: 2.0", "alpha1: 1.5"))
+    with pytest.warns(UserWarning, match="edited"):
+        assert _replay(edited, tmp_path / "out", "--allow-edited") == 0
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert metrics["edited_record"] is True
+    claimed = re.search(r"sha256: ([0-9a-f]{64})", text)
+    assert claimed is not None
+    rerecorded = (tmp_path / "out" / "scenario.yaml").read_text()
+    assert f"edited_from: {claimed.group(1)}" in rerecorded
+    assert read_scenario_file(tmp_path / "out" / "scenario.yaml").safety_distance > 0
+
+
+def test_a_hand_written_scenario_without_a_digest_runs(tmp_path: Path) -> None:
+    mine = tmp_path / "mine.yaml"
+    mine.write_text(SHORT_RUN.read_text().replace("duration: 5.0", "duration: 0.2"))
+    assert _replay(mine, tmp_path / "out") == 0

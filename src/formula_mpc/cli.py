@@ -116,6 +116,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         params=params,
         plots=not args.no_plots,
         progress=not args.quiet,
+        allow_edited=args.allow_edited,
     )
     scenario = result.scenario
     print(f"{scenario.name} (seed {scenario.seed}) with {result.controller}:")
@@ -250,6 +251,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-deadlock",
         action="store_true",
         help="run FORMULA without its deadlock resolver (ablation)",
+    )
+    p_run.add_argument(
+        "--allow-edited",
+        action="store_true",
+        help="replay a run's scenario.yaml whose digest does not match (edited or damaged); "
+        "the replay is marked edited",
     )
     p_run.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p_run.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -12,7 +12,8 @@ from formula_mpc.config import MPCConfig
 from formula_mpc.controllers import make_controller
 from formula_mpc.metrics import compute_metrics
 from formula_mpc.run_output import output_dir, write_run
-from formula_mpc.scenarios import Scenario, load_scenario
+from formula_mpc.scenarios import Scenario, load_scenario, record_status
+from formula_mpc.scenarios.record import RecordCheck
 from formula_mpc.simulate import Trajectory, simulate
 
 DEFAULT_CONTROLLER = "clf-cbf-qp"
@@ -46,6 +47,7 @@ def run(
     params: dict[str, Any] | None = None,
     plots: bool = True,
     progress: bool = False,
+    allow_edited: bool = False,
 ) -> RunResult:
     """Simulate ``controller`` on ``scenario`` and write the run folder.
 
@@ -60,11 +62,21 @@ def run(
             parameters when the recorded method is the one that runs.
         plots: Also write ``trajectory.png`` and ``formation_error.png``.
         progress: Show a progress bar.
+        allow_edited: Replay a run record whose digest does not match (edited or
+            damaged); the run is marked: ``edited_record: true`` in ``metrics.json`` and
+            ``record.edited_from`` (the digest the record claimed) in ``scenario.yaml``.
 
     Returns:
         The scenario, trajectory, metrics and written paths.
     """
-    resolved = scenario if isinstance(scenario, Scenario) else load_scenario(scenario, seed=seed)
+    edited: RecordCheck | None = None
+    if isinstance(scenario, Scenario):
+        resolved = scenario
+    else:
+        resolved = load_scenario(scenario, seed=seed, allow_edited=allow_edited)
+        if allow_edited:
+            check = record_status(scenario)
+            edited = check if check.edited else None
     recorded = resolved.controller
     if controller is None:
         controller = recorded.name if recorded is not None else DEFAULT_CONTROLLER
@@ -77,6 +89,16 @@ def run(
     parameters = method.parameters()
     metrics = compute_metrics(trajectory, resolved, parameters)
     warn_fallbacks(metrics)
+    record: dict[str, Any] = {}
+    if edited is not None:
+        metrics["edited_record"] = True
+        record["edited_from"] = edited.claimed or "none"
+        warnings.warn(
+            "replaying an edited or damaged run record (--allow-edited); the run is marked "
+            "edited_record in metrics.json",
+            UserWarning,
+            stacklevel=2,
+        )
     paths: dict[str, Path] = {}
     if folder is not None:
         if plots:
@@ -84,7 +106,9 @@ def run(
 
             title = f"{resolved.name} / {controller} / seed {resolved.seed}"
             paths.update(save_run_plots(trajectory, resolved, folder, title=title))
-        paths.update(write_run(folder, resolved, controller, parameters, trajectory, metrics))
+        paths.update(
+            write_run(folder, resolved, controller, parameters, trajectory, metrics, record)
+        )
     return RunResult(
         scenario=resolved,
         controller=controller,

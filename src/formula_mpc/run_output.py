@@ -31,9 +31,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import yaml
 
+from formula_mpc._version import __version__
 from formula_mpc.errors import InputError
+from formula_mpc.scenarios.record import record_yaml
 from formula_mpc.simulate import Trajectory
 
 if TYPE_CHECKING:
@@ -196,8 +197,13 @@ def write_run(
     controller_params: dict[str, Any],
     trajectory: Trajectory,
     metrics: dict[str, Any],
+    record: dict[str, Any] | None = None,
 ) -> dict[str, Path]:
     """Write the three contract files of one run; ``metrics.json`` last.
+
+    ``scenario.yaml`` is a run record (:mod:`formula_mpc.scenarios.record`): a ``record``
+    header with the package version, ``record`` (extra header entries, e.g.
+    ``edited_from``) and the digest of the content.
 
     Returns:
         The written paths by file name.
@@ -211,7 +217,8 @@ def write_run(
         "metrics.json": out_dir / "metrics.json",
     }
     document = scenario_document(scenario, controller_name, controller_params)
-    write_atomic(paths["scenario.yaml"], yaml.safe_dump(document, sort_keys=False))
+    header = {"version": __version__, **(record or {})}
+    write_atomic(paths["scenario.yaml"], record_yaml(document, header))
     write_atomic(paths["trajectory.csv"], trajectory_to_csv(trajectory, scenario.roles()))
     write_atomic(paths["metrics.json"], json.dumps(metrics, indent=2) + "\n")
     return paths

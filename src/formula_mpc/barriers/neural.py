@@ -107,23 +107,65 @@ class WeightsError(InputError):
 
 
 def sha256_file(path: Path) -> str:
-    """Hex sha256 of a file's bytes."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    """Hex sha256 of a file's bytes (read in 1 MiB chunks)."""
+    digest = hashlib.sha256()
+    with Path(path).open("rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
 
 
 def _read_capped(path: Path, limit: int, what: str) -> bytes:
     """The bytes of ``path``, refusing a missing file or one above ``limit`` bytes before
-    reading it."""
+    reading it (and reading at most ``limit + 1`` bytes should it grow meanwhile)."""
     if not path.is_file():
         raise WeightsError(f"{path}: {what} not found")
     size = path.stat().st_size
     if size > limit:
         raise WeightsError(f"{path}: {what} of {size} bytes exceeds the {limit}-byte limit")
-    return path.read_bytes()
+    with path.open("rb") as handle:
+        data = handle.read(limit + 1)
+    if len(data) > limit:
+        raise WeightsError(f"{path}: {what} exceeds the {limit}-byte limit")
+    return data
+
+
+def _read_header(path: Path) -> tuple[dict[str, Any], int]:
+    """The JSON header of a safetensors file and its length, read before the body: the
+    body it describes must be exactly the rest of the file, at most
+    :data:`MAX_WEIGHTS_BYTES` bytes in all."""
+    if not path.is_file():
+        raise WeightsError(f"{path}: weights file not found")
+    size = path.stat().st_size
+    if size > MAX_WEIGHTS_BYTES:
+        raise WeightsError(
+            f"{path}: weights file of {size} bytes exceeds the {MAX_WEIGHTS_BYTES}-byte limit"
+        )
+    with path.open("rb") as handle:
+        prefix = handle.read(8)
+        if len(prefix) < 8:
+            raise WeightsError(f"{path}: truncated weights file ({len(prefix)} bytes, no header)")
+        (header_len,) = struct.unpack("<Q", prefix)
+        if header_len > _MAX_HEADER or 8 + header_len > size:
+            raise WeightsError(
+                f"{path}: truncated or invalid weights file (header of {header_len} bytes, "
+                f"file of {size} bytes)"
+            )
+        raw = handle.read(header_len)
+    try:
+        header = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise WeightsError(f"{path}: invalid safetensors header ({exc})") from None
+    if not isinstance(header, dict):
+        raise WeightsError(f"{path}: invalid safetensors header (not a JSON object)")
+    return header, int(header_len)
 
 
 def read_safetensors(path: Path) -> tuple[dict[str, Array], dict[str, str]]:
     """Read a safetensors file with numpy (float32 or float64 tensors only).
+
+    The header is read and checked first (its size, and that its tensors fit the file);
+    the body is read only then, and only as many bytes as the header describes.
 
     Args:
         path: The ``.safetensors`` file (at most :data:`MAX_WEIGHTS_BYTES`).
@@ -136,25 +178,26 @@ def read_safetensors(path: Path) -> tuple[dict[str, Array], dict[str, str]]:
             safetensors file.
     """
     path = Path(path)
-    data = _read_capped(path, MAX_WEIGHTS_BYTES, "weights file")
-    if len(data) < 8:
-        raise WeightsError(f"{path}: truncated weights file ({len(data)} bytes, no header)")
-    (header_len,) = struct.unpack("<Q", data[:8])
-    if header_len > _MAX_HEADER or 8 + header_len > len(data):
-        raise WeightsError(
-            f"{path}: truncated or invalid weights file (header of {header_len} bytes, "
-            f"file of {len(data)} bytes)"
-        )
-    try:
-        header = json.loads(data[8 : 8 + header_len].decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise WeightsError(f"{path}: invalid safetensors header ({exc})") from None
-    if not isinstance(header, dict):
-        raise WeightsError(f"{path}: invalid safetensors header (not a JSON object)")
+    header, header_len = _read_header(path)
     metadata = header.pop("__metadata__", None) or {}
     if not isinstance(metadata, dict):
         raise WeightsError(f"{path}: invalid safetensors header (__metadata__ is not an object)")
-    body = memoryview(data)[8 + header_len :]
+    body_len = path.stat().st_size - 8 - header_len
+    ends = []
+    for name, info in header.items():
+        try:
+            ends.append(int(info["data_offsets"][1]))
+        except (KeyError, TypeError, ValueError, IndexError):
+            raise WeightsError(f"{path}: tensor {name!r}: unsupported or invalid entry") from None
+    if max(ends, default=0) > body_len:
+        raise WeightsError(
+            f"{path}: truncated weights file (a tensor ends at byte {max(ends)} of a "
+            f"{body_len}-byte body)"
+        )
+    with path.open("rb") as handle:
+        handle.seek(8 + header_len)
+        data = handle.read(max(0, *ends))
+    body = memoryview(data)
     tensors: dict[str, Array] = {}
     for name, info in header.items():
         try:

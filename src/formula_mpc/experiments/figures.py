@@ -59,7 +59,7 @@ def load_run(run_dir: Path) -> tuple[Trajectory, Scenario]:
     if not (run_dir / "metrics.json").is_file():
         raise FileNotFoundError(f"{run_dir}: no metrics.json, the run is not complete")
     trajectory = read_trajectory_csv(run_dir / "trajectory.csv")
-    return trajectory, read_scenario_file(run_dir / "scenario.yaml")
+    return trajectory, read_scenario_file(run_dir / "scenario.yaml", allow_edited=True)
 
 
 def _save(fig: Figure, path: Path) -> Path:

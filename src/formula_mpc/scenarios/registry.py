@@ -26,6 +26,7 @@ from typing import Any, NamedTuple
 import yaml
 
 from formula_mpc.scenarios.generators import resolve_scenario
+from formula_mpc.scenarios.record import RecordCheck, accept_record, check_record
 from formula_mpc.scenarios.schema import Scenario, ScenarioError, scenario_from_dict
 from formula_mpc.scenarios.yaml_loader import dump_yaml, load_yaml
 
@@ -99,20 +100,40 @@ def parse_scenario_yaml(text: str | bytes, source: str) -> dict[str, Any]:
     return data
 
 
-def read_scenario_file(path: str | Path) -> Scenario:
-    """Read and validate one scenario file as written (layout not yet generated).
-
-    Raises:
-        ScenarioError: for a missing, oversized or invalid file.
-    """
-    path = Path(path)
-    source = path.name
+def _read_file(path: Path) -> dict[str, Any]:
     try:
         with path.open("rb") as stream:
             raw = stream.read(MAX_FILE_BYTES + 1)
     except OSError as exc:
-        raise ScenarioError(f"{source}: cannot read: {exc.strerror or exc}") from None
-    return scenario_from_dict(parse_scenario_yaml(raw, source), source)
+        raise ScenarioError(f"{path.name}: cannot read: {exc.strerror or exc}") from None
+    return parse_scenario_yaml(raw, path.name)
+
+
+def read_scenario_file(path: str | Path, *, allow_edited: bool = False) -> Scenario:
+    """Read and validate one scenario file as written (layout not yet generated).
+
+    A run record (:mod:`formula_mpc.scenarios.record`) must match its digest unless
+    ``allow_edited``; its ``record`` header is not part of the scenario.
+
+    Raises:
+        ScenarioError: for a missing, oversized or invalid file, or an edited record.
+    """
+    path = Path(path)
+    data = _read_file(path)
+    accept_record(data, path, allow_edited=allow_edited)
+    return scenario_from_dict(data, path.name)
+
+
+def record_status(name_or_path: str | Path) -> RecordCheck:
+    """The record check of a scenario file (a registered name is no record).
+
+    Raises:
+        ScenarioError: for a file that cannot be read or parsed.
+    """
+    if isinstance(name_or_path, str) and name_or_path in SCENARIOS:
+        return RecordCheck(is_record=False, edited=False, claimed=None)
+    path = Path(name_or_path)
+    return check_record(_read_file(path), path)
 
 
 def scenario_to_yaml(scenario: Scenario) -> str:
@@ -185,13 +206,15 @@ def read_registered(name: str) -> Scenario:
     return scenario_from_dict(parse_scenario_yaml(raw, file), file)
 
 
-def read_scenario(name_or_path: str | Path) -> Scenario:
+def read_scenario(name_or_path: str | Path, *, allow_edited: bool = False) -> Scenario:
     """A registered name or a YAML path, validated but not resolved.
 
     A ``str`` is a registered name if it is one, otherwise a path; a ``Path`` is a path.
+    ``allow_edited`` replays an edited run record (see :func:`read_scenario_file`).
 
     Raises:
-        ScenarioError: for an unknown name, a missing file or an invalid scenario.
+        ScenarioError: for an unknown name, a missing file, an invalid scenario or an
+            edited record.
     """
     if isinstance(name_or_path, str) and name_or_path in SCENARIOS:
         return read_registered(name_or_path)
@@ -201,16 +224,19 @@ def read_scenario(name_or_path: str | Path) -> Scenario:
             f"unknown scenario {str(name_or_path)!r}: not a registered name "
             f"({', '.join(SCENARIOS)}) and no such file"
         )
-    return read_scenario_file(path)
+    return read_scenario_file(path, allow_edited=allow_edited)
 
 
-def load_scenario(name_or_path: str | Path, seed: int | None = None) -> Scenario:
+def load_scenario(
+    name_or_path: str | Path, seed: int | None = None, *, allow_edited: bool = False
+) -> Scenario:
     """Load a scenario and resolve it: obstacles generated, starts explicit, seed recorded.
 
     Args:
         name_or_path: A registered name (:func:`scenario_names`) or a path to a YAML file.
         seed: Layout seed (default 0 when the scenario has a ``layout``); a scenario
             without a layout ignores it but records it.
+        allow_edited: Accept a run record whose digest does not match.
 
     Returns:
         The resolved scenario (``layout = None``).
@@ -218,4 +244,4 @@ def load_scenario(name_or_path: str | Path, seed: int | None = None) -> Scenario
     Raises:
         ScenarioError: with a one-line message naming the file and the field.
     """
-    return resolve_scenario(read_scenario(name_or_path), seed)
+    return resolve_scenario(read_scenario(name_or_path, allow_edited=allow_edited), seed)
