@@ -504,14 +504,14 @@ def test_generator_reports_an_impossible_request(tmp_path: Path) -> None:
 
 def test_a_layout_that_cannot_fit_is_refused_before_sampling(tmp_path: Path) -> None:
     data = yaml.safe_load(data_dir().joinpath(SCENARIOS["paper-2"].file).read_text())
-    data["layout"].update(clutter_count=1500, max_tries=1000)
+    data["layout"].update(clutter_count=1500, max_tries=50)
     path = tmp_path / "crowded.yaml"
     path.write_text(yaml.safe_dump(data))
     tic = time.perf_counter()
     with pytest.raises(ScenarioError, match=r"obstacles with their gaps need at least"):
         load_scenario(path)
     assert time.perf_counter() - tic < 1.0
-    data["layout"].update(clutter_count=1000, edge_count=1001, max_tries=10)
+    data["layout"].update(clutter_count=1000, edge_count=1001, max_tries=1)
     path.write_text(yaml.safe_dump(data))
     with pytest.raises(ScenarioError, match=r"generated exceed 2000 obstacles"):
         load_scenario(path)

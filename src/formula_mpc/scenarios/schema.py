@@ -47,9 +47,11 @@ MAX_RUN_BYTES = 2 << 30
 BYTES_PER_ROBOT_STEP = 700
 """Memory one recorded (robot, step) takes: the trajectory arrays (about 80 bytes) and
 its ``trajectory.csv`` row held as text and as bytes while the file is written [bytes]."""
-MAX_LAYOUT_ATTEMPTS = 2_000_000
+MAX_LAYOUT_ATTEMPTS = 100_000
 """Most rejection-sampling attempts a layout may ask for, ``(edge_count +
 clutter_count) x max_tries`` [1]."""
+MAX_TRIES = 10_000
+"""Most rejection-sampling attempts per obstacle (``max_tries``) [1]."""
 
 _SIM = SimConfig()
 _ROBOT = RobotParams()
@@ -239,7 +241,7 @@ class CorridorClutterLayout(_Frozen):
     gap_margin: NonNegative = 0.05
     """Obstacle-obstacle and obstacle-wall gaps are at least
     ``2 radius + 2 safety_distance + gap_margin``, so a robot fits through every gap [m]."""
-    max_tries: Annotated[int, Field(strict=True, ge=1, le=MAX_LAYOUT_ATTEMPTS)] = 2000
+    max_tries: Annotated[int, Field(strict=True, ge=1, le=MAX_TRIES)] = 2000
     """Rejection-sampling attempts per obstacle before the generator gives up."""
 
     @model_validator(mode="after")
