@@ -8,11 +8,23 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import importlib
 import inspect
 import sys
 from itertools import pairwise
 
 from formula_mpc import config
+
+BOUND_MODULES = (
+    "formula_mpc.scenarios.schema",
+    "formula_mpc.scenarios.generators",
+    "formula_mpc.scenarios.registry",
+    "formula_mpc.config.mpc",
+    "formula_mpc.cli",
+    "formula_mpc.barriers.neural",
+    "formula_mpc.experiments.scheduler",
+)
+"""Modules whose ``MAX_*`` and ``MIN_*`` constants bound the input (listed in order)."""
 
 
 def field_docs(cls: type) -> dict[str, str]:
@@ -29,6 +41,46 @@ def field_docs(cls: type) -> dict[str, str]:
         ):
             docs[node.target.id] = " ".join(str(following.value.value).split())
     return docs
+
+
+def bound_docs(module_name: str) -> list[tuple[str, object, str]]:
+    """``(name, value, docstring)`` of a module's ``MAX_*``/``MIN_*`` constants (and the
+    few other limits documented next to them), in source order."""
+    module = importlib.import_module(module_name)
+    tree = ast.parse(inspect.getsource(module))
+    rows = []
+    for node, following in pairwise(tree.body):
+        if (
+            isinstance(node, ast.Assign)
+            and len(node.targets) == 1
+            and isinstance(node.targets[0], ast.Name)
+            and node.targets[0].id.startswith(("MAX_", "MIN_", "BYTES_PER_", "CONNECT_TIMEOUT"))
+            and isinstance(following, ast.Expr)
+            and isinstance(following.value, ast.Constant)
+        ):
+            name = node.targets[0].id
+            doc = " ".join(str(following.value.value).split())
+            rows.append((name, getattr(module, name), doc))
+    return rows
+
+
+def bounds_section() -> list[str]:
+    """The table of input bounds: what a file, a parameter or an argument may ask for."""
+    lines = [
+        "## Input bounds",
+        "",
+        "Every input outside these bounds is refused before any work is done, in one line",
+        "naming the file, the field and the problem (exit status 2 on the command line).",
+        "",
+        "| constant | value | meaning |",
+        "|---|---|---|",
+    ]
+    for module_name in BOUND_MODULES:
+        for name, value, doc in bound_docs(module_name):
+            short = module_name.removeprefix("formula_mpc.")
+            lines.append(f"| `{short}.{name}` | `{value!r}` | {doc} |")
+    lines.append("")
+    return lines
 
 
 def main() -> int:
@@ -60,6 +112,7 @@ def main() -> int:
             value = getattr(instance, field.name)
             lines.append(f"| `{field.name}` | `{value!r}` | {docs.get(field.name, '')} |")
         lines.append("")
+    lines += bounds_section()
     sys.stdout.write("\n".join(lines))
     return 0
 
