@@ -307,8 +307,14 @@ RAW_FRAGMENTS = st.sampled_from(
         "  bad indent\n nope\n",
         "obstacles: " + "[{x: 0, y: 0, r: 0.1}, " * 3 + "]\n",
         "%YAML 1.1\n---\nname: v\n",
+        "description: 2026-01-01\n",
+        "name: !!binary aGVsbG8=\n",
+        "robots: !!set {a, b}\n",
+        "1: one\n",
+        "? [a, b]\n: c\n",
     ]
 )
+APPENDED = ("description: 2026-01-01\n", "1: one\n", "? [a, b]\n: c\n", "x: !!set {a}\n", "dt: 1\n")
 
 
 @settings(FUZZ, max_examples=80)
@@ -324,7 +330,14 @@ PARAM_GROUP = st.dictionaries(st.sampled_from(FIELDS), HOSTILE, max_size=3)
 PARAMS = st.dictionaries(
     st.sampled_from(GROUPS), st.one_of(PARAM_GROUP, HOSTILE), min_size=1, max_size=3
 )
-DEEP = st.recursive(st.integers(0, 3), lambda inner: st.lists(inner, min_size=1, max_size=1))
+
+
+def _nest(inner: st.SearchStrategy[Any]) -> st.SearchStrategy[Any]:
+    return st.one_of(st.lists(inner, min_size=1, max_size=2), st.dictionaries(st.just("a"), inner))
+
+
+DEEP = st.recursive(st.integers(0, 3), _nest, max_leaves=40)
+"""Nested lists and objects, some deeper than ``--params`` accepts."""
 
 
 @settings(FUZZ, max_examples=120)
@@ -445,7 +458,7 @@ def record(work: Path) -> Path:
 
 @settings(FUZZ, max_examples=60)
 @given(
-    damage=st.sampled_from(["delete", "truncate", "digit", "duplicate", "swap"]),
+    damage=st.sampled_from(["delete", "truncate", "digit", "duplicate", "swap", "append"]),
     where=st.integers(0, 10_000),
     other=st.integers(0, 10_000),
 )
@@ -465,6 +478,8 @@ def test_generated_damaged_records_are_refused(
         lines = [text[:k] + str((int(text[k]) + 1 + other % 9) % 10) + text[k + 1 :]]
     elif damage == "duplicate":
         lines.insert(i, lines[i])
+    elif damage == "append":
+        lines.append(APPENDED[other % len(APPENDED)])
     else:
         lines[i], lines[j] = lines[j], lines[i]
     damaged = "".join(lines)

@@ -347,9 +347,10 @@ def test_a_record_from_before_the_kernels_replays_in_numpy(tmp_path) -> None:
     numpy_run = run(
         short, "mpc-clf", out=tmp_path / "old", plots=False, params={"mpc": {"kernels": "numpy"}}
     )
-    path = tmp_path / "old" / "scenario.yaml"
-    document = yaml.safe_load(path.read_text())
+    document = yaml.safe_load((tmp_path / "old" / "scenario.yaml").read_text())
     del document["controller"]["params"]["mpc"]["kernels"]
+    del document["record"]  # records of that time had no digest header
+    path = tmp_path / "old.yaml"  # outside a run folder: read as written
     path.write_text(yaml.safe_dump(document, sort_keys=False))
     again = run(path, out=tmp_path / "replay", plots=False)
     replayed = yaml.safe_load((tmp_path / "replay" / "scenario.yaml").read_text())

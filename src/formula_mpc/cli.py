@@ -322,12 +322,9 @@ def _one_line_warning(
 
 def one_line(message: object) -> str:
     """A message on one line: whitespace runs (newlines included) become one space, and a
-    leading ``formula:`` or ``error:`` (already the prefix of every CLI message) is dropped."""
+    leading ``formula: error:`` (already the prefix of every CLI message) is dropped."""
     text = " ".join(str(message).split())
-    for prefix in ("formula: ", "error: "):
-        if text.startswith(prefix):
-            text = text[len(prefix) :]
-    return text
+    return text.removeprefix("formula: error: ")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

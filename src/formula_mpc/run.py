@@ -77,6 +77,13 @@ def run(
         if allow_edited:
             check = record_status(scenario)
             edited = check if check.edited else None
+    if edited is not None:
+        warnings.warn(
+            "replaying an edited or damaged run record (--allow-edited); the run is marked "
+            "edited_record in metrics.json",
+            UserWarning,
+            stacklevel=2,
+        )
     recorded = resolved.controller
     if controller is None:
         controller = recorded.name if recorded is not None else DEFAULT_CONTROLLER
@@ -93,12 +100,6 @@ def run(
     if edited is not None:
         metrics["edited_record"] = True
         record["edited_from"] = edited.claimed or "none"
-        warnings.warn(
-            "replaying an edited or damaged run record (--allow-edited); the run is marked "
-            "edited_record in metrics.json",
-            UserWarning,
-            stacklevel=2,
-        )
     paths: dict[str, Path] = {}
     if folder is not None:
         if plots:

@@ -49,13 +49,18 @@ class RecordCheck:
     claimed: str | None
 
 
-def digest(document: dict[str, Any]) -> str:
-    """SHA-256 of ``document`` without ``record.sha256`` (module docstring)."""
+def digest(document: dict[str, Any]) -> str | None:
+    """SHA-256 of ``document`` without ``record.sha256`` (module docstring); ``None`` for
+    content that has no canonical form (keys that are not strings, values that are not
+    JSON data), which no writer produces."""
     content = dict(document)
     header = content.get("record")
     if isinstance(header, dict):
         content["record"] = {k: v for k, v in header.items() if k != "sha256"}
-    text = json.dumps(content, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+    try:
+        text = json.dumps(content, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+    except (TypeError, ValueError):
+        return None
     return hashlib.sha256(text.encode("ascii")).hexdigest()
 
 
@@ -66,6 +71,8 @@ def record_yaml(document: dict[str, Any], header: dict[str, Any]) -> str:
     body = {k: v for k, v in document.items() if k != "record"}
     unsigned = load_yaml(dump_yaml({"record": head, **body}))
     head["sha256"] = digest(unsigned)
+    if head["sha256"] is None:
+        raise ValueError("a run record must be JSON data with string keys")
     return dump_yaml({"record": head, **body})
 
 
@@ -90,7 +97,9 @@ def check_record(data: dict[str, Any], path: Path | None) -> RecordCheck:
         )
     claimed = header.get("sha256")
     claimed = claimed if isinstance(claimed, str) else None
-    return RecordCheck(is_record=True, edited=claimed != digest(data), claimed=claimed)
+    actual = digest(data)
+    edited = claimed is None or actual is None or claimed != actual
+    return RecordCheck(is_record=True, edited=edited, claimed=claimed)
 
 
 def accept_record(
@@ -102,14 +111,15 @@ def accept_record(
         ScenarioError: (one line) for an edited or damaged record unless ``allow_edited``.
     """
     check = check_record(data, path)
-    data.pop("record", None)
+    header = data.pop("record", None)
     if check.edited and not allow_edited:
         source = path.name if path is not None else "<scenario>"
-        what = (
-            "has no record header but lies in a run folder"
-            if check.claimed is None
-            else "does not match its record digest"
-        )
+        if header is None:
+            what = "has no record header but lies in a run folder"
+        elif check.claimed is None:
+            what = "has no record.sha256"
+        else:
+            what = "does not match its record digest"
         raise ScenarioError(
             f"{source}: this run record {what}: it was edited or damaged; replay it anyway "
             "with --allow-edited (the replay is marked edited), or remove the record entry "

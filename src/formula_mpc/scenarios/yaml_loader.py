@@ -9,7 +9,8 @@ the implicit resolvers of the YAML 1.2 core schema for numbers, booleans and nul
 * integers ``[-+]?[0-9]+`` (decimal), ``0o17`` (octal), ``0x1F`` (hex);
 * floats ``[-+]?(.5 | 1. | 1.5)([eE][-+]?[0-9]+)?`` and ``1e3``, ``.inf``, ``-.inf``,
   ``.nan`` (also ``inf``, ``nan`` in any case, so that NaN is named as NaN);
-* ``true``/``false`` and ``null``/``~`` (in lower, title or upper case).
+* ``true``/``false`` and ``null``/``~`` (in lower, title or upper case);
+* no implicit timestamps: ``2026-01-01`` is a string.
 
 A plain scalar that YAML 1.1 would read as a number or a boolean but YAML 1.2 would not
 (or would read as another number) is refused with its line and column:
@@ -45,7 +46,8 @@ _FLOAT_TAG = "tag:yaml.org,2002:float"
 _BOOL_TAG = "tag:yaml.org,2002:bool"
 _NULL_TAG = "tag:yaml.org,2002:null"
 _AMBIGUOUS_TAG = "tag:formula-mpc,2026:ambiguous"
-_REPLACED = {_INT_TAG, _FLOAT_TAG, _BOOL_TAG, _NULL_TAG}
+_TIMESTAMP_TAG = "tag:yaml.org,2002:timestamp"
+_REPLACED = {_INT_TAG, _FLOAT_TAG, _BOOL_TAG, _NULL_TAG, _TIMESTAMP_TAG}
 
 
 class StrictSafeLoader(yaml.SafeLoader):
