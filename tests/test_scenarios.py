@@ -527,7 +527,7 @@ def test_a_zero_length_leader_path_is_refused_by_the_corridor_layout(tmp_path: P
         load_scenario(path)
 
 
-def test_a_recording_too_large_for_memory_is_refused_before_simulating() -> None:
+def test_a_run_too_large_for_memory_is_refused_before_simulating() -> None:
     data = read_scenario("head-on").model_dump(mode="json", exclude_none=True)
     ws = data["workspace"]
     x, y0 = ws["x_min"] + 0.5, ws["y_min"] + 0.3
@@ -536,7 +536,7 @@ def test_a_recording_too_large_for_memory_is_refused_before_simulating() -> None
         for i in range(4)
     ]
     data.update(dt=0.001, duration=999.0, robots=team, obstacles=[])
-    with pytest.raises(ScenarioError, match=r"would record about [\d.]+ GiB, above the 2 GiB"):
+    with pytest.raises(ScenarioError, match=r"would take about [\d.]+ GiB, above the 2 GiB"):
         scenario_from_dict(data)
 
 
@@ -559,3 +559,12 @@ def test_yaml_1_2_numbers_are_read_as_written() -> None:
     data = parse_scenario_yaml("a: 1e-3\nb: 0o17\nc: .5\nd: 10\ne: NaN\n", "x.yaml")
     assert data["a"] == 1e-3 and data["b"] == 15 and data["c"] == 0.5 and data["d"] == 10
     assert math.isnan(data["e"])
+
+
+def test_the_memory_estimate_counts_robot_pairs_and_obstacles() -> None:
+    from formula_mpc.scenarios.schema import BYTES_PER_PAIR_STEP, BYTES_PER_ROBOT_STEP, run_bytes
+
+    assert run_bytes(1, 0, 9) == 10 * BYTES_PER_ROBOT_STEP
+    assert run_bytes(3, 2, 0) == 3 * BYTES_PER_ROBOT_STEP + (3 + 6) * BYTES_PER_PAIR_STEP
+    # 512 robots: the pair table dominates, a few hundred steps at most
+    assert run_bytes(512, 0, 1000) > 2 << 30 > run_bytes(512, 0, 400)

@@ -42,11 +42,13 @@ MIN_DT = 1e-4
 MAX_DT = 1.0
 """Longest control and integration step accepted [s]."""
 MAX_RUN_BYTES = 2 << 30
-"""Largest memory estimate of one run's recording accepted, ``robots x (steps + 1) x``
-:data:`BYTES_PER_ROBOT_STEP` [bytes] (2 GiB)."""
+"""Largest memory estimate of one run accepted (:func:`run_bytes`) [bytes] (2 GiB)."""
 BYTES_PER_ROBOT_STEP = 700
 """Memory one recorded (robot, step) takes: the trajectory arrays (about 80 bytes) and
 its ``trajectory.csv`` row held as text and as bytes while the file is written [bytes]."""
+BYTES_PER_PAIR_STEP = 32
+"""Memory one (robot-robot or robot-obstacle pair, step) takes in the metrics' distance
+tables: the distance and the difference vector it is computed from [bytes]."""
 MAX_LAYOUT_ATTEMPTS = 100_000
 """Most rejection-sampling attempts a layout may ask for, ``(edge_count +
 clutter_count) x max_tries`` [1]."""
@@ -455,23 +457,28 @@ def _check_steps(s: Scenario) -> None:
         )
 
 
-def run_bytes(n_robots: int, n_steps: int) -> int:
-    """Memory estimate of recording ``n_robots`` over ``n_steps`` steps [bytes]."""
-    return n_robots * (n_steps + 1) * BYTES_PER_ROBOT_STEP
+def run_bytes(n_robots: int, n_obstacles: int, n_steps: int) -> int:
+    """Memory estimate of one run of ``n_robots`` among ``n_obstacles`` over ``n_steps``
+    steps: the recording (:data:`BYTES_PER_ROBOT_STEP` per robot and state) and the
+    metrics' distance tables (:data:`BYTES_PER_PAIR_STEP` per robot pair or robot-obstacle
+    pair and state) [bytes]."""
+    pairs = n_robots * (n_robots - 1) // 2 + n_robots * n_obstacles
+    return (n_steps + 1) * (n_robots * BYTES_PER_ROBOT_STEP + pairs * BYTES_PER_PAIR_STEP)
 
 
 def _check_sizes(s: Scenario) -> None:
-    """Bounds checked before any work: the recording's memory, and the obstacle count with
-    the layout's obstacles included (refused before generating them)."""
+    """Bounds checked before any work: the obstacle count with the layout's obstacles
+    included (refused before generating them), and the run's memory estimate."""
+    generated = 0 if s.layout is None else s.layout.edge_count + s.layout.clutter_count
     steps = round(s.duration / s.dt)
-    need = run_bytes(s.n_robots, steps)
+    need = run_bytes(s.n_robots, len(s.obstacles) + generated, steps)
     if need > MAX_RUN_BYTES:
         raise _invalid(
-            f"duration: {s.n_robots} robots x {steps} steps would record about "
-            f"{need / 2**30:.3g} GiB, above the {MAX_RUN_BYTES / 2**30:.3g} GiB limit; "
-            "shorten the duration, lengthen dt or use fewer robots"
+            f"duration: {s.n_robots} robots x {steps} steps (with "
+            f"{len(s.obstacles) + generated} obstacles) would take about {need / 2**30:.3g} "
+            f"GiB, above the {MAX_RUN_BYTES / 2**30:.3g} GiB limit; shorten the duration, "
+            "lengthen dt or use fewer robots or obstacles"
         )
-    generated = 0 if s.layout is None else s.layout.edge_count + s.layout.clutter_count
     if len(s.obstacles) + generated > MAX_OBSTACLES:
         raise _invalid(
             f"layout: {len(s.obstacles)} obstacles + {generated} generated exceed "
