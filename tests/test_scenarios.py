@@ -568,3 +568,19 @@ def test_the_memory_estimate_counts_robot_pairs_and_obstacles() -> None:
     assert run_bytes(3, 2, 0) == 3 * BYTES_PER_ROBOT_STEP + (3 + 6) * BYTES_PER_PAIR_STEP
     # 512 robots: the pair table dominates, a few hundred steps at most
     assert run_bytes(512, 0, 1000) > 2 << 30 > run_bytes(512, 0, 400)
+
+
+@pytest.mark.parametrize(
+    "text",
+    ["dt: !!python/object/apply:os.system ['true']", "dt: !!python/name:os.system", "dt: !x 1"],
+)
+def test_the_strict_loader_stays_safe(text: str) -> None:
+    with pytest.raises(ScenarioError, match=r"invalid YAML: .*\(line 2, column"):
+        parse_scenario_yaml(f"name: x\n{text}\n", "x.yaml")
+
+
+def test_what_the_writer_dumps_the_strict_loader_reads_back_equal() -> None:
+    from formula_mpc.scenarios.yaml_loader import dump_yaml, load_yaml
+
+    data = {"s": ["1e3", "010", "yes", "1:30", "nan", "2026-01-01"], "f": [1e-5, 0.1, 1e300]}
+    assert load_yaml(dump_yaml(data)) == data
