@@ -330,3 +330,17 @@ def test_a_hand_written_scenario_without_a_digest_runs(tmp_path: Path) -> None:
     mine = tmp_path / "mine.yaml"
     mine.write_text(SHORT_RUN.read_text().replace("duration: 5.0", "duration: 0.2"))
     assert _replay(mine, tmp_path / "out") == 0
+
+
+def test_no_deadlock_on_a_replay_keeps_the_recorded_parameters(tmp_path: Path) -> None:
+    source = tmp_path / "short.yaml"
+    source.write_text(SHORT_RUN.read_text().replace("duration: 5.0", "duration: 0.2"))
+    first = tmp_path / "first"
+    params = json.dumps({"safety": {"alpha1": 1.5}})
+    args = ["--controller", "formula", "--params", params]
+    assert _replay(source, first, *args) == 0
+    assert _replay(first / "scenario.yaml", tmp_path / "again", "--no-deadlock") == 0
+    again = read_scenario_file(tmp_path / "again" / "scenario.yaml").controller
+    assert again is not None
+    assert again.params["safety"]["alpha1"] == 1.5
+    assert again.params["deadlock"]["enabled"] is False

@@ -99,21 +99,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from formula_mpc.run import run
 
     params = _parse_params(args.params) if args.params else None
-    if args.no_deadlock:
-        params = dict(params or {})
-        group = params.get("deadlock", {})
-        if not isinstance(group, dict):
-            raise InputError(
-                f"--params: deadlock must be a mapping of DeadlockConfig fields, got "
-                f"{type(group).__name__}"
-            )
-        params["deadlock"] = {**group, "enabled": False}
+    overrides = {"deadlock": {"enabled": False}} if args.no_deadlock else None
     result = run(
         args.scenario,
         args.controller,
         seed=args.seed,
         out=args.out,
         params=params,
+        overrides=overrides,
         plots=not args.no_plots,
         progress=not args.quiet,
         allow_edited=args.allow_edited,

@@ -10,6 +10,7 @@ from typing import Any
 
 from formula_mpc.config import MPCConfig
 from formula_mpc.controllers import make_controller
+from formula_mpc.errors import InputError
 from formula_mpc.metrics import compute_metrics
 from formula_mpc.run_output import output_dir, write_run
 from formula_mpc.scenarios import Scenario, load_scenario, record_status
@@ -45,6 +46,7 @@ def run(
     seed: int | None = None,
     out: str | Path | None = None,
     params: dict[str, Any] | None = None,
+    overrides: dict[str, dict[str, Any]] | None = None,
     plots: bool = True,
     progress: bool = False,
     allow_edited: bool = False,
@@ -60,6 +62,8 @@ def run(
         out: Run folder; nothing is written when ``None``.
         params: Overrides of the method's configuration; ``None`` takes the recorded
             parameters when the recorded method is the one that runs.
+        overrides: Fields set on top of the parameters (given or replayed), by group:
+            ``{"deadlock": {"enabled": False}}`` is ``formula run --no-deadlock``.
         plots: Also write ``trajectory.png`` and ``formation_error.png``.
         progress: Show a progress bar.
         allow_edited: Replay a run record whose digest does not match (edited or
@@ -90,6 +94,7 @@ def run(
     if params is None:
         replay = recorded is not None and recorded.name == controller
         params = _replayed(recorded.params) if recorded is not None and replay else {}
+    params = _overridden(params, overrides or {})
     method = make_controller(controller, resolved.robot_params(), resolved.sim_config(), params)
     folder = None if out is None else output_dir(out)  # refused before simulating, not after
     trajectory = simulate(resolved, method, progress=progress)
@@ -130,6 +135,23 @@ def warn_fallbacks(metrics: dict[str, Any]) -> None:
             UserWarning,
             stacklevel=3,
         )
+
+
+def _overridden(params: dict[str, Any], overrides: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """``params`` with the fields of ``overrides`` set, group by group.
+
+    Raises:
+        InputError: when a group to override is not a mapping.
+    """
+    merged = dict(params)
+    for group, fields in overrides.items():
+        current = merged.get(group, {})
+        if not isinstance(current, dict):
+            raise InputError(
+                f"parameters: {group} must be a mapping of fields, got {type(current).__name__}"
+            )
+        merged[group] = {**current, **fields}
+    return merged
 
 
 def _replayed(params: dict[str, Any]) -> dict[str, Any]:
