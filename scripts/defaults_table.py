@@ -19,6 +19,7 @@ BOUND_MODULES = (
     "formula_mpc.scenarios.schema",
     "formula_mpc.scenarios.generators",
     "formula_mpc.scenarios.registry",
+    "formula_mpc.scenarios.yaml_loader",
     "formula_mpc.config.mpc",
     "formula_mpc.cli",
     "formula_mpc.barriers.neural",

@@ -143,6 +143,8 @@ def test_a_huge_horizon_from_the_command_line_is_one_line(
         ("MPCConfig", "input_weights", [True, 1.0], "a list of 2 finite numbers"),
         ("MPCCBFConfig", "input_weights", {"a": 1}, "a list of 2 finite numbers"),
         ("DeadlockConfig", "turn_angle", float("inf"), "a finite number, got inf"),
+        ("LeaderConfig", "cruise_speed", 10**400, "a finite number, got an integer of about"),
+        ("MPCConfig", "error_weights", [10**400, 1, 1, 1], "a list of 4 finite numbers"),
     ],
 )
 def test_tuple_and_non_finite_overrides_are_type_checked_in_every_group(

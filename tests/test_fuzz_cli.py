@@ -95,6 +95,7 @@ HOSTILE_NUMBERS = st.sampled_from(
         3,
         2**63,
         -(10**30),
+        10**400,
         0.0,
         -0.0,
         5e-324,
@@ -307,6 +308,8 @@ RAW_FRAGMENTS = st.sampled_from(
         "  bad indent\n nope\n",
         "obstacles: " + "[{x: 0, y: 0, r: 0.1}, " * 3 + "]\n",
         "%YAML 1.1\n---\nname: v\n",
+        "duration: " + "9" * 5000 + "\n",
+        "dt: 1e999999\n",
         "description: 2026-01-01\n",
         "name: !!binary aGVsbG8=\n",
         "robots: !!set {a, b}\n",
@@ -345,7 +348,16 @@ DEEP = st.recursive(st.integers(0, 3), _nest, max_leaves=40)
     params=st.one_of(PARAMS, DEEP, st.lists(HOSTILE, max_size=2)),
     method=st.sampled_from(ALL_METHODS),
     no_deadlock=st.booleans(),
-    as_text=st.sampled_from([None, "{", '{"a": NaN}', "[" * 5000 + "]" * 5000, "x" * 70_000]),
+    as_text=st.sampled_from(
+        [
+            None,
+            "{",
+            '{"a": NaN}',
+            "[" * 5000 + "]" * 5000,
+            "x" * 70_000,
+            '{"safety": {"alpha1": ' + "9" * 5000 + "}}",
+        ]
+    ),
 )
 def test_generated_params_end_cleanly(
     work: Path, params: Any, method: str, no_deadlock: bool, as_text: str | None

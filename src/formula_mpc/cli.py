@@ -90,6 +90,8 @@ def _parse_params(text: str | None) -> dict[str, object]:
         params = json.loads(text)
     except json.JSONDecodeError as exc:
         raise InputError(f"--params is not valid JSON: {exc.msg} at column {exc.colno}") from exc
+    except ValueError as exc:  # e.g. an integer of more digits than Python converts
+        raise InputError(f"--params: {one_line(exc)}") from exc
     if not isinstance(params, dict):
         raise InputError('--params must be a JSON object, e.g. \'{"safety": {"alpha1": 1.5}}\'')
     return params

@@ -243,6 +243,8 @@ def describe(value: Any) -> str:
     values as their ``repr`` (shortened past 60 characters)."""
     if isinstance(value, float) and not math.isfinite(value):
         return "NaN" if math.isnan(value) else ("inf" if value > 0 else "-inf")
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) > 10**20:
+        return f"an integer of about {int(value.bit_length() * 0.30103) + 1} digits"
     if isinstance(value, list | tuple):
         text = (
             "[" + ", ".join(describe(v) for v in value[:8]) + (", ...]" if len(value) > 8 else "]")
@@ -254,6 +256,14 @@ def describe(value: Any) -> str:
 
 def _is_number(value: Any) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _is_finite(value: int | float) -> bool:
+    """Whether a number is finite as a float (an integer beyond the float range is not)."""
+    try:
+        return math.isfinite(float(value))
+    except OverflowError:
+        return False
 
 
 def _check_type(owner: str, name: str, value: Any, default: Any, annotation: str) -> None:
@@ -285,7 +295,7 @@ def _check_type(owner: str, name: str, value: Any, default: Any, annotation: str
         return
     if not ok:
         raise ValueError(f"{owner}.{name} must be {want}, got {describe(value)}")
-    if isinstance(value, float) and not math.isfinite(value):
+    if isinstance(default, float) and not _is_finite(value):
         raise ValueError(f"{owner}.{name} must be a finite number, got {describe(value)}")
 
 
@@ -308,6 +318,6 @@ def _check_tuple(
         elif integers:
             ok = isinstance(entry, int) and not isinstance(entry, bool)
         else:
-            ok = _is_number(entry) and math.isfinite(entry)
+            ok = _is_number(entry) and _is_finite(entry)
         if not ok:
             raise ValueError(f"{owner}.{name} must be {want}, got {describe(value)}")

@@ -75,8 +75,16 @@ for _tag, _regexp, _first in (
     StrictSafeLoader.add_implicit_resolver(_tag, _regexp, _first)
 
 
+MAX_INT_DIGITS = 100
+"""Longest integer literal read [digits] (Python refuses to convert some 4300 and more)."""
+
+
 def _construct_int(loader: StrictSafeLoader, node: yaml.ScalarNode) -> int:
     text = str(loader.construct_scalar(node))
+    if len(text) > MAX_INT_DIGITS:
+        raise yaml.constructor.ConstructorError(
+            None, None, f"an integer of {len(text)} digits is too long", node.start_mark
+        )
     if text.startswith(("0o", "0x")):
         return int(text, 0)
     return int(text, 10)
