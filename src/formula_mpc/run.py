@@ -13,7 +13,8 @@ from formula_mpc.controllers import make_controller
 from formula_mpc.errors import InputError
 from formula_mpc.metrics import compute_metrics
 from formula_mpc.run_output import output_dir, write_run
-from formula_mpc.scenarios import Scenario, load_scenario
+from formula_mpc.scenarios import Scenario, load_scenario, record_status
+from formula_mpc.scenarios.record import RecordCheck
 from formula_mpc.simulate import Trajectory, simulate
 
 DEFAULT_CONTROLLER = "clf-cbf-qp"
@@ -50,9 +51,11 @@ def run(
     seed: int | None = None,
     out: str | Path | None = None,
     params: dict[str, Any] | None = None,
+    overrides: dict[str, dict[str, Any]] | None = None,
     plots: bool = True,
     progress: bool = False,
     max_wall_time: float | None = None,
+    allow_edited: bool = False,
 ) -> RunResult:
     """Simulate ``controller`` on ``scenario`` and write the run folder.
 
@@ -65,11 +68,16 @@ def run(
         out: Run folder; nothing is written when ``None``.
         params: Overrides of the method's configuration; ``None`` takes the recorded
             parameters when the recorded method is the one that runs.
+        overrides: Fields set on top of the parameters (given or replayed), by group:
+            ``{"deadlock": {"enabled": False}}`` is ``formula run --no-deadlock``.
         plots: Also write ``trajectory.png`` and ``formation_error.png``.
         progress: Show a progress bar.
         max_wall_time: Wall-clock limit of the run from this call, checked before each
             step: past it no new step starts, and the steps so far are written with
             ``timed_out: true`` in the metrics (``None``: no limit) [s].
+        allow_edited: Replay a run record whose digest does not match (edited or
+            damaged); the run is marked: ``edited_record: true`` in ``metrics.json`` and
+            ``record.edited_from`` (the digest the record claimed) in ``scenario.yaml``.
 
     Returns:
         The scenario, trajectory, metrics and written paths.
@@ -78,19 +86,38 @@ def run(
         InputError: for a ``max_wall_time`` that is not a positive finite number.
     """
     deadline = None if max_wall_time is None else time.monotonic() + wall_limit(max_wall_time)
-    resolved = scenario if isinstance(scenario, Scenario) else load_scenario(scenario, seed=seed)
+    edited: RecordCheck | None = None
+    if isinstance(scenario, Scenario):
+        resolved = scenario
+    else:
+        resolved = load_scenario(scenario, seed=seed, allow_edited=allow_edited)
+        if allow_edited:
+            check = record_status(scenario)
+            edited = check if check.edited else None
+    if edited is not None:
+        warnings.warn(
+            "replaying an edited or damaged run record (--allow-edited); the run is marked "
+            "edited_record in metrics.json",
+            UserWarning,
+            stacklevel=2,
+        )
     recorded = resolved.controller
     if controller is None:
         controller = recorded.name if recorded is not None else DEFAULT_CONTROLLER
     if params is None:
         replay = recorded is not None and recorded.name == controller
         params = _replayed(recorded.params) if recorded is not None and replay else {}
+    params = _overridden(params, overrides or {})
     method = make_controller(controller, resolved.robot_params(), resolved.sim_config(), params)
     folder = None if out is None else output_dir(out)  # refused before simulating, not after
     trajectory = simulate(resolved, method, progress=progress, deadline=deadline)
     parameters = method.parameters()
     metrics = compute_metrics(trajectory, resolved, parameters)
     warn_fallbacks(metrics)
+    record: dict[str, Any] = {}
+    if edited is not None:
+        metrics["edited_record"] = True
+        record["edited_from"] = edited.claimed or "none"
     paths: dict[str, Path] = {}
     if folder is not None:
         if plots:
@@ -98,7 +125,9 @@ def run(
 
             title = f"{resolved.name} / {controller} / seed {resolved.seed}"
             paths.update(save_run_plots(trajectory, resolved, folder, title=title))
-        paths.update(write_run(folder, resolved, controller, parameters, trajectory, metrics))
+        paths.update(
+            write_run(folder, resolved, controller, parameters, trajectory, metrics, record)
+        )
     return RunResult(
         scenario=resolved,
         controller=controller,
@@ -136,6 +165,23 @@ def warn_fallbacks(metrics: dict[str, Any]) -> None:
             UserWarning,
             stacklevel=3,
         )
+
+
+def _overridden(params: dict[str, Any], overrides: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """``params`` with the fields of ``overrides`` set, group by group.
+
+    Raises:
+        InputError: when a group to override is not a mapping.
+    """
+    merged = dict(params)
+    for group, fields in overrides.items():
+        current = merged.get(group, {})
+        if not isinstance(current, dict):
+            raise InputError(
+                f"parameters: {group} must be a mapping of fields, got {type(current).__name__}"
+            )
+        merged[group] = {**current, **fields}
+    return merged
 
 
 def _replayed(params: dict[str, Any]) -> dict[str, Any]:

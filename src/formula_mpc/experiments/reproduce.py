@@ -32,6 +32,7 @@ from formula_mpc.experiments.ablation import render_ablation
 from formula_mpc.experiments.outdir import locked, remove_temporaries
 from formula_mpc.experiments.presets import Preset
 from formula_mpc.experiments.results import write_results_csv
+from formula_mpc.experiments.scheduler import check_scheduler
 from formula_mpc.experiments.sweep import Plan, SweepError, default_workers, run_sweep
 from formula_mpc.experiments.table1 import render_deadlock_table, render_table1
 from formula_mpc.run_output import output_dir, write_atomic
@@ -136,10 +137,13 @@ def reproduce(
         What ran and what was written.
 
     Raises:
-        InputError: for an unknown preset name, invalid seeds/workers/time limit, or an
-            output folder another live ``reproduce`` holds.
+        InputError: for an unknown preset name, invalid seeds/workers/time limit, an
+            output folder another live ``reproduce`` holds, or a malformed or unreachable
+            scheduler address.
     """
     tic = time.perf_counter()
+    if scheduler is not None:
+        scheduler = check_scheduler(scheduler)
     try:
         if isinstance(preset, str):
             preset = Preset.named(preset)

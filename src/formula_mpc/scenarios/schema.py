@@ -24,6 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError, 
 from pydantic_core import PydanticCustomError
 
 from formula_mpc.config import RobotParams, SimConfig
+from formula_mpc.config.core import describe
 from formula_mpc.errors import InputError
 from formula_mpc.formation import Formation, rotation
 
@@ -33,8 +34,26 @@ MAX_STEPS = 1_000_000
 """Most simulation steps (duration / dt) a scenario may ask for."""
 MAX_ROBOTS = 512
 """Most robots in one scenario (the validation checks every pair)."""
-MAX_OBSTACLES = 10_000
-"""Most obstacles in one scenario."""
+MAX_OBSTACLES = 2_000
+"""Most obstacles in one scenario, explicit and generated together (the perception of
+every robot at every step checks each one)."""
+MIN_DT = 1e-4
+"""Shortest control and integration step accepted [s]."""
+MAX_DT = 1.0
+"""Longest control and integration step accepted [s]."""
+MAX_RUN_BYTES = 2 << 30
+"""Largest memory estimate of one run accepted (:func:`run_bytes`) [bytes] (2 GiB)."""
+BYTES_PER_ROBOT_STEP = 700
+"""Memory one recorded (robot, step) takes: the trajectory arrays (about 80 bytes) and
+its ``trajectory.csv`` row held as text and as bytes while the file is written [bytes]."""
+BYTES_PER_PAIR_STEP = 32
+"""Memory one (robot-robot or robot-obstacle pair, step) takes in the metrics' distance
+tables: the distance and the difference vector it is computed from [bytes]."""
+MAX_LAYOUT_ATTEMPTS = 100_000
+"""Most rejection-sampling attempts a layout may ask for, ``(edge_count +
+clutter_count) x max_tries`` [1]."""
+MAX_TRIES = 10_000
+"""Most rejection-sampling attempts per obstacle (``max_tries``) [1]."""
 
 _SIM = SimConfig()
 _ROBOT = RobotParams()
@@ -73,12 +92,14 @@ def format_validation_error(exc: ValidationError, source: str) -> str:
     Returns:
         For example ``paper-4.yaml: robots.2.slot: Field required (+1 more)``.
     """
-    errors = exc.errors(include_url=False, include_input=False)
+    errors = exc.errors(include_url=False, include_input=True)
     if not errors:
         return f"{source}: invalid scenario"
     first = errors[0]
     location = ".".join(str(part) for part in first["loc"])
     message = " ".join(str(first["msg"]).split())
+    if first["type"] == "finite_number":
+        message += f", got {describe(first.get('input'))}"
     line = f"{source}: {location}: {message}" if location else f"{source}: {message}"
     if len(errors) > 1:
         line += f" (+{len(errors) - 1} more)"
@@ -222,7 +243,7 @@ class CorridorClutterLayout(_Frozen):
     gap_margin: NonNegative = 0.05
     """Obstacle-obstacle and obstacle-wall gaps are at least
     ``2 radius + 2 safety_distance + gap_margin``, so a robot fits through every gap [m]."""
-    max_tries: Annotated[int, Field(strict=True, ge=1, le=1_000_000)] = 2000
+    max_tries: Annotated[int, Field(strict=True, ge=1, le=MAX_TRIES)] = 2000
     """Rejection-sampling attempts per obstacle before the generator gives up."""
 
     @model_validator(mode="after")
@@ -231,6 +252,12 @@ class CorridorClutterLayout(_Frozen):
             lo, hi = getattr(self, field)
             if lo > hi:
                 raise _invalid(f"{field}: range [{lo}, {hi}] has min above max")
+        attempts = (self.edge_count + self.clutter_count) * self.max_tries
+        if attempts > MAX_LAYOUT_ATTEMPTS:
+            raise _invalid(
+                f"max_tries: (edge_count + clutter_count) x max_tries = {attempts} attempts "
+                f"exceeds {MAX_LAYOUT_ATTEMPTS}"
+            )
         return self
 
 
@@ -276,8 +303,8 @@ class Scenario(_Frozen):
     """One line for listings."""
     workspace: Workspace
     """Walls [m]."""
-    dt: Positive = _SIM.dt
-    """Control and integration step [s]."""
+    dt: Annotated[float, Field(strict=True, allow_inf_nan=False, ge=MIN_DT, le=MAX_DT)] = _SIM.dt
+    """Control and integration step, in [:data:`MIN_DT`, :data:`MAX_DT`] [s]."""
     duration: Positive = _SIM.duration
     """Simulated time [s]."""
     goal_tolerance: Positive = _SIM.goal_tolerance
@@ -306,6 +333,7 @@ class Scenario(_Frozen):
     @model_validator(mode="after")
     def _consistent(self) -> Self:
         _check_steps(self)
+        _check_sizes(self)
         _check_team(self)
         _check_geometry(self)
         _check_start_speeds(self)
@@ -426,6 +454,35 @@ def _check_steps(s: Scenario) -> None:
     if steps > MAX_STEPS:
         raise _invalid(
             f"duration: {s.duration} s / dt {s.dt} s = {steps:.3g} steps exceeds {MAX_STEPS}"
+        )
+
+
+def run_bytes(n_robots: int, n_obstacles: int, n_steps: int) -> int:
+    """Memory estimate of one run of ``n_robots`` among ``n_obstacles`` over ``n_steps``
+    steps: the recording (:data:`BYTES_PER_ROBOT_STEP` per robot and state) and the
+    metrics' distance tables (:data:`BYTES_PER_PAIR_STEP` per robot pair or robot-obstacle
+    pair and state) [bytes]."""
+    pairs = n_robots * (n_robots - 1) // 2 + n_robots * n_obstacles
+    return (n_steps + 1) * (n_robots * BYTES_PER_ROBOT_STEP + pairs * BYTES_PER_PAIR_STEP)
+
+
+def _check_sizes(s: Scenario) -> None:
+    """Bounds checked before any work: the obstacle count with the layout's obstacles
+    included (refused before generating them), and the run's memory estimate."""
+    generated = 0 if s.layout is None else s.layout.edge_count + s.layout.clutter_count
+    steps = round(s.duration / s.dt)
+    need = run_bytes(s.n_robots, len(s.obstacles) + generated, steps)
+    if need > MAX_RUN_BYTES:
+        raise _invalid(
+            f"duration: {s.n_robots} robots x {steps} steps (with "
+            f"{len(s.obstacles) + generated} obstacles) would take about {need / 2**30:.3g} "
+            f"GiB, above the {MAX_RUN_BYTES / 2**30:.3g} GiB limit; shorten the duration, "
+            "lengthen dt or use fewer robots or obstacles"
+        )
+    if len(s.obstacles) + generated > MAX_OBSTACLES:
+        raise _invalid(
+            f"layout: {len(s.obstacles)} obstacles + {generated} generated exceed "
+            f"{MAX_OBSTACLES} obstacles"
         )
 
 
