@@ -122,6 +122,12 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--every", type=int, default=10, help="replay every k-th recorded step")
     parser.add_argument("--rounds", type=int, default=3, help="timed replays of every step")
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        help="simulate only this long [s] (timing only: arrival is then not judged)",
+    )
     args = parser.parse_args()
     if args.rounds < 1:
         parser.error("--rounds must be at least 1")
@@ -134,6 +140,8 @@ def main() -> None:
     rows = []
     for size in args.sizes:
         scenario = grid_scenario(size, args.seed)
+        if args.duration is not None:
+            scenario = scenario.model_copy(update={"duration": args.duration})
         period_ms = 1e3 * scenario.sim_config().dt  # the control period, the same for all
         stack = filtered(scenario, {})
         recorder = Recorder(stack, scenario.n_robots, [])
@@ -174,7 +182,13 @@ def main() -> None:
                     cpu[name][k].append(timed(step, recorded)[1])
         best, seen = fastest(cpu["team"]), typical(cpu["team"])
         gauge = float(np.median(fastest(cpu["clf-cbf-qp"])))
-        rows.append((scenario.n_robots, len(steps), best, seen, gauge, metrics["success"]))
+        arrived = metrics["success"] if args.duration is None else "n/a"
+        rows.append((scenario.n_robots, len(steps), best, seen, gauge, arrived))
+        print(
+            f"  team step {np.median(best):.2f} ms cpu best ({np.median(best) / size**2:.3f} "
+            f"per robot), CLF+CBF-QP {gauge:.2f} ms",
+            flush=True,
+        )
 
     print(
         f"\nwhole control step (MPC-CLF team step + filter) by team size; ms, median over "
