@@ -58,8 +58,8 @@ def test_a_step_that_jumps_through_an_obstacle_is_a_collision() -> None:
     # 1.0 m either side of the obstacle's centre: both samples 0.6 m clear of its surface
     states = states_of([(0.5, 2.0), (1.0, 2.0), (3.0, 2.0), (3.5, 2.0)])
     assert collision_count(states, RADIUS, OBSTACLE) == (1, 1)
-    scenario = one_robot_scenario(dt=2.0)
-    metrics = compute_metrics(trajectory_of(states, 2.0), scenario)
+    scenario = one_robot_scenario(dt=1.0)
+    metrics = compute_metrics(trajectory_of(states, 1.0), scenario)
     assert metrics["collisions"] == 1 and metrics["collisions_between_states"] == 1
     assert metrics["min_distance"] == pytest.approx(0.6)  # what the samples alone show
     assert metrics["min_distance_swept"] == pytest.approx(-0.4)  # through the centre
@@ -71,7 +71,7 @@ def test_a_grazing_pass_that_stays_clear_is_not_a_collision() -> None:
     y = 2.0 + 0.41
     states = states_of([(0.5, y), (1.0, y), (3.0, y), (3.5, y)])
     assert collision_count(states, RADIUS, OBSTACLE) == (0, 0)
-    metrics = compute_metrics(trajectory_of(states, 2.0), one_robot_scenario(dt=2.0))
+    metrics = compute_metrics(trajectory_of(states, 1.0), one_robot_scenario(dt=1.0))
     assert metrics["collisions"] == 0
     assert metrics["min_distance_swept"] == pytest.approx(0.01)
 

@@ -7,13 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from formula_mpc.cli import main
 from formula_mpc.metrics import compute_metrics
 from formula_mpc.run import run
 from formula_mpc.run_output import read_trajectory_csv
-from formula_mpc.scenarios import Scenario
+from formula_mpc.scenarios import read_scenario_file
 
 SHORT = Path(__file__).parent / "data" / "short-run.yaml"  # 5 s at dt 0.05: 100 steps
 
@@ -27,7 +26,7 @@ def test_a_run_past_its_limit_writes_the_steps_so_far_marked_timed_out(tmp_path:
     trajectory = read_trajectory_csv(tmp_path / "trajectory.csv")
     assert len(trajectory.states) == metrics["steps"] + 1
     # the mark is a function of the files, like every other metric
-    scenario = Scenario.model_validate(yaml.safe_load((tmp_path / "scenario.yaml").read_text()))
+    scenario = read_scenario_file(tmp_path / "scenario.yaml")
     assert scenario.controller is not None
     assert compute_metrics(trajectory, scenario, scenario.controller.params) == metrics
 
