@@ -109,6 +109,7 @@ def grid_scenario(size: int, seed: int) -> Scenario:
                 "corridor_half_width": 0.35,
                 "edge_count": 8,
                 "clutter_count": round(CLUTTER_DENSITY * area),
+                "max_tries": 1500,
             },
         },
         source=f"grid-{size}x{size}",
