@@ -275,8 +275,14 @@ def _solve_group(
     status = [SolveStatus.ITERATION_LIMIT] * b
     iterations, qp_iterations, backtracks, rejected = [0] * b, [0] * b, [0] * b, [0] * b
     failed: dict[int, MPCSolution] = {}
-    everyone = np.arange(b)
-    active = everyone
+
+    def fail(r: int) -> None:
+        """Robot ``r``'s solve failed: its fallback plan."""
+        failed[r] = fallback_solution(
+            problems[r], warms[r], SolveStatus.SOLVER_FAILED, started, perf_counter(), iterations[r]
+        )
+
+    active = np.arange(b)
     for iteration in range(int(limit.max())):
         if not len(active):
             break
@@ -288,14 +294,7 @@ def _solve_group(
         moving, steps, lams = [], [], []
         for t, r in enumerate(active.tolist()):
             if not qps.finite[t]:
-                failed[r] = fallback_solution(
-                    problems[r],
-                    warms[r],
-                    SolveStatus.SOLVER_FAILED,
-                    started,
-                    perf_counter(),
-                    iterations[r],
-                )
+                fail(r)
                 continue
             qp_layout, index = pruned_rows[r]
             if index is None:
@@ -311,14 +310,7 @@ def _solve_group(
             qp_iterations[r] += count
             if flag < 1 or not np.isfinite(z).all():
                 if iteration == 0:
-                    failed[r] = fallback_solution(
-                        problems[r],
-                        warms[r],
-                        SolveStatus.SOLVER_FAILED,
-                        started,
-                        perf_counter(),
-                        iterations[r],
-                    )
+                    fail(r)
                 continue  # later: the solve ends on its iterate
             if index is not None:
                 lam_full = np.zeros(full.size)
