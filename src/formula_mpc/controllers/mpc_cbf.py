@@ -2,7 +2,7 @@
 
 The same horizon machinery as MPC-CLF (``formula_mpc.mpc``) with a quadratic
 state-tracking cost toward the robot's nominal trajectory (formation slot or leader path,
-``mpc_clf.horizon_reference``) and, for every perceived obstacle and robot ``j``, the
+``mpc_clf.horizon_references``) and, for every perceived obstacle and robot ``j``, the
 discrete CBF rows ``h_j(x_{k+1}) >= (1 - gamma_j) h_j(x_k) - sigma_kj`` with the analytic
 barrier ``h_j = ||p - c_j||^2 - (R_rob + R_j + s + margin)^2`` (penalised slack).
 Obstacles are static; perceived robots move at constant velocity over the horizon (the
@@ -36,7 +36,7 @@ from formula_mpc.controllers.base import (
     analytic_barrier_group,
     check_param_groups,
 )
-from formula_mpc.controllers.mpc_clf import MpcState, horizon_reference
+from formula_mpc.controllers.mpc_clf import MpcState, horizon_references
 from formula_mpc.dynamics import Unicycle
 from formula_mpc.mpc import (
     HorizonSolver,
@@ -82,15 +82,17 @@ class MpcCbf:
         dt, n = self.sim.dt, self.mpc.horizon_steps
         circles = [self._circles(obs) for obs in observations]
         widest = max(len(gammas) for _, _, gammas in circles)
+        x_refs = horizon_references([s.spec for s in states], observations, n, dt, self.leader)
         problems = []
-        for obs, state, (centers, radii, gammas) in zip(observations, states, circles, strict=True):
+        for obs, state, x_ref, (centers, radii, gammas) in zip(
+            observations, states, x_refs, circles, strict=True
+        ):
             pad = widest - len(gammas)
             if pad:
                 far = np.asarray(obs.state[:2], dtype=float) + FAR
                 centers = np.concatenate([centers, np.broadcast_to(far, (n + 1, pad, 2))], 1)
                 radii = np.concatenate([radii, np.zeros((n + 1, pad))], axis=1)
                 gammas = np.concatenate([gammas, np.full(pad, self.mpc.gamma)])
-            x_ref = horizon_reference(state.spec, obs, n, dt, self.leader)
             warm = None if state.warm is None else state.warm.inputs
             problems.append(
                 cbf_problem(

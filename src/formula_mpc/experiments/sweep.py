@@ -51,6 +51,7 @@ from tqdm import tqdm
 
 from formula_mpc import controllers
 from formula_mpc._version import __version__
+from formula_mpc.barriers.neural import sha256_file
 from formula_mpc.errors import InputError
 from formula_mpc.experiments.presets import MethodSpec, Preset
 from formula_mpc.experiments.results import TASK_COLUMNS
@@ -140,7 +141,6 @@ def _learned_weights(method: MethodSpec) -> str | None:
     if choice.get("kind", "neural") != "neural":
         return None
     from formula_mpc.barriers.certified import weights_path
-    from formula_mpc.barriers.neural import sha256_file
 
     path = weights_path(choice.get("weights"))
     return sha256_file(path) if path.is_file() else f"missing:{path}"
@@ -272,7 +272,7 @@ def execute_task(task: Task, out: str | Path) -> dict[str, Any]:
             max_wall_time=task.max_wall_time,
         )
         row.update({k: v for k, v in result.metrics.items() if k not in row})
-        files = {name: _sha256(run_dir / name) for name in RUN_FILES}
+        files = {name: sha256_file(run_dir / name) for name in RUN_FILES}
         if result.timed_out:
             row["status"] = "timeout"
             row["error"] = (
@@ -295,10 +295,6 @@ def execute_task(task: Task, out: str | Path) -> dict[str, Any]:
     text = json.dumps(record, indent=2) + "\n"
     write_atomic(run_dir / RESULT_FILE, text)
     return json.loads(text)["row"]  # exactly what a rerun will read back
-
-
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -344,7 +340,7 @@ def _files_damage(record: dict[str, Any], row: dict[str, Any], run_dir: Path) ->
             return "result.json lacks the files' digests"
         for name in RUN_FILES:
             try:
-                digest = _sha256(run_dir / name)
+                digest = sha256_file(run_dir / name)
             except OSError:
                 return f"{name} is missing"
             if digest != files[name]:

@@ -74,8 +74,8 @@ class FastSolver:
         return solve_batch(problems, warms, self.options)
 
     def solve(self, problem: HorizonProblem, warm: WarmStart | None) -> MPCSolution:
-        """One robot: a batch of one."""
-        return solve_batch([problem], [warm], self.options)[0]
+        """One robot: a batch of one (:func:`~formula_mpc.mpc.sqp.solve_sqp`)."""
+        return solve_sqp(problem, warm, self.options)
 
 
 def make_solver(cfg: MPCConfig | MPCCBFConfig, solver: str | None = None) -> HorizonSolver:
@@ -129,42 +129,6 @@ def solve_clf(
     return solver.solve_batch(clf_problems(states, x_hats, robot, cfg, dt, inputs), warms)
 
 
-def solve_cbf(
-    solver: HorizonSolver,
-    x0: Array,
-    x_ref: Array,
-    centers: Array,
-    radii: Array,
-    gammas: Array,
-    robot: RobotParams,
-    cfg: MPCCBFConfig,
-    dt: float,
-    warm: WarmStart | None = None,
-) -> MPCSolution:
-    """One MPC-CBF step (paper IV-B ii) for one robot; circles from
-    :func:`~formula_mpc.mpc.plans.circles_over_horizon`.
-
-    Args:
-        solver: From :func:`make_solver`.
-        x0: Own state, shape ``(4,)``.
-        x_ref: States to track, shape ``(H + 1, 4)``.
-        centers: Circle centres, shape ``(H + 1, m, 2)`` [m].
-        radii: Keep-out radii, shape ``(H + 1, m)`` [m].
-        gammas: Per-circle CBF decay, shape ``(m,)`` [1].
-        robot: Limits.
-        cfg: MPC-CBF configuration.
-        dt: Control step [s].
-        warm: Previous solution's ``warm_start``, or ``None``.
-
-    Returns:
-        The :class:`MPCSolution`.
-    """
-    problem = cbf_problem(
-        x0, x_ref, centers, radii, gammas, robot, cfg, dt, None if warm is None else warm.inputs
-    )
-    return solver.solve(problem, warm)
-
-
 __all__ = [
     "CbfRows",
     "ClfRows",
@@ -187,7 +151,6 @@ __all__ = [
     "nominal_trajectory",
     "shift_plan",
     "solve_batch",
-    "solve_cbf",
     "solve_clf",
     "solve_sqp",
     "source_trajectories",

@@ -127,6 +127,7 @@ def load_yaml(text: str | bytes) -> Any:
         yaml.YAMLError: for invalid YAML, a tag other than the standard ones, or an
             ambiguous scalar (with its position).
     """
+    # StrictSafeLoader derives from yaml.SafeLoader: plain data only, like yaml.safe_load.
     return yaml.load(text, Loader=StrictSafeLoader)
 
 
