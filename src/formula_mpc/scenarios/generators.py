@@ -25,14 +25,24 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from types import MappingProxyType
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from formula_mpc.dynamics import wrap_angle
 from formula_mpc.formation import rotation
+from formula_mpc.scenarios.geometry import (
+    DECIMALS,
+    check_packing,
+    fits,
+    goal_footprint,
+    leader_path,
+    segment_distance,
+)
+from formula_mpc.scenarios.random_clutter import random_clutter
 from formula_mpc.scenarios.schema import (
-    Layout,
+    CorridorClutterLayout,
     Scenario,
     ScenarioError,
     scenario_from_dict,
@@ -40,40 +50,11 @@ from formula_mpc.scenarios.schema import (
 
 Array = NDArray[np.float64]
 
-LayoutGenerator = Callable[[Scenario, Layout, int], Array]
+LayoutGenerator = Callable[[Scenario, Any, int], Array]
 """``(scenario, layout, seed) -> obstacles`` of shape ``(M, 3)`` rows ``[x, y, r]`` [m]."""
 
 DEFAULT_SEED = 0
 """Layout seed used when none is given."""
-
-_DECIMALS = 3
-"""Generated coordinates and radii are rounded to this many decimals of a metre (1 mm)."""
-
-
-def leader_path(scenario: Scenario) -> tuple[Array, Array]:
-    """Start and goal position of the single leader's straight path, each ``(2,)`` [m].
-
-    Raises:
-        ScenarioError: unless the scenario has exactly one leader.
-    """
-    leaders = [i for i, role in enumerate(scenario.roles()) if role == "leader"]
-    if len(leaders) != 1:
-        raise ScenarioError(
-            f"{scenario.name}: a leader path needs exactly one leader, found {len(leaders)}"
-        )
-    goal = scenario.goals()[leaders[0]]
-    assert goal is not None  # leaders have goals (validated)
-    return scenario.start_states()[leaders[0], :2], goal
-
-
-def segment_distance(points: Array, start: Array, end: Array) -> Array:
-    """Distance from points ``(..., 2)`` to the segment ``start``-``end`` [m]; shape ``(...)``."""
-    points = np.asarray(points, dtype=float)
-    axis = end - start
-    length_sq = float(axis @ axis)
-    t = np.zeros(points.shape[:-1]) if length_sq == 0 else ((points - start) @ axis) / length_sq
-    nearest = start + np.clip(t, 0.0, 1.0)[..., None] * axis
-    return np.linalg.norm(points - nearest, axis=-1)
 
 
 def corridor_clearance(scenario: Scenario) -> Array:
@@ -81,13 +62,6 @@ def corridor_clearance(scenario: Scenario) -> Array:
     start, goal = leader_path(scenario)
     obstacles = scenario.obstacle_array()
     return segment_distance(obstacles[:, :2], start, goal) - obstacles[:, 2]
-
-
-def goal_footprint(scenario: Scenario) -> Array:
-    """Robot positions with the formation in its slots at the leader's goal, ``(N, 2)`` [m]."""
-    start, goal = leader_path(scenario)
-    heading = float(np.arctan2(*(goal - start)[::-1]))
-    return goal + scenario.slots() @ rotation(np.asarray(heading)).T
 
 
 def rigid_sweep_clearance(scenario: Scenario, step: float = 0.01) -> Array:
@@ -125,26 +99,7 @@ MIN_PATH_LENGTH = 1e-3
 """Shortest leader path a corridor layout accepts [m]."""
 
 
-def _check_packing(scenario: Scenario, layout: Layout, min_gap: float, where: str) -> None:
-    """Refuse, before sampling, obstacle counts that cannot fit: obstacles keep ``min_gap``
-    to each other and to the walls, so discs of radius ``r + min_gap / 2`` around them are
-    disjoint and lie in the workspace shrunk by ``min_gap / 2``; their total area (with
-    the smallest radii) cannot exceed that area."""
-    ws = scenario.workspace
-    area = max(ws.x_max - ws.x_min - min_gap, 0.0) * max(ws.y_max - ws.y_min - min_gap, 0.0)
-    half = min_gap / 2.0
-    need = layout.edge_count * np.pi * (layout.edge_radius[0] + half) ** 2
-    need += layout.clutter_count * np.pi * (layout.clutter_radius[0] + half) ** 2
-    need += sum(np.pi * (o.r + half) ** 2 for o in scenario.obstacles)
-    if need > area:
-        raise ScenarioError(
-            f"{where}: {layout.edge_count + layout.clutter_count} obstacles with their gaps "
-            f"need at least {need:.3g} m^2, the workspace has {area:.3g} m^2; lower the count "
-            "or the radii"
-        )
-
-
-def corridor_clutter(scenario: Scenario, layout: Layout, seed: int) -> Array:
+def corridor_clutter(scenario: Scenario, layout: CorridorClutterLayout, seed: int) -> Array:
     """Obstacles of the ``corridor-clutter`` layout (module docstring), for one seed.
 
     Args:
@@ -178,7 +133,15 @@ def corridor_clutter(scenario: Scenario, layout: Layout, seed: int) -> Array:
             f"{where}: the leader's path from its start to its goal is {length:.3g} m long; a "
             f"corridor needs at least {MIN_PATH_LENGTH} m"
         )
-    _check_packing(scenario, layout, min_gap, where)
+    check_packing(
+        scenario,
+        [
+            (layout.edge_count, layout.edge_radius[0]),
+            (layout.clutter_count, layout.clutter_radius[0]),
+        ],
+        min_gap,
+        where,
+    )
     starts = scenario.start_states()[:, :2]
     goals = goal_footprint(scenario)
     direction = (goal - start) / length
@@ -186,28 +149,25 @@ def corridor_clutter(scenario: Scenario, layout: Layout, seed: int) -> Array:
     placed = [tuple(row) for row in scenario.obstacle_array()]
 
     def admissible(centre: Array, r: float) -> bool:
-        lo = np.array([ws.x_min, ws.y_min]) + r + min_gap
-        hi = np.array([ws.x_max, ws.y_max]) - r - min_gap
-        if np.any(centre < lo) or np.any(centre > hi):
-            return False
         if float(segment_distance(centre, start, goal)) - r < half_width:
             return False
-        if np.min(np.linalg.norm(starts - centre, axis=1)) - r - radius < layout.start_clearance:
-            return False
-        if np.min(np.linalg.norm(goals - centre, axis=1)) - r - radius < layout.goal_clearance:
-            return False
-        if placed:
-            others = np.array(placed)
-            gaps = np.linalg.norm(others[:, :2] - centre, axis=1) - others[:, 2] - r
-            if np.min(gaps) < min_gap:
-                return False
-        return True
+        return fits(
+            centre,
+            r,
+            scenario,
+            placed,
+            min_gap,
+            layout.start_clearance,
+            layout.goal_clearance,
+            starts,
+            goals,
+        )
 
     def place(draw: Callable[[], tuple[Array, float]], what: str) -> None:
         for _ in range(layout.max_tries):
             centre, r = draw()
-            centre = np.round(centre, _DECIMALS)
-            r = round(r, _DECIMALS)
+            centre = np.round(centre, DECIMALS)
+            r = round(r, DECIMALS)
             if admissible(centre, r):
                 placed.append((float(centre[0]), float(centre[1]), float(r)))
                 return
@@ -294,7 +254,7 @@ def perturb_starts_goals(
         def disc() -> Array:
             radius = position * np.sqrt(rng.random())
             angle = 2.0 * np.pi * rng.random()
-            return np.round(radius * np.array([np.cos(angle), np.sin(angle)]), _DECIMALS)
+            return np.round(radius * np.array([np.cos(angle), np.sin(angle)]), DECIMALS)
 
         for i, robot in enumerate(scenario.robots):
             starts[i, :2] += disc()
@@ -310,7 +270,9 @@ def perturb_starts_goals(
     return scenario_from_dict(document, source=f"{scenario.name} (perturbation, seed {seed})")
 
 
-LAYOUTS: Mapping[str, LayoutGenerator] = MappingProxyType({"corridor-clutter": corridor_clutter})
+LAYOUTS: Mapping[str, LayoutGenerator] = MappingProxyType(
+    {"corridor-clutter": corridor_clutter, "random-clutter": random_clutter}
+)
 """Layout ``kind`` -> generator."""
 
 

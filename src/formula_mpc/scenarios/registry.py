@@ -161,6 +161,17 @@ SCENARIOS: Mapping[str, ScenarioEntry] = MappingProxyType(
         "paper-8": ScenarioEntry(
             "paper-8.yaml", "Leader and 8 followers in a 3x3 grid through the densest clutter."
         ),
+        "random-2": ScenarioEntry(
+            "random-2.yaml",
+            "Leader and 2 followers in a triangle among random obstacles, on its path too.",
+        ),
+        "random-4": ScenarioEntry(
+            "random-4.yaml", "Leader and 4 followers in a wedge among denser random obstacles."
+        ),
+        "random-8": ScenarioEntry(
+            "random-8.yaml",
+            "Leader and 8 followers in a 3x3 grid among the densest random obstacles.",
+        ),
         "intersection": ScenarioEntry(
             "intersection.yaml",
             "Four robots swap sides through the origin: the symmetric deadlock case.",

@@ -54,6 +54,11 @@ MAX_LAYOUT_ATTEMPTS = 100_000
 clutter_count) x max_tries`` [1]."""
 MAX_TRIES = 10_000
 """Most rejection-sampling attempts per obstacle (``max_tries``) [1]."""
+MAX_WORLDS = 1_000
+"""Most worlds a random layout may draw before it gives up (``max_worlds``) [1]."""
+MAX_WORLD_ATTEMPTS = 1_000_000
+"""Most rejection-sampling attempts a random layout may ask for, ``count x max_tries x
+max_worlds`` [1]."""
 
 _SIM = SimConfig()
 _ROBOT = RobotParams()
@@ -246,6 +251,11 @@ class CorridorClutterLayout(_Frozen):
     max_tries: Annotated[int, Field(strict=True, ge=1, le=MAX_TRIES)] = 2000
     """Rejection-sampling attempts per obstacle before the generator gives up."""
 
+    @property
+    def n_obstacles(self) -> int:
+        """Obstacles the layout generates."""
+        return self.edge_count + self.clutter_count
+
     @model_validator(mode="after")
     def _ranges(self) -> Self:
         for field in ("edge_gap", "edge_radius", "clutter_radius"):
@@ -270,8 +280,57 @@ class ControllerChoice(_Frozen):
     """Parameter groups of the method, e.g. ``{"safety": {"alpha1": 2.0}}``."""
 
 
-Layout = CorridorClutterLayout
-"""Every layout kind (a discriminated union on ``kind`` once there are several)."""
+class RandomClutterLayout(_Frozen):
+    """Seeded obstacles anywhere in the workspace, on the leader's path too, in worlds
+    checked to be passable by the compressed team.
+
+    See :func:`formula_mpc.scenarios.random_clutter.random_clutter`. Distances between
+    obstacles and walls are surface to surface.
+    """
+
+    kind: Literal["random-clutter"]
+    """Generator name."""
+    count: Count
+    """Obstacles placed uniformly over the workspace."""
+    radius: tuple[Positive, Positive] = (0.15, 0.35)
+    """Range of the obstacles' radii [m]."""
+    passage_half_width: Positive
+    """Half-width of the compressed team: every world has a path from the leader's start
+    to its goal along which no obstacle surface or wall comes closer than this [m]."""
+    start_clearance: NonNegative = 0.6
+    """Least distance from an obstacle to any robot's start footprint [m]."""
+    goal_clearance: NonNegative = 0.6
+    """Least distance from an obstacle to any robot's footprint in formation at the goal [m]."""
+    gap_margin: NonNegative = 0.05
+    """Obstacle-obstacle and obstacle-wall gaps are at least
+    ``2 radius + 2 safety_distance + gap_margin``, so a robot fits through every gap [m]."""
+    max_tries: Annotated[int, Field(strict=True, ge=1, le=MAX_TRIES)] = 300
+    """Rejection-sampling attempts per obstacle before the world is drawn again."""
+    max_worlds: Annotated[int, Field(strict=True, ge=1, le=MAX_WORLDS)] = 100
+    """Worlds drawn before the generator gives up (a world is drawn again when an
+    obstacle cannot be placed or the team has no passage)."""
+
+    @property
+    def n_obstacles(self) -> int:
+        """Obstacles the layout generates."""
+        return self.count
+
+    @model_validator(mode="after")
+    def _ranges(self) -> Self:
+        lo, hi = self.radius
+        if lo > hi:
+            raise _invalid(f"radius: range [{lo}, {hi}] has min above max")
+        attempts = self.count * self.max_tries * self.max_worlds
+        if attempts > MAX_WORLD_ATTEMPTS:
+            raise _invalid(
+                f"max_tries: count x max_tries x max_worlds = {attempts} attempts exceeds "
+                f"{MAX_WORLD_ATTEMPTS}"
+            )
+        return self
+
+
+Layout = Annotated[CorridorClutterLayout | RandomClutterLayout, Field(discriminator="kind")]
+"""Every layout kind, told apart by ``kind``."""
 
 
 class StartGoalPerturbation(_Frozen):
@@ -469,7 +528,7 @@ def run_bytes(n_robots: int, n_obstacles: int, n_steps: int) -> int:
 def _check_sizes(s: Scenario) -> None:
     """Bounds checked before any work: the obstacle count with the layout's obstacles
     included (refused before generating them), and the run's memory estimate."""
-    generated = 0 if s.layout is None else s.layout.edge_count + s.layout.clutter_count
+    generated = 0 if s.layout is None else s.layout.n_obstacles
     steps = round(s.duration / s.dt)
     need = run_bytes(s.n_robots, len(s.obstacles) + generated, steps)
     if need > MAX_RUN_BYTES:
