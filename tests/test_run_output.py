@@ -94,7 +94,7 @@ def test_metrics_match_an_independent_recomputation_from_the_csv(run_dir: Path) 
     radius = scenario.robot_params().radius
     s = scenario.sim_config().safety_distance
     obstacles = scenario.obstacle_array()
-    d_min = []
+    d_min, d_robot = [], []
     for x in trajectory.states:
         d = [
             np.hypot(*(x[i, :2] - x[j, :2])) - 2 * radius
@@ -105,6 +105,10 @@ def test_metrics_match_an_independent_recomputation_from_the_csv(run_dir: Path) 
             np.hypot(*(x[i, :2] - o[:2])) - radius - o[2] for i in range(len(x)) for o in obstacles
         ]
         d_min.append(min(d))
+        for i in range(len(x)):
+            own = [np.hypot(*(x[i, :2] - x[j, :2])) - 2 * radius for j in range(len(x)) if j != i]
+            own += [np.hypot(*(x[i, :2] - o[:2])) - radius - o[2] for o in obstacles]
+            d_robot.append(min(own))
     d_min = np.array(d_min)
     assert stored["safety_rate"] == pytest.approx(np.mean(d_min >= s - 1e-9), abs=1e-12)
     assert stored["min_distance"] == pytest.approx(d_min.min(), abs=1e-12)
@@ -112,6 +116,14 @@ def test_metrics_match_an_independent_recomputation_from_the_csv(run_dir: Path) 
     assert stored["collisions"] == int(np.sum(d_min < 0))
     assert stored["steps"] == len(trajectory.states) - 1
     assert stored["filter_infeasible"] == int(np.sum(trajectory.filter_status == 3))
+    assert stored["avg_min_distance_robot"] == pytest.approx(np.mean(d_robot), abs=1e-12)
+    assert stored["avg_min_distance_robot"] >= stored["avg_min_distance"]
+    robot_steps = len(trajectory.filter_status) * len(trajectory.states[0])
+    infeasible = sum(int(s == 3) for row in trajectory.filter_status for s in row)
+    assert stored["filter_infeasible_fraction"] == pytest.approx(infeasible / robot_steps)
+    arrivals = stored["time_to_goal_s"]
+    last = None if None in arrivals else max(arrivals)
+    assert stored["mission_time_s"] == last
 
 
 def test_recorded_trajectory_obeys_the_dynamics_and_every_bound(run_dir: Path) -> None:

@@ -10,7 +10,13 @@ robot-obstacle distance.
 * ``avg_formation_error``: mean over states and followers of the position part of the
   formation error, ``||p_i - p_hat_i||`` [m]; the full 4-vector norm (paper's ``||e_i||``
   mixing m, rad and m/s) is ``avg_formation_error_state``.
-* ``avg_min_distance`` / ``min_distance``: mean / minimum of ``d_min`` [m].
+* ``avg_min_distance`` / ``min_distance``: mean / minimum of ``d_min`` [m]. ``d_min`` is
+  the team's smallest clearance, a minimum over every pair and obstacle, so it shrinks as
+  the team grows even when no robot's surroundings change.
+* ``avg_min_distance_robot``: at each state each robot's own clearance ``d_i(k)``, to its
+  nearest other robot or obstacle, averaged over states and robots [m]; adding a robot far
+  from the others leaves every other ``d_i`` as it was (``None`` for a lone robot without
+  obstacles).
 * ``collisions``: number of states with ``d_min < 0`` (overlapping footprints), plus
   the number of steps whose swept motion overlaps something between two collision-free
   states (a step that jumps through an obstacle or another robot).
@@ -27,7 +33,9 @@ most ``L * |dtheta| / 8`` (chord length ``L``, heading change ``dtheta``; under 
 default ``dt``), so the check answers for the recorded motion up to that bound whatever
 ``dt`` is.
 * ``goal_reached``: every robot with a goal ends within the goal tolerance of it.
-* ``filter_infeasible``: number of (step, robot) pairs whose filter was infeasible.
+* ``filter_infeasible``: number of (step, robot) pairs whose filter was infeasible;
+  ``filter_infeasible_fraction`` divides it by the number of (step, robot) pairs (0.0 when
+  there are none).
 * ``infeasible_start``: indices of the robots whose filter was infeasible at the first
   step: a start that no admissible input keeps safe (e.g. at speed just in front of an
   obstacle), which the filter reports rather than hides.
@@ -47,6 +55,8 @@ Deadlock and mission metrics (docs/deadlock.md):
 * ``time_to_goal_s``: per robot, the first recorded time at which it arrived (a leader
   within ``goal_tolerance`` of its goal; a follower within ``goal_tolerance`` of its
   nominal position while its leader is at its goal); ``None`` if never.
+* ``mission_time_s``: when the last robot arrived, the largest ``time_to_goal_s``
+  (:func:`mission_time`); ``None`` if one never did.
 * ``workspace_exits``: number of recorded states at which some footprint crosses a wall.
 * ``timed_out``: the run ended before its duration without having arrived, which only
   its wall-clock limit does (``formula run --max-wall-time``); the metrics are then those
@@ -183,6 +193,48 @@ def collision_count(states: Array, radius: float, obstacles: Array) -> tuple[int
 def min_clearance(states: Array, radius: float, obstacles: Array) -> Array:
     """``d_min(k)``, shape ``(T + 1,)``; ``+inf`` where nothing can be hit [m]."""
     return _team_min(*clearances(states, radius, obstacles))
+
+
+def robot_clearances(states: Array, radius: float, obstacles: Array) -> Array:
+    """Each robot's clearance to its nearest other robot or obstacle, ``d_i(k)``.
+
+    Args:
+        states: Shape ``(T + 1, N, 4)``.
+        radius: Robot radius [m].
+        obstacles: ``[x, y, r]``, shape ``(M, 3)`` [m].
+
+    Returns:
+        Shape ``(T + 1, N)``; ``+inf`` for a robot with nothing to hit [m].
+    """
+    robot_robot, robot_obstacle = clearances(states, radius, obstacles)
+    n_states, n_robots = states.shape[:2]
+    pairwise = np.full((n_states, n_robots, n_robots), np.inf)
+    rows, cols = np.triu_indices(n_robots, k=1)
+    pairwise[:, rows, cols] = robot_robot
+    pairwise[:, cols, rows] = robot_robot
+    nearest = pairwise.min(axis=2) if n_robots else np.zeros((n_states, 0))
+    if robot_obstacle.shape[-1]:
+        nearest = np.minimum(nearest, robot_obstacle.min(axis=2))
+    return nearest
+
+
+def mission_time(time_to_goal: Any) -> float | None:
+    """When the last robot arrived, from a run's ``time_to_goal_s`` [s].
+
+    Args:
+        time_to_goal: The per-robot arrival times (``None`` for a robot that never
+            arrived), or one number.
+
+    Returns:
+        The largest arrival time; ``None`` if a robot never arrived or there is none.
+    """
+    if isinstance(time_to_goal, int | float) and not isinstance(time_to_goal, bool):
+        return float(time_to_goal)
+    if not isinstance(time_to_goal, list | tuple) or not time_to_goal:
+        return None
+    if any(t is None for t in time_to_goal):
+        return None
+    return float(max(time_to_goal))
 
 
 def formation_errors(states: Array, formation: Formation | None) -> Array:
@@ -337,6 +389,7 @@ def compute_metrics(
     s = sim.safety_distance
     obstacles = scenario.obstacle_array()
     d_min = min_clearance(trajectory.states, radius, obstacles)
+    d_robot = robot_clearances(trajectory.states, radius, obstacles)
     d_swept = np.concatenate([d_min, swept_min_clearance(trajectory.states, radius, obstacles)])
     collisions, between = collision_count(trajectory.states, radius, obstacles)
     safe = d_min >= s - SAFETY_TOLERANCE
@@ -356,6 +409,7 @@ def compute_metrics(
         for i, g in enumerate(goals)
     )
     control_ms = trajectory.control_time.ravel() * 1e3
+    mission = mission_metrics(trajectory, scenario)
     return {
         "safety_rate": float(safe.mean()),
         "safety_rate_feasible": float(safe[feasible_state].mean()),
@@ -380,10 +434,13 @@ def compute_metrics(
         **barrier_record(params),
         "control_time_ms_median": float(np.median(control_ms)) if control_ms.size else 0.0,
         "control_time_ms_p95": float(np.percentile(control_ms, 95)) if control_ms.size else 0.0,
-        **mission_metrics(trajectory, scenario),
+        **mission,
         "min_distance_swept": _finite_or_none(float(d_swept.min())),
         "collisions_between_states": between,
         "timed_out": timed_out(trajectory, scenario),
+        "avg_min_distance_robot": _finite_or_none(float(d_robot.mean())) if d_robot.size else None,
+        "filter_infeasible_fraction": float(infeasible.mean()) if infeasible.size else 0.0,
+        "mission_time_s": mission_time(mission["time_to_goal_s"]),
     }
 
 

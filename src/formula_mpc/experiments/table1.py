@@ -16,6 +16,7 @@ from typing import Any, NamedTuple
 from formula_mpc.config import LeaderConfig
 from formula_mpc.experiments.presets import MethodSpec, Preset
 from formula_mpc.experiments.results import cell_rows, mean_ci, median, total, values
+from formula_mpc.metrics import mission_time as last_arrival
 from formula_mpc.scenarios import ScenarioError, read_scenario
 
 PAPER_CITATION = (
@@ -225,13 +226,9 @@ DEADLOCK_COLUMNS = (
 
 def mission_time(row: dict[str, Any]) -> float | None:
     """When the last robot of a run arrived, from its ``time_to_goal_s`` list [s];
-    ``None`` if one never did (or the run has no such metric)."""
-    times = row.get("time_to_goal_s")
-    if isinstance(times, int | float):
-        return float(times)
-    if not isinstance(times, list) or not times or any(t is None for t in times):
-        return None
-    return float(max(times))
+    ``None`` if one never did (or the run has no such metric;
+    :func:`formula_mpc.metrics.mission_time`)."""
+    return last_arrival(row.get("time_to_goal_s"))
 
 
 def unobstructed_time(scenario: str) -> float | None:
