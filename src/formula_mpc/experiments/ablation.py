@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+from formula_mpc.experiments.paired import paired
 from formula_mpc.experiments.presets import Preset
 from formula_mpc.experiments.results import cell_rows, mean_ci, total
 from formula_mpc.experiments.table1 import md_row
@@ -27,25 +28,6 @@ ABLATION_METRICS = (
     ("success", "Success", 3),
 )
 """Metric key, title and digits of the paired table."""
-
-
-def paired(
-    rows: Sequence[dict[str, Any]], scenario: str, first: str, second: str, key: str
-) -> list[tuple[float, float]]:
-    """``(first, second)`` values of ``key`` on every seed where both methods ran."""
-
-    def by_seed(label: str) -> dict[int, float]:
-        out = {}
-        for r in cell_rows(rows, scenario, label):
-            value = r.get(key)
-            if isinstance(value, bool):
-                value = float(value)
-            if isinstance(value, int | float):
-                out[int(r["seed"])] = float(value)
-        return out
-
-    a, b = by_seed(first), by_seed(second)
-    return [(a[seed], b[seed]) for seed in sorted(a.keys() & b.keys())]
 
 
 def render_ablation(rows: Sequence[dict[str, Any]], preset: Preset) -> str | None:

@@ -10,6 +10,10 @@ figures of a finished output folder can be redrawn without simulating anything.
   method (FORMULA with and without its resolver).
 * ``box_<metric>.png``: one box per method and team size over the seeds of each cell,
   for every metric in :data:`BOX_METRICS`; the mean is the white diamond.
+* ``paired_differences.png``: per team scenario (columns) and metric of
+  :data:`PAIRED_FIGURE_METRICS` (rows), a box per method of its per-layout differences to
+  the preset's reference (:func:`~.paired.paired_differences`, the numbers of
+  ``paired.md``), with the zero line.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 from matplotlib.figure import Figure
 
+from formula_mpc.experiments.paired import PAIRED_METRICS, paired_differences
 from formula_mpc.experiments.presets import Preset
 from formula_mpc.experiments.results import cell_rows
 from formula_mpc.run_output import read_trajectory_csv, write_atomic
@@ -41,6 +46,19 @@ BOX_METRICS = (
     ("control_time_ms_median", "control time per step, median [ms]"),
 )
 """Metric key and axis label of every box plot."""
+PAIRED_FIGURE_METRICS = tuple(
+    m
+    for key in (
+        "avg_formation_error",
+        "avg_formation_error_state",
+        "avg_min_distance_robot",
+        "safety_rate",
+        "mission_time_s",
+    )
+    for m in PAIRED_METRICS
+    if m.key == key
+)
+"""The rows of ``paired_differences.png``, in order."""
 METHOD_COLOURS = ("tab:orange", "tab:purple", "tab:blue", "tab:green", "tab:red", "tab:gray")
 
 
@@ -168,6 +186,87 @@ def plot_metric_boxes(
     return fig
 
 
+def plot_paired_differences(
+    rows: Sequence[dict[str, Any]], preset: Preset, path: Path
+) -> Path | None:
+    """Write box plots of the per-layout differences ``method - reference`` to ``path``.
+
+    One panel per metric of :data:`PAIRED_FIGURE_METRICS` that has a pair (rows) and team
+    scenario (columns), y axes shared along a row; in each panel a box per method with a
+    pair (in the preset's order and the per-metric box plots' colours) over the
+    layouts both it and the reference ran (the white diamond: the mean difference, the
+    tick label: the number of pairs), and the zero line.
+
+    Args:
+        rows: Result rows of the sweep.
+        preset: Its preset (scenarios, methods, reference).
+        path: The PNG to write.
+
+    Returns:
+        ``path``, or ``None`` (nothing written) when there is no pair.
+    """
+    differences = paired_differences(rows, preset, PAIRED_FIGURE_METRICS)
+    if not differences:
+        return None
+    metrics = [m for m in PAIRED_FIGURE_METRICS if any(d.metric == m for d in differences)]
+    colours = {
+        m.label: METHOD_COLOURS[i % len(METHOD_COLOURS)] for i, m in enumerate(preset.methods)
+    }  # as in the box plots per metric
+    compared = {d.method for d in differences}
+    methods = [m.label for m in preset.methods if m.label in compared]
+    scenarios = list(preset.scenarios)
+    fig, axes = plt.subplots(
+        len(metrics),
+        len(scenarios),
+        figsize=(1.0 + max(3.2, 0.8 * len(methods)) * len(scenarios), 2.6 * len(metrics)),
+        squeeze=False,
+        sharey="row",
+    )
+    found = {(d.scenario, d.method, d.metric.key): d for d in differences}
+    for r_index, metric in enumerate(metrics):
+        bottom = r_index == len(metrics) - 1
+        for c_index, scenario in enumerate(scenarios):
+            ax = axes[r_index, c_index]
+            ax.axhline(0.0, color="k", linewidth=0.8, linestyle="--", zorder=0)
+            tick_labels = []
+            for m_index, method in enumerate(methods):
+                row = found.get((scenario, method, metric.key))
+                count = "n=0" if row is None else f"n={row.n}"
+                tick_labels.append(f"{method}\n{count}" if bottom else count)
+                if row is None:
+                    continue
+                parts = ax.boxplot(
+                    [row.differences],
+                    positions=[m_index],
+                    widths=0.6,
+                    patch_artist=True,
+                    showmeans=True,
+                    meanprops={"marker": "D", "markerfacecolor": "white", "markeredgecolor": "k"},
+                    medianprops={"color": "k"},
+                    flierprops={"markersize": 3},
+                )
+                for box in parts["boxes"]:
+                    box.set_facecolor(colours[method])
+                    box.set_alpha(0.75)
+            ax.set_xticks(range(len(methods)))
+            ax.set_xlim(-0.6, len(methods) - 0.4)
+            if bottom:
+                ax.set_xticklabels(tick_labels, rotation=30, ha="right", fontsize=8)
+            else:
+                ax.set_xticklabels(tick_labels, fontsize=6, color="0.35")
+            ax.grid(axis="y", alpha=0.3)
+            if r_index == 0:
+                ax.set_title(scenario)
+            if c_index == 0:
+                ax.set_ylabel(f"Δ {metric.label}", fontsize=8)
+    fig.suptitle(
+        f"Per-layout difference method - {preset.reference} (preset {preset.name})",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    return _save(fig, Path(path))
+
+
 def save_figures(out: Path, rows: Sequence[dict[str, Any]], preset: Preset) -> dict[str, Path]:
     """Write every sweep figure into ``out/figures``; returns the paths by file name."""
     fig_dir = Path(out) / "figures"
@@ -179,4 +278,7 @@ def save_figures(out: Path, rows: Sequence[dict[str, Any]], preset: Preset) -> d
             if any(isinstance(r.get(key), int | float) for r in team):
                 name = f"box_{key}.png"
                 paths[name] = _save(plot_metric_boxes(team, preset, key, label), fig_dir / name)
+        written = plot_paired_differences(team, preset, fig_dir / "paired_differences.png")
+        if written is not None:
+            paths["paired_differences.png"] = written
     return paths

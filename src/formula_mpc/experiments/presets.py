@@ -93,6 +93,9 @@ class Preset:
         representative_methods: Method labels tried in order for Fig. 7a/b.
         ablation: Labels ``(method, variant)`` of ``ablation.md``, paired by layout
             (:mod:`formula_mpc.experiments.ablation`); ``None``: none.
+        reference: Label of the method every other team method is compared with, layout
+            by layout, in ``paired.md`` (:mod:`formula_mpc.experiments.paired`); a label
+            that is not among ``methods`` writes no paired table.
     """
 
     name: str
@@ -108,6 +111,7 @@ class Preset:
     representative: tuple[str, int] = ("paper-4", 0)
     representative_methods: tuple[str, ...] = ("formula", "clf-cbf-qp", "apf")
     ablation: tuple[str, str] | None = ("formula", "formula-analytic")
+    reference: str = "formula"
 
     def __post_init__(self) -> None:
         if self.seeds < 1 or self.deadlock_seeds < 1:

@@ -8,7 +8,11 @@ Outputs in ``OUT``:
 * ``table1.md``: the paper's Table I with our means and 95% CIs beside the published
   values, and per-cell details (collisions, infeasible filter steps, control time);
 * ``deadlock.md``: the deadlock scenarios, when the preset ran any;
-* ``figures/``: Fig. 7a/b, Fig. 8 and a box plot per metric;
+* ``ablation.md``: the learned barrier against the analytic one, paired by layout;
+* ``paired.md``: every team method against the preset's reference (FORMULA), paired by
+  layout: success rates with Wilson intervals, mean differences with paired-t intervals
+  (:mod:`formula_mpc.experiments.paired`);
+* ``figures/``: Fig. 7a/b, Fig. 8, a box plot per metric and the paired differences;
 * ``sweep.json``: the preset, what was skipped, counts and the wall time of this call.
 
 Every file is written atomically; ``results.csv`` and the tables are rebuilt from the
@@ -30,6 +34,7 @@ from formula_mpc._version import __version__
 from formula_mpc.errors import InputError
 from formula_mpc.experiments.ablation import render_ablation
 from formula_mpc.experiments.outdir import locked, remove_temporaries
+from formula_mpc.experiments.paired import render_paired
 from formula_mpc.experiments.presets import Preset
 from formula_mpc.experiments.results import write_results_csv
 from formula_mpc.experiments.scheduler import check_scheduler
@@ -73,7 +78,8 @@ class ReproduceResult:
 def write_reports(
     out: Path, rows: tuple[dict[str, Any], ...], preset: Preset, plan: Plan, figures: bool = True
 ) -> dict[str, Path]:
-    """Write ``results.csv``, ``table1.md``, ``deadlock.md``, ``ablation.md`` and the figures.
+    """Write ``results.csv``, the tables (``table1.md``, ``deadlock.md``, ``ablation.md``,
+    ``paired.md``) and the figures.
 
     Args:
         out: The sweep's output folder.
@@ -98,6 +104,10 @@ def write_reports(
     if ablation is not None:
         write_atomic(out / "ablation.md", ablation)
         paths["ablation.md"] = out / "ablation.md"
+    comparison = render_paired(rows, preset)
+    if comparison is not None:
+        write_atomic(out / "paired.md", comparison)
+        paths["paired.md"] = out / "paired.md"
     if figures:
         from formula_mpc.experiments.figures import save_figures
 

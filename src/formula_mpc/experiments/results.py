@@ -11,7 +11,8 @@ measurements; every other cell is a deterministic function of the task.
 A cell of a table is summarised by :func:`mean_ci`: the sample mean and the half-width of
 the two-sided 95% confidence interval of the mean from Student's t distribution with
 ``n - 1`` degrees of freedom, ``t_{0.975, n-1} * s / sqrt(n)``, with ``s`` the sample
-standard deviation (``ddof = 1``).
+standard deviation (``ddof = 1``). A proportion (success rate) is summarised by the Wilson
+score interval (:func:`wilson_interval`).
 """
 
 from __future__ import annotations
@@ -168,6 +169,38 @@ def mean_ci(values: Iterable[Any], confidence: float = 0.95) -> Summary:
     std = math.sqrt(math.fsum((x - mean) ** 2 for x in xs) / (n - 1))
     t = float(stats.t.ppf(0.5 + confidence / 2.0, n - 1))
     return Summary(n, mean, t * std / math.sqrt(n), std)
+
+
+def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float] | None:
+    """The Wilson score interval of a proportion ``successes / n``.
+
+    With ``p = successes / n`` and ``z`` the two-sided normal quantile of ``confidence``
+    (1.959964 for 95%), the interval is
+    ``(p + z^2 / 2n -+ z * sqrt(p (1 - p) / n + z^2 / 4n^2)) / (1 + z^2 / n)``
+    (Wilson 1927; Agresti and Coull 1998): unlike ``p -+ z sqrt(p (1 - p) / n)`` it stays
+    inside [0, 1] and is not empty at ``p = 0`` or ``p = 1``.
+
+    Args:
+        successes: Number of successes, ``0 <= successes <= n``.
+        n: Number of trials.
+        confidence: Two-sided confidence level.
+
+    Returns:
+        ``(low, high)``; ``None`` when ``n = 0``.
+
+    Raises:
+        ValueError: for counts outside ``0 <= successes <= n``.
+    """
+    if not 0 <= successes <= n:
+        raise ValueError(f"wilson_interval: need 0 <= successes <= n, got {successes}, {n}")
+    if n == 0:
+        return None
+    p = successes / n
+    z = float(stats.norm.ppf(0.5 + confidence / 2.0))
+    scale = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / scale
+    half = z * math.sqrt(p * (1.0 - p) / n + z * z / (4 * n * n)) / scale
+    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def cell_rows(
