@@ -171,3 +171,22 @@ def test_an_old_sweep_preset_without_reference_loads() -> None:
     assert loaded.reference == "formula" and loaded == Preset.quick()
     custom = Preset(name="c", seeds=1, reference="apf")
     assert Preset.from_dict(json.loads(json.dumps(custom.to_dict()))).reference == "apf"
+
+
+def test_write_reports_writes_paired_md_and_its_figure(tmp_path: Path) -> None:
+    from formula_mpc.experiments import plan, write_reports
+
+    chosen = Preset(
+        name="p",
+        seeds=5,
+        scenarios=("paper-2",),
+        methods=(FORMULA, APF),
+        deadlock_scenarios=(),
+        deadlock_methods=(),
+        ablation=None,
+    )
+    rows = tuple(r for r in synthetic_rows() if r["method"] != "formula-twin")
+    paths = write_reports(tmp_path, rows, chosen, plan(chosen))
+    assert paths["paired.md"].read_text() == render_paired(rows, chosen)
+    assert paths["figures/paired_differences.png"].stat().st_size > 0
+    assert not list(tmp_path.glob("**/.*.tmp"))

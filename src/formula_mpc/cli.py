@@ -277,8 +277,8 @@ def build_parser() -> argparse.ArgumentParser:
         "reproduce",
         help="run the paper's experiment (Table I, Figs. 7-8) as a resumable sweep",
         description="Runs every (scenario, method, seed) of the preset, skipping runs "
-        "already complete in --out, then writes results.csv, table1.md, deadlock.md and "
-        "figures/. Safe to interrupt and rerun.",
+        "already complete in --out, then writes results.csv, table1.md, deadlock.md, "
+        "ablation.md, paired.md and figures/. Safe to interrupt and rerun.",
     )
     p_rep.add_argument("--preset", default="quick", help="quick (minutes) or full (100 seeds)")
     p_rep.add_argument("--out", default="runs/reproduce", help="output folder")
