@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 import formula_mpc.run as run_module
+from formula_mpc.controllers import make_controller
 from formula_mpc.experiments import (
     PAPER_TABLE_I,
     TIMING_COLUMNS,
@@ -25,9 +26,18 @@ from formula_mpc.experiments import (
     read_results_csv,
     reproduce,
 )
-from formula_mpc.experiments.presets import APF, CLF_CBF_QP
+from formula_mpc.experiments.presets import (
+    APF,
+    CLF_CBF_QP,
+    CLF_CBF_QP_PAPER_OBJECTIVE,
+    CORRIDOR_SCENARIOS,
+    FORMULA,
+    FORMULA_PAPER_OBJECTIVE,
+    RANDOM_SCENARIOS,
+)
 from formula_mpc.experiments.sweep import RESULT_FILE, execute_task, load_result
 from formula_mpc.experiments.table1 import render_table1
+from formula_mpc.scenarios import load_scenario
 
 UNREGISTERED = MethodSpec("future", "no-such-method-yet")
 
@@ -105,10 +115,21 @@ def test_plan_gives_every_method_the_same_seeds_and_skips_what_is_not_registered
 def test_quick_preset_plans_the_paper_sweep() -> None:
     preset = Preset.quick()
     labels = [m.label for m in preset.methods]
-    assert labels == ["apf", "mpc-cbf", "clf-cbf-qp", "formula", "formula-analytic"]
-    assert preset.methods[-1].params == {"barrier": {"kind": "analytic"}}
+    assert labels == [
+        "apf",
+        "mpc-cbf",
+        "clf-cbf-qp",
+        "formula",
+        "formula-analytic",
+        "clf-cbf-qp-paper-objective",
+        "formula-paper-objective",
+    ]
+    by_label = {m.label: m for m in preset.methods}
+    assert by_label["formula-analytic"].params == {"barrier": {"kind": "analytic"}}
     assert preset.ablation == ("formula", "formula-analytic")
-    assert preset.scenarios == ("paper-2", "paper-4", "paper-8")
+    assert preset.reference == "formula"
+    assert preset.scenarios == ("random-2", "random-4", "random-8", "paper-2", "paper-4", "paper-8")
+    assert preset.representative == ("random-4", 0)
     assert [m.label for m in preset.deadlock_methods] == ["formula", "formula-no-deadlock"]
     assert preset.deadlock_methods[1].params == {"deadlock": {"enabled": False}}
     the_plan = plan(preset)
@@ -145,7 +166,9 @@ def test_table1_puts_the_paper_beside_ours() -> None:
     rows.append({**rows[0], "seed": 3, "status": "error", "error": "RuntimeError: boom"})
     preset = Preset(name="t", seeds=4, scenarios=("paper-2",), methods=(APF, UNREGISTERED))
     text = render_table1(rows, preset, plan(preset).skipped)
-    apf_line = next(line for line in text.splitlines() if line.startswith("| 2 | apf (APF)"))
+    apf_line = next(
+        line for line in text.splitlines() if line.startswith("| paper-2 | 2 | apf (APF)")
+    )
     half = 4.302653 * 0.2 / math.sqrt(3)  # t_{0.975, 2} = 4.302653
     assert f"0.800 ± {half:.3f}" in apf_line
     assert "| 0.297 |" in apf_line and "| 1.090 |" in apf_line and "| 0.059 |" in apf_line
@@ -153,6 +176,25 @@ def test_table1_puts_the_paper_beside_ours() -> None:
     assert "not registered yet" in text
     assert "seed 3: RuntimeError: boom" in text
     assert PAPER_TABLE_I[8]["Proposed"].safety_rate == 0.716
+
+
+def test_table1_reports_success_with_its_wilson_interval_and_the_added_metrics() -> None:
+    rows = [
+        {"scenario": "random-2", "group": "team", "followers": 2, "method": "formula",
+         "seed": k, "status": "ok", "success": k < 8, "mission_time_s": 20.0 + k,
+         "filter_infeasible_fraction": 0.01, "avg_formation_error_state": 0.3,
+         "avg_min_distance_robot": 0.4}
+        for k in range(10)
+    ]  # fmt: skip
+    preset = Preset(name="t", seeds=10, scenarios=("random-2",), methods=(FORMULA,))
+    text = render_table1(rows, preset)
+    line = next(
+        line for line in text.splitlines() if line.startswith("| random-2 | formula | 8 of 10")
+    )
+    assert "8 of 10 [0.49, 0.94]" in line  # Wilson, z = 1.96: [0.4902, 0.9433]
+    half = 2.364624 * math.sqrt(6.0) / math.sqrt(8)  # t_{0.975, 7}; s of 20..27
+    assert f"23.5 ± {half:.1f}" in line  # time to goal over the 8 that succeeded
+    assert "| 0.0100 ± 0.0000 |" in line and "| 0.300 ± 0.000 |" in line
 
 
 def test_mission_time_is_the_last_robots_arrival_and_undefined_if_one_never_arrived() -> None:
@@ -372,7 +414,10 @@ def test_evaluation_seeds_are_apart_from_the_barriers_training_seeds() -> None:
         evaluated = set(range(preset.first_seed, preset.first_seed + preset.seeds))
         evaluated |= set(range(preset.first_seed, preset.first_seed + preset.deadlock_seeds))
         assert not evaluated & trained, name
-        assert set(preset.scenarios) & set(config.stage2_scenarios)  # same worlds, other seeds
+    # The corridor family shares its worlds with training (other seeds); the random family
+    # is no training scenario at all.
+    assert set(Preset.named("full").scenarios) & set(config.stage2_scenarios)
+    assert not set(Preset.named("random").scenarios) & set(config.stage2_scenarios)
 
 
 def test_ablation_table_pairs_the_two_barriers_by_layout() -> None:
@@ -409,3 +454,34 @@ def test_a_formula_task_id_names_the_weights_it_loads(tmp_path: Path) -> None:
     analytic = Task("paper-2", FORMULA_ANALYTIC, 0, "team", 2, 3).task_id
     copy.unlink()
     assert Task("paper-2", FORMULA_ANALYTIC, 0, "team", 2, 3).task_id == analytic
+
+
+def test_every_preset_runs_both_layout_families_and_both_filter_objectives() -> None:
+    for name in ("quick", "full"):
+        preset = Preset.named(name)
+        assert set(RANDOM_SCENARIOS) | set(CORRIDOR_SCENARIOS) <= set(preset.scenarios)
+        labels = {m.label for m in preset.methods}
+        assert {
+            "formula",
+            "formula-paper-objective",
+            "clf-cbf-qp",
+            "clf-cbf-qp-paper-objective",
+        } <= labels
+    random = Preset.named("random")
+    assert random.scenarios == RANDOM_SCENARIOS and not random.deadlock_scenarios
+
+
+def test_the_paper_objective_weighs_turning_like_braking_and_the_default_does_not() -> None:
+    """The variants differ from their methods only in the filter objective's weight."""
+    scenario = load_scenario("random-2", 0)
+    for method in (FORMULA_PAPER_OBJECTIVE, CLF_CBF_QP_PAPER_OBJECTIVE):
+        base = make_controller(method.controller, scenario.robot_params(), scenario.sim_config())
+        plain = make_controller(
+            method.controller, scenario.robot_params(), scenario.sim_config(), method.params
+        )
+        tuned, paper = base.parameters()["safety"], plain.parameters()["safety"]
+        assert paper["input_weight_omega"] == 1.0
+        assert tuned["input_weight_omega"] < 0.01
+        assert {k: v for k, v in paper.items() if k != "input_weight_omega"} == {
+            k: v for k, v in tuned.items() if k != "input_weight_omega"
+        }

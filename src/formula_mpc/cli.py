@@ -280,7 +280,7 @@ def build_parser() -> argparse.ArgumentParser:
         "already complete in --out, then writes results.csv, table1.md, deadlock.md, "
         "ablation.md, paired.md and figures/. Safe to interrupt and rerun.",
     )
-    p_rep.add_argument("--preset", default="quick", help="quick (minutes) or full (100 seeds)")
+    p_rep.add_argument("--preset", default="quick", help="quick (minutes), random (the random worlds alone) or full (100 seeds)")
     p_rep.add_argument("--out", default="runs/reproduce", help="output folder")
     p_rep.add_argument(
         "--workers",

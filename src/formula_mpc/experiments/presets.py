@@ -11,7 +11,7 @@ other modules still have to deliver.
 Example:
     >>> from formula_mpc.experiments import Preset
     >>> Preset.quick().seeds
-    3
+    2
     >>> Preset.named("full").seeds
     100
 """
@@ -56,14 +56,41 @@ FORMULA_NO_DEADLOCK = MethodSpec("formula-no-deadlock", "formula", {"deadlock": 
 FORMULA_ANALYTIC = MethodSpec("formula-analytic", "formula", {"barrier": {"kind": "analytic"}})
 """FORMULA with the analytic distance barrier in place of the learned one (ablation)."""
 
+PAPER_OBJECTIVE: dict[str, Any] = {"safety": {"input_weight_omega": 1.0}}
+"""The paper's safety-filter objective, the plain ``||u - u_hat||^2`` (IV-C): a turn-rate
+deviation costs as much as an acceleration deviation. The default (tuned) objective makes
+turning 1000x cheaper than braking (``BarrierFilterConfig.input_weight_omega``), so the
+filter steers around an obstacle while the robot still has speed, instead of stopping."""
+FORMULA_PAPER_OBJECTIVE = MethodSpec(
+    "formula-paper-objective", "formula", PAPER_OBJECTIVE, paper_name="Proposed"
+)
+"""FORMULA with the paper's filter objective."""
+CLF_CBF_QP_PAPER_OBJECTIVE = MethodSpec(
+    "clf-cbf-qp-paper-objective", "clf-cbf-qp", PAPER_OBJECTIVE, paper_name="CLF+CBF-QP"
+)
+"""CLF+CBF-QP with the paper's filter objective."""
+
 PAPER_METHODS = (APF, MPC_CBF, CLF_CBF_QP, FORMULA)
-"""The four methods of the paper's Table I, in its row order."""
-TEAM_METHODS = (*PAPER_METHODS, FORMULA_ANALYTIC)
-"""The presets' team methods: the paper's four, and FORMULA with the analytic barrier."""
+"""The four methods of the paper's Table I, in its row order (tuned filter objective)."""
+TEAM_METHODS = (
+    *PAPER_METHODS,
+    FORMULA_ANALYTIC,
+    CLF_CBF_QP_PAPER_OBJECTIVE,
+    FORMULA_PAPER_OBJECTIVE,
+)
+"""The presets' team methods: the paper's four, FORMULA with the analytic barrier, and
+the two filtered methods again with the paper's filter objective (MPC-CBF and APF have
+no filter)."""
 DEADLOCK_METHODS = (FORMULA, FORMULA_NO_DEADLOCK)
 """FORMULA with and without its deadlock resolver (paper IV-E, Fig. 8)."""
-TEAM_SCENARIOS = ("paper-2", "paper-4", "paper-8")
-"""The Table I scenarios: 2, 4 and 8 followers in seeded clutter."""
+RANDOM_SCENARIOS = ("random-2", "random-4", "random-8")
+"""Table I's random worlds like the paper's: 2, 4 and 8 followers among obstacles placed
+anywhere, on the leader's path too, each world checked to be passable."""
+CORRIDOR_SCENARIOS = ("paper-2", "paper-4", "paper-8")
+"""The corridor family: 2, 4 and 8 followers in clutter around a free corridor on the
+leader's path."""
+TEAM_SCENARIOS = (*RANDOM_SCENARIOS, *CORRIDOR_SCENARIOS)
+"""The Table I scenarios: both layout families."""
 DEADLOCK_SCENARIOS = ("intersection", "head-on", "narrow-passage")
 """Scenarios built to provoke deadlock."""
 
@@ -108,7 +135,7 @@ class Preset:
     first_seed: int = 0
     duration: float | None = None
     plot_seed: int | None = 0
-    representative: tuple[str, int] = ("paper-4", 0)
+    representative: tuple[str, int] = ("random-4", 0)
     representative_methods: tuple[str, ...] = ("formula", "clf-cbf-qp", "apf")
     ablation: tuple[str, str] | None = ("formula", "formula-analytic")
     reference: str = "formula"
@@ -151,8 +178,20 @@ class Preset:
 
     @classmethod
     def quick(cls) -> Preset:
-        """A few seeds: the whole sweep in a few minutes on a 2-core machine."""
-        return cls(name="quick", seeds=3)
+        """Two seeds of everything: the whole sweep in minutes on a 2-core machine."""
+        return cls(name="quick", seeds=2)
+
+    @classmethod
+    def random(cls) -> Preset:
+        """The random-world family alone, without the deadlock scenarios (the README's
+        Table I; ``--seeds`` sets its size)."""
+        return cls(
+            name="random",
+            seeds=100,
+            scenarios=RANDOM_SCENARIOS,
+            deadlock_scenarios=(),
+            deadlock_methods=(),
+        )
 
     @classmethod
     def full(cls) -> Preset:
@@ -211,5 +250,5 @@ class Preset:
             raise ValueError(f"Preset: {exc}") from None
 
 
-PRESETS = {"quick": "quick", "full": "full"}
+PRESETS = {"quick": "quick", "full": "full", "random": "random"}
 """Preset name -> the :class:`Preset` class method that builds it."""

@@ -15,7 +15,14 @@ from typing import Any, NamedTuple
 
 from formula_mpc.config import LeaderConfig
 from formula_mpc.experiments.presets import MethodSpec, Preset
-from formula_mpc.experiments.results import cell_rows, mean_ci, median, total, values
+from formula_mpc.experiments.results import (
+    cell_rows,
+    mean_ci,
+    median,
+    total,
+    values,
+    wilson_interval,
+)
 from formula_mpc.metrics import mission_time as last_arrival
 from formula_mpc.scenarios import ScenarioError, read_scenario
 
@@ -137,7 +144,7 @@ def render_table1(
         "docs/output-format.md); distances are surface to surface.",
         "",
     ]
-    header = ["Followers", "Method", "n"]
+    header = ["Scenario", "Followers", "Method", "n"]
     for _, title in PAPER_COLUMNS:
         header += [f"{title} ours", "paper"]
     lines += [md_row(header), md_row(["---"] * len(header))]
@@ -145,7 +152,7 @@ def render_table1(
         ok = [r for r in cell if r.get("status") == "ok"]
         shown = "?" if followers is None else str(followers)
         label = method.label + (f" ({method.paper_name})" if method.paper_name else "")
-        row = [shown, label, str(len(ok))]
+        row = [scenario, shown, label, str(len(ok))]
         for index, (key, _) in enumerate(PAPER_COLUMNS):
             paper = paper_value(followers or -1, method, key)
             if ok:
@@ -154,8 +161,48 @@ def render_table1(
                 ours = _why_missing(method, scenario, skipped, cell) if index == 0 else "-"
             row += [ours, "-" if paper is None else f"{paper:.3f}"]
         lines.append(md_row(row))
+    lines += ["", "## Beyond the paper's columns", ""]
+    lines += [
+        "Success: runs without collision in which the whole team arrived, with the 95% "
+        "Wilson score interval; time to goal: when the last robot arrived, over the runs "
+        "that succeeded; the full-state formation error is the norm of the whole 4-vector "
+        "`e_i` (the paper's `||e_i||`); the per-robot minimum distance averages each "
+        "robot's nearest surface, where the team-wide one above takes the team's minimum "
+        "and so shrinks with team size (docs/output-format.md). Mean ± 95% CI half-width "
+        "(Student t) otherwise.",
+        "",
+    ]
+    extra = [
+        "Scenario",
+        "Method",
+        "Success",
+        "Time to goal [s]",
+        "Filter infeasible [fraction of robot-steps]",
+        "Full-state form. err. ↓",
+        "Per-robot min. dist. [m] ↑",
+    ]
+    lines += [md_row(extra), md_row(["---"] * len(extra))]
+    for scenario, _, method, cell in cells:
+        ok = [r for r in cell if r.get("status") == "ok"]
+        if not ok:
+            continue
+        arrived = [r.get("mission_time_s") for r in ok if r.get("success")]
+        lines.append(
+            md_row(
+                [
+                    scenario,
+                    method.label,
+                    success_cell(ok),
+                    mean_ci(arrived).format(1),
+                    mean_ci(values(ok, "filter_infeasible_fraction")).format(4),
+                    mean_ci(values(ok, "avg_formation_error_state")).format(),
+                    mean_ci(values(ok, "avg_min_distance_robot")).format(),
+                ]
+            )
+        )
     lines += ["", "## Details per cell", ""]
     detail = [
+        "Scenario",
         "Followers",
         "Method",
         "runs ok / error",
@@ -167,12 +214,14 @@ def render_table1(
         "Control time per step, median [ms]",
     ]
     lines += [md_row(detail), md_row(["---"] * len(detail))]
-    for _, followers, method, cell in cells:
+    for scenario, followers, method, cell in cells:
         ok = [r for r in cell if r.get("status") == "ok"]
         errors = len(cell) - len(ok)
         shown = "?" if followers is None else str(followers)
         if not ok:
-            lines.append(md_row([shown, method.label, f"0 / {errors}"] + ["-"] * (len(detail) - 3)))
+            lines.append(
+                md_row([scenario, shown, method.label, f"0 / {errors}"] + ["-"] * (len(detail) - 4))
+            )
             continue
         collisions = total(ok, "collisions")
         hit = sum(1 for r in ok if (r.get("collisions") or 0) > 0)
@@ -181,6 +230,7 @@ def render_table1(
         lines.append(
             md_row(
                 [
+                    scenario,
                     shown,
                     method.label,
                     f"{len(ok)} / {errors}",
@@ -304,6 +354,16 @@ def render_deadlock_table(
                 row.append(mean_ci(values(ok, key)).format(digits))
             lines.append(md_row(row))
     return "\n".join(lines) + "\n"
+
+
+def success_cell(rows: Sequence[dict[str, Any]]) -> str:
+    """``k of n [low, high]``: the runs that succeeded and the 95% Wilson interval of the
+    success rate (:func:`~.results.wilson_interval`); ``n/a`` when no run reports it."""
+    flags = [bool(r["success"]) for r in rows if isinstance(r.get("success"), bool)]
+    interval = wilson_interval(sum(flags), len(flags))
+    if interval is None:
+        return "n/a"
+    return f"{sum(flags)} of {len(flags)} [{interval[0]:.2f}, {interval[1]:.2f}]"
 
 
 def md_row(cells: Sequence[str]) -> str:
