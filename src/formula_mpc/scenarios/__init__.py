@@ -14,6 +14,7 @@ from formula_mpc.scenarios.generators import (
     resolve_scenario,
     rigid_sweep_clearance,
 )
+from formula_mpc.scenarios.random_clutter import passable, passage, random_clutter
 from formula_mpc.scenarios.registry import (
     SCENARIOS,
     ScenarioEntry,
@@ -29,6 +30,7 @@ from formula_mpc.scenarios.registry import (
 from formula_mpc.scenarios.schema import (
     CorridorClutterLayout,
     Obstacle,
+    RandomClutterLayout,
     RobotEntry,
     RobotLimits,
     Scenario,
@@ -44,6 +46,7 @@ __all__ = [
     "SCENARIOS",
     "CorridorClutterLayout",
     "Obstacle",
+    "RandomClutterLayout",
     "RobotEntry",
     "RobotLimits",
     "Scenario",
@@ -56,6 +59,9 @@ __all__ = [
     "format_validation_error",
     "load_scenario",
     "parse_scenario_yaml",
+    "passable",
+    "passage",
+    "random_clutter",
     "read_scenario",
     "read_scenario_file",
     "record_status",

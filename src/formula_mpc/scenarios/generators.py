@@ -19,6 +19,9 @@ one robot fits through every gap with the safety distance on both sides, so the 
 obstacles are disjoint and free space has no closed pocket. Placement is rejection
 sampling with ``max_tries`` attempts per obstacle; coordinates are rounded to 1 mm
 before they are checked.
+
+``random-clutter`` (obstacles anywhere, on the leader's path too, in worlds checked to be
+passable by the compressed team) is :mod:`formula_mpc.scenarios.random_clutter`.
 """
 
 from __future__ import annotations
