@@ -2,7 +2,7 @@
 
 Usage:
     python benchmarks/bench_reproduce.py                 # quick preset, 2 seeds
-    python benchmarks/bench_reproduce.py --seeds 4       # the quick preset as shipped
+    python benchmarks/bench_reproduce.py --preset full --seeds 2 --workers 2
     python benchmarks/bench_reproduce.py --workers 1 2 4
 
 Each configuration runs the same sweep from an empty temporary folder (nothing reused),
@@ -11,8 +11,10 @@ end to end: planning, the runs, ``results.csv``, the tables and the figures. ``w
 local Dask cluster. The script also checks that every configuration wrote the same
 ``results.csv`` apart from the wall-clock columns, and measures how much CPU parallelism
 the machine offers at the time (two busy processes against one), since on a shared
-machine the speed-up of the sweep cannot exceed it. Record the printed lines in
-``docs/benchmarks.md`` with the date and the machine.
+machine the speed-up of the sweep cannot exceed it. With fewer seeds than the preset
+ships with, it also prints the preset's estimated wall time as shipped (the measured time
+scaled by the number of runs). Record the printed lines in ``docs/benchmarks.md`` with the
+date and the machine.
 """
 
 from __future__ import annotations
@@ -106,6 +108,17 @@ def main() -> int:
     for workers in args.workers[1:]:
         print(f"speed-up {workers} vs {base} workers: {times[base] / times[workers]:.2f}x")
     print("results.csv identical across worker counts (timing columns excluded):", same)
+    shipped = Preset.named(args.preset)
+    if shipped.seeds != preset.seeds:
+        # Every seed of a cell is one more run of the same scenarios and methods, so the
+        # wall time scales with the number of runs.
+        runs = len(plan(shipped).tasks)
+        for workers in args.workers:
+            estimate = times[workers] * runs / len(the_plan.tasks)
+            print(
+                f"estimate for preset {shipped.name} as shipped ({shipped.seeds} seeds, {runs} "
+                f"runs) with {workers} workers: {estimate:.0f} s ({estimate / 60:.0f} min)"
+            )
     return 0 if same else 1
 
 
