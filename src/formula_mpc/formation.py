@@ -139,6 +139,12 @@ class Formation:
             heard.append(self.leader)
         return tuple(heard)
 
+    def links(self) -> tuple[tuple[int, int], ...]:
+        """The communication graph's edges: each follower with every robot it hears
+        (:meth:`sources`), as pairs ``(i, j)`` with ``i < j``, each once, sorted."""
+        pairs = {(min(i, j), max(i, j)) for i in self.followers for j in self.sources(i)}
+        return tuple(sorted(pairs))
+
     def nominal_states(self, states: Array) -> Array:
         """Nominal state of every follower; shape ``(..., N, 4)`` from ``(..., N, 4)``.
 

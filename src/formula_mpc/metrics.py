@@ -74,7 +74,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from formula_mpc.config import DeadlockConfig
+from formula_mpc.config import DeadlockConfig, config_from_dict
 from formula_mpc.controllers.base import FilterStatus
 from formula_mpc.deadlock import activations, filter_change, replay
 from formula_mpc.dynamics import Unicycle
@@ -318,6 +318,21 @@ def deadlock_flags(
     change = filter_change(trajectory.nominal_inputs, trajectory.inputs, lower, upper)
     distance = target_distances(before, scenario)
     return replay(cfg, before[..., 3], change, distance, dt)
+
+
+def recorded_deadlock_flags(trajectory: Trajectory, scenario: Scenario) -> NDArray[np.bool_] | None:
+    """The deadlock flags the run's own method applied, shape ``(T, N)``.
+
+    :func:`deadlock_flags` with the ``deadlock`` settings recorded in the scenario's
+    ``controller.params`` (a run's ``scenario.yaml``); ``None`` for a method without a
+    resolver (no ``deadlock`` group) or a scenario without a recorded method.
+    """
+    recorded = scenario.controller
+    if recorded is None or not isinstance(recorded.params.get("deadlock"), dict):
+        return None
+    return deadlock_flags(
+        trajectory, scenario, config_from_dict(DeadlockConfig, recorded.params["deadlock"])
+    )
 
 
 def workspace_exits(states: Array, scenario: Scenario) -> int:

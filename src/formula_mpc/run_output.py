@@ -222,3 +222,38 @@ def write_run(
     write_atomic(paths["trajectory.csv"], trajectory_to_csv(trajectory, scenario.roles()))
     write_atomic(paths["metrics.json"], json.dumps(metrics, indent=2) + "\n")
     return paths
+
+
+def read_run(run_dir: str | Path) -> tuple[Trajectory, Scenario]:
+    """The trajectory and scenario of a run folder, for tools that draw or convert it.
+
+    The folder needs ``scenario.yaml`` and ``trajectory.csv``; ``metrics.json`` is not
+    needed (a run stopped before it still has both files, each written whole). The
+    record's digest is not enforced: a tool that only reads the files may show an
+    edited record.
+
+    Raises:
+        InputError: (one line) for a missing folder or file, a damaged file, or files
+            that disagree on the number of robots.
+    """
+    from formula_mpc.scenarios import read_scenario_file
+
+    folder = Path(run_dir)
+    if not folder.is_dir():
+        raise InputError(f"{folder}: no such run folder")
+    for name in ("scenario.yaml", "trajectory.csv"):
+        if not (folder / name).is_file():
+            raise InputError(f"{folder}: no {name}, not a run folder")
+    scenario = read_scenario_file(folder / "scenario.yaml", allow_edited=True)
+    try:
+        trajectory = read_trajectory_csv(folder / "trajectory.csv")
+    except (ValueError, IndexError, UnicodeDecodeError, csv.Error) as exc:
+        raise InputError(f"trajectory.csv is damaged: {exc}") from None
+    except OSError as exc:
+        raise InputError(f"trajectory.csv: cannot read: {exc.strerror or exc}") from None
+    n_robots = trajectory.states.shape[1]
+    if n_robots != scenario.n_robots:
+        raise InputError(f"trajectory.csv has {n_robots} robots, scenario.yaml {scenario.n_robots}")
+    if not np.isfinite(trajectory.states).all():
+        raise InputError("trajectory.csv is damaged: a state is empty or not finite")
+    return trajectory, scenario

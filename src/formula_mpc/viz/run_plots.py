@@ -45,6 +45,16 @@ def _colour(index: int, role: str, follower_rank: int) -> str:
     return FOLLOWER_COLOURS[follower_rank % len(FOLLOWER_COLOURS)]
 
 
+def robot_colours(roles: tuple[str, ...]) -> list[str]:
+    """The colour of every robot, in index order, as every figure of a run draws it."""
+    colours = []
+    follower_rank = 0
+    for i, role in enumerate(roles):
+        colours.append(_colour(i, role, follower_rank))
+        follower_rank += role == "follower"
+    return colours
+
+
 def plot_trajectory(trajectory: Trajectory, scenario: Scenario, ax: Axes | None = None) -> Figure:
     """Paths of every robot among the obstacles, with footprints at intervals (Fig. 7a)."""
     ws = scenario.workspace
