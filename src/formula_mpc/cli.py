@@ -100,6 +100,10 @@ def _parse_params(text: str | None) -> dict[str, object]:
 def _cmd_run(args: argparse.Namespace) -> int:
     from formula_mpc.run import run
 
+    if args.mcap:
+        from formula_mpc.mcap_log import require_mcap
+
+        require_mcap()  # refused before the simulation, not after
     params = _parse_params(args.params) if args.params else None
     overrides = {"deadlock": {"enabled": False}} if args.no_deadlock else None
     result = run(
@@ -120,6 +124,37 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if result.timed_out:
         print(f"timed out after {args.max_wall_time:g} s: wrote the steps simulated so far")
     print(f"wrote {', '.join(sorted(result.paths))} to {args.out}")
+    if args.animate:
+        _print_animation(args.out, None, None, None)
+    if args.mcap:
+        from formula_mpc.mcap_log import export_mcap
+
+        print(f"wrote {export_mcap(args.out)}")
+    return 0
+
+
+def _print_animation(run_dir: str, out: str | None, fps: float | None, every: int | None) -> None:
+    from formula_mpc.viz.animate import animate_run, mp4_available
+
+    path = animate_run(run_dir, out, fps, every)
+    if path.suffix.lower() == ".gif":
+        if mp4_available():
+            print(f"wrote {path} and {path.with_suffix('.mp4')}")
+        else:
+            print(f"wrote {path} (no MP4: ffmpeg is not installed)")
+    else:
+        print(f"wrote {path}")
+
+
+def _cmd_animate(args: argparse.Namespace) -> int:
+    _print_animation(args.run_dir, args.out, args.fps, args.every)
+    return 0
+
+
+def _cmd_export_mcap(args: argparse.Namespace) -> int:
+    from formula_mpc.mcap_log import export_mcap
+
+    print(f"wrote {export_mcap(args.run_dir, args.out)}")
     return 0
 
 
@@ -271,7 +306,39 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SECONDS",
         help="end the run after this wall-clock time, writing the steps so far (timed_out)",
     )
+    p_run.add_argument(
+        "--animate",
+        action="store_true",
+        help="also write animation.gif (and animation.mp4 where ffmpeg is installed)",
+    )
+    p_run.add_argument(
+        "--mcap", action="store_true", help="also write run.mcap (needs formula-mpc[log])"
+    )
     p_run.set_defaults(func=_cmd_run)
+
+    p_anim = sub.add_parser(
+        "animate",
+        help="write a GIF (and an MP4 where ffmpeg is installed) of a run folder",
+        description="Robots, headings, obstacles, walls, formation links, filter status "
+        "(outline), deadlock resolver (ring) and time. Default: real time at 10 frames/s.",
+    )
+    p_anim.add_argument("run_dir", metavar="RUN_DIR", help="a run folder of `formula run`")
+    p_anim.add_argument(
+        "--out", default=None, help="a .gif or .mp4 file (default: RUN_DIR/animation.gif)"
+    )
+    p_anim.add_argument("--fps", type=float, default=None, help="frames per second")
+    p_anim.add_argument(
+        "--every", type=int, default=None, metavar="K", help="draw every K-th recorded state"
+    )
+    p_anim.set_defaults(func=_cmd_animate)
+
+    p_mcap = sub.add_parser(
+        "export-mcap",
+        help="write a run folder as an MCAP log for Foxglove (needs formula-mpc[log])",
+    )
+    p_mcap.add_argument("run_dir", metavar="RUN_DIR", help="a run folder of `formula run`")
+    p_mcap.add_argument("--out", default=None, help="log file (default: RUN_DIR/run.mcap)")
+    p_mcap.set_defaults(func=_cmd_export_mcap)
 
     p_rep = sub.add_parser(
         "reproduce",
@@ -280,7 +347,11 @@ def build_parser() -> argparse.ArgumentParser:
         "already complete in --out, then writes results.csv, table1.md, deadlock.md, "
         "ablation.md, paired.md and figures/. Safe to interrupt and rerun.",
     )
-    p_rep.add_argument("--preset", default="quick", help="quick (minutes), random (the random worlds alone) or full (100 seeds)")
+    p_rep.add_argument(
+        "--preset",
+        default="quick",
+        help="quick (minutes), random (the random worlds alone) or full (100 seeds)",
+    )
     p_rep.add_argument("--out", default="runs/reproduce", help="output folder")
     p_rep.add_argument(
         "--workers",

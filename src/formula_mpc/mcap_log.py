@@ -36,7 +36,7 @@ from matplotlib.colors import to_rgba
 from formula_mpc._version import __version__
 from formula_mpc.errors import InputError
 from formula_mpc.metrics import recorded_deadlock_flags
-from formula_mpc.run_output import read_run, write_atomic
+from formula_mpc.run_output import output_dir, read_run, write_atomic
 from formula_mpc.safety_filter import FilterStatus
 from formula_mpc.scenarios import Scenario
 from formula_mpc.simulate import Trajectory
@@ -394,10 +394,11 @@ def export_mcap(run_dir: str | Path, out: str | Path | None = None) -> Path:
     from mcap.writer import Writer
 
     run_dir = Path(run_dir)
+    trajectory, scenario = read_run(run_dir)
     path = run_dir / "run.mcap" if out is None else Path(out)
     if path.is_dir():
         raise InputError(f"--out: {path} is a folder")
-    trajectory, scenario = read_run(run_dir)
+    output_dir(path.parent, "--out")
     deadlock = recorded_deadlock_flags(trajectory, scenario) if trajectory.n_steps else None
     buffer = io.BytesIO()
     writer = Writer(buffer)

@@ -39,7 +39,7 @@ from PIL import Image
 
 from formula_mpc.errors import InputError
 from formula_mpc.metrics import recorded_deadlock_flags
-from formula_mpc.run_output import read_run, write_atomic
+from formula_mpc.run_output import output_dir, read_run, write_atomic
 from formula_mpc.safety_filter import FilterStatus
 from formula_mpc.scenarios import Scenario
 from formula_mpc.simulate import Trajectory
@@ -114,8 +114,9 @@ def mp4_available() -> bool:
     return shutil.which(matplotlib.rcParams["animation.ffmpeg_path"]) is not None
 
 
-class _Frames:
-    """The figure with its static layer drawn once and its moving artists."""
+class FrameRenderer:
+    """One run's figure: the static layer drawn once, the moving artists drawn per frame
+    by :meth:`render`; :meth:`close` frees the figure."""
 
     def __init__(self, trajectory: Trajectory, scenario: Scenario, title: str) -> None:
         ws = scenario.workspace
@@ -246,6 +247,7 @@ def _output_path(run_dir: Path, out: str | Path | None) -> Path:
         raise InputError(f"--out: {path} must end in .gif or .mp4")
     if path.is_dir():
         raise InputError(f"--out: {path} is a folder")
+    output_dir(path.parent, "--out")
     if path.suffix.lower() == ".mp4" and not mp4_available():
         raise InputError("--out: writing MP4 needs ffmpeg, which is not installed")
     return path
@@ -278,19 +280,19 @@ def animate_run(
             rate or skip, or an MP4 without ffmpeg.
     """
     run_dir = Path(run_dir)
+    trajectory, scenario = read_run(run_dir)
     path = _output_path(run_dir, out)
     if mp4 and not mp4_available():
         raise InputError("--mp4: writing MP4 needs ffmpeg, which is not installed")
     write_gif = path.suffix.lower() == ".gif"
     mp4_path = path.with_suffix(".mp4") if write_gif else path
     write_mp4 = not write_gif or (mp4 if mp4 is not None else mp4_available())
-    trajectory, scenario = read_run(run_dir)
     plan = frame_plan(len(trajectory.times), scenario.dt, fps, every)
     n_steps = trajectory.n_steps
     flags = recorded_deadlock_flags(trajectory, scenario) if n_steps else None
     method = scenario.controller.name if scenario.controller is not None else "?"
     title = f"{scenario.name} / {method} / seed {scenario.seed}"
-    frames = _Frames(trajectory, scenario, title)
+    frames = FrameRenderer(trajectory, scenario, title)
     encoder = None
     images: list[Image.Image] = []
     palette: Image.Image | None = None
