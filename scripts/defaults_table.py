@@ -22,7 +22,7 @@ BOUND_MODULES = (
     "formula_mpc.scenarios.yaml_loader",
     "formula_mpc.config.mpc",
     "formula_mpc.cli",
-    "formula_mpc.barriers.neural",
+    "formula_mpc.barriers.weights_file",
     "formula_mpc.experiments.scheduler",
 )
 """Modules whose ``MAX_*`` and ``MIN_*`` constants bound the input (listed in order)."""

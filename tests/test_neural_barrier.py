@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import json
 import re
+import struct
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from safetensors import safe_open
+from safetensors.numpy import load_file, save_file
 
 from formula_mpc.barriers import DistanceBarrier
 from formula_mpc.barriers.neural import (
@@ -22,6 +25,7 @@ from formula_mpc.barriers.neural import (
     silu_derivatives,
     write_safetensors,
 )
+from formula_mpc.barriers.weights_file import MAX_HEADER_BYTES
 from formula_mpc.config import BarrierFilterConfig, RobotParams, TrainConfig
 from formula_mpc.controllers.base import FilterStatus
 from formula_mpc.dynamics import Unicycle
@@ -211,9 +215,6 @@ def test_empty_and_malformed_inputs() -> None:
 
 
 def test_reader_agrees_with_safetensors_library(tmp_path: Path) -> None:
-    pytest.importorskip("safetensors")
-    from safetensors.numpy import load_file
-
     path = _write(tmp_path, _random_tensors())
     ours, metadata = read_safetensors(path)
     theirs = load_file(str(path))
@@ -224,21 +225,87 @@ def test_reader_agrees_with_safetensors_library(tmp_path: Path) -> None:
     assert NeuralBarrier.load(path).clearance == 0.07
 
 
-def test_writer_is_deterministic_and_library_compatible(tmp_path: Path) -> None:
-    pytest.importorskip("safetensors")
-    from safetensors import safe_open
-    from safetensors.numpy import load_file
-
+def test_write_then_read_round_trips_exactly(tmp_path: Path) -> None:
     tensors = _random_tensors()
-    write_safetensors(tmp_path / "a.safetensors", tensors, METADATA)
-    shuffled = {k: tensors[k] for k in reversed(list(tensors))}
-    write_safetensors(tmp_path / "b.safetensors", shuffled, dict(reversed(METADATA.items())))
-    assert (tmp_path / "a.safetensors").read_bytes() == (tmp_path / "b.safetensors").read_bytes()
-    loaded = load_file(str(tmp_path / "a.safetensors"))
+    tensors["fc1.bias"][:3] = [np.nextafter(1.0, 2.0), -0.0, 5e-324]  # every bit kept
+    write_safetensors(tmp_path / "w.safetensors", tensors, METADATA)
+    read, metadata = read_safetensors(tmp_path / "w.safetensors")
+    assert metadata == METADATA and list(metadata) == sorted(METADATA)
+    assert list(read) == sorted(tensors)
     for name, value in tensors.items():
-        np.testing.assert_array_equal(loaded[name], value)
-    with safe_open(str(tmp_path / "a.safetensors"), "np") as f:
+        assert read[name].dtype == np.float64
+        assert read[name].tobytes() == value.tobytes(), name
+    with safe_open(str(tmp_path / "w.safetensors"), framework="numpy") as f:
         assert f.metadata() == METADATA
+
+
+_WRITE_IN_A_FRESH_PROCESS = """
+import sys
+import numpy as np
+from formula_mpc.barriers.weights_file import write_safetensors
+rng = np.random.default_rng(3)
+tensors = {f"t{k}": rng.normal(size=(k + 1, 2)) for k in range(6)}
+metadata = {f"key{k}": f"value{k}" for k in range(12)}
+write_safetensors(sys.argv[1], tensors, metadata)
+"""
+
+
+def test_writer_is_deterministic_across_processes_and_orders(tmp_path: Path) -> None:
+    # The package writes __metadata__ in hash order, which differs between processes.
+    for name in ("a", "b"):
+        run = [sys.executable, "-c", _WRITE_IN_A_FRESH_PROCESS, str(tmp_path / name)]
+        subprocess.run(run, check=True)
+    assert (tmp_path / "a").read_bytes() == (tmp_path / "b").read_bytes()
+    tensors = _random_tensors()
+    write_safetensors(tmp_path / "c.safetensors", tensors, METADATA)
+    shuffled = {k: tensors[k] for k in reversed(list(tensors))}
+    write_safetensors(tmp_path / "d.safetensors", shuffled, dict(reversed(METADATA.items())))
+    assert (tmp_path / "c.safetensors").read_bytes() == (tmp_path / "d.safetensors").read_bytes()
+
+
+def test_rewriting_the_shipped_weights_gives_the_shipped_bytes(tmp_path: Path) -> None:
+    tensors, metadata = read_safetensors(DEFAULT_WEIGHTS)
+    write_safetensors(tmp_path / "w.safetensors", tensors, metadata)
+    assert (tmp_path / "w.safetensors").read_bytes() == DEFAULT_WEIGHTS.read_bytes()
+    info = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
+    assert sha256_file(tmp_path / "w.safetensors") == info["sha256"]
+
+
+def test_float32_is_read_as_float64_and_other_dtypes_are_refused(tmp_path: Path) -> None:
+    tensors = {k: v.astype(np.float32) for k, v in _random_tensors().items()}
+    save_file(tensors, str(tmp_path / "w.safetensors"), metadata=METADATA)
+    read, _ = read_safetensors(tmp_path / "w.safetensors")
+    for name, value in tensors.items():
+        assert read[name].dtype == np.float64
+        np.testing.assert_array_equal(read[name], value)
+    tensors["fc1.bias"] = np.arange(64, dtype=np.int64)
+    save_file(tensors, str(tmp_path / "w.safetensors"), metadata=METADATA)
+    with pytest.raises(
+        WeightsError, match=re.escape("'fc1.bias' has dtype I64, expected F64 or F32")
+    ):
+        read_safetensors(tmp_path / "w.safetensors")
+
+
+def test_header_length_is_capped_before_the_package_parses_it(tmp_path: Path) -> None:
+    path = tmp_path / "w.safetensors"
+    text = b'{"__metadata__":{"pad":"' + b"x" * MAX_HEADER_BYTES + b'"}}'
+    path.write_bytes(struct.pack("<Q", len(text)) + text)
+    with pytest.raises(WeightsError, match=f"header of {len(text)} bytes") as exc:
+        read_safetensors(path)
+    assert str(path) in _one_line(exc)
+
+
+@pytest.mark.parametrize(
+    "header",
+    [b"[1, 2, 3]", b'{"a": {"dtype": "F64", "shape": [2], "data_offsets": [0, 8]}}', b"{x"],
+)
+def test_invalid_headers_are_refused_in_one_line(tmp_path: Path, header: bytes) -> None:
+    path = tmp_path / "w.safetensors"
+    header += b" " * (-len(header) % 8)
+    path.write_bytes(struct.pack("<Q", len(header)) + header + bytes(16))
+    with pytest.raises(WeightsError, match="invalid safetensors file") as exc:
+        read_safetensors(path)
+    assert _one_line(exc).startswith(f"{path}: ")
 
 
 def _one_line(exc: pytest.ExceptionInfo) -> str:

@@ -38,7 +38,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from formula_mpc.barriers.neural import NeuralBarrier, WeightsError, silu, silu_derivatives
+from formula_mpc.barriers.neural import NeuralBarrier, silu, silu_derivatives
+from formula_mpc.barriers.weights_file import WeightsError
 
 Array = NDArray[np.float64]
 

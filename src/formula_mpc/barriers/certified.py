@@ -46,12 +46,8 @@ from formula_mpc.barriers.certificate import (
     Domain,
     certify,
 )
-from formula_mpc.barriers.neural import (
-    DEFAULT_WEIGHTS,
-    NeuralBarrier,
-    WeightsError,
-    read_sidecar,
-)
+from formula_mpc.barriers.neural import DEFAULT_WEIGHTS, NeuralBarrier
+from formula_mpc.barriers.weights_file import WeightsError, read_sidecar
 
 Array = NDArray[np.float64]
 

@@ -31,30 +31,31 @@ and ``silu(a) = a s(a)``, ``silu' = s (1 + a (1 - s))``,
 ``silu'' = s (1 - s) (2 + a (1 - 2 s))``, ``s`` the logistic function. ``q`` is smooth in
 ``p`` (also at ``p = c``), so the Hessian exists everywhere.
 
-Weights file: safetensors (an 8-byte little-endian header length, a JSON header, raw
-little-endian tensors), read and written here with numpy alone (the writer is
-deterministic: sorted names and keys, so equal weights give equal bytes and sha256); a
-JSON sidecar with the same stem records the training configuration, the data seeds, the
-validation figures, the certificate (:mod:`formula_mpc.barriers.certificate`) and the
+Weights file: safetensors, read and written by the ``safetensors`` package behind the
+size caps and checks of :mod:`formula_mpc.barriers.weights_file` (deterministic bytes);
+a JSON sidecar with the same stem records the training configuration, the data seeds,
+the validation figures, the certificate (:mod:`formula_mpc.barriers.certificate`) and the
 file's sha256, which :meth:`NeuralBarrier.load` checks. Version 1 files (whose network
 saw the absolute obstacle centre) are refused.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
-import struct
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from formula_mpc.barriers.base import BarrierValues
-from formula_mpc.errors import InputError
+from formula_mpc.barriers.weights_file import (
+    WeightsError,
+    read_safetensors,
+    read_sidecar,
+    sha256_file,
+    write_safetensors,
+)
 
 Array = NDArray[np.float64]
 
@@ -86,195 +87,9 @@ TENSOR_SHAPES: dict[str, tuple[int, ...]] = {
 """Every tensor of a weights file and its shape."""
 METADATA_KEYS = ("format", "version", "robot_radius", "clearance")
 """Metadata entries a weights file must carry (``robot_radius``, ``clearance`` in m)."""
-MAX_WEIGHTS_BYTES = 1 << 22
-"""Largest weights file read (4 MiB; the network's tensors take 35 kB)."""
-MAX_SIDECAR_BYTES = 1 << 22
-"""Largest sidecar read (4 MiB)."""
 
 GEMM_ROWS = 32
 """Row block of the hidden-layer matrix products (see :func:`_matmul_rows`)."""
-
-_DTYPES = {"F64": np.dtype("<f8"), "F32": np.dtype("<f4")}
-_MAX_HEADER = 1 << 20
-
-
-class WeightsError(InputError):
-    """A weights file or its sidecar is missing, damaged, uncertified or does not match the
-    scenario; the message is one line."""
-
-    def __init__(self, message: str) -> None:
-        super().__init__(" ".join(str(message).split()))
-
-
-def sha256_file(path: Path) -> str:
-    """Hex sha256 of a file's bytes (read in 1 MiB chunks)."""
-    digest = hashlib.sha256()
-    with Path(path).open("rb") as handle:
-        for chunk in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
-def _read_capped(path: Path, limit: int, what: str) -> bytes:
-    """The bytes of ``path``, refusing a missing file or one above ``limit`` bytes before
-    reading it (and reading at most ``limit + 1`` bytes should it grow meanwhile)."""
-    if not path.is_file():
-        raise WeightsError(f"{path}: {what} not found")
-    size = path.stat().st_size
-    if size > limit:
-        raise WeightsError(f"{path}: {what} of {size} bytes exceeds the {limit}-byte limit")
-    with path.open("rb") as handle:
-        data = handle.read(limit + 1)
-    if len(data) > limit:
-        raise WeightsError(f"{path}: {what} exceeds the {limit}-byte limit")
-    return data
-
-
-def _read_header(path: Path) -> tuple[dict[str, Any], int]:
-    """The JSON header of a safetensors file and its length, read before the body: the
-    body it describes must be exactly the rest of the file, at most
-    :data:`MAX_WEIGHTS_BYTES` bytes in all."""
-    if not path.is_file():
-        raise WeightsError(f"{path}: weights file not found")
-    size = path.stat().st_size
-    if size > MAX_WEIGHTS_BYTES:
-        raise WeightsError(
-            f"{path}: weights file of {size} bytes exceeds the {MAX_WEIGHTS_BYTES}-byte limit"
-        )
-    with path.open("rb") as handle:
-        prefix = handle.read(8)
-        if len(prefix) < 8:
-            raise WeightsError(f"{path}: truncated weights file ({len(prefix)} bytes, no header)")
-        (header_len,) = struct.unpack("<Q", prefix)
-        if header_len > _MAX_HEADER or 8 + header_len > size:
-            raise WeightsError(
-                f"{path}: truncated or invalid weights file (header of {header_len} bytes, "
-                f"file of {size} bytes)"
-            )
-        raw = handle.read(header_len)
-    try:
-        header = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
-        raise WeightsError(f"{path}: invalid safetensors header ({exc})") from None
-    if not isinstance(header, dict):
-        raise WeightsError(f"{path}: invalid safetensors header (not a JSON object)")
-    return header, int(header_len)
-
-
-def read_safetensors(path: Path) -> tuple[dict[str, Array], dict[str, str]]:
-    """Read a safetensors file with numpy (float32 or float64 tensors only).
-
-    The header is read and checked first (its size, and that its tensors fit the file);
-    the body is read only then, and only as many bytes as the header describes.
-
-    Args:
-        path: The ``.safetensors`` file (at most :data:`MAX_WEIGHTS_BYTES`).
-
-    Returns:
-        ``(tensors, metadata)``: float64 arrays by name, and the header's ``__metadata__``.
-
-    Raises:
-        WeightsError: when the file is missing, too large, truncated or not a valid
-            safetensors file.
-    """
-    path = Path(path)
-    header, header_len = _read_header(path)
-    metadata = header.pop("__metadata__", None) or {}
-    if not isinstance(metadata, dict):
-        raise WeightsError(f"{path}: invalid safetensors header (__metadata__ is not an object)")
-    body_len = path.stat().st_size - 8 - header_len
-    ends = []
-    for name, info in header.items():
-        try:
-            ends.append(int(info["data_offsets"][1]))
-        except (KeyError, TypeError, ValueError, IndexError):
-            raise WeightsError(f"{path}: tensor {name!r}: unsupported or invalid entry") from None
-    if max(ends, default=0) > body_len:
-        raise WeightsError(
-            f"{path}: truncated weights file (a tensor ends at byte {max(ends)} of a "
-            f"{body_len}-byte body)"
-        )
-    with path.open("rb") as handle:
-        handle.seek(8 + header_len)
-        data = handle.read(max(0, *ends))
-    body = memoryview(data)
-    tensors: dict[str, Array] = {}
-    for name, info in header.items():
-        try:
-            dtype = _DTYPES[info["dtype"]]
-            shape = tuple(int(n) for n in info["shape"])
-            start, stop = (int(n) for n in info["data_offsets"])
-        except (KeyError, TypeError, ValueError):
-            raise WeightsError(f"{path}: tensor {name!r}: unsupported or invalid entry") from None
-        if any(n < 0 for n in shape):
-            raise WeightsError(f"{path}: tensor {name!r}: negative dimension in {shape}")
-        expected = dtype.itemsize * math.prod(shape)
-        if stop > len(body):
-            raise WeightsError(
-                f"{path}: truncated weights file (tensor {name!r} ends at byte {stop} of a "
-                f"{len(body)}-byte body)"
-            )
-        if not 0 <= start <= stop or stop - start != expected:
-            raise WeightsError(f"{path}: tensor {name!r}: byte range does not match its shape")
-        array = np.frombuffer(body[start:stop], dtype=dtype).reshape(shape)
-        tensors[name] = array.astype(np.float64)
-    return tensors, {str(k): str(v) for k, v in metadata.items()}
-
-
-def write_safetensors(path: Path, tensors: dict[str, Array], metadata: dict[str, str]) -> None:
-    """Write float64 tensors as safetensors, byte-for-byte deterministically.
-
-    Tensors are stored in name order, the JSON header has sorted keys and no spaces
-    (padded with spaces to a multiple of 8 bytes, as the format allows), so the same
-    arrays and metadata always give the same file and sha256.
-
-    Args:
-        path: Output file.
-        tensors: Arrays by name; written as little-endian float64.
-        metadata: String entries of the header's ``__metadata__``.
-    """
-    header: dict[str, Any] = {"__metadata__": {k: str(metadata[k]) for k in sorted(metadata)}}
-    blobs = []
-    offset = 0
-    for name in sorted(tensors):
-        array = np.ascontiguousarray(tensors[name], dtype=_DTYPES["F64"])
-        blob = array.tobytes()
-        header[name] = {
-            "dtype": "F64",
-            "shape": list(array.shape),
-            "data_offsets": [offset, offset + len(blob)],
-        }
-        blobs.append(blob)
-        offset += len(blob)
-    text = json.dumps(header, separators=(",", ":"), sort_keys=True).encode("utf-8")
-    text += b" " * (-len(text) % 8)
-    Path(path).write_bytes(struct.pack("<Q", len(text)) + text + b"".join(blobs))
-
-
-def read_sidecar(weights_path: Path) -> dict[str, Any]:
-    """Load the JSON sidecar of a weights file and check the file's sha256 against it.
-
-    Raises:
-        WeightsError: when the sidecar is missing, too large or invalid, or the sha256
-            differs.
-    """
-    weights_path = Path(weights_path)
-    sidecar = weights_path.with_suffix(".json")
-    raw = _read_capped(sidecar, MAX_SIDECAR_BYTES, f"sidecar {sidecar.name}")
-    try:
-        info = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
-        raise WeightsError(f"{sidecar}: invalid JSON ({exc})") from None
-    expected = info.get("sha256") if isinstance(info, dict) else None
-    if not isinstance(expected, str):
-        raise WeightsError(f"{sidecar}: no 'sha256' entry")
-    actual = sha256_file(weights_path)
-    if actual != expected:
-        raise WeightsError(
-            f"{weights_path}: sha256 {actual[:12]}... does not match the sidecar's "
-            f"{expected[:12]}... (file changed or wrong sidecar)"
-        )
-    return info
 
 
 def check_tensors(tensors: dict[str, Array], source: str) -> None:

@@ -207,7 +207,8 @@ def make_barrier(
         raise ValueError(f"barrier.kind must be 'neural' or 'analytic', got {choice.kind!r}")
     from formula_mpc.barriers.certificate import CertificateError
     from formula_mpc.barriers.certified import LearnedBarrier, certified_barrier
-    from formula_mpc.barriers.neural import NeuralBarrier, WeightsError
+    from formula_mpc.barriers.neural import NeuralBarrier
+    from formula_mpc.barriers.weights_file import WeightsError
 
     try:
         barrier = certified_barrier(choice.weights, robot.radius, clearance)

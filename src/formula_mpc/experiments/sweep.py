@@ -51,7 +51,7 @@ from tqdm import tqdm
 
 from formula_mpc import controllers
 from formula_mpc._version import __version__
-from formula_mpc.barriers.neural import sha256_file
+from formula_mpc.barriers.weights_file import sha256_file
 from formula_mpc.errors import InputError
 from formula_mpc.experiments.presets import MethodSpec, Preset
 from formula_mpc.experiments.results import TASK_COLUMNS

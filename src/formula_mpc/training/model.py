@@ -17,13 +17,8 @@ import torch
 from numpy.typing import NDArray
 from torch import nn
 
-from formula_mpc.barriers.neural import (
-    FEATURES,
-    FORMAT,
-    FORMAT_VERSION,
-    HIDDEN,
-    write_safetensors,
-)
+from formula_mpc.barriers.neural import FEATURES, FORMAT, FORMAT_VERSION, HIDDEN
+from formula_mpc.barriers.weights_file import write_safetensors
 from formula_mpc.config import TrainConfig
 
 Array = NDArray[np.float64]

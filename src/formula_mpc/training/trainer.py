@@ -36,7 +36,8 @@ import torch
 from tqdm import tqdm
 
 from formula_mpc.barriers.certificate import CertificateError, certify
-from formula_mpc.barriers.neural import NeuralBarrier, read_safetensors, sha256_file
+from formula_mpc.barriers.neural import NeuralBarrier
+from formula_mpc.barriers.weights_file import read_safetensors, sha256_file
 from formula_mpc.config import TrainConfig, config_to_dict
 from formula_mpc.run_output import output_dir
 from formula_mpc.training.data import PairData, closed_loop_pairs, stage2_pool, uniform_pairs
