@@ -1,7 +1,7 @@
 """Training of the neural CBF (paper III-B, IV-C); needs the ``train`` extra (torch).
 
-The run-time barrier, :class:`formula_mpc.barriers.neural.NeuralBarrier`, is numpy only;
-torch is imported only inside this package.
+The run-time barrier, :class:`formula_mpc.barriers.neural.NeuralBarrier`, needs numpy and
+safetensors only; torch is imported only inside this package.
 
 Example:
     >>> from formula_mpc.config import TrainConfig
