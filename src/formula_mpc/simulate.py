@@ -16,6 +16,7 @@ Rounds repeat while they turn up new such robots.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
@@ -23,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
-from formula_mpc.controllers.base import Controller, FilterStatus, Observation
+from formula_mpc.controllers.base import Controller, FilterStatus, Observation, StepInfo
 from formula_mpc.dynamics import Unicycle
 from formula_mpc.safety_filter import COOPERATING
 from formula_mpc.world import (
@@ -96,10 +97,9 @@ def simulate(
                 tic = time.perf_counter()
                 results.append(controller.act(obs, controller_states[i]))
                 control_time[i] = time.perf_counter() - tic
-        _second_rounds(
-            controller,
+        second_rounds(
+            lambda i, obs, before=controller_states: controller.act(obs, before[i]),
             observations,
-            controller_states,
             [world.neighbours(i) for i in range(n)],
             results,
             control_time,
@@ -118,10 +118,9 @@ def simulate(
     return world.trajectory()
 
 
-def _second_rounds(
-    controller: Controller,
+def second_rounds(
+    act: Callable[[int, Observation], tuple[Array, Any, StepInfo]],
     observations: list[Observation],
-    before: list[Any],
     heard: list[NDArray[np.intp]],
     results: list[Any],
     control_time: Array,
@@ -131,9 +130,9 @@ def _second_rounds(
     """The step's later rounds (module docstring), replacing entries of ``results``.
 
     Args:
-        controller: The method.
+        act: ``act(i, obs) -> (u, state, info)``: robot ``i``'s step again on ``obs``, from
+            its controller state before this step.
         observations: This step's observations, one per robot.
-        before: Each robot's controller state before this step.
         heard: Per robot, the indices of the robots it perceives (``obs.others``' order).
         results: Each robot's ``(u, state, info)`` of the first round; updated in place.
         control_time: This step's control times, one per robot [s]; later rounds add
@@ -164,7 +163,7 @@ def _second_rounds(
                 observations[i], others_share=share, others_acceleration=accel.reshape(-1, 2)
             )
             tic = time.perf_counter()
-            results[i] = controller.act(obs, before[i])
+            results[i] = act(i, obs)
             control_time[i] += time.perf_counter() - tic
 
 
@@ -186,5 +185,6 @@ __all__ = [
     "perceived_robots",
     "perceived_walls",
     "robot_specs",
+    "second_rounds",
     "simulate",
 ]
