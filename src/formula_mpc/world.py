@@ -286,6 +286,8 @@ class World:
         self._extras: dict[str, Array] = {}
         self._plans: list[Array | None] = [None] * n
         self._k = 0
+        self._heard: list[NDArray[np.intp]] = []
+        self._heard_at = -1
         self._ready = True
         return self.observe()
 
@@ -321,7 +323,13 @@ class World:
         """Indices of the robots robot ``index`` perceives now, in the order of its
         observation's ``others``."""
         self._check_ready()
-        return perceived_robots(index, self._states[self._k], self.radius, self.sim.sensing_radius)
+        if self._heard_at != self._k:
+            x, sensing = self._states[self._k], self.sim.sensing_radius
+            self._heard = [
+                perceived_robots(i, x, self.radius, sensing) for i in range(self.n_robots)
+            ]
+            self._heard_at = self._k
+        return self._heard[index]
 
     def observe(self) -> list[Observation]:
         """Every robot's observation now, one per robot (module docstring)."""
@@ -330,7 +338,7 @@ class World:
         x = self._states[k]
         observations = []
         for i, spec in enumerate(self.specs):
-            seen = perceived_robots(i, x, radius, sim.sensing_radius)
+            seen = self.neighbours(i)
             src = list(spec.sources)
             src_plans = [plans[j] for j in src]
             observations.append(
