@@ -287,6 +287,7 @@ class World:
         self._plans: list[Array | None] = [None] * n
         self._k = 0
         self._heard: list[NDArray[np.intp]] = []
+        self._nearby: list[Array] = []
         self._heard_at = -1
         self._ready = True
         return self.observe()
@@ -324,12 +325,27 @@ class World:
         observation's ``others``."""
         self._check_ready()
         if self._heard_at != self._k:
-            x, sensing = self._states[self._k], self.sim.sensing_radius
-            self._heard = [
-                perceived_robots(i, x, self.radius, sensing) for i in range(self.n_robots)
-            ]
-            self._heard_at = self._k
+            self._perceive()
         return self._heard[index]
+
+    def _perceive(self) -> None:
+        """Who and what each robot perceives now, for the whole team at once (the same
+        arithmetic as :func:`perceived_robots` and :func:`perceived_obstacles`)."""
+        x, sensing, radius = self._states[self._k], self.sim.sensing_radius, self.radius
+        p = x[:, :2]
+        robot_gap = np.linalg.norm(p[None, :, :] - p[:, None, :], axis=-1) - 2.0 * radius
+        seen = robot_gap <= sensing
+        np.fill_diagonal(seen, False)
+        self._heard = [np.flatnonzero(row) for row in seen]
+        obstacles = self.obstacles
+        gap = (
+            np.linalg.norm(obstacles[None, :, :2] - p[:, None, :], axis=-1)
+            - obstacles[None, :, 2]
+            - radius
+        )
+        near = gap <= sensing
+        self._nearby = [obstacles[row] for row in near]
+        self._heard_at = self._k
 
     def observe(self) -> list[Observation]:
         """Every robot's observation now, one per robot (module docstring)."""
@@ -349,14 +365,16 @@ class World:
                     source_plans=None
                     if not src or any(p is None for p in src_plans)
                     else np.stack(src_plans),  # type: ignore[arg-type]
-                    obstacles=perceived_obstacles(x[i], self.obstacles, radius, sim.sensing_radius),
+                    obstacles=self._nearby[i],
                     others=x[seen],
                     others_radius=np.full(len(seen), radius),
                     frame_heading=None if leader is None or i == leader else float(x[leader, 2]),
                     frame_plan=None
                     if leader is None or i == leader or plans[leader] is None
                     else plans[leader][:, 2].copy(),  # type: ignore[index]
-                    walls=perceived_walls(x[i], self.walls, radius, sim.sensing_radius),
+                    walls=perceived_walls(x[i], self.walls, radius, sim.sensing_radius)
+                    if len(self.walls)
+                    else self.walls,
                 )
             )
         return observations
