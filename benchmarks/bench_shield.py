@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from _machine import machine
 from formula_mpc.envs import EnvConfig, FormationParallelEnv
 
 
@@ -65,6 +66,7 @@ def main() -> None:
     parser.add_argument("--max-steps", type=int, default=200)
     parser.add_argument("--barrier", default="analytic", choices=["analytic", "neural"])
     args = parser.parse_args()
+    print(machine())
     print(f"paper-4, random policy, {args.episodes} episodes of at most {args.max_steps} steps")
     print(
         "shield     episodes  steps  contact_steps  below_s_steps  contact_episodes  "
