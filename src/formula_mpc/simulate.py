@@ -157,11 +157,20 @@ def second_rounds(
                 continue
             if not any(int(j) in fresh for j in heard[i]):
                 continue
-            share = np.array([1.0 if int(j) in announced else 0.5 for j in heard[i]])
-            accel = np.array([announced.get(int(j), np.zeros(2)) for j in heard[i]])
-            obs = replace(
-                observations[i], others_share=share, others_acceleration=accel.reshape(-1, 2)
+            # A robot the world already marks as taking no part (share 1: a failed one)
+            # keeps its share and acceleration; the others take the round's.
+            base = observations[i]
+            q = len(heard[i])
+            share = np.full(q, 0.5) if base.others_share is None else base.others_share.copy()
+            accel = (
+                np.zeros((q, 2))
+                if base.others_acceleration is None
+                else base.others_acceleration.copy()
             )
+            for m, j in enumerate(heard[i]):
+                if int(j) in announced and share[m] < 1.0:
+                    share[m], accel[m] = 1.0, announced[int(j)]
+            obs = replace(base, others_share=share, others_acceleration=accel.reshape(-1, 2))
             tic = time.perf_counter()
             results[i] = act(i, obs)
             control_time[i] += time.perf_counter() - tic

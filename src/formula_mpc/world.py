@@ -290,6 +290,11 @@ class World:
         self._nearby: list[Array] = []
         self._heard_at = -1
         self._ready = True
+        self._faults = None
+        if scenario.faults is not None:
+            from formula_mpc.fault_injection import FaultInjector
+
+            self._faults = FaultInjector(self, scenario.seed if seed is None else seed)
         return self.observe()
 
     # -- the current step --------------------------------------------------------------
@@ -348,8 +353,11 @@ class World:
         self._heard_at = self._k
 
     def observe(self) -> list[Observation]:
-        """Every robot's observation now, one per robot (module docstring)."""
+        """Every robot's observation now, one per robot (module docstring; with a
+        ``faults:`` section, :mod:`formula_mpc.fault_injection`)."""
         self._check_ready()
+        if self._faults is not None:
+            return self._faults.observe(self)
         k, sim, radius, leader, plans = self._k, self.sim, self.radius, self._leader, self._plans
         x = self._states[k]
         observations = []
@@ -372,12 +380,17 @@ class World:
                     frame_plan=None
                     if leader is None or i == leader or plans[leader] is None
                     else plans[leader][:, 2].copy(),  # type: ignore[index]
-                    walls=perceived_walls(x[i], self.walls, radius, sim.sensing_radius)
-                    if len(self.walls)
-                    else self.walls,
+                    walls=self._walls_near(i),
                 )
             )
         return observations
+
+    def _walls_near(self, index: int) -> Array:
+        """The walls robot ``index`` perceives now, shape ``(w, 3)``."""
+        if not len(self.walls):
+            return self.walls
+        x = self._states[self._k, index]
+        return perceived_walls(x, self.walls, self.radius, self.sim.sensing_radius)
 
     # -- stepping ----------------------------------------------------------------------
 
@@ -439,6 +452,9 @@ class World:
         if control_time is not None:
             self._control_time[k] = control_time
         x = self._states[k]
+        if self._faults is not None:
+            self._inputs[k] = self._faults.actuate(self, k, self._inputs[k])
+            self._faults.publish_plans(k, new_plans)
         self._inputs[k] = self.dynamics.saturate(x, self._inputs[k], self.sim.dt)
         self._states[k + 1] = self.dynamics.step(x, self._inputs[k], self.sim.dt)
         self._plans = new_plans
@@ -448,7 +464,9 @@ class World:
             t=(k + 1) * self.sim.dt,
             states=self._states[k + 1].copy(),
             inputs=self._inputs[k].copy(),
-            settled=settled(self.scenario, self._states[k + 1], self.formation),
+            settled=settled(self.scenario, self._states[k + 1], self.formation)
+            if self._faults is None
+            else self._faults.settled(self, k + 1),
             truncated=k + 1 >= self.max_steps,
         )
         return self.observe(), info

@@ -124,6 +124,9 @@ class Observation:
             none) gets ``1`` in the step's second round.
         others_acceleration: Accelerations of the perceived robots known from that round,
             shape ``(q, 2)`` [m/s^2] (zero where unknown), or ``None``.
+        source_ages: Steps since each of ``source_states`` was sent, shape ``(k,)``;
+            ``None`` when every one is fresh (no communication faults). The states and
+            plans are already advanced by their ages (:mod:`formula_mpc.bus`).
     """
 
     t: float
@@ -138,6 +141,7 @@ class Observation:
     walls: Array = field(default_factory=lambda: np.zeros((0, 3)))
     others_share: Array | None = None
     others_acceleration: Array | None = None
+    source_ages: Array | None = None
 
 
 def certify_observations(

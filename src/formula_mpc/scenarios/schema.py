@@ -26,6 +26,7 @@ from pydantic_core import PydanticCustomError
 from formula_mpc.config import RobotParams, SimConfig
 from formula_mpc.config.core import describe
 from formula_mpc.errors import InputError
+from formula_mpc.faults import Faults
 from formula_mpc.formation import Formation, rotation
 
 Array = NDArray[np.float64]
@@ -388,6 +389,9 @@ class Scenario(_Frozen):
     controller: ControllerChoice | None = None
     """The method and parameters of a recorded run; ``formula run`` uses it when no
     ``--controller`` is given, so a run folder's ``scenario.yaml`` replays the run."""
+    faults: Faults | None = None
+    """Sensing noise, message drop and delay, actuation faults and robot failures, all
+    seeded (:mod:`formula_mpc.faults`; docs/faults.md); ``None``: a fault-free run."""
 
     @model_validator(mode="after")
     def _consistent(self) -> Self:
@@ -396,6 +400,7 @@ class Scenario(_Frozen):
         _check_team(self)
         _check_geometry(self)
         _check_start_speeds(self)
+        _check_failures(self)
         return self
 
     # -- accessors ------------------------------------------------------------------
@@ -673,6 +678,18 @@ def _check_geometry(s: Scenario) -> None:
 
 
 # -- validation entry point --------------------------------------------------------
+
+
+def _check_failures(s: Scenario) -> None:
+    """Every failing robot is one of the team."""
+    if s.faults is None:
+        return
+    names = set(s.names())
+    for k, failure in enumerate(s.faults.failures):
+        if failure.robot not in names:
+            raise _invalid(
+                f"faults.failures.{k}.robot: no robot named {failure.robot!r} in the team"
+            )
 
 
 def scenario_from_dict(data: Any, source: str = "<scenario>") -> Scenario:
