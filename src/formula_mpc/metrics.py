@@ -64,7 +64,11 @@ Deadlock and mission metrics (docs/deadlock.md):
 * ``success``: no collision, no workspace exit (where the workspace has walls), and every
   team arrived within the run:
   each robot outside a formation reached its goal, and each formation had one recorded
-  state at which its leader and all its followers had arrived at once.
+  state at which its leader and all its followers had arrived at once. A robot that fails
+  during the run (``faults.failures``) is left out of that condition (it still counts in
+  collisions and clearances); the followers of a failed robot have arrived at their
+  relayed nominal positions (:func:`formula_mpc.faults.nominal_states_with_failures`),
+  and the formation errors are those of the robots that never fail.
 """
 
 from __future__ import annotations
@@ -237,13 +241,47 @@ def mission_time(time_to_goal: Any) -> float | None:
     return float(max(time_to_goal))
 
 
-def formation_errors(states: Array, formation: Formation | None) -> Array:
-    """Formation error of every follower at every state, shape ``(T + 1, F, 4)``."""
+def failed_from(scenario: Scenario) -> NDArray[np.int64] | None:
+    """Per robot, the step it fails at (:func:`formula_mpc.faults.failure_steps`), or
+    ``None`` for a run without failures."""
+    if scenario.faults is None or not scenario.faults.failures:
+        return None
+    from formula_mpc.faults import failure_steps
+
+    return failure_steps(scenario.faults, scenario.names(), scenario.sim_config().dt)
+
+
+def _nominal_states(states: Array, scenario: Scenario, formation: Formation) -> Array:
+    """Followers' nominal states; with failures, failed sources relayed and failed
+    robots' rows NaN (:func:`formula_mpc.faults.nominal_states_with_failures`)."""
+    failed = failed_from(scenario)
+    if failed is None:
+        return formation.nominal_states(states)
+    from formula_mpc.faults import nominal_states_with_failures
+
+    return nominal_states_with_failures(formation, states, failed)
+
+
+def formation_errors(
+    states: Array, formation: Formation | None, scenario: Scenario | None = None
+) -> Array:
+    """Formation error of every follower at every state, shape ``(T + 1, F, 4)``; with a
+    ``scenario`` that has failures, over the followers that never fail, each against its
+    relayed nominal state."""
     if formation is None or not formation.followers:
         return np.zeros((len(states), 0, 4))
     followers = list(formation.followers)
-    nominal = formation.nominal_states(states)
+    if scenario is None or failed_from(scenario) is None:
+        nominal = formation.nominal_states(states)
+    else:
+        nominal = _nominal_states(states, scenario, formation)
+        followers = [i for i in followers if i not in _ever_failed(scenario)]
     return formation_error(states[:, followers], nominal[:, followers])
+
+
+def _ever_failed(scenario: Scenario) -> set[int]:
+    failed = failed_from(scenario)
+    return set() if failed is None else {int(i) for i in np.flatnonzero(failed < 2**62)}
 
 
 def target_distances(states: Array, scenario: Scenario) -> Array:
@@ -260,7 +298,7 @@ def target_distances(states: Array, scenario: Scenario) -> Array:
     formation = scenario.formation()
     if formation is not None and formation.followers:
         followers = list(formation.followers)
-        nominal = formation.nominal_states(states)
+        nominal = _nominal_states(states, scenario, formation)
         out[:, followers] = np.linalg.norm(
             states[:, followers, :2] - nominal[:, followers, :2], axis=-1
         )
@@ -361,9 +399,13 @@ def mission_metrics(trajectory: Trajectory, scenario: Scenario) -> dict[str, Any
     ]
     formation = scenario.formation()
     members = set() if formation is None else {formation.leader, *formation.followers}
+    failed = _ever_failed(scenario)
     teams_arrived = all(
-        time_to_goal[i] is not None for i in range(scenario.n_robots) if i not in members
+        time_to_goal[i] is not None
+        for i in range(scenario.n_robots)
+        if i not in members and i not in failed
     )
+    members -= failed
     if members:
         teams_arrived &= bool(arrival[:, sorted(members)].all(axis=1).any())
     collisions, _ = collision_count(
@@ -413,7 +455,7 @@ def compute_metrics(
     feasible_state = np.ones(len(d_min), dtype=bool)
     feasible_state[1:] = ~infeasible.any(axis=1)
 
-    errors = formation_errors(trajectory.states, scenario.formation())
+    errors = formation_errors(trajectory.states, scenario.formation(), scenario)
     position_error = np.linalg.norm(errors[..., :2], axis=-1)
     state_error = np.linalg.norm(errors, axis=-1)
 

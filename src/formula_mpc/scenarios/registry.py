@@ -158,6 +158,14 @@ SCENARIOS: Mapping[str, ScenarioEntry] = MappingProxyType(
         "paper-4": ScenarioEntry(
             "paper-4.yaml", "Leader and 4 followers in a wedge through denser clutter."
         ),
+        "paper-4-faults": ScenarioEntry(
+            "paper-4-faults.yaml",
+            "paper-4 with 2 cm sensing noise, 20 % message drop and 100 ms delay.",
+        ),
+        "paper-4-robot-fault": ScenarioEntry(
+            "paper-4-robot-fault.yaml",
+            "paper-4 with follower F1 stopping at 5 s; F3 re-attaches to the leader.",
+        ),
         "paper-8": ScenarioEntry(
             "paper-8.yaml", "Leader and 8 followers in a 3x3 grid through the densest clutter."
         ),
