@@ -31,6 +31,7 @@ from formula_mpc.dynamics import Unicycle
 from formula_mpc.safety_filter import wall_gaps, wall_planes
 
 if TYPE_CHECKING:
+    from formula_mpc.fault_injection import FaultInjector
     from formula_mpc.formation import Formation
     from formula_mpc.scenarios import Scenario
 
@@ -290,7 +291,7 @@ class World:
         self._nearby: list[Array] = []
         self._heard_at = -1
         self._ready = True
-        self._faults = None
+        self._faults: FaultInjector | None = None
         if scenario.faults is not None:
             from formula_mpc.fault_injection import FaultInjector
 
