@@ -26,9 +26,11 @@ robot-obstacle distance.
 
 The swept check takes each robot's motion from state ``k`` to ``k + 1`` as the straight
 segment between its two recorded positions, travelled at constant speed over the step
-(:func:`swept_clearances`): a robot against a circle is a point-to-segment distance, and a
-pair of robots is the closest approach of two points moving linearly in time, both in
-closed form. The unicycle's true path over a step is an arc that leaves its chord by at
+(:func:`swept_clearances`): a robot against a static circle is a point-to-segment
+distance, and a pair of robots, or a robot and a moving circle (which the world moves
+linearly over each step, :mod:`formula_mpc.obstacle_motion`), is the closest approach of
+two points moving linearly in time, both in closed form. A run with moving obstacles is
+measured against their recorded positions at every state (``obstacles.csv``). The unicycle's true path over a step is an arc that leaves its chord by at
 most ``L * |dtheta| / 8`` (chord length ``L``, heading change ``dtheta``; under 1 mm at the
 default ``dt``), so the check answers for the recorded motion up to that bound whatever
 ``dt`` is.
@@ -90,13 +92,44 @@ SAFETY_TOLERANCE = 1e-9
 """Float round-off allowed when comparing a clearance with s [m]."""
 
 
+def obstacles_over_time(obstacles: Array, n_states: int) -> Array:
+    """Obstacles ``[x, y, r]`` at every recorded state, shape ``(T + 1, M, 3)`` [m].
+
+    Args:
+        obstacles: Static obstacles, shape ``(M, 3)``, or obstacles at every state,
+            shape ``(T + 1, M, 3)`` (a run with moving obstacles,
+            :attr:`formula_mpc.world.Trajectory.obstacles`).
+        n_states: ``T + 1``.
+
+    Raises:
+        ValueError: for obstacles at a number of states other than ``n_states``.
+    """
+    obstacles = np.asarray(obstacles, dtype=float)
+    if obstacles.ndim == 3:
+        if len(obstacles) != n_states:
+            raise ValueError(
+                f"obstacles: {len(obstacles)} recorded states for {n_states} robot states"
+            )
+        return obstacles
+    obstacles = obstacles.reshape(-1, 3)
+    return np.broadcast_to(obstacles[None], (n_states, *obstacles.shape))
+
+
+def run_obstacles(trajectory: Trajectory, scenario: Scenario) -> Array:
+    """The obstacles a run's clearances are measured against: the recorded ones
+    ``(T + 1, M, 3)`` of a run with moving obstacles, else the scenario's ``(M, 3)`` [m]."""
+    if trajectory.obstacles is not None:
+        return trajectory.obstacles
+    return scenario.obstacle_array()
+
+
 def clearances(states: Array, radius: float, obstacles: Array) -> tuple[Array, Array]:
     """Surface-to-surface distances at every recorded state.
 
     Args:
         states: Shape ``(T + 1, N, 4)``.
         radius: Robot radius [m].
-        obstacles: ``[x, y, r]``, shape ``(M, 3)`` [m].
+        obstacles: ``[x, y, r]``, shape ``(M, 3)``, or at every state ``(T + 1, M, 3)`` [m].
 
     Returns:
         ``(robot_robot, robot_obstacle)`` of shapes ``(T + 1, P)`` for the ``P`` unordered
@@ -105,9 +138,9 @@ def clearances(states: Array, radius: float, obstacles: Array) -> tuple[Array, A
     p = states[..., :2]
     rows, cols = np.triu_indices(states.shape[1], k=1)
     robot_robot = np.linalg.norm(p[:, rows] - p[:, cols], axis=-1) - 2.0 * radius
-    obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
-    centre = np.linalg.norm(p[:, :, None, :] - obstacles[None, None, :, :2], axis=-1)
-    robot_obstacle = centre - radius - obstacles[:, 2]
+    circles = obstacles_over_time(obstacles, len(states))
+    centre = np.linalg.norm(p[:, :, None, :] - circles[:, None, :, :2], axis=-1)
+    robot_obstacle = centre - radius - circles[:, None, :, 2]
     return robot_robot, robot_obstacle
 
 
@@ -135,13 +168,14 @@ def swept_clearances(states: Array, radius: float, obstacles: Array) -> tuple[Ar
 
     Between recorded states ``k`` and ``k + 1`` every robot moves along the segment between
     its two positions at constant speed; robot-robot distances are the closest approach of
-    the pair's relative motion, robot-obstacle distances the distance from the segment to
-    the circle's centre, both less the radii.
+    the pair's relative motion, robot-obstacle distances the closest approach of the robot
+    to the circle's centre (moving linearly too, for a moving obstacle), both less the radii.
 
     Args:
         states: Shape ``(T + 1, N, 4)``.
         radius: Robot radius [m].
-        obstacles: ``[x, y, r]``, shape ``(M, 3)`` [m].
+        obstacles: ``[x, y, r]``, shape ``(M, 3)``, or at every state ``(T + 1, M, 3)``
+            (each moving linearly between two states, as the world moves it) [m].
 
     Returns:
         ``(robot_robot, robot_obstacle)`` of shapes ``(T, P)`` and ``(T, N, M)`` [m].
@@ -150,10 +184,10 @@ def swept_clearances(states: Array, radius: float, obstacles: Array) -> tuple[Ar
     rows, cols = np.triu_indices(states.shape[1], k=1)
     relative = p[:, rows] - p[:, cols]
     robot_robot = closest_approach(relative[:-1], np.diff(relative, axis=0)) - 2.0 * radius
-    obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
-    start = p[:-1, :, None, :] - obstacles[None, None, :, :2]
-    motion = np.broadcast_to(np.diff(p, axis=0)[:, :, None, :], start.shape)
-    robot_obstacle = closest_approach(start, motion) - radius - obstacles[:, 2]
+    circles = obstacles_over_time(obstacles, len(states))
+    start = p[:-1, :, None, :] - circles[:-1, None, :, :2]
+    motion = np.diff(p, axis=0)[:, :, None, :] - np.diff(circles[:, None, :, :2], axis=0)
+    robot_obstacle = closest_approach(start, motion) - radius - circles[:-1, None, :, 2]
     return robot_robot, robot_obstacle
 
 
@@ -367,7 +401,7 @@ def mission_metrics(trajectory: Trajectory, scenario: Scenario) -> dict[str, Any
     if members:
         teams_arrived &= bool(arrival[:, sorted(members)].all(axis=1).any())
     collisions, _ = collision_count(
-        trajectory.states, scenario.robot_params().radius, scenario.obstacle_array()
+        trajectory.states, scenario.robot_params().radius, run_obstacles(trajectory, scenario)
     )
     exits = workspace_exits(trajectory.states, scenario)
     return {
@@ -402,7 +436,7 @@ def compute_metrics(
     sim = scenario.sim_config()
     radius = scenario.robot_params().radius
     s = sim.safety_distance
-    obstacles = scenario.obstacle_array()
+    obstacles = run_obstacles(trajectory, scenario)
     d_min = min_clearance(trajectory.states, radius, obstacles)
     d_robot = robot_clearances(trajectory.states, radius, obstacles)
     d_swept = np.concatenate([d_min, swept_min_clearance(trajectory.states, radius, obstacles)])

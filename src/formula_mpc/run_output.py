@@ -17,6 +17,15 @@ to the analytic one at that step (outside its certified domain; 0 for every othe
 barrier); files written before it existed lack the column and read back as zeros. Floats
 are written with 17 significant digits, so reading the file back
 reproduces the arrays bit for bit.
+
+A run with moving obstacles also writes ``obstacles.csv`` (before ``metrics.json``), one
+row per obstacle per recorded state, time-major, every obstacle (static ones too)::
+
+    t, obstacle, x, y, r
+
+with ``obstacle`` the index in ``scenario.yaml``'s ``obstacles``; the metrics of such a
+run are measured against these positions. A run without moving obstacles has no
+``obstacles.csv``: its obstacles are ``scenario.yaml``'s.
 """
 
 from __future__ import annotations
@@ -27,6 +36,7 @@ import io
 import json
 import os
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -56,6 +66,8 @@ CSV_COLUMNS = (
     "control_time_ms",
     "barrier_fallbacks",
 )
+OBSTACLE_COLUMNS = ("t", "obstacle", "x", "y", "r")
+"""Columns of ``obstacles.csv`` (a run with moving obstacles)."""
 REQUIRED_COLUMNS = CSV_COLUMNS[:-1]
 """The columns every readable ``trajectory.csv`` has (``barrier_fallbacks`` came later)."""
 
@@ -141,6 +153,37 @@ def trajectory_to_csv(trajectory: Trajectory, roles: tuple[str, ...]) -> str:
     return buffer.getvalue()
 
 
+def obstacles_to_csv(times: np.ndarray, obstacles: np.ndarray) -> str:
+    """Render obstacles at every state, shape ``(T + 1, M, 3)``, as ``obstacles.csv``."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(OBSTACLE_COLUMNS)
+    for k, t in enumerate(times):
+        for j, (x, y, r) in enumerate(obstacles[k]):
+            writer.writerow([_num(t), j, _num(x), _num(y), _num(r)])
+    return buffer.getvalue()
+
+
+def read_obstacles_csv(path: Path, n_states: int) -> np.ndarray:
+    """Read ``obstacles.csv`` back, shape ``(T + 1, M, 3)`` with ``T + 1 = n_states``.
+
+    Raises:
+        ValueError: if the header or the row layout does not match.
+    """
+    with open(path, newline="") as handle:
+        reader = csv.reader(handle)
+        header = tuple(next(reader, ()))
+        if header != OBSTACLE_COLUMNS:
+            raise ValueError(f"{path}: header {header} is not {OBSTACLE_COLUMNS}")
+        rows = list(reader)
+    if n_states <= 0 or len(rows) % n_states:
+        raise ValueError(f"{path}: {len(rows)} rows do not split into {n_states} states")
+    if any(len(row) != len(OBSTACLE_COLUMNS) for row in rows):
+        raise ValueError(f"{path}: a row does not have {len(OBSTACLE_COLUMNS)} columns")
+    table = np.array([[float(v) for v in row[2:5]] for row in rows], dtype=float)
+    return table.reshape(n_states, len(rows) // n_states, 3)
+
+
 def read_trajectory_csv(path: Path) -> Trajectory:
     """Read a ``trajectory.csv`` back into a :class:`Trajectory` (without extras).
 
@@ -211,6 +254,7 @@ def write_run(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "metrics.json").unlink(missing_ok=True)  # the folder is incomplete again
+    (out_dir / "obstacles.csv").unlink(missing_ok=True)  # only a moving run has one
     paths = {
         "scenario.yaml": out_dir / "scenario.yaml",
         "trajectory.csv": out_dir / "trajectory.csv",
@@ -220,6 +264,11 @@ def write_run(
     header = {"version": __version__, **(record or {})}
     write_atomic(paths["scenario.yaml"], record_yaml(document, header))
     write_atomic(paths["trajectory.csv"], trajectory_to_csv(trajectory, scenario.roles()))
+    if trajectory.obstacles is not None:
+        paths["obstacles.csv"] = out_dir / "obstacles.csv"
+        write_atomic(
+            paths["obstacles.csv"], obstacles_to_csv(trajectory.times, trajectory.obstacles)
+        )
     write_atomic(paths["metrics.json"], json.dumps(metrics, indent=2) + "\n")
     return paths
 
@@ -256,4 +305,17 @@ def read_run(run_dir: str | Path) -> tuple[Trajectory, Scenario]:
         raise InputError(f"trajectory.csv has {n_robots} robots, scenario.yaml {scenario.n_robots}")
     if not np.isfinite(trajectory.states).all():
         raise InputError("trajectory.csv is damaged: a state is empty or not finite")
+    if (folder / "obstacles.csv").is_file():
+        try:
+            moving = read_obstacles_csv(folder / "obstacles.csv", len(trajectory.times))
+        except (ValueError, UnicodeDecodeError, csv.Error) as exc:
+            raise InputError(f"obstacles.csv is damaged: {exc}") from None
+        if moving.shape[1] != len(scenario.obstacles):
+            raise InputError(
+                f"obstacles.csv has {moving.shape[1]} obstacles, scenario.yaml "
+                f"{len(scenario.obstacles)}"
+            )
+        trajectory = replace(trajectory, obstacles=moving)
+    elif scenario.moving():
+        raise InputError(f"{folder}: the scenario has moving obstacles but no obstacles.csv")
     return trajectory, scenario

@@ -13,7 +13,15 @@ normal) and ``p_ddot = a c + v omega c_perp``, each row is linear in ``u``::
     [grad h . c,  v grad h . c_perp] u >= -share (p_rel_dot^T H p_rel_dot + k1 h_dot + k0 h)
 
 with ``k1 = alpha1 + alpha2``, ``k0 = alpha1 alpha2``, ``H`` the barrier's Hessian and
-``p_rel_dot`` the velocity relative to the circle. A static obstacle has ``share = 1``.
+``p_rel_dot`` the velocity relative to the circle. An obstacle has ``share = 1``.
+
+**Moving obstacles.** For a circle moving at ``v_o``, ``h(p - p_o(t))`` has ``h_dot =
+grad h . (p_dot - v_o)`` and, with ``v_o`` constant over the step, ``h_ddot = p_rel_dot^T H
+p_rel_dot + grad h . p_ddot``: the rows above with ``p_rel_dot = v c - v_o``, for the
+analytic and the learned barrier alike (both are functions of ``p - c``). An obstacle whose
+velocity may change, by at most ``a_o`` in norm (``BarrierFilterConfig.obstacle_acceleration``),
+adds the worst case ``|grad h| a_o`` to ``b`` on each row of an obstacle that moves
+(docs/faults.md, "Moving obstacles").
 A neighbouring robot moves too: the row uses the relative position and velocity, and each
 of the two robots takes half of the condition (``share = 1/2``), so that together they
 satisfy it whenever both can (reciprocal barrier certificates).
@@ -51,7 +59,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import IntEnum
 
 import daqp
@@ -362,6 +370,7 @@ class _Pairs:
         fallback: Pairs on the analytic fallback of a learned barrier, ``(P,)``.
         unsafe: Pairs already closer than the safety distance (a wall: crossed), ``(P,)``.
         sizes: Pairs per robot, ``(B,)``.
+        kind: Each pair's kind: 0 obstacle, 1 robot, 2 wall, ``(P,)``.
     """
 
     owner: NDArray[np.intp]
@@ -374,6 +383,7 @@ class _Pairs:
     fallback: NDArray[np.bool_]
     unsafe: NDArray[np.bool_]
     sizes: NDArray[np.intp]
+    kind: NDArray[np.intp]
 
 
 @dataclass(frozen=True)
@@ -408,6 +418,7 @@ class SafetyFilter:
         walls: Array | None = None,
         others_share: Array | None = None,
         others_acceleration: Array | None = None,
+        obstacles_velocity: Array | None = None,
     ) -> FilterResult:
         """:meth:`certify` for one robot (a batch of one): ``state`` ``(4,)``, ``u_ref``
         ``(2,)``, and what it perceives, each as one entry of :meth:`certify`'s lists."""
@@ -420,6 +431,7 @@ class SafetyFilter:
             walls=None if walls is None else [walls],
             others_share=None if others_share is None else [others_share],
             others_acceleration=None if others_acceleration is None else [others_acceleration],
+            obstacles_velocity=None if obstacles_velocity is None else [obstacles_velocity],
         )[0]
 
     def certify(
@@ -433,6 +445,7 @@ class SafetyFilter:
         walls: Sequence[Array | None] | None = None,
         others_share: Sequence[Array | None] | None = None,
         others_acceleration: Sequence[Array | None] | None = None,
+        obstacles_velocity: Sequence[Array | None] | None = None,
     ) -> list[FilterResult]:
         """Closest admissible inputs to ``u_refs`` that satisfy every barrier row, for
         ``B`` robots (a robot alone is a batch of one).
@@ -453,6 +466,8 @@ class SafetyFilter:
             others_acceleration: Per robot, the known accelerations of the robots it
                 perceives, shape ``(q_i, 2)`` [m/s^2], entering the rows whose whole
                 condition it takes (or ``None``: zero).
+            obstacles_velocity: Per robot, the velocities of the obstacles it perceives,
+                shape ``(m_i, 2)`` [m/s] (or ``None``: static); ``None``: all static.
 
         Returns:
             One :class:`FilterResult` per robot, in order.
@@ -460,7 +475,11 @@ class SafetyFilter:
         states = np.asarray(states, dtype=float).reshape(-1, 4)
         u_refs = np.asarray(u_refs, dtype=float).reshape(-1, 2)
         count = len(states)
-        optional = [g for g in (walls, others_share, others_acceleration) if g is not None]
+        optional = [
+            g
+            for g in (walls, others_share, others_acceleration, obstacles_velocity)
+            if g is not None
+        ]
         sizes_given = {len(u_refs), len(obstacles), len(others), len(others_radius)}
         if sizes_given | {len(g) for g in optional} != {count}:
             raise ValueError(
@@ -471,6 +490,8 @@ class SafetyFilter:
         pairs = self._pairs(
             states, obstacles, others, others_radius, walls, others_share, others_acceleration
         )
+        if obstacles_velocity is not None:
+            pairs = self._moving_obstacles(pairs, obstacles_velocity)
         ends = np.cumsum(pairs.sizes)
         if len(pairs.h):
             # Each robot's cosine and sine as cbf_rows takes them (math, not numpy).
@@ -618,7 +639,44 @@ class SafetyFilter:
             fallback,
             unsafe,
             n_seen + n_heard + n_walls,
+            kind,
         )
+
+    def _moving_obstacles(self, pairs: _Pairs, velocities: Sequence[Array | None]) -> _Pairs:
+        """``pairs`` with each obstacle row's velocity, and the acceleration margin
+        ``|grad h| a_o`` of a moving one as its worst-case acceleration, along ``grad h``
+        (towards the robot; module docstring: ``b += grad h . a`` with ``a = a_o grad h /
+        |grad h|``)."""
+        n_seen = [int(len(np.reshape(v, (-1, 2)))) if v is not None else None for v in velocities]
+        rows = np.flatnonzero(pairs.kind == 0)
+        if len(rows) == 0:
+            return pairs
+        counts = np.bincount(pairs.owner[rows], minlength=len(velocities))
+        blocks = []
+        for i, v in enumerate(velocities):
+            if v is None:
+                blocks.append(np.zeros((int(counts[i]), 2)))
+                continue
+            if n_seen[i] != counts[i]:
+                raise ValueError(
+                    f"certify: robot {i} has {counts[i]} obstacles and {n_seen[i]} obstacle "
+                    "velocities"
+                )
+            blocks.append(np.asarray(v, dtype=float).reshape(-1, 2))
+        speeds = np.concatenate(blocks)
+        velocity = pairs.velocity.copy()
+        velocity[rows] = speeds
+        acceleration = pairs.acceleration
+        bound = self.config.obstacle_acceleration
+        moving = np.any(speeds != 0.0, axis=1)
+        if bound > 0.0 and moving.any():
+            acceleration = np.zeros_like(velocity) if acceleration is None else acceleration.copy()
+            at = rows[moving]
+            grad = pairs.grad[at]
+            norm = np.hypot(grad[:, 0], grad[:, 1])
+            with np.errstate(invalid="ignore", divide="ignore"):
+                acceleration[at] = np.where(norm[:, None] > 0, bound * grad / norm[:, None], 0.0)
+        return replace(pairs, velocity=velocity, acceleration=acceleration)
 
     @staticmethod
     def _screen(

@@ -11,8 +11,9 @@ the caller's; :func:`formula_mpc.simulate.simulate` is the library's loop over a
 Every step, each robot's observation is built from local information only: its own state,
 the states its formation sources communicate now (delay-free, paper Assumption 1) and the
 plans they broadcast at the previous step, the obstacles and robots whose surfaces lie
-within the sensing radius, and the workspace walls within it (when the scenario's
-``workspace.walls`` is on). The team's inputs are saturated to the admissible box
+within the sensing radius (a moving obstacle where it is now, with its velocity), and the
+workspace walls within it (when the scenario's ``workspace.walls`` is on). Obstacles move
+by :func:`formula_mpc.obstacle_motion.obstacle_tracks`, computed at the reset. The team's inputs are saturated to the admissible box
 (:meth:`~formula_mpc.dynamics.Unicycle.saturate`) and integrated by one RK4 step.
 """
 
@@ -28,6 +29,7 @@ from numpy.typing import NDArray
 
 from formula_mpc.controllers.base import FilterStatus, Observation, RobotSpec, StepInfo
 from formula_mpc.dynamics import Unicycle
+from formula_mpc.obstacle_motion import ObstacleTrack, obstacle_tracks
 from formula_mpc.safety_filter import wall_gaps, wall_planes
 
 if TYPE_CHECKING:
@@ -56,6 +58,9 @@ class Trajectory:
             (outside its certified domain), shape ``(T, N)``; ``None`` reads as zeros.
         extras: Per-step scalar diagnostics by name, each of shape ``(T, N)`` (NaN where
             a robot did not report it).
+        obstacles: Obstacles ``[x, y, r]`` at every sample time, shape ``(T + 1, M, 3)``
+            [m], for a run with moving obstacles; ``None``: every obstacle static (the
+            scenario's).
     """
 
     times: Array
@@ -66,6 +71,7 @@ class Trajectory:
     control_time: Array
     barrier_fallbacks: NDArray[np.int64] | None = None
     extras: dict[str, Array] = field(default_factory=dict)
+    obstacles: Array | None = None
 
     def fallbacks(self) -> NDArray[np.int64]:
         """:attr:`barrier_fallbacks`, zeros when not recorded, shape ``(T, N)``."""
@@ -265,6 +271,11 @@ class World:
         self.dynamics = Unicycle(scenario.robot_params())
         self.specs = robot_specs(scenario)
         self.obstacles = scenario.obstacle_array().reshape(-1, 3)
+        self._track: ObstacleTrack | None = None
+        if scenario.moving():
+            self._track = obstacle_tracks(scenario, round(self.sim.duration / self.sim.dt))
+        self._obstacle_velocity = np.zeros((len(self.obstacles), 2))
+        self._nearby_velocity: list[Array | None] = []
         self.radius = self.dynamics.params.radius
         self.formation = scenario.formation()
         formation = self.formation
@@ -286,6 +297,7 @@ class World:
         self._extras: dict[str, Array] = {}
         self._plans: list[Array | None] = [None] * n
         self._k = 0
+        self._move_obstacles()
         self._heard: list[NDArray[np.intp]] = []
         self._nearby: list[Array] = []
         self._heard_at = -1
@@ -345,6 +357,11 @@ class World:
         )
         near = gap <= sensing
         self._nearby = [obstacles[row] for row in near]
+        self._nearby_velocity = (
+            [self._obstacle_velocity[row] for row in near]
+            if self._track is not None
+            else [None] * len(near)
+        )
         self._heard_at = self._k
 
     def observe(self) -> list[Observation]:
@@ -366,6 +383,7 @@ class World:
                     if not src or any(p is None for p in src_plans)
                     else np.stack(src_plans),  # type: ignore[arg-type]
                     obstacles=self._nearby[i],
+                    obstacle_velocities=self._nearby_velocity[i],
                     others=x[seen],
                     others_radius=np.full(len(seen), radius),
                     frame_heading=None if leader is None or i == leader else float(x[leader, 2]),
@@ -443,6 +461,7 @@ class World:
         self._states[k + 1] = self.dynamics.step(x, self._inputs[k], self.sim.dt)
         self._plans = new_plans
         self._k = k + 1
+        self._move_obstacles()
         info = WorldStep(
             step=k + 1,
             t=(k + 1) * self.sim.dt,
@@ -452,6 +471,12 @@ class World:
             truncated=k + 1 >= self.max_steps,
         )
         return self.observe(), info
+
+    def _move_obstacles(self) -> None:
+        """The obstacles and their velocities at the current step (moving ones only)."""
+        if self._track is not None:
+            self.obstacles = self._track.circles[self._k]
+            self._obstacle_velocity = self._track.velocities[self._k]
 
     def trajectory(self) -> Trajectory:
         """The run recorded since the reset (copies; stepping on does not change it)."""
@@ -466,6 +491,7 @@ class World:
             control_time=self._control_time[:last].copy(),
             barrier_fallbacks=self._fallbacks[:last].copy(),
             extras={key: value[:last].copy() for key, value in self._extras.items()},
+            obstacles=None if self._track is None else self._track.circles[: last + 1].copy(),
         )
 
 

@@ -83,8 +83,13 @@ class BarrierFilterConfig:
     ``||u - u_ref||^2``; much cheaper than braking, so the filter steers around an
     obstacle while the robot still has speed to turn with, instead of stopping [m^2/s^2]."""
 
+    obstacle_acceleration: float = 0.0
+    """Bound on a moving obstacle's acceleration that the rows absorb, as a worst case
+    ``|grad h| a_o`` on each row of an obstacle that moves; 0 trusts its velocity to stay
+    constant over the step (docs/faults.md, "Moving obstacles") [m/s^2]."""
+
     def __post_init__(self) -> None:
-        check_signs(self, non_negative=("margin",))
+        check_signs(self, non_negative=("margin", "obstacle_acceleration"))
 
 
 @dataclass(frozen=True)

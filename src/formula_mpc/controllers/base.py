@@ -124,6 +124,8 @@ class Observation:
             none) gets ``1`` in the step's second round.
         others_acceleration: Accelerations of the perceived robots known from that round,
             shape ``(q, 2)`` [m/s^2] (zero where unknown), or ``None``.
+        obstacle_velocities: Velocities of the perceived obstacles, shape ``(m, 2)``
+            [m/s]; ``None``: all static (a world without moving obstacles).
     """
 
     t: float
@@ -138,14 +140,16 @@ class Observation:
     walls: Array = field(default_factory=lambda: np.zeros((0, 3)))
     others_share: Array | None = None
     others_acceleration: Array | None = None
+    obstacle_velocities: Array | None = None
 
 
 def certify_observations(
     safety_filter: SafetyFilter, observations: Sequence[Observation], u_nominal: Array
 ) -> list[FilterResult]:
     """``safety_filter.certify`` of each robot's ``u_nominal`` (shape ``(B, 2)``) against
-    everything its observation perceives: obstacles, robots (with their shares and known
-    accelerations) and walls; one batch."""
+    everything its observation perceives: obstacles (with their velocities), robots (with
+    their shares and known accelerations) and walls; one batch."""
+    velocities = [o.obstacle_velocities for o in observations]
     return safety_filter.certify(
         np.array([o.state for o in observations], dtype=float).reshape(-1, 4),
         np.asarray(u_nominal, dtype=float).reshape(-1, 2),
@@ -155,6 +159,7 @@ def certify_observations(
         walls=[o.walls for o in observations],
         others_share=[o.others_share for o in observations],
         others_acceleration=[o.others_acceleration for o in observations],
+        obstacles_velocity=None if all(v is None for v in velocities) else velocities,
     )
 
 

@@ -284,9 +284,9 @@ def resolve_scenario(scenario: Scenario, seed: int | None = None) -> Scenario:
 
     Args:
         scenario: A validated scenario, possibly with a ``layout`` and a ``perturbation``.
-        seed: Layout and perturbation seed (default :data:`DEFAULT_SEED` when there is
-            either, the scenario's own recorded seed when there is neither); recorded in
-            the result.
+        seed: Layout, perturbation and random-walk seed (default :data:`DEFAULT_SEED` when
+            there is any, the scenario's own recorded seed when there is none); recorded
+            in the result.
 
     Returns:
         A scenario with explicit ``[px, py, theta, v]`` starts, the generated obstacles
@@ -299,7 +299,11 @@ def resolve_scenario(scenario: Scenario, seed: int | None = None) -> Scenario:
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
         raise ScenarioError(f"{scenario.name}: seed must be a non-negative integer, got {seed!r}")
     obstacles = scenario.obstacle_array()
-    generated_by_seed = scenario.layout is not None or scenario.perturbation is not None
+    generated_by_seed = (
+        scenario.layout is not None
+        or scenario.perturbation is not None
+        or any(o.motion is not None and o.motion.kind == "random-walk" for o in scenario.obstacles)
+    )
     if seed is None and not generated_by_seed:
         seed = scenario.seed  # a resolved file (a run's scenario.yaml) keeps its seed
     if generated_by_seed:
@@ -314,6 +318,9 @@ def resolve_scenario(scenario: Scenario, seed: int | None = None) -> Scenario:
     for entry, state in zip(document["robots"], scenario.start_states(), strict=True):
         entry["start"] = [float(v) for v in state]
     document["obstacles"] = [{"x": float(x), "y": float(y), "r": float(r)} for x, y, r in obstacles]
+    for entry, given in zip(document["obstacles"], scenario.obstacles, strict=False):
+        if given.motion is not None:
+            entry["motion"] = given.motion.model_dump(mode="json", exclude_none=True)
     document["seed"] = seed
     resolved = scenario_from_dict(document, source=scenario.name)
     if scenario.perturbation is not None:

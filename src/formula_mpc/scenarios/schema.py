@@ -27,6 +27,7 @@ from formula_mpc.config import RobotParams, SimConfig
 from formula_mpc.config.core import describe
 from formula_mpc.errors import InputError
 from formula_mpc.formation import Formation, rotation
+from formula_mpc.scenarios.motion import Motion
 
 Array = NDArray[np.float64]
 
@@ -210,14 +211,16 @@ class RobotEntry(_Frozen):
 
 
 class Obstacle(_Frozen):
-    """A circular obstacle."""
+    """A circular obstacle, static or moving (:mod:`formula_mpc.scenarios.motion`)."""
 
     x: Finite
-    """Centre abscissa [m]."""
+    """Centre abscissa (of a moving obstacle: at ``t = 0``) [m]."""
     y: Finite
-    """Centre ordinate [m]."""
+    """Centre ordinate (of a moving obstacle: at ``t = 0``) [m]."""
     r: Positive
     """Radius [m]."""
+    motion: Motion | None = None
+    """How it moves; ``None`` (omitted): static."""
 
 
 class CorridorClutterLayout(_Frozen):
@@ -435,8 +438,13 @@ class Scenario(_Frozen):
         """Goal position, shape ``(2,)`` [m], per robot; ``None`` for followers."""
         return [None if r.goal is None else np.array(r.goal, dtype=float) for r in self.robots]
 
+    def moving(self) -> bool:
+        """Whether any obstacle has a ``motion``."""
+        return any(o.motion is not None for o in self.obstacles)
+
     def obstacle_array(self) -> Array:
-        """Obstacles as rows ``[x, y, r]``, shape ``(M, 3)`` [m]."""
+        """Obstacles as rows ``[x, y, r]``, shape ``(M, 3)`` [m] (moving ones where they are
+        at ``t = 0``; their motion is :func:`formula_mpc.obstacle_motion.obstacle_tracks`)."""
         return np.array([[o.x, o.y, o.r] for o in self.obstacles], dtype=float).reshape(-1, 3)
 
     def slots(self) -> Array:
@@ -634,6 +642,7 @@ def _check_geometry(s: Scenario) -> None:
     for i, o in enumerate(s.obstacles):
         if not ws.contains(np.array([o.x, o.y])):
             raise _invalid(f"obstacles.{i}: centre ({o.x}, {o.y}) lies outside the workspace")
+        _check_motion(i, o, ws)
     starts = _start_states(s.robots)
     for i, r in enumerate(s.robots):
         what = "start" if r.start is not None else "start (default: leader start + slot)"
@@ -670,6 +679,27 @@ def _check_geometry(s: Scenario) -> None:
                 f"robots.{i}.start: {s.robots[i].name!r} is {surface[i, k]:.3f} m from "
                 f"obstacles.{k}, below safety_distance {clearance} m"
             )
+
+
+def _check_motion(index: int, obstacle: Obstacle, ws: Workspace) -> None:
+    """A moving circle starts inside the walls (it bounces off them, or its path must
+    stay inside): a waypoint's circle lies inside the workspace."""
+    motion = obstacle.motion
+    if motion is None:
+        return
+    where = f"obstacles.{index}"
+    if not ws.contains(np.array([obstacle.x, obstacle.y]), margin=obstacle.r):
+        raise _invalid(
+            f"{where}: moving obstacle at ({obstacle.x}, {obstacle.y}) with radius {obstacle.r} "
+            "crosses a wall; a moving circle must start inside the workspace"
+        )
+    if motion.kind == "waypoints":
+        for k, point in enumerate(motion.points):
+            if not ws.contains(np.array(point), margin=obstacle.r):
+                raise _invalid(
+                    f"{where}.motion.points.{k}: {list(point)} puts the circle of radius "
+                    f"{obstacle.r} outside the workspace"
+                )
 
 
 # -- validation entry point --------------------------------------------------------
