@@ -30,7 +30,8 @@ segment between its two recorded positions, travelled at constant speed over the
 distance, and a pair of robots, or a robot and a moving circle (which the world moves
 linearly over each step, :mod:`formula_mpc.obstacle_motion`), is the closest approach of
 two points moving linearly in time, both in closed form. A run with moving obstacles is
-measured against their recorded positions at every state (``obstacles.csv``). The unicycle's true path over a step is an arc that leaves its chord by at
+measured against their recorded positions at every state (``obstacles.csv``).
+The unicycle's true path over a step is an arc that leaves its chord by at
 most ``L * |dtheta| / 8`` (chord length ``L``, heading change ``dtheta``; under 1 mm at the
 default ``dt``), so the check answers for the recorded motion up to that bound whatever
 ``dt`` is.

@@ -21,7 +21,11 @@ p_rel_dot + grad h . p_ddot``: the rows above with ``p_rel_dot = v c - v_o``, fo
 analytic and the learned barrier alike (both are functions of ``p - c``). An obstacle whose
 velocity may change, by at most ``a_o`` in norm (``BarrierFilterConfig.obstacle_acceleration``),
 adds the worst case ``|grad h| a_o`` to ``b`` on each row of an obstacle that moves
-(docs/faults.md, "Moving obstacles").
+(docs/faults.md, "Moving obstacles"). The rows only see the input's instant effect, and a
+stopped unicycle cannot turn away in that view (``omega`` enters with the factor ``v``):
+each moving circle is therefore grown by ``BarrierFilterConfig.obstacle_lookahead`` times
+its speed, the distance it covers while the robot turns and drives off, so that the robot
+yields while it still has speed to steer with; the unsafe-start check uses the true radius.
 A neighbouring robot moves too: the row uses the relative position and velocity, and each
 of the two robots takes half of the condition (``share = 1/2``), so that together they
 satisfy it whenever both can (reciprocal barrier certificates).
@@ -487,8 +491,18 @@ class SafetyFilter:
                 f"inputs, {len(obstacles)} obstacle sets, {len(others)} neighbour sets, "
                 f"{len(others_radius)} radius sets"
             )
+        reserve = None
+        if obstacles_velocity is not None and self.config.obstacle_lookahead > 0.0:
+            obstacles, reserve = self._inflated(obstacles, obstacles_velocity)
         pairs = self._pairs(
-            states, obstacles, others, others_radius, walls, others_share, others_acceleration
+            states,
+            obstacles,
+            others,
+            others_radius,
+            walls,
+            others_share,
+            others_acceleration,
+            reserve,
         )
         if obstacles_velocity is not None:
             pairs = self._moving_obstacles(pairs, obstacles_velocity)
@@ -554,8 +568,11 @@ class SafetyFilter:
         walls: Sequence[Array | None] | None,
         others_share: Sequence[Array | None] | None,
         others_acceleration: Sequence[Array | None] | None,
+        reserve: Sequence[Array] | None = None,
     ) -> _Pairs:
-        """Every pair of the team with its barrier values, robot by robot."""
+        """Every pair of the team with its barrier values, robot by robot (``reserve``:
+        per robot, the radius each obstacle was inflated by, left out of the unsafe-start
+        check)."""
         count = len(states)
         seen = [np.asarray(o, dtype=float).reshape(-1, 3) for o in obstacles]
         heard = [np.asarray(o, dtype=float).reshape(-1, 4) for o in others]
@@ -617,6 +634,8 @@ class SafetyFilter:
             if self.safety_distance is not None:
                 centre = np.hypot(at_robot[:, 0] - circles[:, 0], at_robot[:, 1] - circles[:, 1])
                 surface = centre - self.dynamics.params.radius - circles[:, 2]
+                if reserve is not None:
+                    surface[~robot_rows] += np.concatenate(reserve)
                 unsafe[circle] = surface < self.safety_distance - _SAFETY_TOL
             if values.fallback is not None:
                 fallback[circle] = values.fallback
@@ -642,12 +661,31 @@ class SafetyFilter:
             kind,
         )
 
+    def _inflated(
+        self, obstacles: Sequence[Array], velocities: Sequence[Array | None]
+    ) -> tuple[list[Array], list[Array]]:
+        """Each moving obstacle's circle grown by ``obstacle_lookahead`` times its speed
+        (module docstring), and the growth per obstacle, per robot."""
+        grown, reserve = [], []
+        for circles, velocity in zip(obstacles, velocities, strict=True):
+            circles = np.asarray(circles, dtype=float).reshape(-1, 3)
+            extra = np.zeros(len(circles))
+            if velocity is not None and len(circles):
+                v = np.asarray(velocity, dtype=float).reshape(-1, 2)
+                if len(v) == len(circles):
+                    extra = self.config.obstacle_lookahead * np.hypot(v[:, 0], v[:, 1])
+                    circles = circles.copy()
+                    circles[:, 2] += extra
+            grown.append(circles)
+            reserve.append(extra)
+        return grown, reserve
+
     def _moving_obstacles(self, pairs: _Pairs, velocities: Sequence[Array | None]) -> _Pairs:
         """``pairs`` with each obstacle row's velocity, and the acceleration margin
         ``|grad h| a_o`` of a moving one as its worst-case acceleration, along ``grad h``
         (towards the robot; module docstring: ``b += grad h . a`` with ``a = a_o grad h /
         |grad h|``)."""
-        n_seen = [int(len(np.reshape(v, (-1, 2)))) if v is not None else None for v in velocities]
+        n_seen = [len(np.reshape(v, (-1, 2))) if v is not None else None for v in velocities]
         rows = np.flatnonzero(pairs.kind == 0)
         if len(rows) == 0:
             return pairs

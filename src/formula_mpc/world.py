@@ -13,7 +13,8 @@ the states its formation sources communicate now (delay-free, paper Assumption 1
 plans they broadcast at the previous step, the obstacles and robots whose surfaces lie
 within the sensing radius (a moving obstacle where it is now, with its velocity), and the
 workspace walls within it (when the scenario's ``workspace.walls`` is on). Obstacles move
-by :func:`formula_mpc.obstacle_motion.obstacle_tracks`, computed at the reset. The team's inputs are saturated to the admissible box
+by :func:`formula_mpc.obstacle_motion.obstacle_tracks`, computed at the reset. The team's
+inputs are saturated to the admissible box
 (:meth:`~formula_mpc.dynamics.Unicycle.saturate`) and integrated by one RK4 step.
 """
 

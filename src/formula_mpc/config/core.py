@@ -87,9 +87,13 @@ class BarrierFilterConfig:
     """Bound on a moving obstacle's acceleration that the rows absorb, as a worst case
     ``|grad h| a_o`` on each row of an obstacle that moves; 0 trusts its velocity to stay
     constant over the step (docs/faults.md, "Moving obstacles") [m/s^2]."""
+    obstacle_lookahead: float = 1.0
+    """Time reserve against a moving obstacle: its circle is grown by this times its speed
+    in the barrier (a static obstacle is unchanged), the distance it covers while the
+    robot turns and drives off (docs/faults.md, "Moving obstacles") [s]."""
 
     def __post_init__(self) -> None:
-        check_signs(self, non_negative=("margin", "obstacle_acceleration"))
+        check_signs(self, non_negative=("margin", "obstacle_acceleration", "obstacle_lookahead"))
 
 
 @dataclass(frozen=True)

@@ -183,6 +183,10 @@ SCENARIOS: Mapping[str, ScenarioEntry] = MappingProxyType(
         "narrow-passage": ScenarioEntry(
             "narrow-passage.yaml", "Leader and 2 followers pass a wall through one gap 0.5 m wide."
         ),
+        "moving-crossing": ScenarioEntry(
+            "moving-crossing.yaml",
+            "Leader and 2 followers cross the paths of four obstacles moving at 0.3 m/s.",
+        ),
     }
 )
 """Registered scenario name -> file and description."""
