@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import csv
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -56,9 +57,13 @@ class Summary:
 
 
 def run_seeds(
-    seeds: range | list[int], method: str = "formula", scenario: str = "moving-crossing"
+    seeds: range | list[int],
+    method: str = "formula",
+    scenario: str = "moving-crossing",
+    on_row: Callable[[dict[str, Any]], None] | None = None,
 ) -> tuple[list[dict[str, Any]], Summary]:
-    """One run per seed; rows of :data:`COLUMNS` and their :class:`Summary`."""
+    """One run per seed; rows of :data:`COLUMNS` (each passed to ``on_row`` as it is
+    done) and their :class:`Summary`."""
     rows: list[dict[str, Any]] = []
     safe_states = all_states = 0
     for seed in seeds:
@@ -82,6 +87,8 @@ def run_seeds(
                 "seconds": round(time.perf_counter() - tic, 2),
             }
         )
+        if on_row is not None:
+            on_row(rows[-1])
     summary = Summary(
         seeds=len(rows),
         collisions=sum(r["collisions"] for r in rows),
@@ -103,10 +110,13 @@ def main() -> None:
     parser.add_argument("--csv", default=None, help="also write one row per seed here")
     args = parser.parse_args()
     print(machine())
-    rows, summary = run_seeds(range(args.seeds), args.method, args.scenario)
     print(" ".join(COLUMNS))
-    for row in rows:
-        print(" ".join(str(row[c]) for c in COLUMNS))
+    rows, summary = run_seeds(
+        range(args.seeds),
+        args.method,
+        args.scenario,
+        on_row=lambda row: print(" ".join(str(row[c]) for c in COLUMNS), flush=True),
+    )
     print(
         f"{args.method} on {args.scenario}, {summary.seeds} seeds: collisions "
         f"{summary.collisions} ({summary.runs_with_collision} runs), safety rate "
