@@ -127,6 +127,8 @@ class Observation:
         source_ages: Steps since each of ``source_states`` was sent, shape ``(k,)``;
             ``None`` when every one is fresh (no communication faults). The states and
             plans are already advanced by their ages (:mod:`formula_mpc.bus`).
+        obstacle_velocities: Velocities of the perceived obstacles, shape ``(m, 2)``
+            [m/s]; ``None``: all static (a world without moving obstacles).
     """
 
     t: float
@@ -142,14 +144,16 @@ class Observation:
     others_share: Array | None = None
     others_acceleration: Array | None = None
     source_ages: Array | None = None
+    obstacle_velocities: Array | None = None
 
 
 def certify_observations(
     safety_filter: SafetyFilter, observations: Sequence[Observation], u_nominal: Array
 ) -> list[FilterResult]:
     """``safety_filter.certify`` of each robot's ``u_nominal`` (shape ``(B, 2)``) against
-    everything its observation perceives: obstacles, robots (with their shares and known
-    accelerations) and walls; one batch."""
+    everything its observation perceives: obstacles (with their velocities), robots (with
+    their shares and known accelerations) and walls; one batch."""
+    velocities = [o.obstacle_velocities for o in observations]
     return safety_filter.certify(
         np.array([o.state for o in observations], dtype=float).reshape(-1, 4),
         np.asarray(u_nominal, dtype=float).reshape(-1, 2),
@@ -159,6 +163,7 @@ def certify_observations(
         walls=[o.walls for o in observations],
         others_share=[o.others_share for o in observations],
         others_acceleration=[o.others_acceleration for o in observations],
+        obstacles_velocity=None if all(v is None for v in velocities) else velocities,
     )
 
 
