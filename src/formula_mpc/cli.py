@@ -235,8 +235,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _cmd_scenarios(args: argparse.Namespace) -> int:
     from formula_mpc.scenarios import scenario_descriptions
 
-    for name, description in scenario_descriptions().items():
-        print(f"{name:<16} {description}")
+    descriptions = scenario_descriptions()
+    width = max(map(len, descriptions), default=0)
+    for name, description in descriptions.items():
+        print(f"{name:<{width}}  {description}")
     return 0
 
 
