@@ -12,16 +12,16 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 from pettingzoo import ParallelEnv
 
-from formula_mpc.envs.render import SceneRenderer
+from formula_mpc.envs.render import RgbRendering, SceneRenderer
 from formula_mpc.envs.shield import Shield, team_step
-from formula_mpc.envs.spaces import EnvConfig, action_bounds, observe, outcome
+from formula_mpc.envs.spaces import EnvConfig, action_bounds, episode_end, observe, outcome
 from formula_mpc.scenarios import Scenario
 from formula_mpc.world import World
 
 Array = NDArray[np.float64]
 
 
-class FormationParallelEnv(ParallelEnv):
+class FormationParallelEnv(RgbRendering, ParallelEnv):
     """Every robot of a scenario is an agent, named as in the scenario (``L``, ``F1``, ...).
 
     Args:
@@ -115,9 +115,7 @@ class FormationParallelEnv(ParallelEnv):
         before = world.states
         self._observations, step = world.step(chosen.inputs, chosen.infos)
         result = outcome(world, self.config.reward, before, step.states)
-        limit = self.config.max_steps
-        truncated = step.truncated or (limit is not None and step.step >= limit)
-        terminated = result.collision or result.goal_reached
+        terminated, truncated = episode_end(self.config, result, step)
         names = self.possible_agents
         infos = {
             a: {
@@ -130,22 +128,10 @@ class FormationParallelEnv(ParallelEnv):
         observations = self._all_observations()
         rewards = {a: float(result.rewards[i]) for i, a in enumerate(names)}
         terminations = dict.fromkeys(names, terminated)
-        truncations = dict.fromkeys(names, truncated and not terminated)
+        truncations = dict.fromkeys(names, truncated)
         if terminated or truncated:
             self.agents = []
         return observations, rewards, terminations, truncations, infos
-
-    def render(self) -> NDArray[np.uint8] | None:
-        """The scene as an RGB array (``render_mode="rgb_array"``), else ``None``."""
-        if self.render_mode != "rgb_array":
-            return None
-        if self._renderer is None:
-            self._renderer = SceneRenderer()
-        return self._renderer.render(self.world)
-
-    def close(self) -> None:
-        """Release the renderer."""
-        self._renderer = None
 
     def state(self) -> Array:
         """The team's states, shape ``(N, 4)``."""

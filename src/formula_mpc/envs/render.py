@@ -69,3 +69,25 @@ class SceneRenderer:
         self._headings.set_data(segments[:, 0], segments[:, 1])
         self._canvas.draw()
         return np.asarray(self._canvas.buffer_rgba())[..., :3].copy()
+
+
+class RgbRendering:
+    """``render`` and ``close`` of the environments: an RGB array of the scene with
+    ``render_mode="rgb_array"``, else ``None``. The host class sets ``world``,
+    ``render_mode`` and ``_renderer`` (``None`` until the first frame)."""
+
+    world: World
+    render_mode: str | None
+    _renderer: SceneRenderer | None
+
+    def render(self) -> NDArray[np.uint8] | None:
+        """The scene as an RGB array (``render_mode="rgb_array"``), else ``None``."""
+        if self.render_mode != "rgb_array":
+            return None
+        if self._renderer is None:
+            self._renderer = SceneRenderer()
+        return self._renderer.render(self.world)
+
+    def close(self) -> None:
+        """Release the renderer."""
+        self._renderer = None

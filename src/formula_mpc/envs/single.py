@@ -12,14 +12,14 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from formula_mpc.controllers import make_controller
-from formula_mpc.envs.render import SceneRenderer
+from formula_mpc.envs.render import RgbRendering, SceneRenderer
 from formula_mpc.envs.shield import Shield, team_step
-from formula_mpc.envs.spaces import EnvConfig, action_bounds, observe, outcome
+from formula_mpc.envs.spaces import EnvConfig, action_bounds, episode_end, observe, outcome
 from formula_mpc.scenarios import Scenario
 from formula_mpc.world import World
 
 
-class FormationEnv(gym.Env):
+class FormationEnv(RgbRendering, gym.Env):
     """One robot learns; the others run a library method (FORMULA by default).
 
     Args:
@@ -105,9 +105,7 @@ class FormationEnv(gym.Env):
         before = world.states
         self._observations, step = world.step(chosen.inputs, chosen.infos)
         result = outcome(world, self.config.reward, before, step.states)
-        limit = self.config.max_steps
-        truncated = step.truncated or (limit is not None and step.step >= limit)
-        terminated = result.collision or result.goal_reached
+        terminated, truncated = episode_end(self.config, result, step)
         info = {
             "clearance": float(result.clearance[self.robot]),
             "team_clearance": float(result.clearance.min()),
@@ -116,16 +114,4 @@ class FormationEnv(gym.Env):
         }
         observation = observe(world, self.config, self.robot)
         reward = float(result.rewards[self.robot])
-        return observation, reward, terminated, truncated and not terminated, info
-
-    def render(self) -> NDArray[np.uint8] | None:
-        """The scene as an RGB array (``render_mode="rgb_array"``), else ``None``."""
-        if self.render_mode != "rgb_array":
-            return None
-        if self._renderer is None:
-            self._renderer = SceneRenderer()
-        return self._renderer.render(self.world)
-
-    def close(self) -> None:
-        """Release the renderer."""
-        self._renderer = None
+        return observation, reward, terminated, truncated, info

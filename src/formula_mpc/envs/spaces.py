@@ -45,7 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formula_mpc.dynamics import wrap_angle
-from formula_mpc.world import World, goals_reached
+from formula_mpc.world import World, WorldStep, goals_reached
 
 Array = NDArray[np.float64]
 
@@ -235,3 +235,13 @@ def outcome(world: World, config: RewardConfig, before: Array, after: Array) -> 
         collision=bool((clearance < 0.0).any()),
         goal_reached=goals_reached(world.scenario, after),
     )
+
+
+def episode_end(config: EnvConfig, result: StepOutcome, step: WorldStep) -> tuple[bool, bool]:
+    """``(terminated, truncated)`` after a step: terminated on contact or with every goal
+    reached; truncated at the scenario's time limit or ``config.max_steps``, unless the
+    same step terminated."""
+    terminated = result.collision or result.goal_reached
+    limit = config.max_steps
+    truncated = step.truncated or (limit is not None and step.step >= limit)
+    return terminated, truncated and not terminated
