@@ -62,6 +62,24 @@ PAIRED_FIGURE_METRICS = tuple(
 METHOD_COLOURS = ("tab:orange", "tab:purple", "tab:blue", "tab:green", "tab:red", "tab:gray")
 
 
+def _box(ax: Any, sample: Sequence[float], position: float, width: float, colour: str) -> None:
+    """One box of ``sample`` at ``position``: filled with ``colour``, the mean as a white
+    diamond, the median black."""
+    parts = ax.boxplot(
+        [sample],
+        positions=[position],
+        widths=width,
+        patch_artist=True,
+        showmeans=True,
+        meanprops={"marker": "D", "markerfacecolor": "white", "markeredgecolor": "k"},
+        medianprops={"color": "k"},
+        flierprops={"markersize": 3},
+    )
+    for box in parts["boxes"]:
+        box.set_facecolor(colour)
+        box.set_alpha(0.75)
+
+
 def run_folder(out: Path, scenario: str, method: str, seed: int) -> Path:
     """Run folder of a task inside a sweep's output folder."""
     return Path(out) / "runs" / scenario / method / f"seed-{seed}"
@@ -157,19 +175,7 @@ def plot_metric_boxes(
                 continue
             position = s_index + (m_index - (len(methods) - 1) / 2) * width
             colour = METHOD_COLOURS[m_index % len(METHOD_COLOURS)]
-            parts = ax.boxplot(
-                [sample],
-                positions=[position],
-                widths=0.85 * width,
-                patch_artist=True,
-                showmeans=True,
-                meanprops={"marker": "D", "markerfacecolor": "white", "markeredgecolor": "k"},
-                medianprops={"color": "k"},
-                flierprops={"markersize": 3},
-            )
-            for box in parts["boxes"]:
-                box.set_facecolor(colour)
-                box.set_alpha(0.75)
+            _box(ax, sample, position, 0.85 * width, colour)
         followers = next((r["followers"] for r in rows if r.get("scenario") == scenario), None)
         ticks.append(s_index)
         tick_labels.append(f"{scenario}\n({followers} followers)" if followers else scenario)
@@ -235,19 +241,7 @@ def plot_paired_differences(
                 tick_labels.append(f"{method}\n{count}" if bottom else count)
                 if row is None:
                     continue
-                parts = ax.boxplot(
-                    [row.differences],
-                    positions=[m_index],
-                    widths=0.6,
-                    patch_artist=True,
-                    showmeans=True,
-                    meanprops={"marker": "D", "markerfacecolor": "white", "markeredgecolor": "k"},
-                    medianprops={"color": "k"},
-                    flierprops={"markersize": 3},
-                )
-                for box in parts["boxes"]:
-                    box.set_facecolor(colours[method])
-                    box.set_alpha(0.75)
+                _box(ax, row.differences, m_index, 0.6, colours[method])
             ax.set_xticks(range(len(methods)))
             ax.set_xlim(-0.6, len(methods) - 0.4)
             if bottom:
