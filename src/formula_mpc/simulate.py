@@ -1,5 +1,5 @@
 """Fixed-step closed-loop simulation of a team: a controller's loop over a
-:class:`~formula_mpc.world.World` (issue 2, item 7).
+:class:`~formula_mpc.world.World`.
 
 Every step, each robot receives the :class:`~formula_mpc.controllers.base.Observation`
 the world builds from local information only (:mod:`formula_mpc.world`). All robots act

@@ -256,7 +256,7 @@ def execute_task(task: Task, out: str | Path) -> dict[str, Any]:
 
     run_dir = Path(out) / task.relpath
     if run_dir.exists():
-        shutil.rmtree(run_dir)  # an incomplete earlier attempt: start from nothing
+        shutil.rmtree(run_dir)  # an incomplete run folder: start from nothing
     row = _row(task)
     trace = ""
     files: dict[str, str] = {}

@@ -1,4 +1,4 @@
-"""The ``random-clutter`` layout: obstacles anywhere, in worlds the team can pass (issue 19).
+"""The ``random-clutter`` layout: obstacles anywhere, in worlds the team can pass.
 
 Like the paper's experiments (IV-A), obstacles are placed at random over the whole
 workspace, on the leader's straight path too, so the leader meets obstacles and the team
