@@ -31,7 +31,13 @@ from numpy.typing import NDArray
 from formula_mpc.controllers.base import FilterStatus, Observation, RobotSpec, StepInfo
 from formula_mpc.dynamics import Unicycle
 from formula_mpc.obstacle_motion import ObstacleTrack, obstacle_tracks
-from formula_mpc.safety_filter import wall_gaps, wall_planes
+from formula_mpc.safety_filter import wall_planes
+from formula_mpc.sensing import (
+    perceive,
+    perceived_obstacles,
+    perceived_robots,
+    perceived_walls,
+)
 
 if TYPE_CHECKING:
     from formula_mpc.fault_injection import FaultInjector
@@ -118,50 +124,6 @@ def robot_specs(scenario: Scenario) -> list[RobotSpec]:
             )
         )
     return specs
-
-
-def perceived_robots(
-    index: int, states: Array, radius: float, sensing_radius: float
-) -> NDArray[np.intp]:
-    """Indices of the robots whose surface is within ``sensing_radius`` of robot ``index``."""
-    p = states[index, :2]
-    robot_gap = np.linalg.norm(states[:, :2] - p, axis=1) - 2.0 * radius
-    seen = robot_gap <= sensing_radius
-    seen[index] = False
-    return np.flatnonzero(seen)
-
-
-def perceived_obstacles(
-    state: Array, obstacles: Array, radius: float, sensing_radius: float
-) -> Array:
-    """The obstacles ``[x, y, r]`` (shape ``(m, 3)``) within ``sensing_radius`` of a robot."""
-    gap = np.linalg.norm(obstacles[:, :2] - state[:2], axis=1) - obstacles[:, 2] - radius
-    return obstacles[gap <= sensing_radius]
-
-
-def perceived_walls(state: Array, walls: Array, radius: float, sensing_radius: float) -> Array:
-    """The walls ``[nx, ny, offset]`` (shape ``(w, 3)``) within ``sensing_radius`` of a robot."""
-    return walls[wall_gaps(state, walls, radius) <= sensing_radius]
-
-
-def perceive(
-    index: int, states: Array, radius: float, obstacles: Array, sensing_radius: float
-) -> tuple[Array, Array, Array]:
-    """Obstacles and robots whose surface is within ``sensing_radius`` of robot ``index``.
-
-    Args:
-        index: The perceiving robot.
-        states: All states, shape ``(N, 4)``.
-        radius: Robot radius (the same for the whole team) [m].
-        obstacles: All obstacles ``[x, y, r]``, shape ``(M, 3)`` [m].
-        sensing_radius: Perception range, surface to surface [m].
-
-    Returns:
-        ``(obstacles (m, 3), other_states (q, 4), other_radii (q,))``.
-    """
-    seen = perceived_robots(index, states, radius, sensing_radius)
-    nearby = perceived_obstacles(states[index], obstacles, radius, sensing_radius)
-    return nearby, states[seen], np.full(len(seen), radius)
 
 
 def goals_reached(scenario: Scenario, states: Array) -> bool:
@@ -349,7 +311,8 @@ class World:
 
     def _perceive(self) -> None:
         """Who and what each robot perceives now, for the whole team at once (the same
-        arithmetic as :func:`perceived_robots` and :func:`perceived_obstacles`)."""
+        arithmetic as :func:`~formula_mpc.sensing.perceived_robots` and
+        :func:`~formula_mpc.sensing.perceived_obstacles`)."""
         x, sensing, radius = self._states[self._k], self.sim.sensing_radius, self.radius
         p = x[:, :2]
         robot_gap = np.linalg.norm(p[None, :, :] - p[:, None, :], axis=-1) - 2.0 * radius
