@@ -2,19 +2,26 @@
 machinery's cost.
 
 For each factor (2 cm position noise, 20 % message drop, 100 ms delay, a follower stopping
-mid-run) runs FORMULA on ``paper-4`` with that ``faults:`` section and the robust margin
-(:func:`formula_mpc.faults.robust_margin`) for seeds ``0 .. N - 1``, and prints the
-collisions, the lowest and mean safety rate and the success count. Then times the world's
-share of a fault-free run with and without an empty ``faults:`` section (every hook
+mid-run on ``paper-4``; and all three target faults at once among the obstacles of
+``moving-crossing``) runs FORMULA with that ``faults:`` section and the robust margin
+(:func:`formula_mpc.faults.robust_margin`) for seeds ``first .. first + N - 1``, and prints
+the collisions, the lowest and mean safety rate and the success count. Then times the
+world's share of a fault-free run with and without an empty ``faults:`` section (every hook
 active, nothing perturbed) against the whole step time::
 
-    python benchmarks/bench_faults.py [--seeds 100] [--scenario paper-4]
+    python benchmarks/bench_faults.py [--seeds 100] [--first 0] [--factor noise]
+        [--csv rows.csv] [--repeat 3]
+
+``--factor`` keeps the factors whose label contains it (``--repeat 0`` skips the timing),
+so that shards of seeds and factors can run side by side; ``--csv`` writes one row per run.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import time
+from typing import Any
 
 from _machine import machine
 from formula_mpc.controllers import make_controller
@@ -23,12 +30,16 @@ from formula_mpc.metrics import compute_metrics
 from formula_mpc.scenarios import load_scenario
 from formula_mpc.simulate import simulate
 
-FACTORS = {
-    "noise 2 cm": {"sensing": {"position_std": 0.02}},
-    "drop 20 %": {"comms": {"drop": 0.2}},
-    "delay 100 ms": {"comms": {"delay_s": 0.1}},
-    "failure F1 at 5 s": {"failures": [{"robot": "F1", "at_s": 5.0}]},
+TARGET = {"sensing": {"position_std": 0.02}, "comms": {"drop": 0.2, "delay_s": 0.1}}
+FACTORS: dict[str, tuple[str, dict[str, Any]]] = {
+    "noise 2 cm": ("paper-4", {"sensing": {"position_std": 0.02}}),
+    "drop 20 %": ("paper-4", {"comms": {"drop": 0.2}}),
+    "delay 100 ms": ("paper-4", {"comms": {"delay_s": 0.1}}),
+    "failure F1 at 5 s": ("paper-4", {"failures": [{"robot": "F1", "at_s": 5.0}]}),
+    "moving + all three": ("moving-crossing", TARGET),
 }
+"""Label: (scenario, ``faults:`` section)."""
+COLUMNS = ("factor", "seed", "margin", "collisions", "safety_rate", "success", "seconds")
 
 
 def with_faults(name: str, seed: int, faults: dict | None):
@@ -36,38 +47,72 @@ def with_faults(name: str, seed: int, faults: dict | None):
     return scenario.model_validate({**scenario.model_dump(), "faults": faults})
 
 
+def run_factor(label: str, seeds: range) -> list[dict[str, Any]]:
+    """One FORMULA run per seed under factor ``label``; rows of :data:`COLUMNS`."""
+    name, faults = FACTORS[label]
+    margin = robust_margin(Faults.model_validate(faults))
+    probe = load_scenario(name, seed=0)
+    controller = make_controller(
+        "formula", probe.robot_params(), probe.sim_config(), {"safety": {"margin": margin}}
+    )
+    rows = []
+    for seed in seeds:
+        scenario = with_faults(name, seed, faults)
+        tic = time.perf_counter()
+        metrics = compute_metrics(simulate(scenario, controller), scenario)
+        rows.append(
+            {
+                "factor": label,
+                "seed": seed,
+                "margin": round(margin, 4),
+                "collisions": metrics["collisions"],
+                "safety_rate": metrics["safety_rate"],
+                "success": bool(metrics["success"]),
+                "seconds": round(time.perf_counter() - tic, 2),
+            }
+        )
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scenario", default="paper-4")
     parser.add_argument("--seeds", type=int, default=100)
+    parser.add_argument("--first", type=int, default=0, help="first seed (a shard)")
+    parser.add_argument("--factor", default="", help="only factors whose label contains this")
+    parser.add_argument("--csv", default=None, help="also write one row per run here")
     parser.add_argument("--repeat", type=int, default=3)
     args = parser.parse_args()
     print(machine())
+    labels = [label for label in FACTORS if args.factor in label]
+    if not labels:
+        parser.error(f"no factor matches {args.factor!r}; factors: {', '.join(FACTORS)}")
+    seeds = range(args.first, args.first + args.seeds)
     print("factor              seeds  margin [m]  collisions  min safety  mean safety  success")
-    for label, faults in FACTORS.items():
-        margin = robust_margin(Faults.model_validate(faults))
-        probe = load_scenario(args.scenario, seed=0)
-        controller = make_controller(
-            "formula", probe.robot_params(), probe.sim_config(), {"safety": {"margin": margin}}
-        )
-        collisions, rates, wins = 0, [], 0
-        for seed in range(args.seeds):
-            scenario = with_faults(args.scenario, seed, faults)
-            metrics = compute_metrics(simulate(scenario, controller), scenario)
-            collisions += metrics["collisions"]
-            rates.append(metrics["safety_rate"])
-            wins += bool(metrics["success"])
+    every: list[dict[str, Any]] = []
+    for label in labels:
+        rows = run_factor(label, seeds)
+        every += rows
+        rates = [r["safety_rate"] for r in rows]
         print(
-            f"{label:<18}  {args.seeds:5d}  {margin:10.4f}  {collisions:10d}  {min(rates):10.4f}"
-            f"  {sum(rates) / len(rates):11.4f}  {wins:4d}/{args.seeds}"
+            f"{label:<18}  {len(rows):5d}  {rows[0]['margin']:10.4f}"
+            f"  {sum(r['collisions'] for r in rows):10d}  {min(rates):10.4f}"
+            f"  {sum(rates) / len(rates):11.4f}  {sum(r['success'] for r in rows):4d}/{len(rows)}",
+            flush=True,
         )
-    probe = load_scenario(args.scenario, seed=0)
+    if args.csv:
+        with open(args.csv, "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=COLUMNS)
+            writer.writeheader()
+            writer.writerows(every)
+    if args.repeat < 1:
+        return
+    probe = load_scenario("paper-4", seed=0)
     controller = make_controller("formula", probe.robot_params(), probe.sim_config())
     print("fault-free run      world [ms/step]  step [ms/step]  world share")
     for label, faults in (("no faults section", None), ("empty faults: {}", {})):
         worlds, steps = [], []
         for _ in range(args.repeat):
-            scenario = with_faults(args.scenario, 0, faults)
+            scenario = with_faults("paper-4", 0, faults)
             tic = time.perf_counter()
             trajectory = simulate(scenario, controller)
             total = time.perf_counter() - tic

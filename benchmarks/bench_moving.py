@@ -5,7 +5,7 @@ path at 0.3 m/s; docs/faults.md, "Moving obstacles") for seeds ``0 .. N - 1`` an
 one line per seed and the totals. Target: 0 collisions and a safety rate >= 0.999 over
 100 seeds; success is reported::
 
-    python benchmarks/bench_moving.py [--seeds 100] [--method formula]
+    python benchmarks/bench_moving.py [--seeds 100] [--first 0] [--method formula]
         [--scenario moving-crossing] [--csv results.csv]
 """
 
@@ -105,6 +105,7 @@ def main() -> None:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=100)
+    parser.add_argument("--first", type=int, default=0, help="first seed (a shard)")
     parser.add_argument("--method", default="formula")
     parser.add_argument("--scenario", default="moving-crossing")
     parser.add_argument("--csv", default=None, help="also write one row per seed here")
@@ -112,7 +113,7 @@ def main() -> None:
     print(machine())
     print(" ".join(COLUMNS))
     rows, summary = run_seeds(
-        range(args.seeds),
+        range(args.first, args.first + args.seeds),
         args.method,
         args.scenario,
         on_row=lambda row: print(" ".join(str(row[c]) for c in COLUMNS), flush=True),

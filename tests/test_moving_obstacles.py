@@ -267,3 +267,15 @@ def test_bench_moving_runs_a_few_seeds() -> None:
     rows, summary = bench.run_seeds(range(2), "clf-cbf-qp")
     assert summary.seeds == 2 and len(rows) == 2
     assert 0.0 <= summary.safety_rate <= 1.0
+
+
+def test_a_robot_with_faults_still_perceives_the_obstacles_velocities() -> None:
+    """Sensing noise perturbs where obstacles are seen, never drops how they move."""
+    scenario = load_scenario("moving-crossing", seed=0)
+    noisy = scenario.model_validate(
+        {**scenario.model_dump(), "faults": {"sensing": {"position_std": 0.02}}}
+    )
+    clean_world, noisy_world = World(scenario), World(noisy)
+    for clean, seen in zip(clean_world.reset(), noisy_world.reset(), strict=True):
+        assert seen.obstacle_velocities is not None
+        np.testing.assert_array_equal(seen.obstacle_velocities, clean.obstacle_velocities)

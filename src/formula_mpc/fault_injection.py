@@ -114,6 +114,7 @@ class FaultInjector:
                     source_states=states,
                     source_plans=plans,
                     obstacles=self.sensor.perceived_obstacles(world._nearby[i]),
+                    obstacle_velocities=world._nearby_velocity[i],
                     others=self.sensor.perceived_states(x[seen]),
                     others_radius=np.full(len(seen), world.radius),
                     frame_heading=frame_heading,

@@ -26,6 +26,9 @@ stopped unicycle cannot turn away in that view (``omega`` enters with the factor
 each moving circle is therefore grown by ``BarrierFilterConfig.obstacle_lookahead`` times
 its speed, the distance it covers while the robot turns and drives off, so that the robot
 yields while it still has speed to steer with; the unsafe-start check uses the true radius.
+A robot that is at rest all the same gets an evasive reference (:mod:`formula_mpc.evasion`,
+``BarrierFilterConfig.evasion_horizon``) in place of its nominal input, which the rows then
+certify like any other.
 A neighbouring robot moves too: the row uses the relative position and velocity, and each
 of the two robots takes half of the condition (``share = 1/2``), so that together they
 satisfy it whenever both can (reciprocal barrier certificates).
@@ -73,6 +76,7 @@ from numpy.typing import NDArray
 from formula_mpc.barriers.base import Barrier
 from formula_mpc.config import BarrierFilterConfig
 from formula_mpc.dynamics import Unicycle
+from formula_mpc.evasion import evasive_references, surroundings
 
 Array = NDArray[np.float64]
 
@@ -491,6 +495,11 @@ class SafetyFilter:
                 f"inputs, {len(obstacles)} obstacle sets, {len(others)} neighbour sets, "
                 f"{len(others_radius)} radius sets"
             )
+        references = u_refs
+        if obstacles_velocity is not None and self.config.evasion_horizon > 0.0:
+            references = self._evasive(
+                states, u_refs, obstacles, obstacles_velocity, others, others_radius, walls
+            )
         reserve = None
         if obstacles_velocity is not None and self.config.obstacle_lookahead > 0.0:
             obstacles, reserve = self._inflated(obstacles, obstacles_velocity)
@@ -529,14 +538,14 @@ class SafetyFilter:
         unsafe_start = np.bincount(pairs.owner[pairs.unsafe], minlength=count) > 0
         lowers, uppers = self.dynamics.input_bounds(states, self.dt)
         boxes = list(zip(lowers, uppers, strict=True))
-        screened = self._screen(u_refs, boxes, A, b, ends - pairs.sizes, pairs.sizes)
+        screened = self._screen(references, boxes, A, b, ends - pairs.sizes, pairs.sizes)
         results = []
         for i, (lower, upper) in enumerate(boxes):
             start, stop = int(ends[i] - pairs.sizes[i]), int(ends[i])
             answer = screened[i]
             if answer is None:  # a row binds (or something is not finite): the QP
                 answer = project(
-                    u_refs[i],
+                    references[i],
                     A[start:stop],
                     b[start:stop],
                     lower,
@@ -545,6 +554,8 @@ class SafetyFilter:
                     self.config.slack_weight,
                 )
             u, status, violation = answer
+            if status == FilterStatus.INACTIVE and references is not u_refs:
+                status = _reference_status(u, u_refs[i])
             if unsafe_start[i]:
                 status = FilterStatus.INFEASIBLE
             results.append(
@@ -660,6 +671,39 @@ class SafetyFilter:
             n_seen + n_heard + n_walls,
             kind,
         )
+
+    def _evasive(
+        self,
+        states: Array,
+        u_refs: Array,
+        obstacles: Sequence[Array],
+        velocities: Sequence[Array | None],
+        others: Sequence[Array],
+        others_radius: Sequence[Array | float],
+        walls: Sequence[Array | None] | None,
+    ) -> Array:
+        """``u_refs`` with the evasive input of every robot that a moving obstacle it
+        perceives would come too close to (:mod:`formula_mpc.evasion`), shape ``(B, 2)``."""
+        count = len(states)
+        seen = []
+        for i in range(count):
+            circles = np.asarray(obstacles[i], dtype=float).reshape(-1, 3)
+            v = velocities[i]
+            v = np.zeros((len(circles), 2)) if v is None else np.asarray(v, float).reshape(-1, 2)
+            w = None if walls is None else walls[i]
+            seen.append(surroundings(circles, v, others[i], others_radius[i], w))
+        references, _ = evasive_references(
+            states,
+            u_refs,
+            seen,
+            self.dynamics.params,
+            0.0 if self.safety_distance is None else self.safety_distance,
+            self.config.margin,
+            self.config.obstacle_lookahead,
+            self.config.evasion_horizon,
+            self.config.evasion_headings,
+        )
+        return references
 
     def _inflated(
         self, obstacles: Sequence[Array], velocities: Sequence[Array | None]

@@ -91,9 +91,25 @@ class BarrierFilterConfig:
     """Time reserve against a moving obstacle: its circle is grown by this times its speed
     in the barrier (a static obstacle is unchanged), the distance it covers while the
     robot turns and drives off (docs/faults.md, "Moving obstacles") [s]."""
+    evasion_horizon: float = 3.0
+    """How far ahead a robot that perceives a moving obstacle checks its nominal input,
+    and rolls out evasive manoeuvres when that input would bring it too close
+    (``formula_mpc.evasion``); 0 turns evasion off [s]."""
+    evasion_headings: int = 16
+    """Directions in the fan of evasive manoeuvres [1]."""
 
     def __post_init__(self) -> None:
-        check_signs(self, non_negative=("margin", "obstacle_acceleration", "obstacle_lookahead"))
+        check_signs(
+            self,
+            non_negative=(
+                "margin",
+                "obstacle_acceleration",
+                "obstacle_lookahead",
+                "evasion_horizon",
+            ),
+        )
+        if self.evasion_headings < 1:
+            raise ValueError(f"evasion_headings must be at least 1, got {self.evasion_headings}")
 
 
 @dataclass(frozen=True)
