@@ -44,7 +44,10 @@ def _standing_robot_scenario(obstacle_velocity: tuple[float, float], duration: f
                         "x": 5.0,
                         "y": 2.0,
                         "r": 0.25,
-                        "motion": {"kind": "constant-velocity", "velocity": list(obstacle_velocity)},
+                        "motion": {
+                            "kind": "constant-velocity",
+                            "velocity": list(obstacle_velocity),
+                        },
                     }
                 ],
             },
