@@ -12,8 +12,9 @@ plane, z up):
     and applied inputs, the filter status, the barrier fallbacks and the deadlock flag.
 ``/scene``
     ``foxglove.SceneUpdate``, one per recorded state: every robot (a cylinder of its
-    radius with a heading arrow) and the formation links; the first also holds the walls
-    and obstacles, which stay (lifetime 0).
+    radius with a heading arrow), the formation links and, in a run with moving obstacles,
+    those where they are (entity ``moving_obstacles``); the first also holds the walls and
+    the static obstacles, which stay (lifetime 0).
 
 Log and publish times are the run's time stamps ``t`` in nanoseconds. The file also holds
 a metadata record ``formula_mpc.run`` (scenario, method, seed, version) and the run's
@@ -36,6 +37,7 @@ from matplotlib.colors import to_rgba
 from formula_mpc._version import __version__
 from formula_mpc.errors import InputError
 from formula_mpc.metrics import recorded_deadlock_flags
+from formula_mpc.obstacle_motion import moving_mask
 from formula_mpc.run_output import output_dir, read_run, write_atomic
 from formula_mpc.safety_filter import FilterStatus
 from formula_mpc.scenarios import Scenario
@@ -263,7 +265,9 @@ def _lines(points: list[dict[str, float]], kind: int, width: float, colour: dict
     }
 
 
-def _static_entities(scenario: Scenario, ns: int) -> list[dict[str, Any]]:
+def _static_entities(
+    scenario: Scenario, ns: int, moving: np.ndarray | None = None
+) -> list[dict[str, Any]]:
     ws = scenario.workspace
     corners = [
         (ws.x_min, ws.y_min),
@@ -272,9 +276,10 @@ def _static_entities(scenario: Scenario, ns: int) -> list[dict[str, Any]]:
         (ws.x_min, ws.y_max),
     ]
     walls = _lines([_vector(x, y) for x, y in corners], 1, WALL_THICKNESS, _color("k"))
-    obstacles = [
-        _cylinder(x, y, r, OBSTACLE_HEIGHT, _color("0.6")) for x, y, r in scenario.obstacle_array()
-    ]
+    circles = scenario.obstacle_array().reshape(-1, 3)
+    if moving is not None:
+        circles = circles[~moving]
+    obstacles = [_cylinder(x, y, r, OBSTACLE_HEIGHT, _color("0.6")) for x, y, r in circles]
     return [_entity(ns, "workspace", lines=[walls]), _entity(ns, "obstacles", cylinders=obstacles)]
 
 
@@ -298,10 +303,15 @@ def run_messages(
     links = formation.links() if formation is not None else ()
     fallbacks = trajectory.fallbacks()
     n_steps = trajectory.n_steps
+    moving = moving_mask(trajectory.obstacles, len(scenario.obstacle_array().reshape(-1, 3)))
     for k, t in enumerate(trajectory.times):
         ns = nanoseconds(t)
         states = trajectory.states[k]
-        entities = _static_entities(scenario, ns) if k == 0 else []
+        entities = _static_entities(scenario, ns, moving) if k == 0 else []
+        if moving.any():
+            now = trajectory.obstacles[k, moving]  # type: ignore[index]
+            cylinders = [_cylinder(x, y, r, OBSTACLE_HEIGHT, _color("0.6")) for x, y, r in now]
+            entities.append(_entity(ns, "moving_obstacles", cylinders=cylinders))
         for i, name in enumerate(names):
             px, py, theta, _ = (float(v) for v in states[i])
             arrow = {

@@ -61,6 +61,19 @@ class ObstacleTrack:
         return float(jumps.max() / dt)
 
 
+def moving_mask(circles: Array | None, count: int = 0) -> NDArray[np.bool_]:
+    """Which obstacles of a recorded track ever leave their start, shape ``(M,)``.
+
+    Args:
+        circles: ``[x, y, r]`` over a run, shape ``(T + 1, M, 3)`` [m]
+            (``Trajectory.obstacles``); ``None``: a run without moving obstacles.
+        count: ``M`` when ``circles`` is ``None``.
+    """
+    if circles is None:
+        return np.zeros(count, dtype=bool)
+    return np.any(circles[:, :, :2] != circles[:1, :, :2], axis=(0, 2))
+
+
 def obstacle_tracks(scenario: Scenario, n_steps: int, seed: int | None = None) -> ObstacleTrack:
     """The obstacles of ``scenario`` over ``n_steps`` steps of ``scenario.dt`` (module
     docstring).
@@ -165,4 +178,4 @@ def _waypoint_track(
     return positions[:-1], velocities
 
 
-__all__ = ["MOTION_STREAM", "ObstacleTrack", "obstacle_tracks"]
+__all__ = ["MOTION_STREAM", "ObstacleTrack", "moving_mask", "obstacle_tracks"]

@@ -297,6 +297,11 @@ class World:
         return self._states[self._k].copy()
 
     @property
+    def moving(self) -> bool:
+        """Whether the world has moving obstacles (``obstacles`` then changes each step)."""
+        return self._track is not None
+
+    @property
     def truncated(self) -> bool:
         """The time limit is reached (no further step until a reset)."""
         return self.step_count >= self.max_steps

@@ -39,7 +39,8 @@ class SceneRenderer:
         ax.set_aspect("equal")
         ax.set_axis_off()
         obstacles = [Circle((x, y), r) for x, y, r in world.obstacles]
-        ax.add_collection(PatchCollection(obstacles, facecolor="0.55", edgecolor="none"))
+        self._obstacles = PatchCollection(obstacles, facecolor="0.55", edgecolor="none")
+        ax.add_collection(self._obstacles)
         goals = [spec.goal for spec in world.specs if spec.goal is not None]
         if goals:
             g = np.array(goals)
@@ -59,6 +60,8 @@ class SceneRenderer:
         from matplotlib.patches import Circle
 
         states = world.states
+        if world.moving:
+            self._obstacles.set_paths([Circle((x, y), r) for x, y, r in world.obstacles])
         self._robots.set_paths([Circle((x, y), world.radius) for x, y in states[:, :2]])
         tip = states[:, :2] + 2.0 * world.radius * np.stack(
             [np.cos(states[:, 2]), np.sin(states[:, 2])], axis=1

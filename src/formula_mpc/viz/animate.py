@@ -1,8 +1,9 @@
 """Animations of a run folder: a GIF (and an MP4 where ffmpeg is installed).
 
-Each frame shows the workspace walls, the obstacles, every robot's faint full path, and at
-one recorded state: the robots as discs of their radius with a heading tick, the formation
-links of the communication graph (follower to each robot it hears), the safety filter's
+Each frame shows the workspace walls, the obstacles (a moving one where it is at that
+state, with its faint full path), every robot's faint full path, and at one recorded state:
+the robots as discs of their radius with a heading tick, the formation links of the
+communication graph (follower to each robot it hears), the safety filter's
 status as the disc's outline (black: inactive or no filter, orange: active, red:
 infeasible), the deadlock resolver's state as a dashed ring (replayed from the recorded
 data with the method's own detector settings, exactly as the controller applied it; only
@@ -39,6 +40,7 @@ from PIL import Image
 
 from formula_mpc.errors import InputError
 from formula_mpc.metrics import recorded_deadlock_flags
+from formula_mpc.obstacle_motion import moving_mask
 from formula_mpc.run_output import output_dir, read_run, write_atomic
 from formula_mpc.safety_filter import FilterStatus
 from formula_mpc.scenarios import Scenario
@@ -139,8 +141,27 @@ class FrameRenderer:
                 linestyle="-" if ws.walls else "--",
             )
         )
-        for x, y, r in scenario.obstacle_array():
+        circles = scenario.obstacle_array().reshape(-1, 3)
+        self.track = trajectory.obstacles
+        self.moving_obstacles = moving_mask(self.track, len(circles))
+        for x, y, r in circles[~self.moving_obstacles]:
             ax.add_patch(Circle((x, y), r, facecolor="0.6", edgecolor="0.3", linewidth=0.6))
+        for m in np.flatnonzero(self.moving_obstacles):
+            path = self.track[:, m, :2]  # type: ignore[index]
+            ax.plot(path[:, 0], path[:, 1], color="0.45", linewidth=0.6, alpha=0.3)
+        moving_diameter = 2.0 * circles[self.moving_obstacles, 2]
+        self.obstacle_discs = EllipseCollection(
+            moving_diameter,
+            moving_diameter,
+            np.zeros(len(moving_diameter)),
+            units="xy",
+            offsets=np.zeros((len(moving_diameter), 2)),
+            offset_transform=ax.transData,
+            facecolors="0.6",
+            edgecolors="0.3",
+            linewidths=0.6,
+            zorder=2,
+        )
         colours = robot_colours(scenario.roles())
         for i, colour in enumerate(colours):
             path = trajectory.states[:, i, :2]
@@ -181,9 +202,22 @@ class FrameRenderer:
         self.clock = ax.text(
             0.99, 1.0, "", transform=ax.transAxes, ha="right", va="bottom", fontsize=9
         )
-        for artist in (self.link_lines, self.rings, self.discs, self.headings):
+        for artist in (
+            self.obstacle_discs,
+            self.link_lines,
+            self.rings,
+            self.discs,
+            self.headings,
+        ):
             ax.add_collection(artist)
-        self.moving = (self.link_lines, self.rings, self.discs, self.headings, self.clock)
+        self.moving = (
+            self.obstacle_discs,
+            self.link_lines,
+            self.rings,
+            self.discs,
+            self.headings,
+            self.clock,
+        )
         for artist in self.moving:
             artist.set_animated(True)
         ax.text(0.0, 1.0, title, transform=ax.transAxes, ha="left", va="bottom", fontsize=9)
@@ -212,9 +246,15 @@ class FrameRenderer:
         self.background = self.fig.canvas.copy_from_bbox(self.fig.bbox)
 
     def render(
-        self, t: float, state: NDArray[np.float64], status: NDArray, deadlock: NDArray | None
+        self,
+        t: float,
+        state: NDArray[np.float64],
+        status: NDArray,
+        deadlock: NDArray | None,
+        index: int = 0,
     ) -> NDArray[np.uint8]:
-        """The RGB pixels of one frame, shape ``(H, W, 3)``; ``state`` is ``(N, 4)``."""
+        """The RGB pixels of one frame, shape ``(H, W, 3)``; ``state`` is ``(N, 4)``, the
+        recorded state number ``index`` (where the moving obstacles are drawn)."""
         position = state[:, :2]
         heading = np.stack([np.cos(state[:, 2]), np.sin(state[:, 2])], axis=-1)
         self.discs.set_offsets(position)
@@ -227,6 +267,9 @@ class FrameRenderer:
         self.clock.set_text(f"t = {t:5.2f} s")
         canvas = self.fig.canvas
         canvas.restore_region(self.background)
+        if self.moving_obstacles.any():
+            self.obstacle_discs.set_offsets(self.track[index, self.moving_obstacles, :2])  # type: ignore[index]
+            self.ax.draw_artist(self.obstacle_discs)
         self.ax.draw_artist(self.link_lines)
         if deadlock is not None and deadlock.any():
             self.rings.set_offsets(position)
@@ -302,7 +345,7 @@ def animate_run(
             status = trajectory.filter_status[step] if n_steps else np.zeros(scenario.n_robots)
             deadlock = flags[step] if flags is not None else None
             pixels = frames.render(
-                float(trajectory.times[k]), trajectory.states[k], status, deadlock
+                float(trajectory.times[k]), trajectory.states[k], status, deadlock, int(k)
             )
             if write_mp4:
                 if encoder is None:

@@ -17,6 +17,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
 
 from formula_mpc.metrics import deadlock_flags, formation_errors
+from formula_mpc.obstacle_motion import moving_mask
 from formula_mpc.run_output import write_atomic
 
 if TYPE_CHECKING:
@@ -56,7 +57,9 @@ def robot_colours(roles: tuple[str, ...]) -> list[str]:
 
 
 def plot_trajectory(trajectory: Trajectory, scenario: Scenario, ax: Axes | None = None) -> Figure:
-    """Paths of every robot among the obstacles, with footprints at intervals (Fig. 7a)."""
+    """Paths of every robot among the obstacles, with footprints at intervals (Fig. 7a); a
+    moving obstacle is drawn as its dashed path with outlines at the same intervals and
+    filled where it ends."""
     ws = scenario.workspace
     if ax is None:
         width = ws.x_max - ws.x_min
@@ -73,11 +76,20 @@ def plot_trajectory(trajectory: Trajectory, scenario: Scenario, ax: Axes | None 
             linewidth=1.0,
         )
     )
-    for x, y, r in scenario.obstacle_array():
+    circles = scenario.obstacle_array().reshape(-1, 3)
+    moving = moving_mask(trajectory.obstacles, len(circles))
+    for x, y, r in circles[~moving]:
         ax.add_patch(Circle((x, y), r, facecolor="0.6", edgecolor="0.3"))
     radius = scenario.robot_params().radius
     dt = scenario.sim_config().dt
     every = max(1, round(FOOTPRINT_EVERY_S / dt))
+    for m in np.flatnonzero(moving):  # its path, outlines at intervals, its end filled
+        track = trajectory.obstacles[:, m]  # type: ignore[index]
+        ax.plot(track[:, 0], track[:, 1], color="0.5", linewidth=0.8, linestyle="--")
+        for x, y, r in track[::every]:
+            ax.add_patch(Circle((x, y), r, fill=False, edgecolor="0.6", linewidth=0.5))
+        x, y, r = track[-1]
+        ax.add_patch(Circle((x, y), r, facecolor="0.6", edgecolor="0.3"))
     names = scenario.names()
     follower_rank = 0
     for i, role in enumerate(scenario.roles()):
