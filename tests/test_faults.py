@@ -169,3 +169,18 @@ def test_the_robust_margin_grows_with_the_noise():
 
 def _params(scenario):
     return scenario.robot_params(), scenario.sim_config()
+
+
+def test_moving_obstacles_with_noise_drop_and_delay_together_keep_the_team_safe() -> None:
+    """All three target faults at once, among obstacles crossing at 0.3 m/s (one seed;
+    benchmarks/bench_faults.py runs 100)."""
+    faults = {"sensing": {"position_std": 0.02}, "comms": {"drop": 0.2, "delay_s": 0.1}}
+    scenario = load_scenario("moving-crossing", seed=0)
+    scenario = scenario.model_validate({**scenario.model_dump(), "faults": faults})
+    margin = robust_margin(Faults.model_validate(faults))
+    controller = make_controller(
+        "formula", scenario.robot_params(), scenario.sim_config(), {"safety": {"margin": margin}}
+    )
+    metrics = compute_metrics(simulate(scenario, controller), scenario, controller.parameters())
+    assert metrics["collisions"] == 0
+    assert metrics["min_distance_swept"] >= scenario.safety_distance - 1e-3
