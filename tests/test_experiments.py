@@ -442,7 +442,7 @@ def test_a_formula_task_id_names_the_weights_it_loads(tmp_path: Path) -> None:
 
     from formula_mpc.barriers.neural import DEFAULT_WEIGHTS
     from formula_mpc.experiments.presets import FORMULA_ANALYTIC, MethodSpec
-    from formula_mpc.experiments.sweep import Task
+    from formula_mpc.experiments.tasks import Task
 
     copy = tmp_path / "w.safetensors"
     shutil.copy(DEFAULT_WEIGHTS, copy)

@@ -11,6 +11,7 @@ import stat
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -105,6 +106,59 @@ def test_an_older_record_without_digests_is_checked_by_reading_its_trajectory(
     again = reproduce(preset, tmp_path, workers=1, progress=False, figures=False)
     assert again.damaged == (
         "runs/paper-2/apf/seed-0: trajectory.csv does not have the recorded steps",
+    )
+
+
+def moving_preset() -> Preset:
+    """Two short APF runs among moving obstacles (their folders hold obstacles.csv)."""
+    return Preset(
+        name="moving",
+        seeds=2,
+        scenarios=("moving-crossing",),
+        methods=(APF,),
+        deadlock_scenarios=(),
+        deadlock_methods=(),
+        duration=0.5,
+        plot_seed=None,
+        ablation=None,
+    )
+
+
+def test_a_moving_run_whose_obstacles_csv_is_missing_or_damaged_is_rerun(tmp_path: Path) -> None:
+    preset = moving_preset()
+    first = reproduce(preset, tmp_path, workers=1, progress=False, figures=False)
+    assert first.ran == 2
+    runs = tmp_path / "runs" / "moving-crossing" / "apf"
+    (runs / "seed-0/obstacles.csv").unlink()
+    damaged = runs / "seed-1/obstacles.csv"
+    damaged.write_text(damaged.read_text().replace(",0.2", ",0.3", 1))  # one radius edited
+    again = reproduce(preset, tmp_path, workers=1, progress=False, figures=False)
+    assert (again.ran, again.reused) == (2, 0)
+    assert sorted(again.damaged) == [
+        "runs/moving-crossing/apf/seed-0: obstacles.csv is missing",
+        "runs/moving-crossing/apf/seed-1: obstacles.csv does not match its digest",
+    ]
+    assert (runs / "seed-0/obstacles.csv").is_file()
+    healed = reproduce(preset, tmp_path, workers=1, progress=False, figures=False)
+    assert (healed.ran, healed.damaged) == (0, ())
+
+
+def test_an_older_record_of_a_moving_run_is_checked_by_reading_its_obstacles_back(
+    tmp_path: Path,
+) -> None:
+    preset = replace(moving_preset(), seeds=1)
+    reproduce(preset, tmp_path, workers=1, progress=False, figures=False)
+    folder = tmp_path / "runs" / "moving-crossing" / "apf" / "seed-0"
+    record = json.loads((folder / RESULT_FILE).read_text())
+    del record["files"]["obstacles.csv"]  # schema 2 did not digest it
+    (folder / RESULT_FILE).write_text(json.dumps({**record, "schema": 2}))
+    assert reproduce(preset, tmp_path, workers=1, progress=False, figures=False).ran == 0
+    (folder / RESULT_FILE).write_text(json.dumps({**record, "schema": 2}))
+    lines = (folder / "obstacles.csv").read_text().splitlines(keepends=True)
+    (folder / "obstacles.csv").write_text("".join(lines[:-4]))  # the last state cut off
+    again = reproduce(preset, tmp_path, workers=1, progress=False, figures=False)
+    assert again.damaged == (
+        "runs/moving-crossing/apf/seed-0: obstacles.csv is damaged (ValueError)",
     )
 
 

@@ -24,16 +24,14 @@ from formula_mpc.experiments.results import (
     results_csv,
 )
 from formula_mpc.experiments.sweep import (
-    Plan,
     SweepError,
-    Task,
     execute,
     execute_task,
     load_result,
-    plan,
     run_sweep,
 )
 from formula_mpc.experiments.table1 import PAPER_CITATION, PAPER_TABLE_I, PaperRow
+from formula_mpc.experiments.tasks import Plan, Task, plan
 
 __all__ = [
     "DEADLOCK_METHODS",

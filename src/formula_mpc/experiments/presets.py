@@ -1,4 +1,5 @@
-"""What a sweep runs: the methods as data and the named presets (``quick``, ``full``).
+"""What a sweep runs: the methods as data and the named presets (``quick``, ``random``,
+``full``, ``faults``).
 
 A method of a sweep is a :class:`MethodSpec`: a label (the folder name and the table
 row), the registry name it builds (:data:`formula_mpc.controllers.CONTROLLERS`) and
@@ -21,6 +22,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
+
+from formula_mpc.experiments.fault_levels import FAULT_FACTORS, FaultGrid
 
 
 @dataclass(frozen=True)
@@ -123,6 +126,9 @@ class Preset:
         reference: Label of the method every other team method is compared with, layout
             by layout, in ``paired.md`` (:mod:`formula_mpc.experiments.paired`); a label
             that is not among ``methods`` writes no paired table.
+        fault_grid: Factors and levels of a fault sweep, each (scenario, level) run with
+            every method of ``methods`` (:mod:`formula_mpc.experiments.fault_levels`);
+            ``None``: none.
     """
 
     name: str
@@ -139,6 +145,7 @@ class Preset:
     representative_methods: tuple[str, ...] = ("formula", "clf-cbf-qp", "apf")
     ablation: tuple[str, str] | None = ("formula", "formula-analytic")
     reference: str = "formula"
+    fault_grid: FaultGrid | None = None
 
     def __post_init__(self) -> None:
         if self.seeds < 1 or self.deadlock_seeds < 1:
@@ -199,6 +206,24 @@ class Preset:
         return cls(name="full", seeds=100, deadlock_seeds=100)
 
     @classmethod
+    def faults(cls) -> Preset:
+        """The paper's four methods against each factor of :data:`FAULT_FACTORS` (position
+        noise, message drop and delay on ``paper-4``, obstacle speed on
+        ``moving-crossing``), one factor at a time, 100 seeds per level: ``faults.md``,
+        ``faults.csv`` and ``figures/faults.png`` (docs/faults.md)."""
+        return cls(
+            name="faults",
+            seeds=100,
+            scenarios=(),
+            methods=PAPER_METHODS,
+            deadlock_scenarios=(),
+            deadlock_methods=(),
+            plot_seed=None,
+            ablation=None,
+            fault_grid=FAULT_FACTORS,
+        )
+
+    @classmethod
     def named(cls, name: str) -> Preset:
         """The preset called ``name`` (see :data:`PRESETS`).
 
@@ -242,6 +267,8 @@ class Preset:
                     values[key] = tuple(values[key])
             if values.get("ablation") is not None:
                 values["ablation"] = tuple(values["ablation"])
+            if isinstance(values.get("fault_grid"), dict):
+                values["fault_grid"] = FaultGrid.from_dict(values["fault_grid"])
             if "representative" in values:
                 scenario, seed = values["representative"]
                 values["representative"] = (str(scenario), int(seed))
@@ -250,5 +277,5 @@ class Preset:
             raise ValueError(f"Preset: {exc}") from None
 
 
-PRESETS = {"quick": "quick", "full": "full", "random": "random"}
+PRESETS = {"quick": "quick", "full": "full", "random": "random", "faults": "faults"}
 """Preset name -> the :class:`Preset` class method that builds it."""

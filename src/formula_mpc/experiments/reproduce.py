@@ -38,8 +38,9 @@ from formula_mpc.experiments.paired import render_paired
 from formula_mpc.experiments.presets import Preset
 from formula_mpc.experiments.results import write_results_csv
 from formula_mpc.experiments.scheduler import check_scheduler
-from formula_mpc.experiments.sweep import Plan, SweepError, default_workers, run_sweep
+from formula_mpc.experiments.sweep import SweepError, default_workers, run_sweep
 from formula_mpc.experiments.table1 import render_deadlock_table, render_table1
+from formula_mpc.experiments.tasks import Plan
 from formula_mpc.run_output import output_dir, write_atomic
 
 

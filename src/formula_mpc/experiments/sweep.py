@@ -1,9 +1,9 @@
-"""The sweep: a task list of (scenario, method, seed) runs, executed serially or on Dask.
+"""The sweep: a task list (:mod:`~.tasks`) executed serially or on Dask, and resumed.
 
-Each task writes its run folder ``OUT/runs/<scenario>/<method>/seed-<k>/`` through
+Each task writes its run folder ``OUT/runs/<scenario>[/<variant>]/<method>/seed-<k>/`` through
 :func:`formula_mpc.run.run` (``metrics.json`` last) and then its result row, atomically,
 as ``result.json`` in the same folder. ``result.json`` is the task's completion marker:
-it carries the task's identity hash (package version, scenario, registry name,
+it carries the task's identity hash (package version, scenario, variant, registry name,
 parameters, seed, duration), so a rerun of the same command skips every task whose
 ``result.json`` matches and redoes every other one from an empty folder. Killing the
 sweep at any point and rerunning it therefore gives the same ``results.csv`` as an
@@ -11,9 +11,11 @@ uninterrupted run.
 
 A finished record is checked before it is reused (:func:`inspect_result`): its row must
 describe the task and hold every key of the folder's ``metrics.json`` with the same value,
-and ``scenario.yaml``, ``trajectory.csv`` and ``metrics.json`` must match the sha256
-digests ``result.json`` recorded when they were written. A damaged folder (a file
-missing, truncated or edited, a gutted row) is rerun, and the sweep reports it.
+and ``scenario.yaml``, ``trajectory.csv``, ``metrics.json`` and, for a scenario with
+moving obstacles, ``obstacles.csv`` must match the sha256 digests ``result.json`` recorded
+when they were written (a record older than that digest must have an ``obstacles.csv``
+that reads back with the recorded steps). A damaged folder (a file missing, truncated or
+edited, a gutted row) is rerun, and the sweep reports it.
 
 A task may have a wall-clock limit (``max_wall_time``, :func:`formula_mpc.run.run`): a run
 that reaches it is recorded with ``status = "timeout"`` and the metrics of its recorded
@@ -36,7 +38,7 @@ its description, so serial and parallel sweeps write identical results.
 
 from __future__ import annotations
 
-import hashlib
+import csv
 import json
 import os
 import shutil
@@ -49,185 +51,33 @@ from typing import Any
 
 from tqdm import tqdm
 
-from formula_mpc import controllers
-from formula_mpc._version import __version__
 from formula_mpc.barriers.weights_file import sha256_file
 from formula_mpc.errors import InputError
-from formula_mpc.experiments.presets import MethodSpec, Preset
+from formula_mpc.experiments.presets import Preset
 from formula_mpc.experiments.results import TASK_COLUMNS
-from formula_mpc.run_output import read_trajectory_csv, write_atomic
-from formula_mpc.scenarios import Scenario, ScenarioError, load_scenario, read_scenario
+from formula_mpc.experiments.tasks import FAULTS, Plan, Task, plan
+from formula_mpc.run_output import read_obstacles_csv, read_trajectory_csv, write_atomic
+from formula_mpc.scenarios import load_scenario
 
 RESULT_FILE = "result.json"
 """Name of a task's completion marker inside its run folder."""
-RESULT_SCHEMA = 2
-"""Version of the ``result.json`` layout (2 adds the files' digests and the time limit)."""
+RESULT_SCHEMA = 3
+"""Version of the ``result.json`` layout (2 adds the files' digests and the time limit,
+3 the digest of ``obstacles.csv`` in a run with moving obstacles)."""
 RUN_FILES = ("scenario.yaml", "trajectory.csv", "metrics.json")
 """The contract files of a run folder whose digests ``result.json`` records."""
+OBSTACLES_FILE = "obstacles.csv"
+"""The obstacles' recorded motion, in the folder of a run with moving obstacles."""
 STATUSES = ("ok", "error", "timeout")
 """A result row's ``status``: finished, raised, or stopped by its wall-clock limit."""
-TEAM = "team"
-"""Task group of the Table I scenarios."""
-DEADLOCK = "deadlock"
-"""Task group of the deadlock scenarios."""
 
 
 class SweepError(InputError):
     """A sweep that cannot start (bad workers, Dask missing); the message is one line."""
 
 
-@dataclass(frozen=True)
-class Task:
-    """One run of a sweep.
-
-    Attributes:
-        scenario: Registered scenario name.
-        method: The method and its parameter overrides.
-        seed: Layout seed.
-        group: :data:`TEAM` (Table I) or :data:`DEADLOCK`.
-        followers: Number of followers in the scenario.
-        n_robots: Number of robots in the scenario.
-        duration: Simulated time override [s]; ``None`` keeps the scenario's.
-        plots: Also write the run's PNG figures.
-        max_wall_time: Wall-clock limit of the run [s]; ``None``: none. Not part of
-            :attr:`task_id` (module docstring).
-    """
-
-    scenario: str
-    method: MethodSpec
-    seed: int
-    group: str
-    followers: int
-    n_robots: int
-    duration: float | None = None
-    plots: bool = False
-    max_wall_time: float | None = None
-
-    @property
-    def relpath(self) -> Path:
-        """Run folder relative to the sweep's output folder."""
-        return Path("runs") / self.scenario / self.method.label / f"seed-{self.seed}"
-
-    @property
-    def task_id(self) -> str:
-        """Hash of everything that determines the run's result (not ``plots`` nor
-        ``max_wall_time``).
-
-        The package version is part of it: results of another release are not reused.
-        """
-        identity = {
-            "version": __version__,
-            "scenario": self.scenario,
-            "label": self.method.label,
-            "controller": self.method.controller,
-            "params": self.method.params,
-            "seed": self.seed,
-            "duration": self.duration,
-        }
-        weights = _learned_weights(self.method)
-        if weights is not None:
-            identity["barrier_sha256"] = weights
-        text = json.dumps(identity, sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-def _learned_weights(method: MethodSpec) -> str | None:
-    """sha256 of the learned barrier's weights file a FORMULA method will load (``None``
-    for every other method): part of a task's identity, so that a sweep resumed after
-    retraining does not reuse runs made with other weights."""
-    if method.controller != "formula":
-        return None
-    choice = method.params.get("barrier") or {}
-    if choice.get("kind", "neural") != "neural":
-        return None
-    from formula_mpc.barriers.certified import weights_path
-
-    path = weights_path(choice.get("weights"))
-    return sha256_file(path) if path.is_file() else f"missing:{path}"
-
-
-@dataclass(frozen=True)
-class Plan:
-    """The tasks of a preset and what was left out.
-
-    Attributes:
-        tasks: Every task, in table order (scenario, method, seed).
-        skipped: One message per method or scenario that is not registered yet.
-        missing_methods: Labels of the methods that were skipped.
-        missing_scenarios: Names of the scenarios that were skipped.
-    """
-
-    tasks: tuple[Task, ...]
-    skipped: tuple[str, ...]
-    missing_methods: tuple[str, ...]
-    missing_scenarios: tuple[str, ...]
-
-
-def plan(preset: Preset) -> Plan:
-    """The task list of ``preset``; unregistered methods and scenarios are skipped.
-
-    Args:
-        preset: What to run.
-
-    Returns:
-        The tasks in a fixed order and a message for everything skipped.
-    """
-    registered = set(controllers.CONTROLLERS)
-    skipped: list[str] = []
-    missing_methods: list[str] = []
-    missing_scenarios: list[str] = []
-    tasks: list[Task] = []
-    for m in (*preset.methods, *preset.deadlock_methods):
-        if m.controller not in registered and m.label not in missing_methods:
-            missing_methods.append(m.label)
-            skipped.append(
-                f"method {m.label!r} skipped: controller {m.controller!r} is not registered "
-                f"(registered: {', '.join(sorted(registered))})"
-            )
-    groups = (
-        (TEAM, preset.scenarios, preset.methods, preset.seeds),
-        (DEADLOCK, preset.deadlock_scenarios, preset.deadlock_methods, preset.deadlock_seeds),
-    )
-    for group, names, methods, n_seeds in groups:
-        for name in names:
-            try:
-                scenario = read_scenario(name)
-            except ScenarioError as exc:
-                missing_scenarios.append(name)
-                skipped.append(f"scenario {name!r} skipped: {exc}")
-                continue
-            followers = scenario.roles().count("follower")
-            seeded = scenario.layout is not None or scenario.perturbation is not None
-            count = n_seeds if seeded else 1
-            seeds = range(preset.first_seed, preset.first_seed + count)
-            for m in methods:
-                if m.label in missing_methods:
-                    continue
-                tasks.extend(
-                    Task(
-                        scenario=name,
-                        method=m,
-                        seed=seed,
-                        group=group,
-                        followers=followers,
-                        n_robots=scenario.n_robots,
-                        duration=preset.duration,
-                        plots=seed == preset.plot_seed,
-                    )
-                    for seed in seeds
-                )
-    return Plan(tuple(tasks), tuple(skipped), tuple(missing_methods), tuple(missing_scenarios))
-
-
-def with_duration(scenario: Scenario, duration: float | None) -> Scenario:
-    """``scenario`` with its simulated time replaced (validated again) [s]."""
-    if duration is None:
-        return scenario
-    return Scenario.model_validate({**scenario.model_dump(), "duration": float(duration)})
-
-
 def _row(task: Task) -> dict[str, Any]:
-    return {
+    row: dict[str, Any] = {
         "scenario": task.scenario,
         "group": task.group,
         "followers": task.followers,
@@ -239,6 +89,14 @@ def _row(task: Task) -> dict[str, Any]:
         "error": "",
         "wall_time_s": 0.0,
     }
+    if task.group == FAULTS:  # "" for the scenario as registered
+        row["variant"] = "" if task.variant is None else task.variant.label
+    return row
+
+
+def run_files(task: Task) -> tuple[str, ...]:
+    """The files of ``task``'s run folder whose digests ``result.json`` records."""
+    return (*RUN_FILES, OBSTACLES_FILE) if task.moving else RUN_FILES
 
 
 def execute_task(task: Task, out: str | Path) -> dict[str, Any]:
@@ -262,7 +120,7 @@ def execute_task(task: Task, out: str | Path) -> dict[str, Any]:
     files: dict[str, str] = {}
     tic = time.perf_counter()
     try:
-        scenario = with_duration(load_scenario(task.scenario, seed=task.seed), task.duration)
+        scenario = task.scenario_of(load_scenario(task.scenario, seed=task.seed))
         result = run(
             scenario,
             task.method.controller,
@@ -272,7 +130,7 @@ def execute_task(task: Task, out: str | Path) -> dict[str, Any]:
             max_wall_time=task.max_wall_time,
         )
         row.update({k: v for k, v in result.metrics.items() if k not in row})
-        files = {name: sha256_file(run_dir / name) for name in RUN_FILES}
+        files = {name: sha256_file(run_dir / name) for name in run_files(task)}
         if result.timed_out:
             row["status"] = "timeout"
             row["error"] = (
@@ -321,7 +179,9 @@ def _read_json(path: Path) -> Any:
         raise ValueError(f"{path.name} is unreadable ({type(exc).__name__})") from None
 
 
-def _files_damage(record: dict[str, Any], row: dict[str, Any], run_dir: Path) -> str | None:
+def _files_damage(
+    record: dict[str, Any], row: dict[str, Any], run_dir: Path, task: Task
+) -> str | None:
     """Why a finished run's files do not back its row, or ``None`` if they do."""
     try:
         metrics = _read_json(run_dir / "metrics.json")
@@ -335,23 +195,40 @@ def _files_damage(record: dict[str, Any], row: dict[str, Any], run_dir: Path) ->
         if key not in TASK_COLUMNS and (key not in row or row[key] != value):
             return f"result.json's {key} does not match metrics.json"
     files = record.get("files")
-    if record.get("schema", 1) >= 2:
-        if not isinstance(files, dict) or set(files) != set(RUN_FILES):
+    schema = record.get("schema", 1)
+    if schema >= 2:
+        expected = run_files(task) if schema >= 3 else RUN_FILES
+        if not isinstance(files, dict) or set(files) != set(expected):
             return "result.json lacks the files' digests"
-        for name in RUN_FILES:
+        for name in expected:
             try:
                 digest = sha256_file(run_dir / name)
             except OSError:
                 return f"{name} is missing"
             if digest != files[name]:
                 return f"{name} does not match its digest"
-        return None
-    try:  # an older record, without digests: the trajectory must read back whole
-        trajectory = read_trajectory_csv(run_dir / "trajectory.csv")
-    except (OSError, ValueError, IndexError):
-        return "trajectory.csv is missing or unreadable"
-    if trajectory.n_steps != row.get("steps") or not (run_dir / "scenario.yaml").is_file():
-        return "trajectory.csv does not have the recorded steps"
+    else:  # an older record, without digests: the trajectory must read back whole
+        try:
+            trajectory = read_trajectory_csv(run_dir / "trajectory.csv")
+        except (OSError, ValueError, IndexError):
+            return "trajectory.csv is missing or unreadable"
+        if trajectory.n_steps != row.get("steps") or not (run_dir / "scenario.yaml").is_file():
+            return "trajectory.csv does not have the recorded steps"
+    if task.moving and schema < 3:  # no digest of obstacles.csv: it must read back whole
+        return _obstacles_damage(run_dir / OBSTACLES_FILE, row.get("steps"))
+    return None
+
+
+def _obstacles_damage(path: Path, steps: Any) -> str | None:
+    """Why ``obstacles.csv`` does not hold ``steps + 1`` recorded states, or ``None``."""
+    if not path.is_file():
+        return f"{OBSTACLES_FILE} is missing"
+    if not isinstance(steps, int):
+        return f"{OBSTACLES_FILE} cannot be checked: the row has no steps"
+    try:
+        read_obstacles_csv(path, steps + 1)
+    except (OSError, ValueError, IndexError, UnicodeDecodeError, csv.Error) as exc:
+        return f"{OBSTACLES_FILE} is damaged ({type(exc).__name__})"
     return None
 
 
@@ -371,7 +248,8 @@ def inspect_result(task: Task, out: str | Path) -> Recorded:
     row = record.get("row")
     expected = _row(task)
     if not isinstance(row, dict) or any(
-        row.get(key) != expected[key] for key in ("scenario", "method", "controller", "seed")
+        row.get(key) != expected.get(key)
+        for key in ("scenario", "method", "controller", "seed", "variant")
     ):
         return Recorded(None, "result.json's row does not describe this task")
     status = row.get("status")
@@ -381,7 +259,7 @@ def inspect_result(task: Task, out: str | Path) -> Recorded:
         return Recorded(row)
     if status == "timeout" and record.get("max_wall_time") != task.max_wall_time:
         return Recorded(None)  # stopped by another limit: run again under this one
-    damage = _files_damage(record, row, run_dir)
+    damage = _files_damage(record, row, run_dir, task)
     return Recorded(None, damage) if damage else Recorded(row)
 
 
@@ -561,7 +439,8 @@ def run_sweep(
     def tick(task: Task, row: dict[str, Any]) -> None:
         nonlocal errors
         errors += row.get("status") != "ok"
-        bar.set_postfix_str(f"{task.scenario} {task.method.label} seed {task.seed}; {errors} err")
+        where = task.scenario if task.variant is None else f"{task.scenario} {task.variant.label}"
+        bar.set_postfix_str(f"{where} {task.method.label} seed {task.seed}; {errors} err")
         bar.update()
 
     try:
