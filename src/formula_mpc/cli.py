@@ -194,6 +194,13 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
             if line.startswith("|")
         ]
         print("\n".join(rows))
+    faults = result.paths.get("faults.md")
+    if faults is not None:
+        print(
+            "\n".join(
+                line for line in Path(faults).read_text().splitlines() if line[:2] in ("##", "| ")
+            )
+        )
     tables = [str(p) for name, p in result.paths.items() if not name.startswith("figures/")]
     n_figures = sum(name.startswith("figures/") for name in result.paths)
     print(f"wrote {', '.join(tables)} and {n_figures} figures in {Path(args.out) / 'figures'}")
@@ -347,12 +354,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="run the paper's experiment (Table I, Figs. 7-8) as a resumable sweep",
         description="Runs every (scenario, method, seed) of the preset, skipping runs "
         "already complete in --out, then writes results.csv, table1.md, deadlock.md, "
-        "ablation.md, paired.md and figures/. Safe to interrupt and rerun.",
+        "ablation.md, paired.md and figures/ (faults.md, faults.csv and "
+        "figures/faults.png for --preset faults). Safe to interrupt and rerun.",
     )
     p_rep.add_argument(
         "--preset",
         default="quick",
-        help="quick (minutes), random (the random worlds alone) or full (100 seeds)",
+        help="quick (minutes), random (the random worlds alone), full (100 seeds) or "
+        "faults (every method against noise, message drop, delay and obstacle speed)",
     )
     p_rep.add_argument("--out", default="runs/reproduce", help="output folder")
     p_rep.add_argument(

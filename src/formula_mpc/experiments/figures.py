@@ -14,6 +14,9 @@ figures of a finished output folder can be redrawn without simulating anything.
   :data:`PAIRED_FIGURE_METRICS` (rows), a box per method of its per-layout differences to
   the preset's reference (:func:`~.paired.paired_differences`, the numbers of
   ``paired.md``), with the zero line.
+* ``faults.png``: a fault sweep's cells (:mod:`~.fault_report`): one column per factor,
+  rows safety rate (mean solid, lowest run dotted), collisions summed over the runs, and
+  success rate with its 95% Wilson interval, against the level; a line per method.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from __future__ import annotations
 import io
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import matplotlib
 
@@ -36,6 +39,9 @@ from formula_mpc.experiments.results import cell_rows
 from formula_mpc.run_output import read_trajectory_csv, write_atomic
 from formula_mpc.scenarios import Scenario, read_scenario_file
 from formula_mpc.simulate import Trajectory
+
+if TYPE_CHECKING:
+    from formula_mpc.experiments.fault_report import FaultCell
 
 BOX_METRICS = (
     ("safety_rate", "safety rate"),
@@ -258,6 +264,61 @@ def plot_paired_differences(
         fontsize=10,
     )
     fig.tight_layout()
+    return _save(fig, Path(path))
+
+
+def plot_faults(cells: Sequence[FaultCell], preset: Preset, path: Path) -> Path | None:
+    """Write ``faults.png`` (module docstring) to ``path``.
+
+    Args:
+        cells: The fault sweep's cells (:func:`~.fault_report.fault_cells`).
+        preset: Its preset (factors, methods and their colours).
+        path: The PNG to write.
+
+    Returns:
+        ``path``, or ``None`` (nothing written) when no cell has a run.
+    """
+    grid = preset.fault_grid
+    if grid is None or not any(c.runs for c in cells):
+        return None
+    factors = grid.factors
+    fig, axes = plt.subplots(
+        3, len(factors), figsize=(3.4 * len(factors), 7.5), squeeze=False, sharey="row"
+    )
+    for col, factor in enumerate(factors):
+        for m_index, method in enumerate(preset.methods):
+            line = [c for c in cells if c.factor == factor.name and c.method == method.label]
+            line = [c for c in line if c.runs]
+            if not line:
+                continue
+            colour = METHOD_COLOURS[m_index % len(METHOD_COLOURS)]
+            levels = [c.level for c in line]
+            marker = "osD^v<>"[m_index % 7]
+            style = {"color": colour, "marker": marker, "markersize": 5, "alpha": 0.85}
+            axes[0, col].plot(
+                levels, [c.safety_rate_mean for c in line], label=method.label, **style
+            )
+            axes[0, col].plot(levels, [c.safety_rate_min for c in line], ":", color=colour)
+            axes[1, col].plot(levels, [c.collisions for c in line], **style)
+            rates = [c.success_rate for c in line]
+            low = [r - c.success_interval[0] for r, c in zip(rates, line, strict=True)]
+            high = [c.success_interval[1] - r for r, c in zip(rates, line, strict=True)]
+            axes[2, col].errorbar(levels, rates, yerr=[low, high], capsize=3, **style)
+        axes[0, col].set_title(f"{factor.name} ({factor.scenario})", fontsize=9)
+        axes[2, col].set_xlabel(factor.title)
+        for row in range(3):
+            axes[row, col].grid(alpha=0.3)
+    axes[0, 0].set_ylabel("safety rate (mean; min dotted)")
+    axes[1, 0].set_ylabel("collisions, summed [states]")
+    axes[2, 0].set_ylabel("success rate [95% Wilson]")
+    axes[2, 0].set_ylim(-0.05, 1.05)
+    legend: dict[str, Any] = {}
+    for ax in axes[0]:
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            legend.setdefault(label, handle)
+    fig.suptitle(f"Each factor alone (preset {preset.name}, {preset.seeds} seeds per level)")
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    fig.legend(legend.values(), legend.keys(), loc="lower center", ncol=len(legend), fontsize=8)
     return _save(fig, Path(path))
 
 

@@ -13,6 +13,10 @@ Outputs in ``OUT``:
   layout: success rates with Wilson intervals, mean differences with paired-t intervals
   (:mod:`formula_mpc.experiments.paired`);
 * ``figures/``: Fig. 7a/b, Fig. 8, a box plot per metric and the paired differences;
+* for a preset with a fault grid (``faults``): ``faults.md``, ``faults.csv`` and
+  ``figures/faults.png``, every method against each factor
+  (:mod:`formula_mpc.experiments.fault_report`); the Table I files only when the preset
+  also has team or deadlock scenarios;
 * ``sweep.json``: the preset, what was skipped, counts and the wall time of this call.
 
 Every file is written atomically; ``results.csv`` and the tables are rebuilt from the
@@ -33,6 +37,7 @@ from typing import Any
 from formula_mpc._version import __version__
 from formula_mpc.errors import InputError
 from formula_mpc.experiments.ablation import render_ablation
+from formula_mpc.experiments.fault_report import write_fault_reports
 from formula_mpc.experiments.outdir import locked, remove_temporaries
 from formula_mpc.experiments.paired import render_paired
 from formula_mpc.experiments.presets import Preset
@@ -80,7 +85,7 @@ def write_reports(
     out: Path, rows: tuple[dict[str, Any], ...], preset: Preset, plan: Plan, figures: bool = True
 ) -> dict[str, Path]:
     """Write ``results.csv``, the tables (``table1.md``, ``deadlock.md``, ``ablation.md``,
-    ``paired.md``) and the figures.
+    ``paired.md``; ``faults.md`` and ``faults.csv`` for a fault grid) and the figures.
 
     Args:
         out: The sweep's output folder.
@@ -94,6 +99,9 @@ def write_reports(
     """
     out = Path(out)
     paths = {"results.csv": write_results_csv(list(rows), out / "results.csv")}
+    paths.update(write_fault_reports(out, rows, preset, figures=figures))
+    if preset.fault_grid is not None and not (preset.scenarios or preset.deadlock_scenarios):
+        return paths
     table = render_table1(rows, preset, plan.skipped)
     write_atomic(out / "table1.md", table)
     paths["table1.md"] = out / "table1.md"
