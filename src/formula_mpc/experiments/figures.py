@@ -316,7 +316,7 @@ def plot_faults(cells: Sequence[FaultCell], preset: Preset, path: Path) -> Path 
     for ax in axes[0]:
         for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
             legend.setdefault(label, handle)
-    fig.suptitle(f"Each factor alone (preset {preset.name}, {preset.seeds} seeds per level)")
+    fig.suptitle(f"Each factor alone (preset {preset.name}; seeds per level: {preset.seeds})")
     fig.tight_layout(rect=(0, 0.04, 1, 1))
     fig.legend(legend.values(), legend.keys(), loc="lower center", ncol=len(legend), fontsize=8)
     return _save(fig, Path(path))
