@@ -12,8 +12,9 @@ seconds, and every perceived circle moving at its current velocity (obstacles; r
 ``v c``). If the nominal motion keeps each moving obstacle's clearance
 (:func:`required_clearance`), the nominal input stands. Otherwise it rolls out a fan of
 simple manoeuvres (turn towards a heading at the full turn rate, then drive at full speed;
-or brake where it stands), scores each by its worst clearance to every perceived circle and
-wall over the horizon, and hands the filter the first input of the best one. The filter
+or brake where it stands), scores each by how far and how long it intrudes into the needed
+clearance of every perceived circle and wall over the horizon, and hands the filter the
+first input of the best one. The filter
 then certifies that input like any other: the manoeuvre only chooses where to go, the rows
 still decide what is safe.
 
