@@ -32,6 +32,7 @@ from formula_mpc.faults import (
 from formula_mpc.formation import nominal_state
 
 if TYPE_CHECKING:
+    from formula_mpc.formation import Formation
     from formula_mpc.world import World
 
 Array = NDArray[np.float64]
@@ -67,6 +68,16 @@ class FaultInjector:
     def failed(self, step: int) -> set[int]:
         """Indices of the robots failed at ``step``."""
         return {int(j) for j in np.flatnonzero(self.failed_from <= step)}
+
+    def fail(self, robot: int, step: int, mode: str = "stop") -> None:
+        """Robot ``robot`` fails from ``step`` on (unless it already failed earlier), as a
+        scenario's ``failures`` entry makes it (``mode``: ``stop`` or ``drift``)."""
+        if mode not in ("stop", "drift"):
+            raise ValueError(f"failure mode must be 'stop' or 'drift', got {mode!r}")
+        if step < self.failed_from[robot]:
+            self.failed_from[robot] = step
+            self.modes[robot] = mode
+            self._observed_at = -1  # the step's observations are built again
 
     def _failure_inputs(self, world: World, robots: list[int], x: Array) -> Array:
         lower, upper = world.dynamics.input_bounds(x[robots], world.sim.dt)
@@ -130,42 +141,18 @@ class FaultInjector:
     def _messages(
         self, world: World, i: int, sources: list[int], failed: set[int], k: int
     ) -> tuple[Array, Array | None, Array]:
-        """Receiver ``i``'s sources' states ``(k, 4)``, plans ``(k, H + 1, 4)`` or ``None``,
-        and message ages ``(k,)`` [steps]; a failed source relayed."""
-        bus, formation = self.bus, world.formation
-        states = np.zeros((len(sources), 4))
-        ages = np.zeros(len(sources))
-        plans: list[Array | None] = []
-        for m, j in enumerate(sources):
-            if j not in failed or formation is None:
-                estimate = bus.state_estimate(i, j, k)
-                states[m] = world._states[0][j] if estimate is None else estimate
-                ages[m] = bus.state_age(i, j, k)
-                plans.append(bus.plan_estimate(i, j, k))
-                continue
-            relay = relay_sources(formation, i, j, failed)
-            if not relay:  # nobody left to follow: the failed robot's last known state
-                states[m] = bus.state_box[i, j]
-                ages[m] = bus.state_age(i, j, k)
-                plans.append(None)
-                continue
-            heard = np.array([bus.state_estimate(i, r, k) for r in relay])
-            leader = formation.leader
-            estimate = bus.state_estimate(i, leader, k)
-            heading = float(world._states[k][leader, 2] if estimate is None else estimate[2])
-            slots = formation.slots
-            states[m] = nominal_state(slots[j], slots[relay], heard, heading)
-            ages[m] = max(bus.state_age(i, r, k) for r in relay)
-            relay_plans = [bus.plan_estimate(i, r, k) for r in relay]
-            leader_plan = bus.plan_estimate(i, leader, k)
-            if any(p is None for p in relay_plans) or leader_plan is None:
-                plans.append(None)
-            else:
-                stacked = np.stack(relay_plans, axis=1)  # (H + 1, r, 4)
-                plans.append(nominal_state(slots[j], slots[relay], stacked, leader_plan[:, 2]))
-        usable = bool(plans) and all(p is not None for p in plans)
-        usable = usable and len({np.shape(p) for p in plans}) == 1
-        return states, (np.stack(plans) if usable else None), ages  # type: ignore[arg-type]
+        """Receiver ``i``'s sources' states, plans and ages (:func:`source_messages`)."""
+        leader = world.formation.leader if world.formation is not None else 0
+        return source_messages(
+            self.bus,
+            world.formation,
+            i,
+            sources,
+            failed,
+            k,
+            world._states[0],
+            float(world._states[k][leader, 2]),
+        )
 
     def actuate(self, world: World, k: int, inputs: Array) -> Array:
         """The inputs the robots apply at step ``k`` (before saturation), shape ``(N, 2)``."""
@@ -204,4 +191,63 @@ class FaultInjector:
         return True
 
 
-__all__ = ["FaultInjector"]
+def source_messages(
+    bus: MessageBus,
+    formation: Formation | None,
+    i: int,
+    sources: list[int],
+    failed: set[int],
+    k: int,
+    start_states: Array,
+    leader_heading: float,
+) -> tuple[Array, Array | None, Array]:
+    """What receiver ``i``'s mailbox gives for its sources at step ``k``: their states
+    ``(k, 4)``, plans ``(k, H + 1, 4)`` or ``None``, and message ages ``(k,)`` [steps]; a
+    failed source relayed (:func:`formula_mpc.faults.relay_sources`).
+
+    Args:
+        bus: The mailboxes (receiver ``i``'s row is read).
+        formation: The scenario's formation (``None``: no relaying).
+        i: The receiver.
+        sources: Its sources' indices.
+        failed: Indices of the robots failed at ``k``.
+        k: The step now.
+        start_states: The team's start states, shape ``(N, 4)`` (where nothing was heard).
+        leader_heading: The leader's heading where nothing was heard from it [rad].
+    """
+    states = np.zeros((len(sources), 4))
+    ages = np.zeros(len(sources))
+    plans: list[Array | None] = []
+    for m, j in enumerate(sources):
+        if j not in failed or formation is None:
+            estimate = bus.state_estimate(i, j, k)
+            states[m] = start_states[j] if estimate is None else estimate
+            ages[m] = bus.state_age(i, j, k)
+            plans.append(bus.plan_estimate(i, j, k))
+            continue
+        relay = relay_sources(formation, i, j, failed)
+        if not relay:  # nobody left to follow: the failed robot's last known state
+            states[m] = bus.state_box[i, j]
+            ages[m] = bus.state_age(i, j, k)
+            plans.append(None)
+            continue
+        heard = np.array([bus.state_estimate(i, r, k) for r in relay])
+        leader = formation.leader
+        estimate = bus.state_estimate(i, leader, k)
+        heading = float(leader_heading if estimate is None else estimate[2])
+        slots = formation.slots
+        states[m] = nominal_state(slots[j], slots[relay], heard, heading)
+        ages[m] = max(bus.state_age(i, r, k) for r in relay)
+        relay_plans = [bus.plan_estimate(i, r, k) for r in relay]
+        leader_plan = bus.plan_estimate(i, leader, k)
+        if any(p is None for p in relay_plans) or leader_plan is None:
+            plans.append(None)
+        else:
+            stacked = np.stack(relay_plans, axis=1)  # (H + 1, r, 4)
+            plans.append(nominal_state(slots[j], slots[relay], stacked, leader_plan[:, 2]))
+    usable = bool(plans) and all(p is not None for p in plans)
+    usable = usable and len({np.shape(p) for p in plans}) == 1
+    return states, (np.stack(plans) if usable else None), ages  # type: ignore[arg-type]
+
+
+__all__ = ["FaultInjector", "source_messages"]

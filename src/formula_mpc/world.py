@@ -455,6 +455,26 @@ class World:
         )
         return self.observe(), info
 
+    def fail(self, index: int, mode: str = "stop") -> None:
+        """Robot ``index`` fails from the current step on, exactly as a ``faults.failures``
+        entry at this time makes it (docs/faults.md: its failure input, no broadcasts,
+        perceived as an obstacle, its followers re-attached); :meth:`observe` builds the
+        current step's observations again.
+
+        Raises:
+            RuntimeError: in a world without a ``faults:`` section (``faults: {}`` will
+                do: it changes nothing else).
+        """
+        self._check_ready()
+        if self._faults is None:
+            raise RuntimeError("World.fail: the scenario needs a faults: section ({} will do)")
+        self._faults.fail(int(index), self._k, mode)
+
+    def failed(self) -> set[int]:
+        """Indices of the robots failed now (empty without a ``faults:`` section)."""
+        self._check_ready()
+        return set() if self._faults is None else self._faults.failed(self._k)
+
     def _move_obstacles(self) -> None:
         """The obstacles and their velocities at the current step (moving ones only)."""
         if self._track is not None:
