@@ -97,6 +97,10 @@ def _parse_params(text: str | None) -> dict[str, object]:
     return params
 
 
+parse_params = _parse_params
+"""``--params`` JSON text checked and parsed (a one-line :class:`InputError` otherwise)."""
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from formula_mpc.run import run
 
@@ -397,6 +401,9 @@ def build_parser() -> argparse.ArgumentParser:
     p_scen.set_defaults(func=_cmd_scenarios)
     p_ctrl = sub.add_parser("controllers", help="list the registered methods")
     p_ctrl.set_defaults(func=_cmd_controllers)
+    from formula_mpc.nodes.commands import add_node_commands
+
+    add_node_commands(sub)  # robot, world, deploy (docs/zenoh.md)
     return parser
 
 

@@ -1,0 +1,227 @@
+"""``formula deploy``: the world and one process per robot on this machine, then the metrics.
+
+The launcher picks a free local port, starts ``formula world`` listening on it and one
+``formula robot`` per robot connecting to it (Zenoh peers on localhost; no router), all in
+one process group of their own, and waits for the world to finish. It stops every node
+cleanly in every case: at the end (a node still up after ``grace_s`` gets SIGTERM, then
+SIGKILL), on Ctrl-C or SIGTERM, and past the wall-clock ``timeout`` (the world gets SIGTERM
+first and writes the steps so far, marked ``run_status: interrupted``). A robot node that
+dies mid-run is failed by the world (docs/faults.md's failure model) while the others run
+on; the launcher reports it. Each node's output goes to ``OUT/logs/<node>.log``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+EXIT_PARTIAL = 3
+"""Exit status of ``formula deploy`` when a node failed or the run was cut short."""
+
+
+@dataclass
+class DeployResult:
+    """What a deployment did.
+
+    Attributes:
+        world_rc: The world node's exit status (negative: killed by that signal).
+        robot_rc: Each robot node's exit status by name.
+        metrics: ``metrics.json``, or ``None`` when the world wrote none.
+        messages: What went wrong, one line each (empty when nothing did).
+    """
+
+    world_rc: int | None
+    robot_rc: dict[str, int | None]
+    metrics: dict[str, Any] | None
+    messages: list[str] = field(default_factory=list)
+
+    @property
+    def exit_code(self) -> int:
+        """0: a complete run; :data:`EXIT_PARTIAL`: written, but a node failed or the run
+        was cut short; 1: no run written."""
+        if self.metrics is None or self.world_rc != 0:
+            return 1
+        return (
+            0
+            if self.metrics.get("run_status") == "complete" and not self.messages
+            else EXIT_PARTIAL
+        )
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def _describe(rc: int | None) -> str:
+    if rc is None:
+        return "still running"
+    if rc < 0:
+        return f"killed by {signal.Signals(-rc).name}"
+    return f"exit status {rc}"
+
+
+def deploy(
+    scenario: str | Path,
+    out: str | Path,
+    *,
+    realtime: bool = False,
+    controller: str | None = None,
+    seed: int = 0,
+    params: dict[str, Any] | None = None,
+    duration: float | None = None,
+    kill: tuple[str, float] | None = None,
+    timeout: float | None = None,
+    grace_s: float = 10.0,
+) -> DeployResult:
+    """Run ``scenario`` with one process per robot and a world process (module docstring).
+
+    Args:
+        scenario: A registered name or a YAML path.
+        out: The run folder (the world's).
+        realtime: The world's real-time clock (else lockstep).
+        controller: The robots' method (``None``: as ``formula run``).
+        seed: Layout seed.
+        params: The method's parameter overrides by group.
+        duration: Shorten the scenario to this many seconds [s].
+        kill: ``(robot, t)``: that robot's node kills itself (SIGKILL) at time ``t`` [s]
+            of the run, a crashed node.
+        timeout: Wall-clock limit of the whole deployment (``None``: ``3 x duration +
+            120``) [s].
+        grace_s: How long nodes get to exit on their own before SIGTERM, then SIGKILL [s].
+
+    Returns:
+        The nodes' exit statuses, the metrics and what went wrong.
+    """
+    from formula_mpc.run_output import output_dir
+    from formula_mpc.scenarios import load_scenario
+
+    resolved = load_scenario(scenario, seed=seed)
+    folder = output_dir(out)
+    logs = folder / "logs"
+    logs.mkdir(exist_ok=True)
+    names = resolved.names()
+    if kill is not None and kill[0] not in names:
+        raise ValueError(f"--kill: no robot {kill[0]!r}; robots: {', '.join(names)}")
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    run_id = f"deploy-{os.getpid()}-{port}"
+    common = ["--scenario", str(scenario), "--seed", str(seed), "--run", run_id]
+    if controller is not None:
+        common += ["--controller", controller]
+    if params:
+        common += ["--params", json.dumps(params)]
+    if realtime:
+        common.append("--realtime")
+    base = [sys.executable, "-m", "formula_mpc.cli"]
+    world_cmd = [*base, "world", *common, "--out", str(folder), "--listen", endpoint]
+    if duration is not None:
+        world_cmd += ["--duration", str(duration)]
+    length = duration if duration is not None else resolved.duration
+    limit = timeout if timeout is not None else 3.0 * length + 120.0
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    messages: list[str] = []
+    started = time.monotonic()
+    died: dict[str, float] = {}
+
+    # One thread of linear algebra per node: the nodes are the parallelism.
+    env = {**os.environ, **{k: os.environ.get(k, "1") for k in _THREAD_VARIABLES}}
+
+    def start(name: str, cmd: list[str], group: int) -> None:
+        with (logs / f"{name}.log").open("wb") as log:
+            procs[name] = subprocess.Popen(
+                cmd,
+                env=env,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                process_group=group,
+            )
+
+    def stop_all(sig: signal.Signals) -> None:
+        group = procs["world"].pid if "world" in procs else None
+        if group is not None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(group, sig)
+
+    previous = signal.getsignal(signal.SIGTERM)
+
+    def on_term(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)
+    try:
+        start("world", world_cmd, 0)
+        group = procs["world"].pid
+        for name in names:
+            cmd = [*base, "robot", *common, "--name", name, "--connect", endpoint]
+            cmd += ["--listen", "tcp/127.0.0.1:0"]
+            if kill is not None and kill[0] == name:
+                cmd += ["--die-at", str(kill[1])]
+            start(name, cmd, group)
+        try:
+            while procs["world"].poll() is None:
+                if time.monotonic() - started > limit:
+                    messages.append(f"deploy: timed out after {limit:g} s; stopped the run")
+                    procs["world"].send_signal(signal.SIGTERM)
+                    _wait(procs["world"], grace_s)
+                    break
+                for name in names:
+                    rc = procs[name].poll()
+                    if rc is not None and rc != 0 and name not in died:
+                        died[name] = time.monotonic() - started
+                time.sleep(0.1)
+        except KeyboardInterrupt:
+            messages.append("deploy: interrupted; stopped every node")
+            procs["world"].send_signal(signal.SIGTERM)
+            _wait(procs["world"], grace_s)
+        deadline = time.monotonic() + grace_s
+        for name in names:
+            _wait(procs[name], max(0.0, deadline - time.monotonic()))
+    finally:
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            if all(p.poll() is not None for p in procs.values()):
+                break
+            stop_all(sig)
+            for p in procs.values():
+                _wait(p, 3.0)
+        signal.signal(signal.SIGTERM, previous)
+    world_rc = procs["world"].returncode if "world" in procs else None
+    robot_rc = {name: procs[name].returncode for name in names if name in procs}
+    metrics_path = folder / "metrics.json"
+    metrics = json.loads(metrics_path.read_text()) if metrics_path.is_file() else None
+    if world_rc != 0:
+        messages.append(f"world node: {_describe(world_rc)} (see {logs / 'world.log'})")
+    failed_at = {f["robot"]: f for f in (metrics or {}).get("node_failures", [])}
+    for name, rc in robot_rc.items():
+        if rc == 0:
+            continue
+        line = f"robot node {name}: {_describe(rc)}"
+        if name in failed_at:
+            f = failed_at[name]
+            line += (
+                f"; the world failed it at t = {f['t']:.2f} s ({f['reason']}) and the others ran on"
+            )
+        messages.append(line + f" (see {logs / (name + '.log')})")
+    return DeployResult(world_rc=world_rc, robot_rc=robot_rc, metrics=metrics, messages=messages)
+
+
+def _wait(proc: subprocess.Popen[bytes], seconds: float) -> None:
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        proc.wait(timeout=max(seconds, 0.01))
+
+
+__all__ = ["EXIT_PARTIAL", "DeployResult", "deploy", "free_port"]
