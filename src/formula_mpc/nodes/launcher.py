@@ -39,12 +39,14 @@ class DeployResult:
         robot_rc: Each robot node's exit status by name.
         metrics: ``metrics.json``, or ``None`` when the world wrote none.
         messages: What went wrong, one line each (empty when nothing did).
+        run_id: The run's key chunk (also on every node's command line).
     """
 
     world_rc: int | None
     robot_rc: dict[str, int | None]
     metrics: dict[str, Any] | None
     messages: list[str] = field(default_factory=list)
+    run_id: str = ""
 
     @property
     def exit_code(self) -> int:
@@ -216,7 +218,7 @@ def deploy(
                 f"; the world failed it at t = {f['t']:.2f} s ({f['reason']}) and the others ran on"
             )
         messages.append(line + f" (see {logs / (name + '.log')})")
-    return DeployResult(world_rc=world_rc, robot_rc=robot_rc, metrics=metrics, messages=messages)
+    return DeployResult(world_rc, robot_rc, metrics, messages, run_id)
 
 
 def _wait(proc: subprocess.Popen[bytes], seconds: float) -> None:
