@@ -137,3 +137,13 @@ def test_a_killed_robot_node_fails_and_the_others_stay_safe(tmp_path: Path) -> N
     f1 = recorded.names().index("F1")
     assert trajectory.states[-1, f1, 3] == pytest.approx(0.0, abs=1e-9)  # braked to a stop
     assert _node_processes(result.run_id) == []
+
+
+def test_the_documented_several_machine_configurations_load() -> None:
+    from formula_mpc.nodes.transport import zenoh_config
+
+    examples = Path(__file__).parent.parent / "examples" / "zenoh"
+    for name in ("world.json5", "robot.json5"):
+        config = zenoh_config(examples / name)
+        assert json.loads(config.get_json("mode")) == "peer"
+        assert json.loads(config.get_json("scouting/multicast/enabled")) is False

@@ -89,6 +89,7 @@ class _Inbox:
     sensing: Message | None = None
     status: RunStatus = RunStatus.RUNNING
     refused: int = 0
+    count: int = 0
 
 
 def run_robot(
@@ -103,7 +104,7 @@ def run_robot(
     listen: tuple[str, ...] = (),
     connect: tuple[str, ...] = (DEFAULT_ENDPOINT,),
     realtime: bool = False,
-    wait_fraction: float = 0.5,
+    wait_fraction: float = 0.25,
     ready_timeout: float = 120.0,
     die_at: float | None = None,
     method: Any = None,
@@ -184,8 +185,13 @@ def run_robot(
             with bus.arrived:
                 if message.kind is Kind.SENSING and message.sender == me:
                     world_latency.append(1e3 * (received - message.sent_at))
+                    inbox.count += 1
                     if inbox.sensing is None or message.step > inbox.sensing.step:
                         inbox.sensing = message
+                        if me not in message["failed"]:
+                            # Broadcast at once, not after the previous step's act: the
+                            # estimate is the sensor's, the controller has no part in it.
+                            bus.publish("state", message.step, me, message["state"])
                 elif message.kind is Kind.STEP and message["status"] != RunStatus.RUNNING:
                     inbox.status = RunStatus(int(message["status"]))
                 bus.arrived.notify_all()
@@ -236,7 +242,6 @@ def run_robot(
             if me in failed:
                 continue
             arrived = time.perf_counter()
-            bus.publish("state", k, me, sensing["state"])
             needs = _needs(formation, me, list(spec.sources), hear, failed, k)
             deadline = arrived + wait_fraction * sim.dt if realtime else None
             _wait(bus, live, needs, names, deadline)
@@ -251,6 +256,7 @@ def run_robot(
             act_ms.append(1e3 * control_time)
             bus.publish("plan", k, me, info.plan)
             pubs["input"].put(input_message(k, me, u, info, control_time))
+            bus.published["input"] = bus.published.get("input", 0) + 1
             steps += 1
         stats = {
             "node": name,
@@ -260,7 +266,9 @@ def run_robot(
             "act_ms": percentiles(act_ms),
             "waited_ms": percentiles(waited_ms),
             "received": bus.received(),
-            "lost": bus.lost(),
+            "received_from": bus.received_from(),
+            "sensing_received": inbox.count,
+            "published": dict(bus.published),
             "refused": bus.refused + inbox.refused,
             "latency_ms": {
                 "sensing": [round(v, 4) for v in world_latency],

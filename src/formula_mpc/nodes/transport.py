@@ -174,6 +174,7 @@ class ZenohBus(MessageBus):
         self.latencies_ms: dict[str, list[float]] = defaultdict(list)
         self._steps: dict[tuple[str, int], list[int]] = defaultdict(list)
         self.refused = 0
+        self.published: dict[str, int] = {}
 
     def publish(self, topic: str, step: int, sender: int, payload: Array | None) -> None:
         """Put ``sender``'s ``topic`` message of ``step`` on Zenoh (``payload``: the state
@@ -188,6 +189,7 @@ class ZenohBus(MessageBus):
             else plan_message(step, sender, payload)
         )
         self._put(topic, data)
+        self.published[topic] = self.published.get(topic, 0) + 1
 
     def on_sample(self, sample: Any) -> None:
         """Subscriber callback: a state or plan message into the inbox."""
@@ -237,15 +239,10 @@ class ZenohBus(MessageBus):
                     self.plan_sent[i, j] = message.step
                     self.plan_box[i, j] = plan
 
-    def lost(self) -> int:
-        """Messages missing from the senders' step sequences so far (gaps between the
-        first and the last heard of each sender and topic)."""
+    def received_from(self) -> dict[str, int]:
+        """Messages heard so far by ``"<topic>/<sender index>"``."""
         with self.arrived:
-            total = 0
-            for steps in self._steps.values():
-                if steps:
-                    total += max(steps) - min(steps) + 1 - len(set(steps))
-            return total
+            return {f"{topic}/{j}": len(steps) for (topic, j), steps in self._steps.items()}
 
     def received(self) -> int:
         """Messages heard so far."""

@@ -67,6 +67,8 @@ class _Inputs:
     stats: dict[int, dict[str, Any]] = field(default_factory=dict)
     latency_ms: list[float] = field(default_factory=list)
     refused: int = 0
+    received: dict[int, int] = field(default_factory=dict)
+    sensing_sent: dict[int, int] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -178,6 +180,7 @@ def run_world(
         with inputs.cond:
             if message.kind is Kind.INPUT:
                 inputs.got[(message.sender, message.step)] = entry  # type: ignore[assignment]
+                inputs.received[message.sender] = inputs.received.get(message.sender, 0) + 1
                 inputs.latency_ms.append(1e3 * (received - message.sent_at))
             else:
                 inputs.stats[message.sender] = entry  # type: ignore[assignment]
@@ -189,6 +192,7 @@ def run_world(
     def stop(signum: int, frame: Any) -> None:
         raise _StopRequestError
 
+    started_wall, started_cpu = time.time(), time.process_time()
     session = open_session(zenoh_config(config, listen, connect))
     declared: list[Any] = []
     failures: list[dict[str, Any]] = []
@@ -293,6 +297,8 @@ def run_world(
     metrics.update(
         _transport_metrics(inputs, names, realtime, status, failures, misses, late, robot_steps)
     )
+    wall = time.time() - started_wall
+    metrics["node_cpu_percent"][WORLD_NAME] = 100.0 * (time.process_time() - started_cpu) / wall
     nodes = {
         names[i]: {k: v for k, v in s.items() if k != "latency_ms"} for i, s in inputs.stats.items()
     }
@@ -345,6 +351,23 @@ def _collect(
             return got
 
 
+def messages_lost(inputs: _Inputs) -> int:
+    """Messages published and never received, over the nodes that reported (a node that
+    died sends no counts): sensing (world to robot), inputs (robot to world), and the states
+    and plans each robot heard of each sender, as counted by both ends."""
+    stats = inputs.stats
+    lost = 0
+    for i, s in stats.items():
+        lost += max(0, inputs.sensing_sent.get(i, 0) - int(s.get("sensing_received", 0)))
+        lost += max(0, int(s.get("published", {}).get("input", 0)) - inputs.received.get(i, 0))
+        for key, count in s.get("received_from", {}).items():
+            topic, sender = key.split("/")
+            if int(sender) in stats:
+                sent = int(stats[int(sender)].get("published", {}).get(topic, 0))
+                lost += max(0, sent - int(count))
+    return lost
+
+
 def _transport_metrics(
     inputs: _Inputs,
     names: tuple[str, ...],
@@ -357,14 +380,13 @@ def _transport_metrics(
 ) -> dict[str, Any]:
     """The keys the Zenoh transport adds to ``metrics.json`` (docs/zenoh.md)."""
     samples = list(inputs.latency_ms)
-    lost = 0
     cpu: dict[str, float] = {}
     for i, stats in inputs.stats.items():
         for values in stats.get("latency_ms", {}).values():
             samples.extend(values)
-        lost += int(stats.get("lost", 0))
         if stats.get("wall_s"):
             cpu[names[i]] = 100.0 * float(stats["cpu_s"]) / float(stats["wall_s"])
+    lost = messages_lost(inputs)
     latency = percentiles(samples)
     return {
         "transport": "zenoh",
