@@ -12,7 +12,8 @@ active, nothing perturbed) against the whole step time::
     python benchmarks/bench_faults.py [--seeds 100] [--first 0] [--factor noise]
         [--csv rows.csv] [--repeat 3]
 
-``--factor`` keeps the factors whose label contains it (``--repeat 0`` skips the timing),
+``--factor`` keeps the factors whose label contains it (``--seeds 0`` runs the timing
+alone, ``--repeat 0`` skips it),
 so that shards of seeds and factors can run side by side; ``--csv`` writes one row per run.
 """
 
@@ -87,9 +88,10 @@ def main() -> None:
     if not labels:
         parser.error(f"no factor matches {args.factor!r}; factors: {', '.join(FACTORS)}")
     seeds = range(args.first, args.first + args.seeds)
-    print("factor              seeds  margin [m]  collisions  min safety  mean safety  success")
     every: list[dict[str, Any]] = []
-    for label in labels:
+    if len(seeds):
+        print("factor              seeds  margin [m]  collisions  min safety  mean safety  success")
+    for label in labels if len(seeds) else ():
         rows = run_factor(label, seeds)
         every += rows
         rates = [r["safety_rate"] for r in rows]
