@@ -1,4 +1,5 @@
-"""The node messages: exact round trips, and one-line refusals of damaged messages."""
+"""The node messages: exact round trips, one-line refusals of damaged messages, and what a
+robot's mailbox over Zenoh hears when."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from formula_mpc.controllers.base import Observation, StepInfo
 from formula_mpc.nodes import encoding as enc
 from formula_mpc.nodes.encoding import Kind, MessageError
 from formula_mpc.nodes.keys import robot_key, step_key
+from formula_mpc.nodes.transport import ZenohBus
 from formula_mpc.safety_filter import FilterStatus
 
 
@@ -29,17 +31,18 @@ def observation(rng: np.random.Generator) -> Observation:
     )
 
 
-def test_state_and_plan_round_trip_bit_for_bit() -> None:
+def test_a_broadcast_round_trips_bit_for_bit() -> None:
     rng = np.random.default_rng(0)
     state = rng.normal(size=4)
     state[0] = np.nextafter(1.0, 2.0)
-    message = enc.decode(enc.state_message(7, 3, state))
-    assert (message.kind, message.step, message.sender) == (Kind.STATE, 7, 3)
-    assert message["state"].tobytes() == state.tobytes()
     plan = rng.normal(size=(21, 4))
-    back = enc.message_plan(enc.decode(enc.plan_message(8, 2, plan)))
+    message = enc.decode(enc.broadcast_message(7, 3, state, plan, 6))
+    assert (message.kind, message.step, message.sender) == (Kind.BROADCAST, 7, 3)
+    assert message["state"].tobytes() == state.tobytes() and message["plan_step"] == 6
+    back = enc.message_plan(message)
     assert back is not None and back.tobytes() == plan.tobytes()
-    assert enc.message_plan(enc.decode(enc.plan_message(8, 2, None))) is None
+    none = enc.decode(enc.broadcast_message(0, 2, state, None, -1))
+    assert enc.message_plan(none) is None and none["plan_step"] == -1
 
 
 def test_sensing_round_trip() -> None:
@@ -92,25 +95,26 @@ def test_step_and_stats_round_trip() -> None:
     ],
 )
 def test_damaged_messages_are_refused(damage, match: str) -> None:
-    good = enc.state_message(1, 0, np.arange(4.0))
+    good = enc.broadcast_message(1, 0, np.arange(4.0), None, -1)
     with pytest.raises(MessageError, match=match):
         enc.decode(damage(good))
 
 
 def test_a_field_of_the_wrong_shape_or_kind_is_refused() -> None:
+    fields = {"state": np.zeros(4), "plan": np.zeros((0, 4)), "plan_step": -1}
     with pytest.raises(MessageError, match=r"'state' must have shape \(4,\)"):
-        enc.encode(Kind.STATE, 0, 0, {"state": np.zeros(3)})
+        enc.encode(Kind.BROADCAST, 0, 0, {**fields, "state": np.zeros(3)})
     with pytest.raises(MessageError, match="is required"):
-        enc.encode(Kind.STATE, 0, 0, {})
+        enc.encode(Kind.BROADCAST, 0, 0, {"state": np.zeros(4)})
     with pytest.raises(MessageError, match="no field"):
-        enc.encode(Kind.STATE, 0, 0, {"state": np.zeros(4), "plan": np.zeros((1, 4))})
-    # a plan field in a state message, on the wire
-    plan = enc.plan_message(0, 0, np.zeros((1, 4)))
-    wire = plan[:3] + bytes([Kind.STATE]) + plan[4:]
-    with pytest.raises(MessageError, match="state message: has no field 'plan'"):
+        enc.encode(Kind.BROADCAST, 0, 0, {**fields, "t": 0.0})
+    # a broadcast's field in a step message, on the wire
+    broadcast = enc.broadcast_message(0, 0, np.zeros(4), None, -1)
+    wire = broadcast[:3] + bytes([Kind.STEP]) + broadcast[4:]
+    with pytest.raises(MessageError, match="step message: has no field 'state'"):
         enc.decode(wire)
     # a shape on the wire that does not match the schema
-    good = enc.state_message(0, 0, np.zeros(4))
+    good = enc.broadcast_message(0, 0, np.zeros(4), None, -1)
     header = struct.calcsize("<2sBBqidB") + 3
     bad = good[:header] + struct.pack("<I", 5) + good[header + 4 :]
     with pytest.raises(MessageError, match="must have shape"):
@@ -118,9 +122,41 @@ def test_a_field_of_the_wrong_shape_or_kind_is_refused() -> None:
 
 
 def test_keys_per_robot_and_topic() -> None:
-    assert robot_key("r1", "F3", "plan") == "formula/r1/robot/F3/plan"
+    assert robot_key("r1", "F3", "broadcast") == "formula/r1/robot/F3/broadcast"
     assert step_key("r1") == "formula/r1/world/step"
     with pytest.raises(ValueError, match="unknown topic"):
         robot_key("r1", "F3", "odometry")
     with pytest.raises(ValueError, match="not usable in a key"):
-        robot_key("r/1", "F3", "plan")
+        robot_key("r/1", "F3", "broadcast")
+
+
+class _Sample:
+    def __init__(self, data: bytes) -> None:
+        self.payload = self
+        self._data = data
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+def test_a_mailbox_hears_a_broadcast_at_its_step_and_keeps_later_ones() -> None:
+    """A broadcast of step k holds the state of k (heard from k) and the plan of k - 1 (heard
+    from k); one of k + 1 that came early waits for its step, and a late receiver that
+    skips to the newest step takes the newest broadcast."""
+    starts = np.zeros((2, 4))
+    bus = ZenohBus(2, 0, 0.05, starts)
+    plans = [np.full((3, 4), float(k)) for k in range(4)]
+    for k in (1, 2):
+        state = np.full(4, 10.0 + k)
+        bus.on_sample(_Sample(enc.broadcast_message(k, 1, state, plans[k - 1], k - 1)))
+    with bus.arrived:
+        assert bus.has([("state", 1, 2), ("plan", 1, 1)])
+        assert not bus.has([("state", 1, 3)])
+    bus.deliver(1)
+    np.testing.assert_array_equal(bus.state_estimate(0, 1, 1), np.full(4, 11.0))
+    np.testing.assert_array_equal(bus.plan_estimate(0, 1, 1), plans[0])
+    bus.on_sample(_Sample(enc.broadcast_message(3, 1, np.full(4, 13.0), plans[2], 2)))
+    bus.deliver(3)
+    np.testing.assert_array_equal(bus.state_estimate(0, 1, 3), np.full(4, 13.0))
+    np.testing.assert_array_equal(bus.plan_estimate(0, 1, 3), plans[2])
+    assert bus.received() == 3 and bus.received_from() == {"broadcast/1": 3}

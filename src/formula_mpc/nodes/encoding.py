@@ -38,7 +38,7 @@ Array = NDArray[np.float64]
 
 MAGIC = b"FM"
 """First two bytes of every message."""
-VERSION = 1
+VERSION = 2
 """Version of the layout and the schemas; a reader takes its own version only."""
 WORLD = -1
 """``sender`` of the world's messages."""
@@ -60,10 +60,10 @@ class MessageError(ValueError):
 class Kind(IntEnum):
     """What a message carries (the topic of its key, :mod:`formula_mpc.nodes.keys`)."""
 
-    STATE = 1
-    """A robot's state estimate at ``step``: field ``state (4,)``."""
-    PLAN = 2
-    """The plan a robot made at ``step``: ``plan (H + 1, 4)`` (``(0, 4)``: no plan)."""
+    BROADCAST = 1
+    """What a robot tells its teammates at ``step``: its state estimate ``state (4,)`` at
+    ``step`` and its newest plan ``plan (H + 1, 4)`` (``(0, 4)``: none), made at step
+    ``plan_step ()``. (Kind 2 is unused: version 1's separate plan message.)"""
     SENSING = 3
     """What the world lets robot ``sender`` perceive at ``step`` (its own state, the
     obstacles, robots and walls within range, who has failed)."""
@@ -87,8 +87,11 @@ class RunStatus(IntEnum):
 _Spec = tuple[int, tuple[int | None, ...], bool]
 _F, _I = 0, 1
 SCHEMAS: dict[Kind, dict[str, _Spec]] = {
-    Kind.STATE: {"state": (_F, (4,), True)},
-    Kind.PLAN: {"plan": (_F, (None, 4), True)},
+    Kind.BROADCAST: {
+        "state": (_F, (4,), True),
+        "plan": (_F, (None, 4), True),
+        "plan_step": (_I, (), True),
+    },
     Kind.SENSING: {
         "t": (_F, (), True),
         "state": (_F, (4,), True),
@@ -289,18 +292,25 @@ def decode(data: bytes | bytearray | memoryview) -> Message:
 # -- the messages of the world loop ---------------------------------------------------
 
 
-def state_message(step: int, sender: int, state: Array) -> bytes:
-    """Robot ``sender``'s state estimate at ``step``, shape ``(4,)``."""
-    return encode(Kind.STATE, step, sender, {"state": state})
-
-
-def plan_message(step: int, sender: int, plan: Array | None) -> bytes:
-    """The plan robot ``sender`` made at ``step``, shape ``(H + 1, 4)``; ``None``: none."""
-    return encode(Kind.PLAN, step, sender, {"plan": np.zeros((0, 4)) if plan is None else plan})
+def broadcast_message(
+    step: int, sender: int, state: Array, plan: Array | None, plan_step: int
+) -> bytes:
+    """Robot ``sender``'s broadcast at ``step``: its state estimate, shape ``(4,)``, and the
+    plan it made at ``plan_step``, shape ``(H + 1, 4)`` (``None``: none yet)."""
+    return encode(
+        Kind.BROADCAST,
+        step,
+        sender,
+        {
+            "state": state,
+            "plan": np.zeros((0, 4)) if plan is None else plan,
+            "plan_step": int(plan_step),
+        },
+    )
 
 
 def message_plan(message: Message) -> Array | None:
-    """The plan of a :attr:`Kind.PLAN` message, or ``None`` for "no plan"."""
+    """The plan of a :attr:`Kind.BROADCAST` message, or ``None`` for "no plan"."""
     plan = message["plan"]
     return None if len(plan) == 0 else plan
 
@@ -412,14 +422,13 @@ __all__ = [
     "Message",
     "MessageError",
     "RunStatus",
+    "broadcast_message",
     "decode",
     "encode",
     "input_message",
     "message_input",
     "message_plan",
-    "plan_message",
     "sensing_message",
-    "state_message",
     "stats_message",
     "step_message",
 ]

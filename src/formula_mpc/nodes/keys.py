@@ -4,8 +4,7 @@
 key                                       publisher   subscribers
 ========================================  ==========  ==========================================
 ``formula/<run>/robot/<name>/sensing``    world       robot ``<name>``
-``formula/<run>/robot/<name>/state``      robot       its followers (and theirs, for re-attaching)
-``formula/<run>/robot/<name>/plan``       robot       its followers (and theirs)
+``formula/<run>/robot/<name>/broadcast``  robot       its followers (and theirs, for re-attaching)
 ``formula/<run>/robot/<name>/input``      robot       world
 ``formula/<run>/robot/<name>/stats``      robot       world (once, at the end)
 ``formula/<run>/world/step``              world       every robot
@@ -24,7 +23,7 @@ import re
 
 PREFIX = "formula"
 """First chunk of every key."""
-TOPICS = ("sensing", "state", "plan", "input", "stats")
+TOPICS = ("sensing", "broadcast", "input", "stats")
 """The per-robot topics."""
 WORLD_NAME = "world"
 """The world's name among the liveliness tokens."""

@@ -2,17 +2,21 @@
 
 The same controller code as in-process (``act``: a batch of one). The node subscribes to
 what its robot may know: its sensing (own state estimate, perceived obstacles, robots and
-walls, who has failed: ``robot/<name>/sensing``, from the world), the world's clock, and
-the states and plans broadcast by the robots it follows and the robots they follow in turn
-(whom it re-attaches to when a source fails; :func:`heard_robots`). It publishes its state
-estimate, its plan and its input.
+walls, who has failed: ``robot/<name>/sensing``, from the world), the end of the run
+(``world/step``), and the broadcasts (state and plan) of the robots it follows and the
+robots they follow in turn (whom it re-attaches to when a source fails;
+:func:`heard_robots`): one subscription per robot heard. It publishes its broadcast and
+its input.
 
-Each step ``k``: on its sensing, it broadcasts its state, waits for the states of step
-``k`` and the plans of step ``k - 1`` of the live robots it listens to (lockstep: until they
-are all in; real time: at most ``wait_fraction * dt``), builds its
+Each step ``k``: on its sensing, it broadcasts its state of ``k`` with its newest plan
+(that of ``k - 1`` when it kept up), waits for the states of step ``k`` and the plans of
+step ``k - 1`` of the live robots it listens to (lockstep: until they are all in; real
+time: at most ``wait_fraction * dt`` after the sensing came), builds its
 :class:`~formula_mpc.controllers.base.Observation` from its mailbox exactly as the world's
 fault machinery does (:func:`formula_mpc.fault_injection.source_messages`), acts, and
-publishes its plan and its input. A robot the world lists as failed stops publishing.
+publishes its input. A robot late for a step acts on the newest sensing when it is done,
+skipping the steps it missed (the world holds its previous input for those). A robot the
+world lists as failed stops publishing.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import json
 import os
 import signal
 import time
+from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -53,6 +58,8 @@ from formula_mpc.nodes.transport import (
     DEFAULT_ENDPOINT,
     Liveliness,
     ZenohBus,
+    declare_broadcaster,
+    declare_listener,
     open_session,
     percentiles,
     zenoh_config,
@@ -82,11 +89,44 @@ def heard_robots(formation: Formation | None, index: int) -> list[int]:
     return sorted(found)
 
 
+class _Phases:
+    """CPU time of this process by phase of the robot's step [s]: ``process`` the whole
+    process's (Zenoh's threads and the callbacks included), ``thread`` the calling
+    thread's."""
+
+    def __init__(self) -> None:
+        self.process: dict[str, float] = defaultdict(float)
+        self.thread: dict[str, float] = defaultdict(float)
+        self._mark = (time.process_time(), time.thread_time())
+
+    def lap(self, phase: str) -> None:
+        """Charge the CPU since the previous lap to ``phase``."""
+        now = (time.process_time(), time.thread_time())
+        self.process[phase] += now[0] - self._mark[0]
+        self.thread[phase] += now[1] - self._mark[1]
+        self._mark = now
+
+    def per_step_ms(self, steps: int) -> dict[str, dict[str, float]]:
+        """Milliseconds per step by phase, of the process and of the main thread."""
+        scale = 1e3 / max(steps, 1)
+        return {
+            "process": {k: round(v * scale, 4) for k, v in self.process.items()},
+            "thread": {k: round(v * scale, 4) for k, v in self.thread.items()},
+        }
+
+
 @dataclass
 class _Inbox:
-    """The world's messages to this robot: the newest sensing and the clock."""
+    """The world's messages to this robot (the newest sensing, the run's status) and the
+    robot's newest plan."""
 
     sensing: Message | None = None
+    sensed_at: float = 0.0
+    """When the newest sensing arrived (:func:`time.perf_counter`) [s]."""
+    plan: Any = None
+    """The robot's newest plan, ``(H + 1, 4)`` (``None``: none yet)."""
+    plan_step: int = -1
+    """The step it was made at (``-1``: none)."""
     status: RunStatus = RunStatus.RUNNING
     refused: int = 0
     count: int = 0
@@ -165,12 +205,13 @@ def run_robot(
 
     session = open_session(zenoh_config(config, listen, connect))
     declared: list[Any] = []
+    listening: dict[int, Any] = {}
     try:
         pubs = {
-            t: session.declare_publisher(robot_key(run_id, name, t))
-            for t in ("state", "plan", "input", "stats")
+            t: session.declare_publisher(robot_key(run_id, name, t)) for t in ("input", "stats")
         }
-        bus = ZenohBus(len(names), me, sim.dt, starts, lambda topic, data: pubs[topic].put(data))
+        pubs["broadcast"] = declare_broadcaster(session, robot_key(run_id, name, "broadcast"))
+        bus = ZenohBus(len(names), me, sim.dt, starts, pubs["broadcast"].put)
         inbox = _Inbox()
         world_latency: list[float] = []
 
@@ -187,20 +228,25 @@ def run_robot(
                     world_latency.append(1e3 * (received - message.sent_at))
                     inbox.count += 1
                     if inbox.sensing is None or message.step > inbox.sensing.step:
-                        inbox.sensing = message
+                        inbox.sensing, inbox.sensed_at = message, time.perf_counter()
                         if me not in message["failed"]:
-                            # Broadcast at once, not after the previous step's act: the
-                            # estimate is the sensor's, the controller has no part in it.
-                            bus.publish("state", message.step, me, message["state"])
+                            # Broadcast at once: the estimate is the sensor's, and the plan
+                            # the newest made (of the previous step when the robot kept up).
+                            bus.broadcast(
+                                message.step, message["state"], inbox.plan, inbox.plan_step
+                            )
                 elif message.kind is Kind.STEP and message["status"] != RunStatus.RUNNING:
                     inbox.status = RunStatus(int(message["status"]))
                 bus.arrived.notify_all()
 
-        for j in hear:
-            for topic in ("state", "plan"):
-                declared.append(
-                    session.declare_subscriber(robot_key(run_id, names[j], topic), bus.on_sample)
-                )
+        # Only the robots its observation reads now (the leader and its sources); one it
+        # is re-attached to when a source fails is added then.
+        def listen_to(senders: set[int]) -> None:
+            for j in sorted(senders - set(listening)):
+                key = robot_key(run_id, names[j], "broadcast")
+                listening[j] = declare_listener(session, key, bus.on_sample)
+
+        listen_to({j for _, j, _ in _needs(formation, me, list(spec.sources), hear, set(), 0)})
         declared.append(session.declare_subscriber(robot_key(run_id, name, "sensing"), on_world))
         declared.append(session.declare_subscriber(step_key(run_id), on_world))
         live = Liveliness(session, f"{PREFIX}/{run_id}")
@@ -218,7 +264,10 @@ def run_robot(
         waited_ms: list[float] = []
         steps = 0
         last = -1
+        phases: _Phases | None = None
         while True:
+            if phases is not None:
+                phases.lap("between")
             with bus.arrived:
                 bus.arrived.wait_for(
                     lambda last=last: (
@@ -228,12 +277,16 @@ def run_robot(
                     ),
                     POLL_S * 5,
                 )
-                sensing = inbox.sensing
+                sensing, sensed_at = inbox.sensing, inbox.sensed_at
                 status = inbox.status
             if status != RunStatus.RUNNING or WORLD_NAME in live.gone:
                 break
             if sensing is None or sensing.step <= last:
                 continue
+            if phases is None:
+                phases = _Phases()  # from the first step on: the steady state
+            else:
+                phases.lap("idle")
             k, last = sensing.step, sensing.step
             t = float(sensing["t"])
             if die_at is not None and t >= die_at:
@@ -243,21 +296,30 @@ def run_robot(
                 continue
             arrived = time.perf_counter()
             needs = _needs(formation, me, list(spec.sources), hear, failed, k)
-            deadline = arrived + wait_fraction * sim.dt if realtime else None
+            listen_to({j for _, j, _ in needs})
+            # From the sensing's arrival: a robot that comes late to the newest step
+            # waits no longer than one on time.
+            deadline = sensed_at + wait_fraction * sim.dt if realtime else None
             _wait(bus, live, needs, names, deadline)
             waited_ms.append(1e3 * (time.perf_counter() - arrived))
+            phases.lap("wait")
             bus.deliver(k)
             obs = _observation(
                 bus, formation, leader, me, list(spec.sources), failed, k, starts, sensing
             )
+            phases.lap("observe")
             tic = time.perf_counter()
             u, state, info = method.act(obs, state)
             control_time = time.perf_counter() - tic
             act_ms.append(1e3 * control_time)
-            bus.publish("plan", k, me, info.plan)
+            phases.lap("act")
+            with bus.arrived:  # before the input: the world's next sensing follows it
+                inbox.plan = None if info.plan is None else np.array(info.plan)
+                inbox.plan_step = k
+                bus.published["input"] = bus.published.get("input", 0) + 1
             pubs["input"].put(input_message(k, me, u, info, control_time))
-            bus.published["input"] = bus.published.get("input", 0) + 1
             steps += 1
+            phases.lap("publish")
         stats = {
             "node": name,
             "steps": steps,
@@ -270,6 +332,7 @@ def run_robot(
             "sensing_received": inbox.count,
             "published": dict(bus.published),
             "refused": bus.refused + inbox.refused,
+            "cpu_ms_per_step": phases.per_step_ms(steps) if phases is not None else {},
             "latency_ms": {
                 "sensing": [round(v, 4) for v in world_latency],
                 **{
@@ -283,7 +346,7 @@ def run_robot(
         live.undeclare()
         return 0 if status == RunStatus.DONE else 1
     finally:
-        for entity in declared:
+        for entity in [*declared, *listening.values()]:
             entity.undeclare()
         session.close()
 

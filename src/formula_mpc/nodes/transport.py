@@ -28,7 +28,14 @@ from numpy.typing import NDArray
 
 from formula_mpc.bus import NEVER, MessageBus
 from formula_mpc.errors import InputError
-from formula_mpc.nodes.encoding import Kind, Message, MessageError, decode, message_plan
+from formula_mpc.nodes.encoding import (
+    Kind,
+    Message,
+    MessageError,
+    broadcast_message,
+    decode,
+    message_plan,
+)
 from formula_mpc.nodes.keys import token_name
 
 Array = NDArray[np.float64]
@@ -59,7 +66,8 @@ def zenoh_config(
 ) -> Any:
     """A Zenoh configuration: a peer with multicast scouting off (nodes find each other
     through the endpoints and gossip), or ``config_file`` (a Zenoh JSON5 configuration,
-    docs/zenoh.md); ``listen`` and ``connect`` endpoints are set on top.
+    docs/zenoh.md); timestamping and the ``listen`` and ``connect`` endpoints are set on
+    top.
 
     Raises:
         InputError: for a configuration file Zenoh refuses.
@@ -72,6 +80,10 @@ def zenoh_config(
             config = zenoh.Config()
             config.insert_json5("mode", '"peer"')
             config.insert_json5("scouting/multicast/enabled", "false")
+        # Timestamps on: the broadcasters' caches (declare_broadcaster) need them.
+        config.insert_json5(
+            "timestamping/enabled", '{"router": true, "peer": true, "client": true}'
+        )
         if listen:
             config.insert_json5("listen/endpoints", json.dumps(list(listen)))
         if connect:
@@ -93,6 +105,22 @@ def open_session(config: Any) -> Any:
         return zenoh.open(config)
     except Exception as exc:
         raise InputError(f"zenoh: cannot open a session: {' '.join(str(exc).split())}") from None
+
+
+def declare_broadcaster(session: Any, key: str) -> Any:
+    """A publisher of a robot's broadcasts that keeps its newest one, for a teammate that
+    starts listening later (a robot re-attached to it when a source fails)."""
+    from zenoh.ext import CacheConfig, declare_advanced_publisher
+
+    return declare_advanced_publisher(session, key, cache=CacheConfig(max_samples=1))
+
+
+def declare_listener(session: Any, key: str, callback: Callable[[Any], None]) -> Any:
+    """A subscriber to a robot's broadcasts that first fetches the newest one sent (see
+    :func:`declare_broadcaster`), then every later one."""
+    from zenoh.ext import HistoryConfig, declare_advanced_subscriber
+
+    return declare_advanced_subscriber(session, key, callback, history=HistoryConfig(max_samples=1))
 
 
 class Liveliness:
@@ -145,14 +173,17 @@ class Liveliness:
 class ZenohBus(MessageBus):
     """Receiver ``receiver``'s mailbox over Zenoh (module docstring).
 
+    A robot's broadcast of step ``k`` carries its state estimate at ``k`` and its newest
+    plan (made at ``plan_step``, ``k - 1`` when it kept up): the state may be heard from
+    ``k`` on, the plan from ``plan_step + 1``, as the in-process bus's separate messages.
+
     Args:
         n_robots: Team size ``N``.
         receiver: The robot whose mailbox this is.
         dt: Step [s].
         start_states: The team's start states, shape ``(N, 4)``: what the mailbox holds
             before anything is heard (sent at step 0, as in the in-process bus).
-        publish: ``publish(topic, sender, payload_bytes)``: puts a message on the sender's
-            key of ``topic`` (``state`` or ``plan``).
+        put: ``put(payload_bytes)``: puts a message on this robot's broadcast key.
     """
 
     def __init__(
@@ -161,38 +192,32 @@ class ZenohBus(MessageBus):
         receiver: int,
         dt: float,
         start_states: Array,
-        publish: Callable[[str, bytes], None] | None = None,
+        put: Callable[[bytes], None] | None = None,
     ) -> None:
         super().__init__(n_robots, None, dt, 0)
         self.receiver = receiver
         self.state_box[receiver] = start_states
         self.state_sent[receiver] = 0
-        self._put = publish
-        self._inbox: list[Message] = []
+        self._put = put
+        self._inbox: dict[int, list[Message]] = defaultdict(list)
         self.arrived = threading.Condition()
         self.newest: dict[tuple[str, int], int] = {}
         self.latencies_ms: dict[str, list[float]] = defaultdict(list)
-        self._steps: dict[tuple[str, int], list[int]] = defaultdict(list)
+        self._heard: dict[int, int] = defaultdict(int)
         self.refused = 0
         self.published: dict[str, int] = {}
 
-    def publish(self, topic: str, step: int, sender: int, payload: Array | None) -> None:
-        """Put ``sender``'s ``topic`` message of ``step`` on Zenoh (``payload``: the state
-        ``(4,)`` or the plan ``(H + 1, 4)``, ``None``: no plan)."""
-        from formula_mpc.nodes.encoding import plan_message, state_message
-
+    def broadcast(self, step: int, state: Array, plan: Array | None, plan_step: int) -> None:
+        """Put this robot's broadcast of ``step`` on Zenoh: its state ``(4,)`` and the plan
+        ``(H + 1, 4)`` it made at ``plan_step`` (``None``: none yet)."""
         if self._put is None:
             raise RuntimeError("ZenohBus: no publisher")
-        data = (
-            state_message(step, sender, payload)  # type: ignore[arg-type]
-            if topic == "state"
-            else plan_message(step, sender, payload)
-        )
-        self._put(topic, data)
-        self.published[topic] = self.published.get(topic, 0) + 1
+        self._put(broadcast_message(step, self.receiver, state, plan, plan_step))
+        with self.arrived:
+            self.published["broadcast"] = self.published.get("broadcast", 0) + 1
 
     def on_sample(self, sample: Any) -> None:
-        """Subscriber callback: a state or plan message into the inbox."""
+        """Subscriber callback: a teammate's broadcast into the inbox."""
         received = time.time()
         try:
             message = decode(sample.payload.to_bytes())
@@ -200,54 +225,55 @@ class ZenohBus(MessageBus):
             with self.arrived:
                 self.refused += 1
             return
-        if message.kind not in (Kind.STATE, Kind.PLAN) or not 0 <= message.sender < self.n_robots:
+        j = message.sender
+        if message.kind is not Kind.BROADCAST or not 0 <= j < self.n_robots:
             return
-        topic = "state" if message.kind is Kind.STATE else "plan"
         with self.arrived:
-            self._inbox.append(message)
-            key = (topic, message.sender)
-            self.newest[key] = max(self.newest.get(key, NEVER), message.step)
-            self._steps[key].append(message.step)
-            self.latencies_ms[topic].append(1e3 * (received - message.sent_at))
+            self._heard[j] += 1
+            self.latencies_ms["broadcast"].append(1e3 * (received - message.sent_at))
+            self._inbox[j].append(message)
+            self.newest[("state", j)] = max(self.newest.get(("state", j), NEVER), message.step)
+            self.newest[("plan", j)] = max(
+                self.newest.get(("plan", j), NEVER), int(message["plan_step"])
+            )
             self.arrived.notify_all()
 
     def has(self, needs: Iterable[tuple[str, int, int]]) -> bool:
-        """Every ``(topic, sender, step)`` of ``needs`` has arrived, or a later one (call
-        under :attr:`arrived`)."""
+        """Every ``(topic, sender, step)`` of ``needs`` (topic ``state`` or ``plan``) has
+        arrived, or a later one (call under :attr:`arrived`)."""
         return all(self.newest.get((topic, j), NEVER) >= step for topic, j, step in needs)
 
     def deliver(self, step: int) -> None:
-        """Move into the mailbox what may be heard at ``step`` (module docstring); later
-        messages stay in the inbox."""
+        """Move into the mailbox what may be heard at ``step`` (module docstring): each
+        sender's newest broadcast of ``step`` or before; later ones stay in the inbox."""
+        ready: list[Message] = []
         with self.arrived:
-            keep: list[Message] = []
-            ready: list[Message] = []
-            for message in self._inbox:
-                first = message.step if message.kind is Kind.STATE else message.step + 1
-                (ready if first <= step else keep).append(message)
-            self._inbox = keep
+            for j, messages in self._inbox.items():
+                due = [m for m in messages if m.step <= step]
+                if due:
+                    ready.append(max(due, key=lambda m: m.step))
+                    self._inbox[j] = [m for m in messages if m.step > step]
         i = self.receiver
         for message in ready:
             j = message.sender
-            if message.kind is Kind.STATE:
-                if message.step > self.state_sent[i, j]:
-                    self.state_sent[i, j] = message.step
-                    self.state_box[i, j] = message["state"]
-            elif message.step > self.plan_sent[i, j]:
-                plan = message_plan(message)
-                if plan is not None:
-                    self.plan_sent[i, j] = message.step
-                    self.plan_box[i, j] = plan
+            if message.step > self.state_sent[i, j]:
+                self.state_sent[i, j] = message.step
+                self.state_box[i, j] = message["state"]
+            plan_step = int(message["plan_step"])
+            plan = message_plan(message)
+            if plan is not None and plan_step < step and plan_step > self.plan_sent[i, j]:
+                self.plan_sent[i, j] = plan_step
+                self.plan_box[i, j] = plan
 
     def received_from(self) -> dict[str, int]:
-        """Messages heard so far by ``"<topic>/<sender index>"``."""
+        """Messages heard so far by ``"broadcast/<sender index>"``."""
         with self.arrived:
-            return {f"{topic}/{j}": len(steps) for (topic, j), steps in self._steps.items()}
+            return {f"broadcast/{j}": count for j, count in self._heard.items()}
 
     def received(self) -> int:
         """Messages heard so far."""
         with self.arrived:
-            return sum(len(steps) for steps in self._steps.values())
+            return sum(self._heard.values())
 
 
 def percentiles(samples: Sequence[float]) -> dict[str, float | None]:
@@ -266,6 +292,8 @@ __all__ = [
     "DEFAULT_ENDPOINT",
     "Liveliness",
     "ZenohBus",
+    "declare_broadcaster",
+    "declare_listener",
     "open_session",
     "percentiles",
     "require_zenoh",

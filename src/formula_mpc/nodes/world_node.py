@@ -1,9 +1,9 @@
 """``formula world``: the World as a Zenoh node, in lockstep or in real time.
 
-Each step ``k`` the node publishes the clock (``world/step``) and every live robot's
-sensing (``robot/<name>/sensing``: the sensing part of the World's observation), collects
+Each step ``k`` the node publishes every live robot's sensing (``robot/<name>/sensing``:
+the sensing part of the World's observation, with the time and who has failed), collects
 the robots' inputs (``robot/<name>/input``) and steps the
-:class:`~formula_mpc.world.World`. Two clocks:
+:class:`~formula_mpc.world.World`; ``world/step`` says when the run ends. Two clocks:
 
 * **lockstep**: it waits for the input of every live robot, so the run is the in-process
   run (``formula run``) up to the transport, which carries floats exactly;
@@ -236,7 +236,6 @@ def run_world(
                         fail(i, k, "node exited")
                 failed = world.failed()
                 observations = world.observe()
-                clock.put(step_message(k, world.t, sorted(failed), RunStatus.RUNNING))
                 for i in range(n):
                     if i not in failed:
                         sensing_pubs[i].put(
