@@ -12,8 +12,10 @@ prints what its ``metrics.json`` and ``nodes.json`` say about the transport: mes
 latency (sender's encode to receiver's callback, every state, plan, sensing and input
 message, median and p99), messages lost (gaps in the senders' step sequences), deadline
 misses (robot-steps whose input was not in by the end of the step, in % of the live
-robot-steps), each node's CPU (process CPU time over its run's wall time) and the
-closed loop's collisions and success.
+robot-steps), each robot node's CPU per step (process CPU time from its first step on,
+Zenoh's threads included; median and max over the nodes) and the world's, the closed
+loop's collisions and success, and the load average at start and end (CPU time per step
+depends little on the machine's load; the deadline misses do).
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -39,7 +42,7 @@ def main() -> None:
     parser.add_argument("--out", default=None, help="run folder (default: a temporary one)")
     args = parser.parse_args()
 
-    print(machine(f"load before {os.getloadavg()[0]:.2f}"))
+    print(machine())  # with the load average at start
     scenario: str = args.scenario
     folder = Path(args.out or tempfile.mkdtemp(prefix="bench_zenoh_"))
     if args.grid is not None:
@@ -59,15 +62,22 @@ def main() -> None:
         duration=args.duration,
     )
     elapsed = time.perf_counter() - started
+    load_end = os.getloadavg()
     metrics = result.metrics
     if metrics is None:
         raise SystemExit(f"no run written: {'; '.join(result.messages)}")
     nodes = json.loads((folder / "nodes.json").read_text())
-    n_robots = len(result.robot_rc)
+    per_step = sorted(metrics["node_cpu_ms_per_step"].values())
+    act = sorted(node["cpu_ms_per_step"]["process"].get("act", 0.0) for node in nodes.values())
     print(
-        f"{scenario} with {args.controller}, {n_robots} robot nodes + world, clock "
-        f"{metrics['clock']}: {metrics['steps']} steps ({metrics['duration_s']:.2f} s simulated) "
-        f"in {elapsed:.1f} s wall including start-up; load after {os.getloadavg()[0]:.2f}"
+        f"{scenario} with {args.controller}: {len(result.robot_rc)} robots, clock "
+        f"{metrics['clock']}, {metrics['steps']} steps ({metrics['duration_s']:.2f} s "
+        f"simulated) in {elapsed:.1f} s wall including start-up"
+    )
+    print(
+        f"  robot node CPU per step [ms]: median {statistics.median(per_step):.2f}, max "
+        f"{per_step[-1]:.2f} (of which act: median {statistics.median(act):.2f}); world "
+        f"{metrics['world_cpu_ms_per_step']:.2f}"
     )
     print(
         f"  latency median {metrics['latency_ms_median']:.3f} ms, p99 "
@@ -75,20 +85,16 @@ def main() -> None:
         f"lost {metrics['messages_lost']}; refused {metrics['messages_refused']}"
     )
     print(
-        f"  deadline misses {metrics['deadline_misses']} of the robot-steps "
-        f"({100 * metrics['deadline_miss_fraction']:.2f} %), late inputs {metrics['late_inputs']}"
+        f"  deadline misses {metrics['deadline_misses']} "
+        f"({100 * metrics['deadline_miss_fraction']:.2f} % of the robot-steps), late inputs "
+        f"{metrics['late_inputs']}"
     )
     print(
         f"  collisions {metrics['collisions']} (between states "
         f"{metrics['collisions_between_states']}), min distance {metrics['min_distance']:.3f} m, "
         f"success {metrics['success']}, run {metrics['run_status']}"
     )
-    cpu = metrics["node_cpu_percent"]
-    act = [node["act_ms"]["median"] for node in nodes.values() if node["act_ms"]["median"]]
-    print(
-        f"  robot node CPU {min(cpu.values()):.1f}-{max(cpu.values()):.1f} % "
-        f"(median act {sorted(act)[len(act) // 2]:.2f} ms); world: see {folder / 'logs'}"
-    )
+    print(f"  load average at end {' '.join(f'{v:.2f}' for v in load_end)}")
     for line in result.messages:
         print(f"  {line}")
 

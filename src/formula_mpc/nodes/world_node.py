@@ -226,6 +226,7 @@ def run_world(
         t0 = time.monotonic() + 0.1
         t0_wall = time.time() + (t0 - time.monotonic())
         k = 0
+        stepping_cpu = time.process_time()
         try:
             while not world.truncated:
                 k = world.step_count
@@ -263,6 +264,7 @@ def run_world(
         except _StopRequestError:
             status = "interrupted"
         end = world.step_count
+        stepping_cpu = time.process_time() - stepping_cpu
         clock.put(step_message(end, world.t, sorted(world.failed()), RunStatus.DONE))
         up = {i for i, nm in enumerate(names) if nm not in live.gone}
         with inputs.cond:
@@ -298,6 +300,7 @@ def run_world(
     )
     wall = time.time() - started_wall
     metrics["node_cpu_percent"][WORLD_NAME] = 100.0 * (time.process_time() - started_cpu) / wall
+    metrics["world_cpu_ms_per_step"] = 1e3 * stepping_cpu / max(world.step_count, 1)
     nodes = {
         names[i]: {k: v for k, v in s.items() if k != "latency_ms"} for i, s in inputs.stats.items()
     }
@@ -380,7 +383,11 @@ def _transport_metrics(
     """The keys the Zenoh transport adds to ``metrics.json`` (docs/zenoh.md)."""
     samples = list(inputs.latency_ms)
     cpu: dict[str, float] = {}
+    cpu_per_step: dict[str, float] = {}
     for i, stats in inputs.stats.items():
+        phases = stats.get("cpu_ms_per_step", {}).get("process")
+        if phases:
+            cpu_per_step[names[i]] = sum(phases.values())
         for values in stats.get("latency_ms", {}).values():
             samples.extend(values)
         if stats.get("wall_s"):
@@ -402,6 +409,7 @@ def _transport_metrics(
         "latency_ms_p99": latency["p99"],
         "latency_samples": latency["n"],
         "node_cpu_percent": cpu,
+        "node_cpu_ms_per_step": cpu_per_step,
     }
 
 
