@@ -70,7 +70,7 @@ class Kind(IntEnum):
     INPUT = 4
     """A robot's input for ``step`` and its controller's diagnostics."""
     STEP = 5
-    """The world's clock: ``t``, who has failed, ``status`` (:class:`RunStatus`)."""
+    """The end of the run: ``t``, who has failed, ``status`` (:class:`RunStatus`)."""
     STATS = 6
     """A node's counters at the end of a run, as JSON ``text``."""
 

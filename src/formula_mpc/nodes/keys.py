@@ -7,7 +7,7 @@ key                                       publisher   subscribers
 ``formula/<run>/robot/<name>/broadcast``  robot       its followers (and theirs, for re-attaching)
 ``formula/<run>/robot/<name>/input``      robot       world
 ``formula/<run>/robot/<name>/stats``      robot       world (once, at the end)
-``formula/<run>/world/step``              world       every robot
+``formula/<run>/world/step``              world       every robot (the end of the run)
 ``formula/<run>/alive/<name>``            robot       liveliness token: its subscribers are up
 ``formula/<run>/ready/<name>``            robot       liveliness token: it hears all it needs
 ``formula/<run>/alive/world``             world       liveliness token
@@ -53,7 +53,7 @@ def robot_key(run: str, name: str, topic: str) -> str:
 
 
 def step_key(run: str) -> str:
-    """The world's clock of ``run``."""
+    """The key on which the world ends ``run``."""
     return f"{PREFIX}/{check_chunk(run, 'run')}/world/step"
 
 
