@@ -4,11 +4,10 @@
 key                                       publisher   subscribers
 ========================================  ==========  ==========================================
 ``formula/<run>/robot/<name>/sensing``    world       robot ``<name>``
-``formula/<run>/robot/<name>/state``      robot       its followers (and theirs, for re-attaching)
-``formula/<run>/robot/<name>/plan``       robot       its followers (and theirs)
+``formula/<run>/robot/<name>/broadcast``  robot       its followers (and theirs, for re-attaching)
 ``formula/<run>/robot/<name>/input``      robot       world
 ``formula/<run>/robot/<name>/stats``      robot       world (once, at the end)
-``formula/<run>/world/step``              world       every robot
+``formula/<run>/world/step``              world       every robot (the end of the run)
 ``formula/<run>/alive/<name>``            robot       liveliness token: its subscribers are up
 ``formula/<run>/ready/<name>``            robot       liveliness token: it hears all it needs
 ``formula/<run>/alive/world``             world       liveliness token
@@ -24,7 +23,7 @@ import re
 
 PREFIX = "formula"
 """First chunk of every key."""
-TOPICS = ("sensing", "state", "plan", "input", "stats")
+TOPICS = ("sensing", "broadcast", "input", "stats")
 """The per-robot topics."""
 WORLD_NAME = "world"
 """The world's name among the liveliness tokens."""
@@ -54,7 +53,7 @@ def robot_key(run: str, name: str, topic: str) -> str:
 
 
 def step_key(run: str) -> str:
-    """The world's clock of ``run``."""
+    """The key on which the world ends ``run``."""
     return f"{PREFIX}/{check_chunk(run, 'run')}/world/step"
 
 
