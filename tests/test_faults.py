@@ -184,3 +184,15 @@ def test_moving_obstacles_with_noise_drop_and_delay_together_keep_the_team_safe(
     metrics = compute_metrics(simulate(scenario, controller), scenario, controller.parameters())
     assert metrics["collisions"] == 0
     assert metrics["min_distance_swept"] >= scenario.safety_distance - 1e-3
+
+
+def test_a_team_that_settles_without_its_failed_robot_has_not_timed_out() -> None:
+    scenario = load_scenario("paper-4", seed=0)
+    scenario = scenario.model_validate(
+        {**scenario.model_dump(), "faults": {"failures": [{"robot": "F1", "at_s": 5.0}]}}
+    )
+    controller = make_controller("formula", scenario.robot_params(), scenario.sim_config())
+    metrics = compute_metrics(simulate(scenario, controller), scenario, controller.parameters())
+    assert metrics["success"]
+    assert metrics["steps"] < round(scenario.duration / scenario.sim_config().dt)
+    assert not metrics["timed_out"]

@@ -249,6 +249,7 @@ def choose_turn(
     others: Array,
     guide: Array | None,
     yielding: Array | None = None,
+    obstacles: Array | None = None,
 ) -> int:
     """How a robot turns when its detector fires: ``+1`` right, ``-1`` left, ``0`` not.
 
@@ -293,7 +294,13 @@ def choose_turn(
     to_nominal = np.asarray(x_hat, dtype=float)[:2] - p
     to_guide = np.asarray(guide, dtype=float) - p
     cross = to_nominal[0] * to_guide[1] - to_nominal[1] * to_guide[0]
-    return -1 if cross > 0 else 1
+    lengths = float(np.hypot(*to_nominal) * np.hypot(*to_guide))
+    if abs(cross) > np.sin(cfg.guide_angle) * lengths or obstacles is None or not len(obstacles):
+        return -1 if cross > 0 else 1
+    circles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
+    nearest = circles[np.argmin(np.hypot(*(circles[:, :2] - p).T) - circles[:, 2]), :2] - p
+    side = to_nominal[0] * nearest[1] - to_nominal[1] * nearest[0]
+    return 1 if side > 0 else -1
 
 
 def _check_turn(turn: int) -> None:

@@ -359,13 +359,16 @@ def timed_out(trajectory: Trajectory, scenario: Scenario) -> bool:
     """Whether the run stopped before its duration without every robot having arrived.
 
     A run ends early on its own only once everything has arrived (``simulate``'s
-    ``stop_when_settled``); any other early end is its wall-clock limit.
+    ``stop_when_settled``; a robot that fails is not waited for); any other early end is
+    its wall-clock limit.
     """
     sim = scenario.sim_config()
     planned = round(sim.duration / sim.dt)  # simulate's step count
     if trajectory.n_steps >= planned:
         return False
-    return not bool(arrived(trajectory.states[-1:], scenario)[0].all())
+    done = arrived(trajectory.states, scenario)[-1]  # whole run: failures count from step 0
+    done[sorted(_ever_failed(scenario))] = True
+    return not bool(done.all())
 
 
 def deadlock_flags(

@@ -70,6 +70,10 @@ class DeadlockConfig:
     with a higher index holds its nominal while they keep right and yield to it (one of two
     followers wedged in a doorway goes first). ``False``: everyone in a conflict keeps
     right."""
+    guide_angle: float = 0.2617993877991494
+    """The robots a follower follows give the side only when they lie more than this off
+    the line to its nominal; closer to it, the follower turns away from the nearest
+    obstacle it perceives instead [rad]."""
     crowd_radius: float = 0.6
     """A robot with another robot's centre closer than this is in a robot-robot conflict
     and keeps right whatever ``follow_sources`` says (about two robot diameters plus both

@@ -228,13 +228,33 @@ def advance_detector(
         dt=spec.dt,
     )
     if new.active and not state.active:
+        robots, failed = cooperating_robots(obs)
         turn = choose_turn(
-            cfg, obs.state, x_hat, obs.others, guide(spec, obs), yielding_teammates(spec, obs)
+            cfg,
+            obs.state,
+            x_hat,
+            robots,
+            guide(spec, obs),
+            yielding_teammates(spec, obs),
+            np.concatenate([np.asarray(obs.obstacles, dtype=float).reshape(-1, 3), failed]),
         )
         if turn == 0 and state.turn == 0 and state.timed_out:
             turn = 1  # its last hold timed out: the teammate did not yield, so keep right
         new = replace(new, turn=turn)
     return new
+
+
+def cooperating_robots(obs: Observation) -> tuple[Array, Array]:
+    """The perceived robots that keep their half of the barrier condition, shape ``(q, 4)``,
+    and the others as circles ``[x, y, r]``, shape ``(f, 3)``: a failed robot, whose whole
+    condition this robot takes (``others_share`` 1 with a known acceleration), is an
+    obstacle to the deadlock resolver."""
+    others = np.asarray(obs.others, dtype=float).reshape(-1, 4)
+    if obs.others_share is None or obs.others_acceleration is None:
+        return others, np.zeros((0, 3))
+    down = np.asarray(obs.others_share, dtype=float).reshape(-1) >= 1.0
+    radius = np.broadcast_to(np.asarray(obs.others_radius, dtype=float), (len(others),))
+    return others[~down], np.column_stack([others[down, :2], radius[down]])
 
 
 @dataclass(frozen=True)
