@@ -294,8 +294,10 @@ def choose_turn(
     to_nominal = np.asarray(x_hat, dtype=float)[:2] - p
     to_guide = np.asarray(guide, dtype=float) - p
     cross = to_nominal[0] * to_guide[1] - to_nominal[1] * to_guide[0]
-    lengths = float(np.hypot(*to_nominal) * np.hypot(*to_guide))
-    if abs(cross) > np.sin(cfg.guide_angle) * lengths or obstacles is None or not len(obstacles):
+    reach = float(np.hypot(*to_guide))
+    lengths = float(np.hypot(*to_nominal)) * reach
+    aside = abs(cross) > np.sin(cfg.guide_angle) * lengths
+    if aside or reach <= cfg.guide_range or obstacles is None or not len(obstacles):
         return -1 if cross > 0 else 1
     circles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
     nearest = circles[np.argmin(np.hypot(*(circles[:, :2] - p).T) - circles[:, 2]), :2] - p

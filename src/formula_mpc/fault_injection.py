@@ -133,6 +133,7 @@ class FaultInjector:
                     walls=world._walls_near(i),
                     others_share=np.where(down, 1.0, 0.5) if down.any() else None,
                     others_acceleration=accel[seen] if down.any() else None,
+                    others_failed=down if down.any() else None,
                     source_ages=ages,
                 )
             )

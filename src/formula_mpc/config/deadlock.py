@@ -71,9 +71,12 @@ class DeadlockConfig:
     followers wedged in a doorway goes first). ``False``: everyone in a conflict keeps
     right."""
     guide_angle: float = 0.2617993877991494
-    """The robots a follower follows give the side only when they lie more than this off
-    the line to its nominal; closer to it, the follower turns away from the nearest
-    obstacle it perceives instead [rad]."""
+    """Robots a follower follows that are farther than ``guide_range`` and within this of
+    the line to its nominal give it no side: it turns away from the nearest obstacle it
+    perceives instead [rad]."""
+    guide_range: float = 1.5
+    """Robots a follower follows within this distance always give the side (they have just
+    got past, so their side is open) [m]."""
     crowd_radius: float = 0.6
     """A robot with another robot's centre closer than this is in a robot-robot conflict
     and keeps right whatever ``follow_sources`` says (about two robot diameters plus both

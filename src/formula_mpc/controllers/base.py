@@ -129,6 +129,8 @@ class Observation:
             plans are already advanced by their ages (:mod:`formula_mpc.bus`).
         obstacle_velocities: Velocities of the perceived obstacles, shape ``(m, 2)``
             [m/s]; ``None``: all static (a world without moving obstacles).
+        others_failed: Which perceived robots have failed (``faults.failures``), shape
+            ``(q,)``; ``None``: none has.
     """
 
     t: float
@@ -145,6 +147,7 @@ class Observation:
     others_acceleration: Array | None = None
     source_ages: Array | None = None
     obstacle_velocities: Array | None = None
+    others_failed: NDArray[np.bool_] | None = None
 
 
 def certify_observations(
@@ -245,14 +248,13 @@ def advance_detector(
 
 
 def cooperating_robots(obs: Observation) -> tuple[Array, Array]:
-    """The perceived robots that keep their half of the barrier condition, shape ``(q, 4)``,
-    and the others as circles ``[x, y, r]``, shape ``(f, 3)``: a failed robot, whose whole
-    condition this robot takes (``others_share`` 1 with a known acceleration), is an
-    obstacle to the deadlock resolver."""
+    """The perceived robots that have not failed, shape ``(q, 4)``, and the failed ones as
+    circles ``[x, y, r]``, shape ``(f, 3)``: to the deadlock resolver a failed robot is an
+    obstacle."""
     others = np.asarray(obs.others, dtype=float).reshape(-1, 4)
-    if obs.others_share is None or obs.others_acceleration is None:
+    if obs.others_failed is None:
         return others, np.zeros((0, 3))
-    down = np.asarray(obs.others_share, dtype=float).reshape(-1) >= 1.0
+    down = np.asarray(obs.others_failed, dtype=bool).reshape(-1)
     radius = np.broadcast_to(np.asarray(obs.others_radius, dtype=float), (len(others),))
     return others[~down], np.column_stack([others[down, :2], radius[down]])
 
