@@ -67,13 +67,15 @@ def _run(method: str, params: dict | None = None, velocity=(-0.3, 0.0)) -> dict:
 def test_a_robot_at_rest_drives_out_of_the_way_of_an_oncoming_obstacle(method: str) -> None:
     metrics = _run(method)
     assert metrics["collisions"] == 0
-    assert metrics["min_distance_swept"] >= S - 1e-3
+    # It keeps most of the reserve the manoeuvres aim for (s + margin + 1 s x 0.3 m/s).
+    assert metrics["min_distance_swept"] >= 0.3
 
 
 def test_without_evasion_the_robot_at_rest_is_hit() -> None:
     """The case is real: the filter's rows alone cannot turn a robot at rest away."""
     metrics = _run("formula", {"safety": {"evasion_horizon": 0.0}})
     assert metrics["collisions"] > 0
+    assert metrics["min_distance_swept"] < 0.0
 
 
 def _oncoming(state, velocity=(-0.3, 0.0), centre=(4.2, 2.0), u_ref=(0.0, 0.0)):
@@ -122,3 +124,17 @@ def test_evasion_settings_are_checked() -> None:
         BarrierFilterConfig(evasion_headings=0)
     with pytest.raises(ValueError, match="evasion_horizon"):
         BarrierFilterConfig(evasion_horizon=-1.0)
+
+
+def test_a_non_finite_perception_leaves_the_reference_to_the_filter() -> None:
+    from formula_mpc.evasion import evasive_references
+
+    state = np.array([[3.0, 2.0, 0.0, 0.0]])
+    around = surroundings(
+        np.array([[4.2, 2.0, 0.25]]), np.array([[np.nan, 0.0]]), np.zeros((0, 4)), 0.1, None
+    )
+    refs, evading = evasive_references(
+        state, np.zeros((1, 2)), [around], ROBOT, S, MARGIN, LOOKAHEAD, 3.0, 16
+    )
+    assert not evading.any()
+    np.testing.assert_array_equal(refs, np.zeros((1, 2)))

@@ -4,6 +4,7 @@ the shared filter is, and a table and plot that are the runs' own numbers."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import itertools
 import json
 import math
@@ -134,9 +135,7 @@ def test_a_factor_refuses_levels_that_are_not_a_physical_increasing_range() -> N
 
 
 def _metrics(out: Path, scenario: str, variant: str, method: str) -> list[dict]:
-    folder = out / "runs" / scenario
-    if variant:
-        folder = folder / variant
+    folder = out / "runs" / scenario / (variant or "fault-free")
     return [
         json.loads(p.read_text()) for p in sorted((folder / method).glob("seed-*/metrics.json"))
     ]
@@ -205,3 +204,13 @@ def test_a_resumed_fault_sweep_reuses_its_finished_runs(fault_out: Path) -> None
     resumed = reproduce(preset, fault_out, workers=1, progress=False, figures=False)
     assert (resumed.ran, resumed.reused) == (1, 7)
     assert (fault_out / "faults.csv").read_text() == table
+
+
+def test_a_fault_grid_beside_table_i_never_shares_a_run_folder() -> None:
+    """The grid's fault-free level is a task of its own (with the margin written for the
+    filter methods); two tasks never write one folder."""
+    preset = dataclasses.replace(Preset.quick(), fault_grid=FAULT_FACTORS)
+    tasks = plan(preset).tasks
+    assert len({t.relpath for t in tasks}) == len(tasks)
+    grid = [t for t in tasks if t.group == "faults" and t.variant is None]
+    assert grid and all(t.relpath.parts[2] == "fault-free" for t in grid)

@@ -261,7 +261,9 @@ def choose_turn(
     after the other instead of both backing off. A follower stalled by obstacles alone
     (``follow_sources``, no other robot's centre within ``crowd_radius``) turns towards the
     side of ``guide``, the robots it follows: they got past, so their side is open (a
-    follower pushed along a wall away from a doorway turns back towards it).
+    follower pushed along a wall away from a doorway turns back towards it). Robots it
+    follows that are farther than ``guide_range`` and within ``guide_angle`` of the line
+    to its nominal give no side: it turns away from the nearest of ``obstacles`` instead.
 
     Args:
         cfg: ``follow_sources``, ``teammate_priority`` and ``crowd_radius``.
@@ -272,10 +274,13 @@ def choose_turn(
             leader or a robot outside any formation.
         yielding: States of the teammates it hears that yield to it (a higher index),
             shape ``(k, 4)``; ``None`` or empty if none.
+        obstacles: The circles it perceives as obstacles ``[x, y, r]`` (failed robots
+            included), shape ``(m, 3)``; ``None`` or empty: the guide's side decides alone.
 
     Returns:
         ``+1`` (clockwise), ``-1`` (counter-clockwise) or ``0`` (hold the nominal); ``+1``
-        when the guide lies on the line to the nominal.
+        when the side is undecided (the guide, or the nearest obstacle, exactly on the
+        line to the nominal).
     """
     p = np.asarray(x, dtype=float)[:2]
     others = np.asarray(others, dtype=float).reshape(-1, 4)
@@ -302,7 +307,7 @@ def choose_turn(
     circles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
     nearest = circles[np.argmin(np.hypot(*(circles[:, :2] - p).T) - circles[:, 2]), :2] - p
     side = to_nominal[0] * nearest[1] - to_nominal[1] * nearest[0]
-    return 1 if side > 0 else -1
+    return -1 if side < 0 else 1
 
 
 def _check_turn(turn: int) -> None:

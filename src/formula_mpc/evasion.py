@@ -18,8 +18,10 @@ first input of the best one. The filter
 then certifies that input like any other: the manoeuvre only chooses where to go, the rows
 still decide what is safe.
 
-Everything here is a function of what the robot perceives; a world without moving
-obstacles never calls it, so those runs are unchanged.
+Everything here is a function of what the robot perceives. The filter calls it only for
+robots given obstacle velocities (a world with moving obstacles) and only with finite
+inputs; ``BarrierFilterConfig.evasion_horizon = 0`` turns it off, leaving the filter a
+pure projection of the nominal input.
 """
 
 from __future__ import annotations
@@ -244,7 +246,14 @@ def evasive_references(
     refs = np.array(u_refs, dtype=float, copy=True).reshape(-1, 2)
     evading = np.zeros(len(refs), dtype=bool)
     for i, around in enumerate(seen):
-        if not np.isfinite(refs[i]).all():
+        finite = (
+            np.isfinite(refs[i]).all()
+            and np.isfinite(states[i]).all()
+            and np.isfinite(around.circles).all()
+            and np.isfinite(around.velocities).all()
+            and np.isfinite(around.walls).all()
+        )
+        if not finite:  # the filter's own checks decide what to do with it
             continue
         speed = np.hypot(around.velocities[:, 0], around.velocities[:, 1])
         needed = required_clearance(

@@ -456,7 +456,11 @@ class SafetyFilter:
         obstacles_velocity: Sequence[Array | None] | None = None,
     ) -> list[FilterResult]:
         """Closest admissible inputs to ``u_refs`` that satisfy every barrier row, for
-        ``B`` robots (a robot alone is a batch of one).
+        ``B`` robots (a robot alone is a batch of one). Given ``obstacles_velocity``, a
+        robot whose nominal input would bring it too close to a moving obstacle is
+        projected from an evasive reference instead (:mod:`formula_mpc.evasion`; off with
+        ``config.evasion_horizon = 0``), and its result is then ``ACTIVE`` even where no
+        row binds.
 
         The barrier is evaluated once for every (robot, circle) pair of the batch and the
         rows of :func:`pair_rows` are built for all pairs at once; each robot's QP is then

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 
@@ -70,7 +71,7 @@ class DeadlockConfig:
     with a higher index holds its nominal while they keep right and yield to it (one of two
     followers wedged in a doorway goes first). ``False``: everyone in a conflict keeps
     right."""
-    guide_angle: float = 0.2617993877991494
+    guide_angle: float = math.pi / 12
     """Robots a follower follows that are farther than ``guide_range`` and within this of
     the line to its nominal give it no side: it turns away from the nearest obstacle it
     perceives instead [rad]."""

@@ -67,10 +67,14 @@ class Task:
     @property
     def relpath(self) -> Path:
         """Run folder relative to the sweep's output folder:
-        ``runs/<scenario>[/<variant>]/<method>/seed-<k>``."""
+        ``runs/<scenario>[/<variant>]/<method>/seed-<k>``; a fault grid's fault-free level
+        has the variant ``fault-free``, apart from the same scenario's Table I runs (whose
+        parameters differ: the grid writes its margin)."""
         scenario = Path("runs") / self.scenario
         if self.variant is not None:
             scenario = scenario / self.variant.label
+        elif self.group == FAULTS:
+            scenario = scenario / "fault-free"
         return scenario / self.method.label / f"seed-{self.seed}"
 
     @property
