@@ -21,7 +21,7 @@ inputs are saturated to the admissible box
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -38,6 +38,7 @@ from formula_mpc.sensing import (
     perceived_robots,
     perceived_walls,
 )
+from formula_mpc.trajectory import Trajectory
 
 if TYPE_CHECKING:
     from formula_mpc.fault_injection import FaultInjector
@@ -47,50 +48,6 @@ if TYPE_CHECKING:
 Array = NDArray[np.float64]
 
 _CACHED_LAYOUTS = 128  # resolved scenarios kept per world, by seed
-
-
-@dataclass(frozen=True)
-class Trajectory:
-    """A recorded run, time-major.
-
-    Attributes:
-        times: Sample times, shape ``(T + 1,)`` [s].
-        states: States, shape ``(T + 1, N, 4)``.
-        inputs: Applied inputs from ``t_k`` to ``t_k + dt``, shape ``(T, N, 2)``.
-        nominal_inputs: Inputs before the safety filter, shape ``(T, N, 2)``.
-        filter_status: :class:`FilterStatus` codes, shape ``(T, N)``.
-        control_time: Each robot's control time, shape ``(T, N)`` [s]: its share of the
-            team's batched step (the step's time divided by the number of robots), or
-            its own ``act`` call's time with ``simulate(..., team_step=False)``.
-        barrier_fallbacks: Circles each robot's learned barrier left to the analytic one
-            (outside its certified domain), shape ``(T, N)``; ``None`` reads as zeros.
-        extras: Per-step scalar diagnostics by name, each of shape ``(T, N)`` (NaN where
-            a robot did not report it).
-        obstacles: Obstacles ``[x, y, r]`` at every sample time, shape ``(T + 1, M, 3)``
-            [m], for a run with moving obstacles; ``None``: every obstacle static (the
-            scenario's).
-    """
-
-    times: Array
-    states: Array
-    inputs: Array
-    nominal_inputs: Array
-    filter_status: NDArray[np.int8]
-    control_time: Array
-    barrier_fallbacks: NDArray[np.int64] | None = None
-    extras: dict[str, Array] = field(default_factory=dict)
-    obstacles: Array | None = None
-
-    def fallbacks(self) -> NDArray[np.int64]:
-        """:attr:`barrier_fallbacks`, zeros when not recorded, shape ``(T, N)``."""
-        if self.barrier_fallbacks is None:
-            return np.zeros(self.filter_status.shape, dtype=np.int64)
-        return self.barrier_fallbacks
-
-    @property
-    def n_steps(self) -> int:
-        """Number of control steps ``T``."""
-        return len(self.inputs)
 
 
 def robot_specs(scenario: Scenario) -> list[RobotSpec]:
