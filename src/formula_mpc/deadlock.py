@@ -263,7 +263,8 @@ def choose_turn(
     side of ``guide``, the robots it follows: they got past, so their side is open (a
     follower pushed along a wall away from a doorway turns back towards it). Robots it
     follows that are farther than ``guide_range`` and within ``guide_angle`` of the line
-    to its nominal give no side: it turns away from the nearest of ``obstacles`` instead.
+    to its nominal give no side when ``obstacles`` are given (the controllers give them
+    once a source has failed): it turns away from the nearest of them instead.
 
     Args:
         cfg: ``follow_sources``, ``teammate_priority`` and ``crowd_radius``.

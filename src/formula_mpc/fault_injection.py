@@ -14,6 +14,7 @@ them instead of from nothing.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -134,6 +135,7 @@ class FaultInjector:
                     others_share=np.where(down, 1.0, 0.5) if down.any() else None,
                     others_acceleration=accel[seen] if down.any() else None,
                     others_failed=down if down.any() else None,
+                    sources_failed=failed_sources(spec.sources, failed),
                     source_ages=ages,
                 )
             )
@@ -191,6 +193,12 @@ class FaultInjector:
             if i not in failed and np.linalg.norm(x[i, :2] - nominal[i, :2]) > tol:
                 return False
         return True
+
+
+def failed_sources(sources: Sequence[int], failed: set[int]) -> NDArray[np.bool_] | None:
+    """Which of ``sources`` are in ``failed``, shape ``(k,)``; ``None`` when none is."""
+    down = np.array([int(j) in failed for j in sources], dtype=bool)
+    return down if down.any() else None
 
 
 def source_messages(
@@ -252,4 +260,4 @@ def source_messages(
     return states, (np.stack(plans) if usable else None), ages  # type: ignore[arg-type]
 
 
-__all__ = ["FaultInjector", "source_messages"]
+__all__ = ["FaultInjector", "failed_sources", "source_messages"]

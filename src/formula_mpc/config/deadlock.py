@@ -72,9 +72,9 @@ class DeadlockConfig:
     followers wedged in a doorway goes first). ``False``: everyone in a conflict keeps
     right."""
     guide_angle: float = math.pi / 12
-    """Robots a follower follows that are farther than ``guide_range`` and within this of
-    the line to its nominal give it no side: it turns away from the nearest obstacle it
-    perceives instead [rad]."""
+    """Once one of its sources has failed, robots a follower follows that are farther than
+    ``guide_range`` and within this of the line to its nominal give it no side: it turns
+    away from the nearest obstacle it perceives instead [rad]."""
     guide_range: float = 1.5
     """Robots a follower follows within this distance always give the side (they have just
     got past, so their side is open) [m]."""

@@ -131,6 +131,9 @@ class Observation:
             [m/s]; ``None``: all static (a world without moving obstacles).
         others_failed: Which perceived robots have failed (``faults.failures``), shape
             ``(q,)``; ``None``: none has.
+        sources_failed: Which of its sources have failed, shape ``(k,)`` (their
+            ``source_states`` are then the relayed nominal states of their slots,
+            :func:`formula_mpc.fault_injection.source_messages`); ``None``: none has.
     """
 
     t: float
@@ -148,6 +151,7 @@ class Observation:
     source_ages: Array | None = None
     obstacle_velocities: Array | None = None
     others_failed: NDArray[np.bool_] | None = None
+    sources_failed: NDArray[np.bool_] | None = None
 
 
 def certify_observations(
@@ -239,7 +243,10 @@ def advance_detector(
             robots,
             guide(spec, obs),
             yielding_teammates(spec, obs),
-            np.concatenate([np.asarray(obs.obstacles, dtype=float).reshape(-1, 3), failed]),
+            # Its guide includes a relayed slot only once a source has failed.
+            np.concatenate([np.asarray(obs.obstacles, dtype=float).reshape(-1, 3), failed])
+            if obs.sources_failed is not None and np.any(obs.sources_failed)
+            else None,
         )
         if turn == 0 and state.turn == 0 and state.timed_out:
             turn = 1  # its last hold timed out: the teammate did not yield, so keep right

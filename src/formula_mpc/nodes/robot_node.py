@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 
 from formula_mpc.controllers.base import Observation
 from formula_mpc.errors import InputError
-from formula_mpc.fault_injection import source_messages
+from formula_mpc.fault_injection import failed_sources, source_messages
 from formula_mpc.faults import relay_sources
 from formula_mpc.formation import Formation
 from formula_mpc.nodes.encoding import (
@@ -434,6 +434,7 @@ def _observation(
         source_ages=ages if np.any(ages) else None,
         obstacle_velocities=sensing.get("obstacle_velocities"),
         others_failed=_failed_mask(sensing),
+        sources_failed=failed_sources(sources, failed),
     )
 
 
