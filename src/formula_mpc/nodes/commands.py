@@ -8,6 +8,7 @@ Each calls one library function (:func:`~formula_mpc.nodes.robot_node.run_robot`
 from __future__ import annotations
 
 import argparse
+import sys
 from typing import Any
 
 from formula_mpc.errors import InputError
@@ -102,22 +103,26 @@ def _print_result(metrics: dict[str, Any], out: str) -> None:
 
 def _cmd_world(args: argparse.Namespace) -> int:
     from formula_mpc.nodes.transport import DEFAULT_ENDPOINT
-    from formula_mpc.nodes.world_node import run_world
+    from formula_mpc.nodes.world_node import RunStoppedError, run_world
 
-    result = run_world(
-        args.scenario,
-        args.out,
-        controller=args.controller,
-        params=_params(args),
-        seed=args.seed,
-        run_id=args.run,
-        config=args.config,
-        listen=_endpoints(args.listen, (DEFAULT_ENDPOINT,), args.config),
-        connect=_endpoints(args.connect, (), args.config),
-        realtime=args.realtime,
-        duration=args.duration,
-        ready_timeout=args.ready_timeout,
-    )
+    try:
+        result = run_world(
+            args.scenario,
+            args.out,
+            controller=args.controller,
+            params=_params(args),
+            seed=args.seed,
+            run_id=args.run,
+            config=args.config,
+            listen=_endpoints(args.listen, (DEFAULT_ENDPOINT,), args.config),
+            connect=_endpoints(args.connect, (), args.config),
+            realtime=args.realtime,
+            duration=args.duration,
+            ready_timeout=args.ready_timeout,
+        )
+    except RunStoppedError as exc:
+        print(f"formula: {exc}", file=sys.stderr)
+        return 1
     _print_result(result.metrics, args.out)
     for failure in result.failures:
         print(f"robot {failure['robot']} failed at t = {failure['t']:.2f} s: {failure['reason']}")

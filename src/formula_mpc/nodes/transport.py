@@ -15,11 +15,13 @@ bit; in real time a late message is aged as a delayed one is.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import signal
 import threading
 import time
 from collections import defaultdict
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +44,54 @@ Array = NDArray[np.float64]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 """Where the world listens and the robots connect without other settings."""
+
+POLL_S = 0.02
+"""Longest sleep of a wait between checks of its stop event [s]."""
+
+
+@contextlib.contextmanager
+def stop_on_signals(stop: threading.Event) -> Iterator[None]:
+    """Within the block, SIGTERM and SIGINT set ``stop`` and do nothing else (no exception
+    interrupts the code running when they come); the previous handlers are restored at the
+    end. Off the main thread, where Python cannot install handlers, it changes nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    signals = (signal.SIGTERM, signal.SIGINT)
+    previous = {sig: signal.getsignal(sig) for sig in signals}
+
+    def on_signal(signum: int, frame: Any) -> None:
+        stop.set()
+
+    for sig in signals:
+        signal.signal(sig, on_signal)
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def wait_until(
+    cond: threading.Condition,
+    predicate: Callable[[], bool],
+    timeout: float,
+    stop: threading.Event | None = None,
+) -> bool:
+    """Wait on ``cond`` until ``predicate()`` (called under its lock) holds, at most
+    ``timeout`` [s], ending early when ``stop`` is set (checked every :data:`POLL_S`).
+
+    Returns:
+        Whether ``predicate()`` held.
+    """
+    end = time.monotonic() + timeout
+    with cond:
+        while not predicate():
+            left = end - time.monotonic()
+            if left <= 0 or (stop is not None and stop.is_set()):
+                return False
+            cond.wait(min(left, POLL_S))
+    return True
 
 
 def require_zenoh() -> Any:
@@ -159,10 +209,12 @@ class Liveliness:
 
         return on_sample
 
-    def wait(self, predicate: Callable[[], bool], timeout: float) -> bool:
-        """Wait until ``predicate()`` (called under the lock) holds, at most ``timeout`` [s]."""
-        with self.changed:
-            return self.changed.wait_for(predicate, timeout)
+    def wait(
+        self, predicate: Callable[[], bool], timeout: float, stop: threading.Event | None = None
+    ) -> bool:
+        """Wait until ``predicate()`` (called under the lock) holds, at most ``timeout`` [s]
+        or until ``stop`` is set (:func:`wait_until`)."""
+        return wait_until(self.changed, predicate, timeout, stop)
 
     def undeclare(self) -> None:
         """Stop listening."""
@@ -290,6 +342,7 @@ def percentiles(samples: Sequence[float]) -> dict[str, float | None]:
 
 __all__ = [
     "DEFAULT_ENDPOINT",
+    "POLL_S",
     "Liveliness",
     "ZenohBus",
     "declare_broadcaster",
@@ -297,5 +350,7 @@ __all__ = [
     "open_session",
     "percentiles",
     "require_zenoh",
+    "stop_on_signals",
+    "wait_until",
     "zenoh_config",
 ]

@@ -16,7 +16,8 @@ its link), or sends nothing for ``input_timeout`` seconds in lockstep, fails fro
 step on with the failure model of docs/faults.md (mode ``stop``: it brakes and is
 perceived as an obstacle, its followers re-attach); the run goes on, is recorded with the
 failure in ``scenario.yaml``'s ``faults.failures``, and ``metrics.json`` says
-``run_status: partial``.
+``run_status: partial``. SIGTERM and SIGINT (or ``stop``) end the run between two steps:
+the steps so far are written, ``run_status: interrupted``.
 
 The run folder is ``formula run``'s, with ``nodes.json`` (every node's counters) and the
 transport's keys added to ``metrics.json`` (docs/zenoh.md).
@@ -25,7 +26,6 @@ transport's keys added to ``metrics.json`` (docs/zenoh.md).
 from __future__ import annotations
 
 import json
-import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -48,14 +48,17 @@ from formula_mpc.nodes.encoding import (
 from formula_mpc.nodes.keys import PREFIX, WORLD_NAME, alive_key, robot_key, step_key
 from formula_mpc.nodes.transport import (
     DEFAULT_ENDPOINT,
+    POLL_S,
     Liveliness,
     open_session,
     percentiles,
+    stop_on_signals,
+    wait_until,
     zenoh_config,
 )
 
-POLL_S = 0.02
-"""Longest sleep between checks of the nodes' liveliness while waiting [s]."""
+STATS_WAIT_S = 3.0
+"""Longest wait, after the run's end, for the robot nodes' counters [s]."""
 
 
 @dataclass
@@ -86,8 +89,9 @@ class WorldResult:
     failures: list[dict[str, Any]]
 
 
-class _StopRequestError(Exception):
-    """SIGTERM or SIGINT: end the run, writing what was simulated."""
+class RunStoppedError(Exception):
+    """The world was stopped (``stop`` set, SIGTERM or SIGINT) before the run began:
+    nothing was simulated and no run folder written."""
 
 
 def run_world(
@@ -106,6 +110,7 @@ def run_world(
     input_timeout: float = 10.0,
     duration: float | None = None,
     method: Any = None,
+    stop: threading.Event | None = None,
 ) -> WorldResult:
     """Run the world of ``scenario`` for its robot nodes and write the run folder.
 
@@ -125,12 +130,16 @@ def run_world(
         duration: Shorten the scenario to this many seconds (``None``: its own) [s].
         method: The controller already built (``controller`` and ``params`` are then
             only its name for the record); ``None``: built here.
+        stop: Set to end the run after the step in progress: the steps so far are written
+            with ``run_status: interrupted``. On the main thread SIGTERM and SIGINT set it
+            (``None``: an event of its own, set by those signals only).
 
     Returns:
         The metrics, the written paths and the transport's failures.
 
     Raises:
         InputError: when the robot nodes do not come up within ``ready_timeout``.
+        RunStoppedError: when ``stop`` is set before they do.
     """
     from formula_mpc.controllers import make_controller
     from formula_mpc.faults import Failure, Faults
@@ -161,77 +170,94 @@ def run_world(
     observations = world.reset()
     inputs = _Inputs()
 
-    def on_robot(sample: Any) -> None:
+    def on_input(sample: Any) -> None:
         received = time.time()
         try:
             message = decode(sample.payload.to_bytes())
-            if message.kind is Kind.INPUT:
-                entry = (*message_input(message), received)
-            elif message.kind is Kind.STATS:
-                entry = json.loads(message["text"])
-            else:
+            if message.kind is not Kind.INPUT:
                 return
-        except (MessageError, ValueError):
+            entry = (*message_input(message), received)
+        except MessageError:
             with inputs.cond:
                 inputs.refused += 1
             return
         if not 0 <= message.sender < n:
             return
         with inputs.cond:
-            if message.kind is Kind.INPUT:
-                inputs.got[(message.sender, message.step)] = entry  # type: ignore[assignment]
-                inputs.received[message.sender] = inputs.received.get(message.sender, 0) + 1
-                inputs.latency_ms.append(1e3 * (received - message.sent_at))
-            else:
-                inputs.stats[message.sender] = entry  # type: ignore[assignment]
+            inputs.got[(message.sender, message.step)] = entry
+            inputs.received[message.sender] = inputs.received.get(message.sender, 0) + 1
+            inputs.latency_ms.append(1e3 * (received - message.sent_at))
             inputs.cond.notify_all()
 
-    main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    def on_stats(query: Any) -> None:
+        # A robot's counters come as a query: the reply tells it they are in.
+        try:
+            payload = query.payload
+            message = decode(b"" if payload is None else payload.to_bytes())
+            if message.kind is not Kind.STATS:
+                raise MessageError(f"stats: a {message.kind.name} message")
+            entry = json.loads(message["text"])
+        except (MessageError, ValueError):
+            with inputs.cond:
+                inputs.refused += 1
+        else:
+            if 0 <= message.sender < n:
+                with inputs.cond:
+                    inputs.stats[message.sender] = entry
+                    inputs.cond.notify_all()
+        query.reply(query.key_expr, b"")
 
-    def stop(signum: int, frame: Any) -> None:
-        raise _StopRequestError
-
+    stop = stop if stop is not None else threading.Event()
     started_wall, started_cpu = time.time(), time.process_time()
-    session = open_session(zenoh_config(config, listen, connect))
-    declared: list[Any] = []
     failures: list[dict[str, Any]] = []
     status = "complete"
     misses = late = 0
     robot_steps = 0
-    try:
-        if main_thread:
-            signal.signal(signal.SIGTERM, stop)
-            signal.signal(signal.SIGINT, stop)
-        sensing_pubs = [session.declare_publisher(robot_key(run_id, nm, "sensing")) for nm in names]
-        clock = session.declare_publisher(step_key(run_id))
-        for nm in names:
-            for topic in ("input", "stats"):
-                declared.append(session.declare_subscriber(robot_key(run_id, nm, topic), on_robot))
-        live = Liveliness(session, f"{PREFIX}/{run_id}")
-        declared.append(session.liveliness().declare_token(alive_key(run_id, WORLD_NAME)))
-        if not live.wait(lambda: set(names) <= live.ready, ready_timeout):
-            clock.put(step_message(0, 0.0, [], RunStatus.ABORTED))
-            missing = sorted(set(names) - live.ready)
-            raise InputError(
-                f"world: robot nodes not ready after {ready_timeout:g} s: {', '.join(missing)}"
-            )
-
-        def fail(i: int, k: int, reason: str) -> None:
-            if i not in world.failed():
-                world.fail(i)
-                failures.append({"robot": names[i], "step": k, "t": k * sim.dt, "reason": reason})
-
-        held = np.zeros((n, 2))
-        t0 = time.monotonic() + 0.1
-        t0_wall = time.time() + (t0 - time.monotonic())
-        k = 0
-        stepping_cpu = time.process_time()
+    with stop_on_signals(stop):
+        session = open_session(zenoh_config(config, listen, connect))
+        declared: list[Any] = []
         try:
+            sensing_pubs = [
+                session.declare_publisher(robot_key(run_id, nm, "sensing")) for nm in names
+            ]
+            clock = session.declare_publisher(step_key(run_id))
+            for nm in names:
+                declared.append(
+                    session.declare_subscriber(robot_key(run_id, nm, "input"), on_input)
+                )
+                declared.append(session.declare_queryable(robot_key(run_id, nm, "stats"), on_stats))
+            live = Liveliness(session, f"{PREFIX}/{run_id}")
+            declared.append(session.liveliness().declare_token(alive_key(run_id, WORLD_NAME)))
+            if not live.wait(lambda: set(names) <= live.ready, ready_timeout, stop):
+                clock.put(step_message(0, 0.0, [], RunStatus.ABORTED))
+                if stop.is_set():
+                    raise RunStoppedError(
+                        "world: stopped before every robot node was ready; no run written"
+                    )
+                missing = sorted(set(names) - live.ready)
+                raise InputError(
+                    f"world: robot nodes not ready after {ready_timeout:g} s: {', '.join(missing)}"
+                )
+
+            def fail(i: int, k: int, reason: str) -> None:
+                if i not in world.failed():
+                    world.fail(i)
+                    failures.append(
+                        {"robot": names[i], "step": k, "t": k * sim.dt, "reason": reason}
+                    )
+
+            held = np.zeros((n, 2))
+            t0 = time.monotonic() + 0.1
+            t0_wall = time.time() + (t0 - time.monotonic())
+            stepping_cpu = time.process_time()
+            # A stop is acted on between steps only: the world is never left half-stepped.
             while not world.truncated:
                 k = world.step_count
                 if realtime:
                     time.sleep(max(0.0, t0 + k * sim.dt - time.monotonic()))
+                if stop.is_set():
+                    status = "interrupted"
+                    break
                 for i, nm in enumerate(names):
                     if nm in live.gone:
                         fail(i, k, "node exited")
@@ -244,8 +270,12 @@ def run_world(
                                 k, i, observations[i], world.neighbours(i), sorted(failed)
                             )
                         )
+                        inputs.sensing_sent[i] = inputs.sensing_sent.get(i, 0) + 1
                 deadline = t0 + (k + 1) * sim.dt if realtime else None
-                got = _collect(inputs, live, names, failed, k, deadline, input_timeout, fail)
+                got = _collect(inputs, live, names, failed, k, deadline, input_timeout, fail, stop)
+                if got is None:
+                    status = "interrupted"
+                    break
                 u = held.copy()
                 infos: list[StepInfo | None] = [None] * n
                 control_time = np.zeros(n)
@@ -261,53 +291,62 @@ def run_world(
                 _, info = world.step(u, infos, control_time)
                 if info.settled:
                     break
-        except _StopRequestError:
-            status = "interrupted"
-        end = world.step_count
-        stepping_cpu = time.process_time() - stepping_cpu
-        clock.put(step_message(end, world.t, sorted(world.failed()), RunStatus.DONE))
-        up = {i for i, nm in enumerate(names) if nm not in live.gone}
-        with inputs.cond:
-            inputs.cond.wait_for(lambda: up <= set(inputs.stats), 3.0)
-            if realtime:
-                late = sum(
-                    1
-                    for i, step in inputs.got
-                    if step < end and _late(inputs, i, step, t0_wall, sim.dt)
-                )
-    finally:
-        if main_thread:
-            signal.signal(signal.SIGTERM, previous[0])
-            signal.signal(signal.SIGINT, previous[1])
-        for entity in declared:
-            entity.undeclare()
-        session.close()
+            end = world.step_count
+            stepping_cpu = time.process_time() - stepping_cpu
+            clock.put(step_message(end, world.t, sorted(world.failed()), RunStatus.DONE))
+            up = {i for i, nm in enumerate(names) if nm not in live.gone}
+            # Bounded, and not cut short by a stop: the counters follow the run's end at once.
+            wait_until(inputs.cond, lambda: up <= set(inputs.stats), STATS_WAIT_S)
+            with inputs.cond:
+                if realtime:
+                    late = sum(
+                        1
+                        for i, step in inputs.got
+                        if step < end and _late(inputs, i, step, t0_wall, sim.dt)
+                    )
+        finally:
+            for entity in declared:
+                entity.undeclare()
+            session.close()
 
-    record_scenario = resolved
-    if failures:
-        base = resolved.faults or Faults()
-        extra = tuple(Failure(robot=f["robot"], at_s=f["t"], mode="stop") for f in failures)
-        record_scenario = resolved.model_copy(
-            update={"faults": base.model_copy(update={"failures": base.failures + extra})}
+        record_scenario = resolved
+        if failures:
+            base = resolved.faults or Faults()
+            extra = tuple(Failure(robot=f["robot"], at_s=f["t"], mode="stop") for f in failures)
+            record_scenario = resolved.model_copy(
+                update={"faults": base.model_copy(update={"failures": base.failures + extra})}
+            )
+            status = "partial" if status == "complete" else status
+        trajectory = world.trajectory()
+        parameters = method.parameters()
+        metrics = compute_metrics(trajectory, record_scenario, parameters)
+        warn_fallbacks(metrics)
+        metrics.update(
+            _transport_metrics(inputs, names, realtime, status, failures, misses, late, robot_steps)
         )
-        status = "partial" if status == "complete" else status
-    trajectory = world.trajectory()
-    parameters = method.parameters()
-    metrics = compute_metrics(trajectory, record_scenario, parameters)
-    warn_fallbacks(metrics)
-    metrics.update(
-        _transport_metrics(inputs, names, realtime, status, failures, misses, late, robot_steps)
-    )
-    wall = time.time() - started_wall
-    metrics["node_cpu_percent"][WORLD_NAME] = 100.0 * (time.process_time() - started_cpu) / wall
-    metrics["world_cpu_ms_per_step"] = 1e3 * stepping_cpu / max(world.step_count, 1)
-    nodes = {
-        names[i]: {k: v for k, v in s.items() if k != "latency_ms"} for i, s in inputs.stats.items()
-    }
-    write_atomic(folder / "nodes.json", json.dumps(nodes, indent=2) + "\n")
-    paths = {"nodes.json": folder / "nodes.json"}
-    paths.update(write_run(folder, record_scenario, controller, parameters, trajectory, metrics))
+        wall = time.time() - started_wall
+        metrics["node_cpu_percent"][WORLD_NAME] = 100.0 * (time.process_time() - started_cpu) / wall
+        metrics["world_cpu_ms_per_step"] = 1e3 * stepping_cpu / max(world.step_count, 1)
+        write_atomic(folder / "nodes.json", json.dumps(node_table(inputs, names), indent=2) + "\n")
+        paths = {"nodes.json": folder / "nodes.json"}
+        paths.update(
+            write_run(folder, record_scenario, controller, parameters, trajectory, metrics)
+        )
     return WorldResult(metrics=metrics, paths=paths, failures=failures)
+
+
+def node_table(inputs: _Inputs, names: tuple[str, ...]) -> dict[str, dict[str, Any] | None]:
+    """``nodes.json``: every robot node's counters by name, ``None`` for a node whose
+    counters did not come (it died, or they were not in within :data:`STATS_WAIT_S` of the
+    run's end)."""
+    return {
+        nm: (
+            {k: v for k, v in inputs.stats[i].items() if k != "latency_ms"}
+            if i in inputs.stats
+            else None
+        )
+        for i, nm in enumerate(names)
+    }
 
 
 def _late(inputs: _Inputs, i: int, step: int, t0_wall: float, dt: float) -> bool:
@@ -325,13 +364,16 @@ def _collect(
     deadline: float | None,
     input_timeout: float,
     fail: Any,
-) -> dict[int, tuple[Any, StepInfo, float, float]]:
+    stop: threading.Event,
+) -> dict[int, tuple[Any, StepInfo, float, float]] | None:
     """The inputs of step ``k`` of the live robots: all of them (lockstep; a robot whose
     node goes away or stays silent for ``input_timeout`` fails), or those in by
-    ``deadline`` (a :func:`time.monotonic` time)."""
+    ``deadline`` (a :func:`time.monotonic` time); ``None`` when ``stop`` is set first."""
     waiting = {i for i in range(len(names)) if i not in failed}
     started = time.monotonic()
     while True:
+        if stop.is_set():
+            return None
         for i in sorted(waiting):
             if names[i] in live.gone:
                 fail(i, k, "node exited")
@@ -353,15 +395,30 @@ def _collect(
             return got
 
 
-def messages_lost(inputs: _Inputs) -> int:
-    """Messages published and never received, over the nodes that reported (a node that
-    died sends no counts): sensing (world to robot), inputs (robot to world), and the states
-    and plans each robot heard of each sender, as counted by both ends."""
-    stats = inputs.stats
+def messages_lost(
+    sensing_sent: dict[int, int],
+    inputs_received: dict[int, int],
+    stats: dict[int, dict[str, Any]],
+) -> int:
+    """Messages published and never received, over the robot nodes that reported (a node
+    that died sends no counts).
+
+    Args:
+        sensing_sent: Sensing messages the world published, by robot index.
+        inputs_received: Inputs the world received, by robot index.
+        stats: Each reporting robot node's counters by index: ``sensing_received``,
+            ``published`` (by topic: ``input``, ``broadcast``) and ``received_from``
+            (``"broadcast/<sender index>"``: broadcasts heard of that sender).
+
+    Returns:
+        The sum, over sensing (world to robot), inputs (robot to world) and broadcasts
+        (robot to each robot that heard its sender), of what one end sent minus what the
+        other received (never negative per pair).
+    """
     lost = 0
     for i, s in stats.items():
-        lost += max(0, inputs.sensing_sent.get(i, 0) - int(s.get("sensing_received", 0)))
-        lost += max(0, int(s.get("published", {}).get("input", 0)) - inputs.received.get(i, 0))
+        lost += max(0, sensing_sent.get(i, 0) - int(s.get("sensing_received", 0)))
+        lost += max(0, int(s.get("published", {}).get("input", 0)) - inputs_received.get(i, 0))
         for key, count in s.get("received_from", {}).items():
             topic, sender = key.split("/")
             if int(sender) in stats:
@@ -392,7 +449,7 @@ def _transport_metrics(
             samples.extend(values)
         if stats.get("wall_s"):
             cpu[names[i]] = 100.0 * float(stats["cpu_s"]) / float(stats["wall_s"])
-    lost = messages_lost(inputs)
+    lost = messages_lost(inputs.sensing_sent, inputs.received, inputs.stats)
     latency = percentiles(samples)
     return {
         "transport": "zenoh",
@@ -402,6 +459,7 @@ def _transport_metrics(
         "deadline_misses": misses,
         "deadline_miss_fraction": misses / robot_steps if robot_steps else 0.0,
         "late_inputs": late,
+        "wait_timeouts": sum(int(s.get("wait_timeouts", 0)) for s in inputs.stats.values()),
         "messages_lost": lost,
         "messages_refused": inputs.refused
         + sum(int(s.get("refused", 0)) for s in inputs.stats.values()),
@@ -413,4 +471,4 @@ def _transport_metrics(
     }
 
 
-__all__ = ["WorldResult", "run_world"]
+__all__ = ["RunStoppedError", "WorldResult", "messages_lost", "node_table", "run_world"]
