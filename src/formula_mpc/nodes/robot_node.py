@@ -3,15 +3,18 @@
 The same controller code as in-process (``act``: a batch of one). The node subscribes to
 what its robot may know: its sensing (own state estimate, perceived obstacles, robots and
 walls, who has failed: ``robot/<name>/sensing``, from the world), the end of the run
-(``world/step``), and the broadcasts (state and plan) of the robots it follows and the
-robots they follow in turn (whom it re-attaches to when a source fails;
-:func:`heard_robots`): one subscription per robot heard. It publishes its broadcast and
-its input.
+(``world/step``), and the broadcasts (state and plan) of the robots its observation reads
+at the step: the leader and its sources, and, once a source has failed, the robots it is
+re-attached to (a subscription is added when a robot is first needed, never beyond
+:func:`heard_robots`). It publishes its broadcast and its input, and at the end its
+counters, as a query the world answers once it has them.
 
 Each step ``k``: on its sensing, it broadcasts its state of ``k`` with its newest plan
 (that of ``k - 1`` when it kept up), waits for the states of step ``k`` and the plans of
-step ``k - 1`` of the live robots it listens to (lockstep: until they are all in; real
-time: at most ``wait_fraction * dt`` after the sensing came), builds its
+step ``k - 1`` of the live robots it listens to (lockstep: until they are all in, at most
+``lockstep_wait_s`` after the sensing came, shorter than the world's silence rule, so
+that only a silent robot is failed and not the robots waiting on it; real time: at most
+``wait_fraction * dt``), builds its
 :class:`~formula_mpc.controllers.base.Observation` from its mailbox exactly as the world's
 fault machinery does (:func:`formula_mpc.fault_injection.source_messages`), acts, and
 publishes its input. A robot late for a step acts on the newest sensing when it is done,
@@ -24,6 +27,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import sys
 import time
 from collections import defaultdict
 from dataclasses import dataclass
@@ -68,6 +72,9 @@ from formula_mpc.nodes.transport import (
 
 POLL_S = 0.02
 """Longest sleep between checks of the nodes' liveliness while waiting [s]."""
+
+STATS_ACK_S = 3.0
+"""Longest wait for the world's acknowledgement of the node's counters [s]."""
 
 
 def heard_robots(formation: Formation | None, index: int) -> list[int]:
@@ -146,6 +153,7 @@ def run_robot(
     connect: tuple[str, ...] = (DEFAULT_ENDPOINT,),
     realtime: bool = False,
     wait_fraction: float = 0.25,
+    lockstep_wait_s: float = 5.0,
     ready_timeout: float = 120.0,
     die_at: float | None = None,
     method: Any = None,
@@ -167,6 +175,9 @@ def run_robot(
         realtime: Wait at most ``wait_fraction * dt`` for teammates' messages (else until
             they are all in).
         wait_fraction: See ``realtime`` [1].
+        lockstep_wait_s: In lockstep, the longest wait for teammates' messages after the
+            sensing came; the robot then acts on what it has (counted in
+            ``wait_timeouts``). Keep it below the world's ``input_timeout`` [s].
         ready_timeout: Longest wait for the world and the robots it listens to [s].
         die_at: Kill this process (SIGKILL) at the first step at or after this time: a
             crashed node, for tests and demonstrations [s].
@@ -208,9 +219,7 @@ def run_robot(
     declared: list[Any] = []
     listening: dict[int, Any] = {}
     try:
-        pubs = {
-            t: session.declare_publisher(robot_key(run_id, name, t)) for t in ("input", "stats")
-        }
+        pubs = {"input": session.declare_publisher(robot_key(run_id, name, "input"))}
         pubs["broadcast"] = declare_broadcaster(session, robot_key(run_id, name, "broadcast"))
         bus = ZenohBus(len(names), me, sim.dt, starts, pubs["broadcast"].put)
         inbox = _Inbox()
@@ -263,6 +272,7 @@ def run_robot(
         state = method.init(spec)
         act_ms: list[float] = []
         waited_ms: list[float] = []
+        wait_timeouts = 0
         steps = 0
         last = -1
         phases: _Phases | None = None
@@ -300,8 +310,9 @@ def run_robot(
             listen_to({j for _, j, _ in needs})
             # From the sensing's arrival: a robot that comes late to the newest step
             # waits no longer than one on time.
-            deadline = sensed_at + wait_fraction * sim.dt if realtime else None
-            _wait(bus, live, needs, names, deadline)
+            deadline = sensed_at + (wait_fraction * sim.dt if realtime else lockstep_wait_s)
+            if not _wait(bus, live, needs, names, deadline):
+                wait_timeouts += 1
             waited_ms.append(1e3 * (time.perf_counter() - arrived))
             phases.lap("wait")
             bus.deliver(k)
@@ -328,6 +339,7 @@ def run_robot(
             "wall_s": time.time() - started_wall,
             "act_ms": percentiles(act_ms),
             "waited_ms": percentiles(waited_ms),
+            "wait_timeouts": wait_timeouts,
             "received": bus.received(),
             "received_from": bus.received_from(),
             "sensing_received": inbox.count,
@@ -342,8 +354,15 @@ def run_robot(
                 },
             },
         }
-        pubs["stats"].put(stats_message(me, json.dumps(stats)))
-        time.sleep(0.2)  # let the stats leave before the session closes
+        # A query, so that the node closes its session only once the world has the
+        # counters (or has gone: no queryable left answers at once).
+        replies = session.get(
+            robot_key(run_id, name, "stats"),
+            payload=stats_message(me, json.dumps(stats)),
+            timeout=STATS_ACK_S,
+        )
+        if not any(reply.ok is not None for reply in replies):
+            print(f"robot {name}: the world did not acknowledge the counters", file=sys.stderr)
         live.undeclare()
         return 0 if status == RunStatus.DONE else 1
     finally:
@@ -383,18 +402,24 @@ def _wait(
     live: Liveliness,
     needs: list[tuple[str, int, int]],
     names: tuple[str, ...],
-    deadline: float | None,
-) -> None:
-    """Wait until every message of ``needs`` whose sender is still up has arrived, or
-    ``deadline`` (a :func:`time.perf_counter` time; ``None``: no limit)."""
+    deadline: float,
+) -> bool:
+    """Wait until every message of ``needs`` whose sender is still up has arrived, at
+    most until ``deadline`` (a :func:`time.perf_counter` time).
+
+    Returns:
+        Whether they all arrived (``False``: the deadline came first).
+    """
     while True:
         pending = [n for n in needs if names[n[1]] not in live.gone]
-        timeout = POLL_S if deadline is None else min(POLL_S, deadline - time.perf_counter())
-        if timeout <= 0:
-            return
         with bus.arrived:
+            if bus.has(pending):
+                return True
+            timeout = min(POLL_S, deadline - time.perf_counter())
+            if timeout <= 0:
+                return False
             if bus.arrived.wait_for(lambda p=pending: bus.has(p), timeout):
-                return
+                return True
 
 
 def _observation(
