@@ -10,12 +10,7 @@ import pytest
 
 from formula_mpc.barriers import DistanceBarrier
 from formula_mpc.config import DeadlockConfig
-from formula_mpc.controllers.base import (
-    Observation,
-    advance_detector,
-    cooperating_robots,
-    yielding_teammates,
-)
+from formula_mpc.controllers.base import Observation, advance_detector, yielding_teammates
 from formula_mpc.controllers.clf_cbf_qp_dr import build
 from formula_mpc.deadlock import (
     DeadlockSignals,
@@ -263,49 +258,6 @@ def test_follower_stalled_by_obstacles_alone_turns_towards_the_robots_it_follows
     far_teammate = np.array([[2.0, 3.0, 0.0, 0.0]])
     assert choose_turn(CFG, x, x_hat, far_teammate, leader_left) == -1
     assert choose_turn(replace(CFG, follow_sources=False), x, x_hat, nobody, leader_left) == 1
-
-
-def test_a_follower_whose_guide_lies_on_the_line_to_its_slot_turns_away_from_the_obstacle():
-    """Its sources are far straight ahead (a follower re-attached to the leader down the
-    corridor), so they give no side: it goes round the obstacle it stands against."""
-    x = np.array([1.85, 1.70, -1.7, 0.0])
-    x_hat = np.array([8.0, 1.7, 0.0, 0.3])
-    guide = np.array([9.0, 1.75])  # 0.5 degrees off the line to the slot
-    nobody = np.zeros((0, 4))
-    below = np.array([[1.98, 1.36, 0.19], [6.0, 4.0, 0.2]])  # the nearest one is to the right
-    above = below * np.array([1.0, -1.0, 1.0]) + np.array([0.0, 3.4, 0.0])
-    assert choose_turn(CFG, x, x_hat, nobody, guide, obstacles=below) == -1  # left
-    assert choose_turn(CFG, x, x_hat, nobody, guide, obstacles=above) == 1  # right
-    # Sources close by decide even on the line: they have just got past.
-    assert choose_turn(CFG, x, x_hat, nobody, np.array([2.8, 1.71]), obstacles=above) == -1
-    # Sources clearly to one side still decide, obstacles or not.
-    assert choose_turn(CFG, x, x_hat, nobody, np.array([6.0, 4.0]), obstacles=above) == -1
-    # Without obstacles the line's sign decides, as before.
-    assert choose_turn(CFG, x, x_hat, nobody, guide) == -1
-
-
-def test_a_failed_robot_is_an_obstacle_to_the_deadlock_resolver():
-    others = np.array([[1.0, 1.0, 0.0, 0.0], [2.0, 1.0, 0.0, 0.2]])
-    obs = Observation(
-        t=0.0,
-        state=np.zeros(4),
-        source_states=np.zeros((0, 4)),
-        source_plans=None,
-        obstacles=np.zeros((0, 3)),
-        others=others,
-        others_radius=np.full(2, 0.1),
-        others_failed=np.array([True, False]),
-    )
-    robots, failed = cooperating_robots(obs)
-    np.testing.assert_array_equal(robots, others[1:])
-    np.testing.assert_array_equal(failed, [[1.0, 1.0, 0.1]])
-    # A neighbour that only took no part in this step's barrier condition (second round:
-    # share 1, its acceleration known) is still a robot.
-    second_round = replace(
-        obs, others_failed=None, others_share=np.ones(2), others_acceleration=np.zeros((2, 2))
-    )
-    alone, none = cooperating_robots(second_round)
-    assert len(alone) == 2 and none.shape == (0, 3)
 
 
 def test_a_robot_whose_only_close_robots_yield_to_it_holds_its_nominal():

@@ -249,7 +249,6 @@ def choose_turn(
     others: Array,
     guide: Array | None,
     yielding: Array | None = None,
-    obstacles: Array | None = None,
 ) -> int:
     """How a robot turns when its detector fires: ``+1`` right, ``-1`` left, ``0`` not.
 
@@ -261,10 +260,7 @@ def choose_turn(
     after the other instead of both backing off. A follower stalled by obstacles alone
     (``follow_sources``, no other robot's centre within ``crowd_radius``) turns towards the
     side of ``guide``, the robots it follows: they got past, so their side is open (a
-    follower pushed along a wall away from a doorway turns back towards it). Robots it
-    follows that are farther than ``guide_range`` and within ``guide_angle`` of the line
-    to its nominal give no side when ``obstacles`` are given (the controllers give them
-    once a source has failed): it turns away from the nearest of them instead.
+    follower pushed along a wall away from a doorway turns back towards it).
 
     Args:
         cfg: ``follow_sources``, ``teammate_priority`` and ``crowd_radius``.
@@ -275,13 +271,10 @@ def choose_turn(
             leader or a robot outside any formation.
         yielding: States of the teammates it hears that yield to it (a higher index),
             shape ``(k, 4)``; ``None`` or empty if none.
-        obstacles: The circles it perceives as obstacles ``[x, y, r]`` (failed robots
-            included), shape ``(m, 3)``; ``None`` or empty: the guide's side decides alone.
 
     Returns:
         ``+1`` (clockwise), ``-1`` (counter-clockwise) or ``0`` (hold the nominal); ``+1``
-        when the side is undecided (the guide, or the nearest obstacle, exactly on the
-        line to the nominal).
+        when the guide lies on the line to the nominal.
     """
     p = np.asarray(x, dtype=float)[:2]
     others = np.asarray(others, dtype=float).reshape(-1, 4)
@@ -300,15 +293,7 @@ def choose_turn(
     to_nominal = np.asarray(x_hat, dtype=float)[:2] - p
     to_guide = np.asarray(guide, dtype=float) - p
     cross = to_nominal[0] * to_guide[1] - to_nominal[1] * to_guide[0]
-    reach = float(np.hypot(*to_guide))
-    lengths = float(np.hypot(*to_nominal)) * reach
-    aside = abs(cross) > np.sin(cfg.guide_angle) * lengths
-    if aside or reach <= cfg.guide_range or obstacles is None or not len(obstacles):
-        return -1 if cross > 0 else 1
-    circles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
-    nearest = circles[np.argmin(np.hypot(*(circles[:, :2] - p).T) - circles[:, 2]), :2] - p
-    side = to_nominal[0] * nearest[1] - to_nominal[1] * nearest[0]
-    return -1 if side < 0 else 1
+    return -1 if cross > 0 else 1
 
 
 def _check_turn(turn: int) -> None:

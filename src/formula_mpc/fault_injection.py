@@ -14,7 +14,6 @@ them instead of from nothing.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -134,8 +133,6 @@ class FaultInjector:
                     walls=world._walls_near(i),
                     others_share=np.where(down, 1.0, 0.5) if down.any() else None,
                     others_acceleration=accel[seen] if down.any() else None,
-                    others_failed=down if down.any() else None,
-                    sources_failed=failed_sources(spec.sources, failed),
                     source_ages=ages,
                 )
             )
@@ -193,12 +190,6 @@ class FaultInjector:
             if i not in failed and np.linalg.norm(x[i, :2] - nominal[i, :2]) > tol:
                 return False
         return True
-
-
-def failed_sources(sources: Sequence[int], failed: set[int]) -> NDArray[np.bool_] | None:
-    """Which of ``sources`` are in ``failed``, shape ``(k,)``; ``None`` when none is."""
-    down = np.array([int(j) in failed for j in sources], dtype=bool)
-    return down if down.any() else None
 
 
 def source_messages(
@@ -260,4 +251,4 @@ def source_messages(
     return states, (np.stack(plans) if usable else None), ages  # type: ignore[arg-type]
 
 
-__all__ = ["FaultInjector", "failed_sources", "source_messages"]
+__all__ = ["FaultInjector", "source_messages"]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 
@@ -71,13 +70,6 @@ class DeadlockConfig:
     with a higher index holds its nominal while they keep right and yield to it (one of two
     followers wedged in a doorway goes first). ``False``: everyone in a conflict keeps
     right."""
-    guide_angle: float = math.pi / 12
-    """Once one of its sources has failed, robots a follower follows that are farther than
-    ``guide_range`` and within this of the line to its nominal give it no side: it turns
-    away from the nearest obstacle it perceives instead [rad]."""
-    guide_range: float = 1.5
-    """Robots a follower follows within this distance always give the side (they have just
-    got past, so their side is open) [m]."""
     crowd_radius: float = 0.6
     """A robot with another robot's centre closer than this is in a robot-robot conflict
     and keeps right whatever ``follow_sources`` says (about two robot diameters plus both

@@ -129,11 +129,6 @@ class Observation:
             plans are already advanced by their ages (:mod:`formula_mpc.bus`).
         obstacle_velocities: Velocities of the perceived obstacles, shape ``(m, 2)``
             [m/s]; ``None``: all static (a world without moving obstacles).
-        others_failed: Which perceived robots have failed (``faults.failures``), shape
-            ``(q,)``; ``None``: none has.
-        sources_failed: Which of its sources have failed, shape ``(k,)`` (their
-            ``source_states`` are then the relayed nominal states of their slots,
-            :func:`formula_mpc.fault_injection.source_messages`); ``None``: none has.
     """
 
     t: float
@@ -150,8 +145,6 @@ class Observation:
     others_acceleration: Array | None = None
     source_ages: Array | None = None
     obstacle_velocities: Array | None = None
-    others_failed: NDArray[np.bool_] | None = None
-    sources_failed: NDArray[np.bool_] | None = None
 
 
 def certify_observations(
@@ -235,35 +228,13 @@ def advance_detector(
         dt=spec.dt,
     )
     if new.active and not state.active:
-        robots, failed = cooperating_robots(obs)
         turn = choose_turn(
-            cfg,
-            obs.state,
-            x_hat,
-            robots,
-            guide(spec, obs),
-            yielding_teammates(spec, obs),
-            # Its guide includes a relayed slot only once a source has failed.
-            np.concatenate([np.asarray(obs.obstacles, dtype=float).reshape(-1, 3), failed])
-            if obs.sources_failed is not None and np.any(obs.sources_failed)
-            else None,
+            cfg, obs.state, x_hat, obs.others, guide(spec, obs), yielding_teammates(spec, obs)
         )
         if turn == 0 and state.turn == 0 and state.timed_out:
             turn = 1  # its last hold timed out: the teammate did not yield, so keep right
         new = replace(new, turn=turn)
     return new
-
-
-def cooperating_robots(obs: Observation) -> tuple[Array, Array]:
-    """The perceived robots that have not failed, shape ``(q, 4)``, and the failed ones as
-    circles ``[x, y, r]``, shape ``(f, 3)``: to the deadlock resolver a failed robot is an
-    obstacle."""
-    others = np.asarray(obs.others, dtype=float).reshape(-1, 4)
-    if obs.others_failed is None:
-        return others, np.zeros((0, 3))
-    down = np.asarray(obs.others_failed, dtype=bool).reshape(-1)
-    radius = np.broadcast_to(np.asarray(obs.others_radius, dtype=float), (len(others),))
-    return others[~down], np.column_stack([others[down, :2], radius[down]])
 
 
 @dataclass(frozen=True)

@@ -35,11 +35,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from formula_mpc.controllers.base import Observation
 from formula_mpc.errors import InputError
-from formula_mpc.fault_injection import failed_sources, source_messages
+from formula_mpc.fault_injection import source_messages
 from formula_mpc.faults import relay_sources
 from formula_mpc.formation import Formation
 from formula_mpc.nodes.encoding import (
@@ -458,16 +457,7 @@ def _observation(
         others_acceleration=sensing.get("others_acceleration"),
         source_ages=ages if np.any(ages) else None,
         obstacle_velocities=sensing.get("obstacle_velocities"),
-        others_failed=_failed_mask(sensing),
-        sources_failed=failed_sources(sources, failed),
     )
-
-
-def _failed_mask(sensing: dict) -> NDArray[np.bool_] | None:
-    """Which perceived robots have failed, from the sensing's robot indices, shape
-    ``(q,)``; ``None`` when none has."""
-    down = np.isin(np.asarray(sensing["others_index"]), np.asarray(sensing["failed"]))
-    return down if down.any() else None
 
 
 __all__ = ["heard_robots", "run_robot"]
