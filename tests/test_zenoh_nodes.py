@@ -234,7 +234,9 @@ def test_sigterm_while_the_world_waits_for_its_robots_exits_cleanly(tmp_path: Pa
 
 
 def _node_processes(run_id: str) -> list[str]:
-    listing = subprocess.run(["ps", "-eo", "pid,args"], capture_output=True, text=True).stdout
+    listing = subprocess.run(
+        ["ps", "-ww", "-eo", "pid,args"], capture_output=True, text=True
+    ).stdout  # -ww: whole command lines, however wide
     return [line for line in listing.splitlines() if run_id in line and "formula_mpc.cli" in line]
 
 
@@ -283,6 +285,36 @@ def test_a_killed_robot_node_fails_and_the_others_stay_safe(
     nodes_json = json.loads((tmp_path / "run" / "nodes.json").read_text())
     assert nodes_json["F1"] is None and all(v for k, v in nodes_json.items() if k != "F1")
     assert _node_processes(result.run_id) == []
+
+
+def test_ctrl_c_stops_a_deploy_and_every_node_it_started(tmp_path: Path) -> None:
+    """SIGINT to ``formula deploy`` mid-run: it says so, writes the steps so far (or, if
+    the robots were not all ready yet, says no run was written) and leaves no node."""
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "formula_mpc.cli", "deploy", "--scenario", "paper-4"]
+    cmd += ["--out", str(out), "--controller", "clf-cbf-qp", "--realtime"]
+    deploy_proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    run_prefix = f"deploy-{deploy_proc.pid}-"
+    try:
+        deadline = time.monotonic() + 90.0
+        while time.monotonic() < deadline and not _node_processes(run_prefix):
+            time.sleep(0.2)  # the launcher has started its nodes
+        time.sleep(8.0)  # a real-time run of paper-4 lasts about 30 s
+        deploy_proc.send_signal(signal.SIGINT)
+        output, _ = deploy_proc.communicate(timeout=60)
+    finally:
+        deploy_proc.kill()
+        deploy_proc.wait()
+        leftover = _node_processes(run_prefix)
+        for line in leftover:
+            os.kill(int(line.split()[0]), signal.SIGKILL)
+    assert leftover == []
+    assert "deploy: interrupted; stopped every node" in output
+    if (out / "metrics.json").exists():
+        assert deploy_proc.returncode == EXIT_PARTIAL
+        assert json.loads((out / "metrics.json").read_text())["run_status"] == "interrupted"
+    else:
+        assert deploy_proc.returncode == 1
 
 
 def test_the_documented_several_machine_configurations_load() -> None:
