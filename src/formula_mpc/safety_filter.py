@@ -293,18 +293,26 @@ class SafetyFilter:
         walls: Sequence[Array | None] | None,
     ) -> Array:
         """``u_refs`` with the evasive input of every robot that a moving obstacle it
-        perceives would come too close to (:mod:`formula_mpc.evasion`), shape ``(B, 2)``."""
-        count = len(states)
-        seen = []
-        for i in range(count):
+        perceives would come too close to (:mod:`formula_mpc.evasion`), shape ``(B, 2)``.
+        Only robots that perceive a moving obstacle are looked at; a count mismatch of
+        obstacles and velocities is left to :func:`with_obstacle_velocities` to report."""
+        looked_at, seen = [], []
+        for i, v in enumerate(velocities):
             circles = np.asarray(obstacles[i], dtype=float).reshape(-1, 3)
-            v = velocities[i]
-            v = np.zeros((len(circles), 2)) if v is None else np.asarray(v, float).reshape(-1, 2)
+            if v is None:
+                continue
+            v = np.asarray(v, dtype=float).reshape(-1, 2)
+            if len(v) != len(circles) or not np.any(v):
+                continue
             w = None if walls is None else walls[i]
+            looked_at.append(i)
             seen.append(surroundings(circles, v, others[i], others_radius[i], w))
-        references, _ = evasive_references(
-            states,
-            u_refs,
+        if not looked_at:
+            return u_refs
+        references = np.array(u_refs, dtype=float, copy=True)
+        references[looked_at], _ = evasive_references(
+            states[looked_at],
+            u_refs[looked_at],
             seen,
             self.dynamics.params,
             0.0 if self.safety_distance is None else self.safety_distance,
