@@ -104,6 +104,9 @@ class DeadlockState:
         timed_out: The last event ended at ``max_active_time``, with the conflict not
             cleared (a robot whose hold timed out keeps right next time:
             :func:`formula_mpc.controllers.base.advance_detector`).
+        angle: The event's rotation when it is an escape round a failed robot
+            (:mod:`formula_mpc.escape`), clockwise positive [rad]; ``None``: the fixed
+            ``turn * turn_angle``. Set when the detector fires, dropped at the release.
     """
 
     active: bool = False
@@ -113,6 +116,7 @@ class DeadlockState:
     events: int = 0
     turn: int = 1
     timed_out: bool = False
+    angle: float | None = None
 
 
 def filter_change(u_nominal: Array, u_safe: Array, lower: Array, upper: Array) -> Array:
@@ -303,11 +307,23 @@ def _check_turn(turn: int) -> None:
         )
 
 
-def rotation_clockwise(cfg: DeadlockConfig, turn: int = 1) -> Array:
-    """``R(-turn * phi)``: the planar rotation by ``turn_angle`` to the right (``turn =
-    +1``), to the left (``-1``) or none (``0``, the identity), shape ``(2, 2)``."""
+def rotation_angle(cfg: DeadlockConfig, turn: int = 1, angle: float | None = None) -> float:
+    """The resolver's clockwise rotation [rad]: ``angle`` if given (an escape,
+    ``DeadlockState.angle``), else ``turn * turn_angle``."""
     _check_turn(turn)
-    c, s = np.cos(turn * cfg.turn_angle), np.sin(turn * cfg.turn_angle)
+    if angle is None:
+        return turn * cfg.turn_angle
+    if not np.isfinite(angle):
+        raise ValueError(f"the resolver's angle must be finite, got {angle}")
+    return float(angle)
+
+
+def rotation_clockwise(cfg: DeadlockConfig, turn: int = 1, angle: float | None = None) -> Array:
+    """``R(-turn * phi)``: the planar rotation by ``turn_angle`` to the right (``turn =
+    +1``), to the left (``-1``) or none (``0``, the identity), or by ``angle`` clockwise
+    when given (:func:`rotation_angle`), shape ``(2, 2)``."""
+    phi = rotation_angle(cfg, turn, angle)
+    c, s = np.cos(phi), np.sin(phi)
     return np.array([[c, s], [-s, c]])
 
 
@@ -318,7 +334,9 @@ def transformation(cfg: DeadlockConfig, turn: int = 1) -> Array:
     return T
 
 
-def perturb_nominal(cfg: DeadlockConfig, x: Array, x_hat: Array, turn: int = 1) -> Array:
+def perturb_nominal(
+    cfg: DeadlockConfig, x: Array, x_hat: Array, turn: int = 1, angle: float | None = None
+) -> Array:
     """Paper eq. (x_tilde): ``x_tilde = T (x_hat - x) + x`` (module docstring).
 
     Args:
@@ -328,6 +346,8 @@ def perturb_nominal(cfg: DeadlockConfig, x: Array, x_hat: Array, turn: int = 1) 
             MPC's ``(H + 1, 4)``; every row is rotated about the same current position.
         turn: ``+1`` turns to the right (clockwise, the default), ``-1`` to the left,
             ``0`` not at all (``DeadlockState.turn``, :func:`choose_turn`).
+        angle: An escape's rotation in place of ``turn * turn_angle``, clockwise
+            positive (``DeadlockState.angle``) [rad].
 
     Returns:
         ``x_tilde`` of the shape of ``x_hat``, heading wrapped to (-pi, pi].
@@ -340,13 +360,16 @@ def perturb_nominal(cfg: DeadlockConfig, x: Array, x_hat: Array, turn: int = 1) 
         )
     x = np.broadcast_to(x, x_hat.shape)
     out = x_hat.copy()
-    out[..., :2] = x[..., :2] + (x_hat[..., :2] - x[..., :2]) @ rotation_clockwise(cfg, turn).T
+    rotation = rotation_clockwise(cfg, turn, angle)
+    out[..., :2] = x[..., :2] + (x_hat[..., :2] - x[..., :2]) @ rotation.T
     if cfg.rotate_heading:
-        out[..., 2] = wrap_angle(x_hat[..., 2] - turn * cfg.turn_angle)
+        out[..., 2] = wrap_angle(x_hat[..., 2] - rotation_angle(cfg, turn, angle))
     return out
 
 
-def perturb_velocity(cfg: DeadlockConfig, velocity: Array, turn: int = 1) -> Array:
+def perturb_velocity(
+    cfg: DeadlockConfig, velocity: Array, turn: int = 1, angle: float | None = None
+) -> Array:
     """The nominal planar velocity under the same rotation, ``R(-phi) p_hat_dot``.
 
     This is the time derivative of ``p_tilde`` with the pivot ``x`` held over the step (as
@@ -358,11 +381,12 @@ def perturb_velocity(cfg: DeadlockConfig, velocity: Array, turn: int = 1) -> Arr
         velocity: Planar velocities, shape ``(..., 2)`` [m/s].
         turn: ``+1`` to the right, ``-1`` to the left, ``0`` none (as
             :func:`perturb_nominal`).
+        angle: An escape's rotation (as :func:`perturb_nominal`) [rad].
 
     Returns:
         Rotated velocities, shape ``(..., 2)`` [m/s].
     """
-    return np.asarray(velocity, dtype=float) @ rotation_clockwise(cfg, turn).T
+    return np.asarray(velocity, dtype=float) @ rotation_clockwise(cfg, turn, angle).T
 
 
 def replay(
@@ -434,6 +458,7 @@ __all__ = [
     "perturb_velocity",
     "replay",
     "resolver_step",
+    "rotation_angle",
     "rotation_clockwise",
     "stalled",
     "transformation",

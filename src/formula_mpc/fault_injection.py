@@ -14,6 +14,7 @@ them instead of from nothing.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -134,6 +135,8 @@ class FaultInjector:
                     others_share=np.where(down, 1.0, 0.5) if down.any() else None,
                     others_acceleration=accel[seen] if down.any() else None,
                     source_ages=ages,
+                    others_failed=failed_flags(seen, failed),
+                    sources_failed=failed_flags(spec.sources, failed),
                 )
             )
         self._observed_at, self._observations = k, observations
@@ -190,6 +193,13 @@ class FaultInjector:
             if i not in failed and np.linalg.norm(x[i, :2] - nominal[i, :2]) > tol:
                 return False
         return True
+
+
+def failed_flags(indices: Sequence[int], failed: set[int]) -> NDArray[np.bool_] | None:
+    """Which of ``indices`` have failed, shape ``(len(indices),)``; ``None`` if none has
+    (``Observation.others_failed``, ``Observation.sources_failed``)."""
+    flags = np.array([int(j) in failed for j in indices], dtype=bool)
+    return flags if flags.any() else None
 
 
 def source_messages(
@@ -251,4 +261,4 @@ def source_messages(
     return states, (np.stack(plans) if usable else None), ages  # type: ignore[arg-type]
 
 
-__all__ = ["FaultInjector", "source_messages"]
+__all__ = ["FaultInjector", "failed_flags", "source_messages"]

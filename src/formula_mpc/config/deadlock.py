@@ -74,10 +74,28 @@ class DeadlockConfig:
     """A robot with another robot's centre closer than this is in a robot-robot conflict
     and keeps right whatever ``follow_sources`` says (about two robot diameters plus both
     safety distances and margins, 0.54 m for the default robot) [m]."""
+    escape_failures: bool = True
+    """A robot that stalls where a failure is known to it (it perceives a failed robot, or
+    one of its sources failed and is relayed) turns along the shortest free path through
+    what it perceives (:mod:`formula_mpc.escape`) instead of by ``turn_angle``: a failed
+    robot does not yield, so the traffic rule can keep it turning into a blocked side.
+    ``False``: the fixed rotation always. Worlds without failures never use it."""
+    escape_cell: float = 0.05
+    """Grid spacing of the escape's free-space search [m]."""
+    escape_lookahead: float = 0.5
+    """The escape heading points at the path's point this far along it [m]."""
+    escape_reach: float = 1.5
+    """Radius of the escape's search around the robot, at most the sensing radius [m]."""
+    escape_margin: float = 0.05
+    """Gap the escape's path keeps beyond the safety distance, for the filter's margin
+    and the grid's spacing [m]."""
 
     def __post_init__(self) -> None:
         positive = (
             "crowd_radius",
+            "escape_cell",
+            "escape_lookahead",
+            "escape_reach",
             "speed_threshold",
             "stall_window",
             "accel_cut_threshold",
@@ -93,5 +111,7 @@ class DeadlockConfig:
             raise ValueError(f"turn_angle must lie in (0, pi), got {self.turn_angle}")
         if not self.release_speed >= self.speed_threshold:
             raise ValueError("release_speed must be at least speed_threshold (hysteresis)")
+        if not self.escape_margin >= 0:
+            raise ValueError(f"escape_margin must be >= 0, got {self.escape_margin}")
         if not 0 <= self.min_active_time <= self.max_active_time:
             raise ValueError("0 <= min_active_time <= max_active_time is required")

@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 
 from formula_mpc.config import BarrierChoice, DeadlockConfig, config_from_dict
 from formula_mpc.deadlock import DeadlockState, choose_turn, resolver_step
+from formula_mpc.escape import escape_angle
 from formula_mpc.safety_filter import FilterResult, FilterStatus, SafetyFilter
 
 Array = NDArray[np.float64]
@@ -129,6 +130,11 @@ class Observation:
             plans are already advanced by their ages (:mod:`formula_mpc.bus`).
         obstacle_velocities: Velocities of the perceived obstacles, shape ``(m, 2)``
             [m/s]; ``None``: all static (a world without moving obstacles).
+        others_failed: Which perceived robots have failed (they do not yield), shape
+            ``(q,)`` bool; ``None``: none has (:mod:`formula_mpc.fault_injection`).
+        sources_failed: Which sources have failed (``source_states`` holds, in their
+            place, the nominal state relayed from the robots they followed), shape
+            ``(k,)`` bool; ``None``: none has.
     """
 
     t: float
@@ -145,6 +151,8 @@ class Observation:
     others_acceleration: Array | None = None
     source_ages: Array | None = None
     obstacle_velocities: Array | None = None
+    others_failed: Array | None = None
+    sources_failed: Array | None = None
 
 
 def certify_observations(
@@ -233,8 +241,46 @@ def advance_detector(
         )
         if turn == 0 and state.turn == 0 and state.timed_out:
             turn = 1  # its last hold timed out: the teammate did not yield, so keep right
-        new = replace(new, turn=turn)
+        angle = escape(cfg, spec, obs, x_hat) if cfg.escape_failures else None
+        if angle is not None:
+            turn = 1 if angle >= 0 else -1
+        new = replace(new, turn=turn, angle=angle)
     return new
+
+
+def knows_failure(obs: Observation) -> bool:
+    """The robot perceives a failed robot or one of its sources has failed."""
+    return any(
+        flags is not None and bool(np.any(flags))
+        for flags in (obs.others_failed, obs.sources_failed)
+    )
+
+
+def escape(cfg: DeadlockConfig, spec: RobotSpec, obs: Observation, x_hat: Array) -> float | None:
+    """The escape's rotation for a robot that knows of a failure
+    (:func:`formula_mpc.escape.escape_angle`, ``DeadlockState.angle``) [rad]; ``None`` for
+    one that does not, or when no free path leads on."""
+    if not knows_failure(obs):
+        return None
+    target = spec.goal if spec.role == "leader" and spec.goal is not None else x_hat[:2]
+    others = np.asarray(obs.others, dtype=float).reshape(-1, 4)
+    circles = np.concatenate(
+        [
+            np.asarray(obs.obstacles, dtype=float).reshape(-1, 3),
+            np.column_stack([others[:, :2], np.asarray(obs.others_radius, dtype=float)]),
+        ]
+    )
+    return escape_angle(
+        obs.state[:2],
+        target,
+        circles,
+        obs.walls,
+        spec.radius,
+        spec.safety_distance + cfg.escape_margin,
+        reach=cfg.escape_reach,
+        cell=cfg.escape_cell,
+        lookahead=cfg.escape_lookahead,
+    )
 
 
 @dataclass(frozen=True)

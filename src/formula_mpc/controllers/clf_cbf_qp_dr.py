@@ -89,8 +89,9 @@ class ClfCbfQpDr:
         resolving = self.deadlock.enabled and state.deadlock.active
         x_ref, v_ref = x_hat, p_hat_dot
         if resolving:
-            x_ref = perturb_nominal(self.deadlock, obs.state, x_hat, state.deadlock.turn)
-            v_ref = perturb_velocity(self.deadlock, p_hat_dot, state.deadlock.turn)
+            d = state.deadlock
+            x_ref = perturb_nominal(self.deadlock, obs.state, x_hat, d.turn, d.angle)
+            v_ref = perturb_velocity(self.deadlock, p_hat_dot, d.turn, d.angle)
         u_nominal, V, delta = clf_input(obs.state, x_ref, v_ref, self.robot, self.clf)
         result = certify_observations(self.safety_filter, [obs], u_nominal)[0]
         detector = advance_detector(

@@ -135,7 +135,8 @@ class Formula:
     def _perturbed(self, obs: Observation, state: FormulaState, x_hat: Array) -> Array:
         """The nominal trajectory the MPC tracks: ``x_hat``, turned aside while resolving."""
         if self.deadlock.enabled and state.deadlock.active:
-            return perturb_nominal(self.deadlock, obs.state, x_hat, state.deadlock.turn)
+            d = state.deadlock
+            return perturb_nominal(self.deadlock, obs.state, x_hat, d.turn, d.angle)
         return x_hat
 
     def _finish(

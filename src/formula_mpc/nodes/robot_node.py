@@ -38,7 +38,7 @@ import numpy as np
 
 from formula_mpc.controllers.base import Observation
 from formula_mpc.errors import InputError
-from formula_mpc.fault_injection import source_messages
+from formula_mpc.fault_injection import failed_flags, source_messages
 from formula_mpc.faults import relay_sources
 from formula_mpc.formation import Formation
 from formula_mpc.nodes.encoding import (
@@ -457,6 +457,8 @@ def _observation(
         others_acceleration=sensing.get("others_acceleration"),
         source_ages=ages if np.any(ages) else None,
         obstacle_velocities=sensing.get("obstacle_velocities"),
+        others_failed=failed_flags(sensing["others_index"], failed),
+        sources_failed=failed_flags(sources, failed),
     )
 
 
