@@ -189,4 +189,40 @@ def escape_angle(
     return float(wrap_angle(bearing - np.arctan2(aim[1], aim[0])))
 
 
-__all__ = ["escape_angle", "escape_path", "free_cells"]
+def escape_heading(position: Array, target: Array, angle: float) -> float:
+    """The heading an escape of ``angle`` (clockwise, :func:`escape_angle`) points a robot
+    at ``position`` along, its bearing to ``target`` turned by ``-angle`` [rad]."""
+    to_target = np.asarray(target, dtype=float)[:2] - np.asarray(position, dtype=float)[:2]
+    return float(wrap_angle(np.arctan2(to_target[1], to_target[0]) - angle))
+
+
+def turn_in_place(
+    state: Array,
+    heading: float,
+    u: Array,
+    omega_range: tuple[float, float],
+    a_min: float,
+    dt: float,
+    align: float,
+) -> Array:
+    """``u`` unchanged once the robot faces within ``align`` of ``heading``; before that,
+    the input that brakes it and turns it towards ``heading`` as fast as the turn-rate
+    range allows (a unicycle at rest cannot be steered by driving on), shape ``(2,)``.
+
+    Args:
+        state: ``[px, py, theta, v]``, shape ``(4,)``.
+        heading: The heading to face [rad].
+        u: The nominal input ``[a, omega]``, shape ``(2,)``.
+        omega_range: ``(omega_min, omega_max)`` [rad/s].
+        a_min: Strongest braking [m/s^2].
+        dt: Step [s].
+        align: Heading error below which ``u`` is kept [rad].
+    """
+    error = float(wrap_angle(heading - state[2]))
+    if abs(error) <= align:
+        return np.asarray(u, dtype=float)
+    brake = max(-float(state[3]) / dt, a_min)
+    return np.array([brake, float(np.clip(error / dt, *omega_range))])
+
+
+__all__ = ["escape_angle", "escape_heading", "escape_path", "free_cells", "turn_in_place"]

@@ -89,6 +89,15 @@ class DeadlockConfig:
     escape_margin: float = 0.05
     """Gap the escape's path keeps beyond the safety distance, for the filter's margin
     and the grid's spacing [m]."""
+    escape_release_angle: float = 0.35
+    """An escape is planned again at every step and ends (after ``min_active_time``) once
+    its heading is within this of the bearing to the target: the way on is straight
+    [rad]."""
+    escape_max_time: float = 20.0
+    """An escape that has not found the straight way on ends after this long [s]."""
+    escape_align_angle: float = 0.2
+    """A robot escaping turns in place (braking) until it faces within this of the
+    escape heading, then drives on its nominal input [rad]."""
 
     def __post_init__(self) -> None:
         positive = (
@@ -96,6 +105,9 @@ class DeadlockConfig:
             "escape_cell",
             "escape_lookahead",
             "escape_reach",
+            "escape_release_angle",
+            "escape_max_time",
+            "escape_align_angle",
             "speed_threshold",
             "stall_window",
             "accel_cut_threshold",

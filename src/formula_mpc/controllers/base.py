@@ -225,6 +225,8 @@ def advance_detector(
     Returns:
         The detector state for the next step.
     """
+    if state.active and state.angle is not None:
+        return escape_step(cfg, state, spec, obs, x_hat)
     _, new = resolver_step(
         cfg,
         state,
@@ -246,6 +248,25 @@ def advance_detector(
             turn = 1 if angle >= 0 else -1
         new = replace(new, turn=turn, angle=angle)
     return new
+
+
+def escape_step(
+    cfg: DeadlockConfig, state: DeadlockState, spec: RobotSpec, obs: Observation, x_hat: Array
+) -> DeadlockState:
+    """One step of an escape in progress (``state.angle`` set): the path is planned again
+    from where the robot is; the escape ends once the way on is straight
+    (``escape_release_angle``, after ``min_active_time``), when no path leads on, or after
+    ``escape_max_time``. Motion alone does not end it: a robot released half-way round a
+    blockage would turn straight back into it."""
+    active_time = state.active_time + spec.dt
+    angle = escape(cfg, spec, obs, x_hat)
+    straight = angle is None or abs(angle) <= cfg.escape_release_angle
+    tol = 1e-9
+    if (straight and active_time >= cfg.min_active_time - tol) or (
+        active_time >= cfg.escape_max_time - tol
+    ):
+        return DeadlockState(events=state.events, turn=state.turn, timed_out=not straight)
+    return replace(state, active_time=active_time, angle=state.angle if angle is None else angle)
 
 
 def knows_failure(obs: Observation) -> bool:

@@ -54,6 +54,7 @@ from formula_mpc.controllers.base import (
 from formula_mpc.controllers.mpc_clf import horizon_references
 from formula_mpc.deadlock import DeadlockState, perturb_nominal
 from formula_mpc.dynamics import Unicycle
+from formula_mpc.escape import escape_heading, turn_in_place
 from formula_mpc.mpc import (
     HorizonSolver,
     MPCSolution,
@@ -122,13 +123,15 @@ class Formula:
             dt,
             [s.warm for s in states],
         )
-        results = certify_observations(
-            self.safety_filter, observations, np.array([sol.u for sol in solutions])
-        )
+        u_nominal = [
+            self._aligned(o, s, x_hat, sol.u)
+            for o, s, x_hat, sol in zip(observations, states, x_hats, solutions, strict=True)
+        ]
+        results = certify_observations(self.safety_filter, observations, np.array(u_nominal))
         return [
-            self._finish(o, s, x_hat, sol, result)
-            for o, s, x_hat, sol, result in zip(
-                observations, states, x_hats, solutions, results, strict=True
+            self._finish(o, s, x_hat, sol, u, result)
+            for o, s, x_hat, sol, u, result in zip(
+                observations, states, x_hats, solutions, u_nominal, results, strict=True
             )
         ]
 
@@ -139,15 +142,33 @@ class Formula:
             return perturb_nominal(self.deadlock, obs.state, x_hat, d.turn, d.angle)
         return x_hat
 
+    def _aligned(self, obs: Observation, state: FormulaState, x_hat: Array, u: Array) -> Array:
+        """The MPC's input, or, for a robot escaping that does not yet face the escape's
+        heading, the turn in place towards it (:func:`formula_mpc.escape.turn_in_place`)."""
+        d = state.deadlock
+        if not (self.deadlock.enabled and d.active and d.angle is not None):
+            return u
+        return turn_in_place(
+            obs.state,
+            escape_heading(obs.state, x_hat[0], d.angle),
+            u,
+            (self.robot.omega_min, self.robot.omega_max),
+            self.robot.a_min,
+            self.sim.dt,
+            self.deadlock.escape_align_angle,
+        )
+
     def _finish(
         self,
         obs: Observation,
         state: FormulaState,
         x_hat: Array,
         sol: MPCSolution,
+        u_nominal: Array,
         result: FilterResult,
     ) -> tuple[Array, FormulaState, StepInfo]:
-        """Step 5 after the filter's ``result`` on the MPC's input: the detector."""
+        """Step 5 after the filter's ``result`` on the nominal input ``u_nominal`` (the
+        MPC's, or an escape's turn in place): the detector."""
         resolving = self.deadlock.enabled and state.deadlock.active
         detector = advance_detector(
             self.deadlock,
@@ -155,7 +176,7 @@ class Formula:
             state.spec,
             obs,
             x_hat[0],
-            sol.u,
+            u_nominal,
             result.u,
             result.bounds,
         )
@@ -165,7 +186,7 @@ class Formula:
             "resolver_active": float(resolving),
         }
         info = StepInfo(
-            u_nominal=sol.u,
+            u_nominal=u_nominal,
             filter_status=result.status,
             plan=sol.states,
             extra=extra,
