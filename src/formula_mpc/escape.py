@@ -225,4 +225,47 @@ def turn_in_place(
     return np.array([brake, float(np.clip(error / dt, *omega_range))])
 
 
-__all__ = ["escape_angle", "escape_heading", "escape_path", "free_cells", "turn_in_place"]
+def approach(
+    state: Array,
+    target: Array,
+    speed: float,
+    omega_range: tuple[float, float],
+    accel_range: tuple[float, float],
+    dt: float,
+    align: float,
+) -> Array:
+    """Park on a target at rest: turn in place to face it, then drive at most ``speed``
+    towards it, slowing as it comes (``v = min(speed, distance / 1 s)``), shape ``(2,)``.
+
+    A unicycle a few centimetres beside a slot at rest is where a CLF on the state error
+    has its blind spot: every first move, a turn or a push, raises ``V`` (Brockett's
+    condition), so the MPC-CLF holds still. This input does what a driver does.
+
+    Args:
+        state: ``[px, py, theta, v]``, shape ``(4,)``.
+        target: The position to park on, shape ``(2,)`` [m].
+        speed: Top approach speed [m/s].
+        omega_range: ``(omega_min, omega_max)`` [rad/s].
+        accel_range: ``(a_min, a_max)`` [m/s^2].
+        dt: Step [s].
+        align: Heading error above which it turns in place first [rad].
+    """
+    to_target = np.asarray(target, dtype=float)[:2] - np.asarray(state, dtype=float)[:2]
+    heading = float(np.arctan2(to_target[1], to_target[0]))
+    turned = turn_in_place(state, heading, np.zeros(2), omega_range, accel_range[0], dt, align)
+    error = float(wrap_angle(heading - state[2]))
+    if abs(error) > align:
+        return turned
+    v_goal = min(speed, float(np.hypot(*to_target)) / 1.0)
+    a = float(np.clip((v_goal - float(state[3])) / dt, *accel_range))
+    return np.array([a, float(np.clip(error / dt, *omega_range))])
+
+
+__all__ = [
+    "approach",
+    "escape_angle",
+    "escape_heading",
+    "escape_path",
+    "free_cells",
+    "turn_in_place",
+]

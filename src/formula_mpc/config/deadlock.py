@@ -95,6 +95,10 @@ class DeadlockConfig:
     [rad]."""
     escape_max_time: float = 20.0
     """An escape that has not found the straight way on ends after this long [s]."""
+    park_speed: float = 0.1
+    """A follower whose source has failed and whose slot is at rest, nearer than
+    ``distance_threshold`` but not within half the goal tolerance, parks on it at most
+    this fast (:func:`formula_mpc.escape.approach`) [m/s]."""
     escape_align_angle: float = 0.2
     """A robot escaping turns in place (braking) until it faces within this of the
     escape heading, then drives on its nominal input [rad]."""
@@ -108,6 +112,7 @@ class DeadlockConfig:
             "escape_release_angle",
             "escape_max_time",
             "escape_align_angle",
+            "park_speed",
             "speed_threshold",
             "stall_window",
             "accel_cut_threshold",

@@ -54,7 +54,7 @@ from formula_mpc.controllers.base import (
 from formula_mpc.controllers.mpc_clf import horizon_references
 from formula_mpc.deadlock import DeadlockState, perturb_nominal
 from formula_mpc.dynamics import Unicycle
-from formula_mpc.escape import escape_heading, turn_in_place
+from formula_mpc.escape import approach, escape_heading, turn_in_place
 from formula_mpc.mpc import (
     HorizonSolver,
     MPCSolution,
@@ -146,6 +146,17 @@ class Formula:
         """The MPC's input, or, for a robot escaping that does not yet face the escape's
         heading, the turn in place towards it (:func:`formula_mpc.escape.turn_in_place`)."""
         d = state.deadlock
+        if self.deadlock.enabled and self._parking(obs, x_hat):
+            robot = self.robot
+            return approach(
+                obs.state,
+                x_hat[0, :2],
+                self.deadlock.park_speed,
+                (robot.omega_min, robot.omega_max),
+                (robot.a_min, robot.a_max),
+                self.sim.dt,
+                self.deadlock.escape_align_angle,
+            )
         if not (self.deadlock.enabled and d.active and d.angle is not None):
             return u
         return turn_in_place(
@@ -157,6 +168,17 @@ class Formula:
             self.sim.dt,
             self.deadlock.escape_align_angle,
         )
+
+    def _parking(self, obs: Observation, x_hat: Array) -> bool:
+        """A follower that knows of a failure, near a slot at rest but not on it
+        (``goal_tolerance / 2`` to ``distance_threshold`` away), parks on it
+        (:func:`formula_mpc.escape.approach`)."""
+        if obs.sources_failed is None or not np.any(obs.sources_failed):
+            return False
+        still = float(np.max(np.abs(x_hat[:, 3]))) < self.deadlock.speed_threshold / 8
+        distance = float(np.hypot(*(x_hat[0, :2] - obs.state[:2])))
+        near = self.sim.goal_tolerance / 2 < distance <= self.deadlock.distance_threshold
+        return still and near
 
     def _finish(
         self,
