@@ -78,8 +78,10 @@ class DeadlockConfig:
     """A robot that stalls where a failure is known to it (it perceives a failed robot, or
     one of its sources failed and is relayed) turns along the shortest free path through
     what it perceives (:mod:`formula_mpc.escape`) instead of by ``turn_angle``: a failed
-    robot does not yield, so the traffic rule can keep it turning into a blocked side.
-    ``False``: the fixed rotation always. Worlds without failures never use it."""
+    robot does not yield, so the traffic rule can keep it turning into a blocked side. A
+    FORMULA follower whose source failed also parks on a slot at rest (``park_speed``).
+    ``False``: neither, the fixed rotation always. Worlds without failures never use
+    them."""
     escape_cell: float = 0.05
     """Grid spacing of the escape's free-space search [m]."""
     escape_lookahead: float = 0.5

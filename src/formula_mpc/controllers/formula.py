@@ -146,7 +146,7 @@ class Formula:
         """The MPC's input, or, for a robot escaping that does not yet face the escape's
         heading, the turn in place towards it (:func:`formula_mpc.escape.turn_in_place`)."""
         d = state.deadlock
-        if self.deadlock.enabled and self._parking(obs, x_hat):
+        if self.deadlock.enabled and self.deadlock.escape_failures and self._parking(obs, x_hat):
             robot = self.robot
             return approach(
                 obs.state,
