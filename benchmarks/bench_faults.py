@@ -111,6 +111,7 @@ def main() -> None:
     probe = load_scenario("paper-4", seed=0)
     controller = make_controller("formula", probe.robot_params(), probe.sim_config())
     print("fault-free run      world [ms/step]  step [ms/step]  world share")
+    measured = []
     for label, faults in (("no faults section", None), ("empty faults: {}", {})):
         worlds, steps = [], []
         for _ in range(args.repeat):
@@ -122,7 +123,11 @@ def main() -> None:
             worlds.append((total - float(trajectory.control_time.sum())) / n)
             steps.append(total / n)
         world, step = min(worlds), min(steps)
+        measured.append((world, step))
         print(f"{label:<18}  {1e3 * world:15.3f}  {1e3 * step:14.3f}  {world / step:10.2%}")
+    (bare, step), (hooked, _) = measured
+    print(f"fault machinery: +{1e3 * (hooked - bare):.3f} ms/step, {(hooked - bare) / step:.2%}")
+    print("of the step without a faults section (target < 5 %)")
 
 
 if __name__ == "__main__":

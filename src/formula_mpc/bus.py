@@ -62,20 +62,25 @@ class MessageBus:
     def publish(self, topic: str, step: int, sender: int, payload: Array) -> None:
         """Broadcast ``payload`` from ``sender`` at ``step`` on ``topic`` (``state`` or
         ``plan``) to every other robot."""
-        receivers = np.array([i for i in range(self.n_robots) if i != sender], dtype=np.intp)
-        if len(receivers) == 0:
+        receivers = [i for i in range(self.n_robots) if i != sender]
+        if not receivers:
+            return
+        first = step if topic == "state" else step + 1
+        low, high = self.delay
+        self.sent += len(receivers)
+        if self.drop == 0.0 and high == low:  # nothing drawn: every message, one delay
+            self._pending[first + low].extend(
+                (topic, receiver, sender, step, payload) for receiver in receivers
+            )
             return
         lost = self._rng.random(len(receivers)) < self.drop
-        low, high = self.delay
         delays = self._rng.integers(low, high + 1, len(receivers)) if high > low else None
-        first = step if topic == "state" else step + 1
-        self.sent += len(receivers)
         self.dropped += int(lost.sum())
         for k, receiver in enumerate(receivers):
             if lost[k]:
                 continue
             d = low if delays is None else int(delays[k])
-            self._pending[first + d].append((topic, int(receiver), sender, step, payload))
+            self._pending[first + d].append((topic, receiver, sender, step, payload))
 
     def deliver(self, step: int) -> None:
         """Hand the receivers every message that arrives at ``step``."""

@@ -112,7 +112,7 @@ class FaultInjector:
         for i, spec in enumerate(world.specs):
             states, plans, ages = self._messages(world, i, list(spec.sources), failed, k)
             seen = world.neighbours(i)
-            down = np.array([int(j) in failed for j in seen], dtype=bool)
+            down = self.failed_from[seen] <= k
             frame_heading, frame_plan = None, None
             if leader is not None and i != leader:
                 estimate = bus.state_estimate(i, leader, k)
@@ -198,6 +198,8 @@ class FaultInjector:
 def failed_flags(indices: Sequence[int], failed: set[int]) -> NDArray[np.bool_] | None:
     """Which of ``indices`` have failed, shape ``(len(indices),)``; ``None`` if none has
     (``Observation.others_failed``, ``Observation.sources_failed``)."""
+    if not failed:
+        return None
     flags = np.array([int(j) in failed for j in indices], dtype=bool)
     return flags if flags.any() else None
 
