@@ -2,10 +2,12 @@
 machinery's cost.
 
 For each factor (2 cm position noise, 20 % message drop, 100 ms delay, a follower stopping
-mid-run on ``paper-4``; and all three target faults at once among the obstacles of
-``moving-crossing``) runs FORMULA with that ``faults:`` section and the robust margin
-(:func:`formula_mpc.faults.robust_margin`) for seeds ``first .. first + N - 1``, and prints
-the collisions, the lowest and mean safety rate and the success count. Then times the
+or drifting on mid-run on ``paper-4``; and all three target faults at once among the
+obstacles of ``moving-crossing``) runs FORMULA with that ``faults:`` section and the robust
+margin (:func:`formula_mpc.faults.robust_margin`) for seeds ``first .. first + N - 1``, and
+prints the collisions (all, and ``team_collisions``: without a failed robot's own contacts
+with obstacles), the team's smallest clearance on the same terms, the lowest and mean
+safety rate and the success count. Then times the
 world's share of a fault-free run with and without an empty ``faults:`` section (every hook
 active, nothing perturbed) against the whole step time::
 
@@ -24,10 +26,12 @@ import csv
 import time
 from typing import Any
 
+import numpy as np
+
 from _machine import machine
 from formula_mpc.controllers import make_controller
 from formula_mpc.faults import Faults, robust_margin
-from formula_mpc.metrics import compute_metrics
+from formula_mpc.metrics import adrift, clearances, compute_metrics, run_obstacles
 from formula_mpc.scenarios import load_scenario
 from formula_mpc.simulate import simulate
 
@@ -37,15 +41,42 @@ FACTORS: dict[str, tuple[str, dict[str, Any]]] = {
     "drop 20 %": ("paper-4", {"comms": {"drop": 0.2}}),
     "delay 100 ms": ("paper-4", {"comms": {"delay_s": 0.1}}),
     "failure F1 at 5 s": ("paper-4", {"failures": [{"robot": "F1", "at_s": 5.0}]}),
+    "failure F1 drifts 5 s": (
+        "paper-4",
+        {"failures": [{"robot": "F1", "at_s": 5.0, "mode": "drift"}]},
+    ),
     "moving + all three": ("moving-crossing", TARGET),
 }
 """Label: (scenario, ``faults:`` section)."""
-COLUMNS = ("factor", "seed", "margin", "collisions", "safety_rate", "success", "seconds")
+COLUMNS = (
+    "factor",
+    "seed",
+    "margin",
+    "collisions",
+    "team_collisions",
+    "team_min_distance",
+    "safety_rate",
+    "success",
+    "seconds",
+)
 
 
 def with_faults(name: str, seed: int, faults: dict | None):
     scenario = load_scenario(name, seed=seed)
     return scenario.model_validate({**scenario.model_dump(), "faults": faults})
+
+
+def team_min_distance(trajectory, scenario) -> float:
+    """The smallest clearance at a recorded state, a failed robot's own distances to
+    obstacles after it failed left out (``team_collisions``'s count) [m]."""
+    radius = scenario.robot_params().radius
+    robot_robot, robot_obstacle = clearances(
+        trajectory.states, radius, run_obstacles(trajectory, scenario)
+    )
+    out_of_control = adrift(scenario, len(trajectory.states))
+    if out_of_control is not None:
+        robot_obstacle = np.where(out_of_control[:, :, None], np.inf, robot_obstacle)
+    return float(min(robot_robot.min(initial=np.inf), robot_obstacle.min(initial=np.inf)))
 
 
 def run_factor(label: str, seeds: range) -> list[dict[str, Any]]:
@@ -60,13 +91,16 @@ def run_factor(label: str, seeds: range) -> list[dict[str, Any]]:
     for seed in seeds:
         scenario = with_faults(name, seed, faults)
         tic = time.perf_counter()
-        metrics = compute_metrics(simulate(scenario, controller), scenario)
+        trajectory = simulate(scenario, controller)
+        metrics = compute_metrics(trajectory, scenario)
         rows.append(
             {
                 "factor": label,
                 "seed": seed,
                 "margin": round(margin, 4),
                 "collisions": metrics["collisions"],
+                "team_collisions": metrics["team_collisions"],
+                "team_min_distance": round(team_min_distance(trajectory, scenario), 4),
                 "safety_rate": metrics["safety_rate"],
                 "success": bool(metrics["success"]),
                 "seconds": round(time.perf_counter() - tic, 2),
@@ -90,14 +124,19 @@ def main() -> None:
     seeds = range(args.first, args.first + args.seeds)
     every: list[dict[str, Any]] = []
     if len(seeds):
-        print("factor              seeds  margin [m]  collisions  min safety  mean safety  success")
+        print(
+            "factor                 seeds  margin [m]  collisions  team coll.  team min d [m]"
+            "  min safety  mean safety  success"
+        )
     for label in labels if len(seeds) else ():
         rows = run_factor(label, seeds)
         every += rows
         rates = [r["safety_rate"] for r in rows]
         print(
-            f"{label:<18}  {len(rows):5d}  {rows[0]['margin']:10.4f}"
-            f"  {sum(r['collisions'] for r in rows):10d}  {min(rates):10.4f}"
+            f"{label:<21}  {len(rows):5d}  {rows[0]['margin']:10.4f}"
+            f"  {sum(r['collisions'] for r in rows):10d}"
+            f"  {sum(r['team_collisions'] for r in rows):10d}"
+            f"  {min(r['team_min_distance'] for r in rows):14.4f}  {min(rates):10.4f}"
             f"  {sum(rates) / len(rates):11.4f}  {sum(r['success'] for r in rows):4d}/{len(rows)}",
             flush=True,
         )

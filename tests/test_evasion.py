@@ -7,8 +7,10 @@ import math
 import numpy as np
 import pytest
 
+from formula_mpc.barriers import DistanceBarrier
 from formula_mpc.config import BarrierFilterConfig, RobotParams
 from formula_mpc.controllers import make_controller
+from formula_mpc.dynamics import Unicycle
 from formula_mpc.evasion import (
     PREDICTION_STEP,
     evasive_input,
@@ -18,6 +20,7 @@ from formula_mpc.evasion import (
     surroundings,
 )
 from formula_mpc.metrics import compute_metrics
+from formula_mpc.safety_filter import SafetyFilter
 from formula_mpc.scenarios import resolve_scenario, scenario_from_dict
 from formula_mpc.simulate import simulate
 
@@ -138,3 +141,31 @@ def test_a_non_finite_perception_leaves_the_reference_to_the_filter() -> None:
     )
     assert not evading.any()
     np.testing.assert_array_equal(refs, np.zeros((1, 2)))
+
+
+@pytest.mark.parametrize(("share", "evades"), [(1.0, True), (0.5, False)])
+def test_a_failed_robot_drifting_at_a_robot_at_rest_is_evaded_like_an_obstacle(
+    share: float, evades: bool
+) -> None:
+    """A failed robot (share 1, it takes no part in the condition) rolling at 0.4 m/s
+    towards a robot at rest: the robot turns away as from a moving obstacle. A teammate
+    at the same place and speed (share 0.5) is left to the shared rows, as before."""
+    safety = SafetyFilter(
+        DistanceBarrier(robot_radius=ROBOT.radius, clearance=S + MARGIN),
+        Unicycle(ROBOT),
+        BarrierFilterConfig(),
+        dt=0.05,
+        safety_distance=S,
+    )
+    state = np.array([[3.0, 2.0, 0.0, 0.0]])
+    drifting = np.array([[4.0, 2.0, math.pi, 0.4]])
+    (result,) = safety.certify(
+        state,
+        np.zeros((1, 2)),
+        [np.zeros((0, 3))],
+        [drifting],
+        [np.array([0.1])],
+        others_share=[np.array([share])],
+    )
+    turned = bool(abs(result.u[1]) > 0.5 * ROBOT.omega_max)
+    assert turned is evades

@@ -8,7 +8,7 @@ import pytest
 from formula_mpc.bus import MessageBus
 from formula_mpc.controllers import make_controller
 from formula_mpc.faults import CommsFaults, Faults, relay_sources, robust_margin
-from formula_mpc.metrics import compute_metrics
+from formula_mpc.metrics import adrift, collision_count, compute_metrics
 from formula_mpc.scenarios import ScenarioError, load_scenario, scenario_from_dict
 from formula_mpc.simulate import simulate
 from formula_mpc.world import World
@@ -196,3 +196,41 @@ def test_a_team_that_settles_without_its_failed_robot_has_not_timed_out() -> Non
     assert metrics["success"]
     assert metrics["steps"] < round(scenario.duration / scenario.sim_config().dt)
     assert not metrics["timed_out"]
+    f1 = scenario.names().index("F1")
+    assert metrics["time_to_goal_s"][f1] is None  # the failed robot never arrives
+    others = [t for i, t in enumerate(metrics["time_to_goal_s"]) if i != f1]
+    assert metrics["mission_time_s"] == max(others)
+
+
+def _line(start, velocity, steps=10, dt=0.1):
+    """States ``(steps + 1, 4)`` of a robot moving at a constant velocity."""
+    t = np.arange(steps + 1)[:, None] * dt
+    p = np.asarray(start) + t * np.asarray(velocity)
+    speed = np.hypot(*velocity)
+    return np.column_stack(
+        [p, np.full(len(t), np.arctan2(velocity[1], velocity[0])), np.full(len(t), speed)]
+    )
+
+
+def test_a_failed_robots_own_contact_with_an_obstacle_is_not_the_teams():
+    obstacle = np.array([[1.0, 0.0, 0.2]])
+    # robot 0 drifts into the obstacle after failing at step 2; robot 1 stays clear of it
+    states = np.stack([_line([0.0, 0.0], [1.0, 0.0]), _line([0.0, 2.0], [0.0, 0.0])], axis=1)
+    failed = np.zeros((len(states), 2), dtype=bool)
+    failed[3:, 0] = True
+    assert collision_count(states, 0.1, obstacle)[0] > 0
+    assert collision_count(states, 0.1, obstacle, failed) == (0, 0)
+    # a robot under control that touches the failed one still counts
+    states[:, 1] = _line([2.0, 0.0], [-1.0, 0.0])
+    hit = collision_count(states, 0.1, np.zeros((0, 3)), failed)
+    assert hit[0] > 0 and hit == collision_count(states, 0.1, np.zeros((0, 3)))
+
+
+def test_robots_are_adrift_from_the_step_after_they_fail():
+    scenario = with_faults("paper-4", {"failures": [{"robot": "F2", "at_s": 0.5}]})
+    mask = adrift(scenario, 30)
+    step, f2 = round(0.5 / scenario.sim_config().dt), scenario.names().index("F2")
+    assert mask.shape == (30, scenario.n_robots)
+    assert not mask[: step + 1].any() and mask[step + 1 :, f2].all()
+    assert mask[:, [i for i in range(scenario.n_robots) if i != f2]].sum() == 0
+    assert adrift(load_scenario("paper-4", seed=0), 30) is None

@@ -19,9 +19,10 @@ then certifies that input like any other: the manoeuvre only chooses where to go
 still decide what is safe.
 
 Everything here is a function of what the robot perceives. The filter calls it only for
-robots given obstacle velocities (a world with moving obstacles) and only with finite
-inputs; ``BarrierFilterConfig.evasion_horizon = 0`` turns it off, leaving the filter a
-pure projection of the nominal input.
+robots that perceive a moving obstacle (an obstacle with a velocity, or a failed robot
+drifting on, which takes no part in the barrier condition) and only with finite inputs;
+``BarrierFilterConfig.evasion_horizon = 0`` turns it off, leaving the filter a pure
+projection of the nominal input.
 """
 
 from __future__ import annotations
@@ -199,17 +200,24 @@ def surroundings(
     others: Array,
     others_radius: Array | float,
     walls: Array | None,
+    others_moving: NDArray[np.bool_] | None = None,
 ) -> Surroundings:
     """One robot's :class:`Surroundings` from its slice of ``certify``'s arguments:
     obstacles ``(m, 3)`` with velocities ``(m, 2)``, robots ``(q, 4)`` with radii ``(q,)``
-    or one radius, walls ``(w, 3)`` or ``None``."""
+    or one radius, walls ``(w, 3)`` or ``None``; ``others_moving`` ``(q,)`` marks the
+    robots to evade like moving obstacles (failed ones drifting on; default none)."""
     obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
     velocities = np.asarray(velocities, dtype=float).reshape(-1, 2)
     others = np.asarray(others, dtype=float).reshape(-1, 4)
     radii = np.broadcast_to(np.asarray(others_radius, dtype=float), (len(others),))
     robots = np.column_stack([others[:, :2], radii])
     robot_velocity = others[:, 3:4] * np.column_stack([np.cos(others[:, 2]), np.sin(others[:, 2])])
-    moving = np.concatenate([np.any(velocities != 0.0, axis=1), np.zeros(len(others), dtype=bool)])
+    robots_moving = (
+        np.zeros(len(others), dtype=bool)
+        if others_moving is None
+        else np.asarray(others_moving, dtype=bool)
+    )
+    moving = np.concatenate([np.any(velocities != 0.0, axis=1), robots_moving])
     return Surroundings(
         np.concatenate([obstacles, robots]),
         np.concatenate([velocities, robot_velocity]),

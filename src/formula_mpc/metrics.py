@@ -23,6 +23,10 @@ robot-obstacle distance.
 * ``min_distance_swept``: the smallest clearance along every step's motion, at and
   between the recorded states (``<= min_distance``) [m].
 * ``collisions_between_states``: the steps of ``collisions`` found only by the swept check.
+* ``team_collisions``: ``collisions`` less a failed robot's own contacts with obstacles
+  after it failed (a robot that drifts on, ``faults.failures`` with ``mode: drift``, has
+  nothing to steer it): the collisions that a robot under control took part in, a failed
+  robot's contacts with the others included. Equal to ``collisions`` without failures.
 
 The swept check takes each robot's motion from state ``k`` to ``k + 1`` as the straight
 segment between its two recorded positions, travelled at constant speed over the step
@@ -59,13 +63,13 @@ Deadlock and mission metrics (docs/deadlock.md):
   within ``goal_tolerance`` of its goal; a follower within ``goal_tolerance`` of its
   nominal position while its leader is at its goal); ``None`` if never.
 * ``mission_time_s``: when the last robot arrived, the largest ``time_to_goal_s``
-  (:func:`mission_time`); ``None`` if one never did.
+  (:func:`mission_time`) of the robots that never fail; ``None`` if one never did.
 * ``workspace_exits``: number of recorded states at which some footprint crosses a wall.
 * ``timed_out``: the run ended before its duration without having arrived, which only
   its wall-clock limit does (``formula run --max-wall-time``); the metrics are then those
   of the recorded steps.
-* ``success``: no collision, no workspace exit (where the workspace has walls), and every
-  team arrived within the run:
+* ``success``: no collision (``team_collisions``), no workspace exit by a robot under
+  control (where the workspace has walls), and every team arrived within the run:
   each robot outside a formation reached its goal, and each formation had one recorded
   state at which its leader and all its followers had arrived at once. A robot that fails
   during the run (``faults.failures``) is left out of that condition (it still counts in
@@ -211,20 +215,31 @@ def swept_min_clearance(states: Array, radius: float, obstacles: Array) -> Array
     return _team_min(*swept_clearances(states, radius, obstacles))
 
 
-def collision_count(states: Array, radius: float, obstacles: Array) -> tuple[int, int]:
+def collision_count(
+    states: Array, radius: float, obstacles: Array, adrift: NDArray[np.bool_] | None = None
+) -> tuple[int, int]:
     """``(collisions, collisions_between_states)`` of the module docstring.
 
     Args:
         states: Shape ``(T + 1, N, 4)``.
         radius: Robot radius [m].
         obstacles: ``[x, y, r]``, shape ``(M, 3)`` [m].
+        adrift: Which robots are out of control at each state, shape ``(T + 1, N)``
+            (:func:`adrift`): their contacts with obstacles at those states, and over the
+            steps that start there, are left out (``team_collisions``). ``None``: every
+            contact counts.
 
     Returns:
         The states with ``d_min < 0`` plus the steps that overlap something between two
         collision-free states, and the number of those steps.
     """
-    at_states = min_clearance(states, radius, obstacles) < 0.0
-    swept = swept_min_clearance(states, radius, obstacles) < 0.0
+    robot_robot, robot_obstacle = clearances(states, radius, obstacles)
+    swept_robot, swept_obstacle = swept_clearances(states, radius, obstacles)
+    if adrift is not None:
+        robot_obstacle = np.where(adrift[:, :, None], np.inf, robot_obstacle)
+        swept_obstacle = np.where(adrift[:-1, :, None], np.inf, swept_obstacle)
+    at_states = _team_min(robot_robot, robot_obstacle) < 0.0
+    swept = _team_min(swept_robot, swept_obstacle) < 0.0
     between = int((swept & ~at_states[:-1] & ~at_states[1:]).sum())
     return int(at_states.sum()) + between, between
 
@@ -312,6 +327,16 @@ def formation_errors(
         nominal = _nominal_states(states, scenario, formation)
         followers = [i for i in followers if i not in _ever_failed(scenario)]
     return formation_error(states[:, followers], nominal[:, followers])
+
+
+def adrift(scenario: Scenario, n_states: int) -> NDArray[np.bool_] | None:
+    """Which robots have failed by each recorded state, shape ``(T + 1, N)``: robot ``j``
+    from the step after the one it fails at (its motion from there on is the failure's);
+    ``None`` for a run without failures."""
+    failed = failed_from(scenario)
+    if failed is None:
+        return None
+    return np.arange(n_states)[:, None] > failed[None, :]
 
 
 def _ever_failed(scenario: Scenario) -> set[int]:
@@ -411,8 +436,11 @@ def recorded_deadlock_flags(trajectory: Trajectory, scenario: Scenario) -> NDArr
     )
 
 
-def workspace_exits(states: Array, scenario: Scenario) -> int:
-    """Number of states at which some robot's footprint crosses a workspace wall."""
+def workspace_exits(
+    states: Array, scenario: Scenario, adrift: NDArray[np.bool_] | None = None
+) -> int:
+    """Number of states at which some robot's footprint crosses a workspace wall; with
+    ``adrift`` (shape ``(T + 1, N)``, :func:`adrift`), some robot under control."""
     ws = scenario.workspace
     r = scenario.robot_params().radius
     p = np.asarray(states, dtype=float)[..., :2]
@@ -422,12 +450,14 @@ def workspace_exits(states: Array, scenario: Scenario) -> int:
         | (p[..., 1] < ws.y_min + r)
         | (p[..., 1] > ws.y_max - r)
     )
+    if adrift is not None:
+        outside &= ~adrift
     return int(outside.any(axis=1).sum())
 
 
 def mission_metrics(trajectory: Trajectory, scenario: Scenario) -> dict[str, Any]:
-    """``deadlock_events``, ``time_in_deadlock_s``, ``time_to_goal_s``, ``workspace_exits``
-    and ``success`` (module docstring; docs/deadlock.md)."""
+    """``deadlock_events``, ``time_in_deadlock_s``, ``time_to_goal_s``, ``workspace_exits``,
+    ``team_collisions`` and ``success`` (module docstring; docs/deadlock.md)."""
     dt = scenario.sim_config().dt
     flags = deadlock_flags(trajectory, scenario)
     arrival = arrived(trajectory.states, scenario)
@@ -446,15 +476,20 @@ def mission_metrics(trajectory: Trajectory, scenario: Scenario) -> dict[str, Any
     members -= failed
     if members:
         teams_arrived &= bool(arrival[:, sorted(members)].all(axis=1).any())
+    out_of_control = adrift(scenario, len(trajectory.states))
     collisions, _ = collision_count(
-        trajectory.states, scenario.robot_params().radius, run_obstacles(trajectory, scenario)
+        trajectory.states,
+        scenario.robot_params().radius,
+        run_obstacles(trajectory, scenario),
+        out_of_control,
     )
-    exits = workspace_exits(trajectory.states, scenario)
+    exits = workspace_exits(trajectory.states, scenario, out_of_control)
     return {
         "deadlock_events": int(activations(flags).sum()),
         "time_in_deadlock_s": round(float(flags.sum() * dt), 9),
         "time_to_goal_s": time_to_goal,
-        "workspace_exits": exits,
+        "workspace_exits": workspace_exits(trajectory.states, scenario),
+        "team_collisions": collisions,
         "success": bool(
             teams_arrived and (exits == 0 or not scenario.workspace.walls) and collisions == 0
         ),
@@ -505,6 +540,7 @@ def compute_metrics(
     )
     control_ms = trajectory.control_time.ravel() * 1e3
     mission = mission_metrics(trajectory, scenario)
+    failed = _ever_failed(scenario)
     return {
         "safety_rate": float(safe.mean()),
         "safety_rate_feasible": float(safe[feasible_state].mean()),
@@ -535,7 +571,9 @@ def compute_metrics(
         "timed_out": timed_out(trajectory, scenario),
         "avg_min_distance_robot": _finite_or_none(float(d_robot.mean())) if d_robot.size else None,
         "filter_infeasible_fraction": float(infeasible.mean()) if infeasible.size else 0.0,
-        "mission_time_s": mission_time(mission["time_to_goal_s"]),
+        "mission_time_s": mission_time(
+            [t for i, t in enumerate(mission["time_to_goal_s"]) if i not in failed]
+        ),
     }
 
 

@@ -200,9 +200,17 @@ class SafetyFilter:
                 f"{len(others_radius)} radius sets"
             )
         references = u_refs
-        if obstacles_velocity is not None and self.config.evasion_horizon > 0.0:
+        anything_moves = obstacles_velocity is not None or others_share is not None
+        if anything_moves and self.config.evasion_horizon > 0.0:
             references = self._evasive(
-                states, u_refs, obstacles, obstacles_velocity, others, others_radius, walls
+                states,
+                u_refs,
+                obstacles,
+                obstacles_velocity,
+                others,
+                others_radius,
+                walls,
+                others_share,
             )
         reserve = None
         if obstacles_velocity is not None and self.config.obstacle_lookahead > 0.0:
@@ -287,26 +295,38 @@ class SafetyFilter:
         states: Array,
         u_refs: Array,
         obstacles: Sequence[Array],
-        velocities: Sequence[Array | None],
+        velocities: Sequence[Array | None] | None,
         others: Sequence[Array],
         others_radius: Sequence[Array | float],
         walls: Sequence[Array | None] | None,
+        others_share: Sequence[Array | None] | None,
     ) -> Array:
         """``u_refs`` with the evasive input of every robot that a moving obstacle it
         perceives would come too close to (:mod:`formula_mpc.evasion`), shape ``(B, 2)``.
-        Only robots that perceive a moving obstacle are looked at; a count mismatch of
-        obstacles and velocities is left to :func:`with_obstacle_velocities` to report."""
+        A moving obstacle is an obstacle with a velocity, or a moving robot that takes no
+        part in the condition (share 1: a failed robot drifting on). Only robots that
+        perceive one are looked at; a count mismatch of obstacles and velocities is left to
+        :func:`with_obstacle_velocities` to report."""
         looked_at, seen = [], []
-        for i, v in enumerate(velocities):
+        for i in range(len(states)):
             circles = np.asarray(obstacles[i], dtype=float).reshape(-1, 3)
-            if v is None:
+            given = None if velocities is None else velocities[i]
+            v = np.zeros((len(circles), 2)) if given is None else np.asarray(given, dtype=float)
+            v = v.reshape(-1, 2)
+            if len(v) != len(circles):
                 continue
-            v = np.asarray(v, dtype=float).reshape(-1, 2)
-            if len(v) != len(circles) or not np.any(v):
+            neighbours = np.asarray(others[i], dtype=float).reshape(-1, 4)
+            share = None if others_share is None else others_share[i]
+            adrift = (
+                np.zeros(len(neighbours), dtype=bool)
+                if share is None
+                else (np.broadcast_to(share, (len(neighbours),)) >= 1.0) & (neighbours[:, 3] != 0)
+            )
+            if not (np.any(v) or adrift.any()):
                 continue
             w = None if walls is None else walls[i]
             looked_at.append(i)
-            seen.append(surroundings(circles, v, others[i], others_radius[i], w))
+            seen.append(surroundings(circles, v, neighbours, others_radius[i], w, adrift))
         if not looked_at:
             return u_refs
         references = np.array(u_refs, dtype=float, copy=True)

@@ -143,8 +143,10 @@ class Formula:
         return x_hat
 
     def _aligned(self, obs: Observation, state: FormulaState, x_hat: Array, u: Array) -> Array:
-        """The MPC's input, or, for a robot escaping that does not yet face the escape's
-        heading, the turn in place towards it (:func:`formula_mpc.escape.turn_in_place`)."""
+        """The nominal input the filter is given: a follower parking drives onto its slot
+        (:func:`formula_mpc.escape.approach`); a robot escaping that does not yet face the
+        escape's heading turns in place towards it (:func:`formula_mpc.escape.turn_in_place`);
+        otherwise the MPC's input ``u``."""
         d = state.deadlock
         if self.deadlock.enabled and self.deadlock.escape_failures and self._parking(obs, x_hat):
             robot = self.robot
