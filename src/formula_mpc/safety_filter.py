@@ -211,6 +211,7 @@ class SafetyFilter:
                 others_radius,
                 walls,
                 others_share,
+                others_acceleration,
             )
         reserve = None
         if obstacles_velocity is not None and self.config.obstacle_lookahead > 0.0:
@@ -300,13 +301,15 @@ class SafetyFilter:
         others_radius: Sequence[Array | float],
         walls: Sequence[Array | None] | None,
         others_share: Sequence[Array | None] | None,
+        others_acceleration: Sequence[Array | None] | None,
     ) -> Array:
         """``u_refs`` with the evasive input of every robot that a moving obstacle it
         perceives would come too close to (:mod:`formula_mpc.evasion`), shape ``(B, 2)``.
         A moving obstacle is an obstacle with a velocity, or a moving robot that takes no
-        part in the condition (share 1: a failed robot drifting on). Only robots that
-        perceive one are looked at; a count mismatch of obstacles and velocities is left to
-        :func:`with_obstacle_velocities` to report."""
+        part in the condition (share 1) and does not brake (its known acceleration does not
+        point against its heading: a failed robot drifting on; one stopping is left to the
+        rows). Only robots that perceive one are looked at; a count mismatch of obstacles
+        and velocities is left to :func:`with_obstacle_velocities` to report."""
         looked_at, seen = [], []
         for i in range(len(states)):
             circles = np.asarray(obstacles[i], dtype=float).reshape(-1, 3)
@@ -317,11 +320,16 @@ class SafetyFilter:
                 continue
             neighbours = np.asarray(others[i], dtype=float).reshape(-1, 4)
             share = None if others_share is None else others_share[i]
-            adrift = (
-                np.zeros(len(neighbours), dtype=bool)
-                if share is None
-                else (np.broadcast_to(share, (len(neighbours),)) >= 1.0) & (neighbours[:, 3] != 0)
-            )
+            adrift = np.zeros(len(neighbours), dtype=bool)
+            if share is not None:
+                adrift = (np.broadcast_to(share, (len(neighbours),)) >= 1.0) & (
+                    neighbours[:, 3] != 0
+                )
+                known = None if others_acceleration is None else others_acceleration[i]
+                if known is not None:
+                    heading = np.column_stack([np.cos(neighbours[:, 2]), np.sin(neighbours[:, 2])])
+                    along = np.sum(np.asarray(known, dtype=float).reshape(-1, 2) * heading, axis=1)
+                    adrift &= along * neighbours[:, 3] >= 0.0
             if not (np.any(v) or adrift.any()):
                 continue
             w = None if walls is None else walls[i]
