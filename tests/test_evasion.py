@@ -143,13 +143,17 @@ def test_a_non_finite_perception_leaves_the_reference_to_the_filter() -> None:
     np.testing.assert_array_equal(refs, np.zeros((1, 2)))
 
 
-@pytest.mark.parametrize(("share", "evades"), [(1.0, True), (0.5, False)])
+@pytest.mark.parametrize(
+    ("share", "acceleration", "evades"),
+    [(1.0, None, True), (1.0, (0.0, 0.0), True), (1.0, (1.0, 0.0), False), (0.5, None, False)],
+)
 def test_a_failed_robot_drifting_at_a_robot_at_rest_is_evaded_like_an_obstacle(
-    share: float, evades: bool
+    share: float, acceleration: tuple[float, float] | None, evades: bool
 ) -> None:
     """A failed robot (share 1, it takes no part in the condition) rolling at 0.4 m/s
-    towards a robot at rest: the robot turns away as from a moving obstacle. A teammate
-    at the same place and speed (share 0.5) is left to the shared rows, as before."""
+    towards a robot at rest: the robot turns away as from a moving obstacle, unless the
+    failed robot is known to brake (acceleration against its motion, -x). A teammate at
+    the same place and speed (share 0.5) is left to the shared rows."""
     safety = SafetyFilter(
         DistanceBarrier(robot_radius=ROBOT.radius, clearance=S + MARGIN),
         Unicycle(ROBOT),
@@ -166,6 +170,7 @@ def test_a_failed_robot_drifting_at_a_robot_at_rest_is_evaded_like_an_obstacle(
         [drifting],
         [np.array([0.1])],
         others_share=[np.array([share])],
+        others_acceleration=None if acceleration is None else [np.array([acceleration])],
     )
     turned = bool(abs(result.u[1]) > 0.5 * ROBOT.omega_max)
     assert turned is evades

@@ -194,6 +194,32 @@ def evasive_input(
     return np.array([a, omega])
 
 
+def drifting(
+    others: Array, share: Array | float | None, acceleration: Array | None
+) -> NDArray[np.bool_]:
+    """Which perceived robots to evade like moving obstacles, shape ``(q,)``: those that
+    take no part in the barrier condition (``share >= 1``: failed), move, and do not brake
+    (their known acceleration does not oppose their motion). A failed robot drifting on is
+    one; a stopping one stands within half a second and is left to the rows.
+
+    Args:
+        others: The perceived robots ``[x, y, theta, v]``, shape ``(q, 4)``.
+        share: Each one's share of the condition, shape ``(q,)`` or one number; ``None``:
+            all cooperate.
+        acceleration: Their known accelerations, shape ``(q, 2)`` [m/s^2]; ``None``:
+            unknown (taken as none).
+    """
+    others = np.asarray(others, dtype=float).reshape(-1, 4)
+    if share is None:
+        return np.zeros(len(others), dtype=bool)
+    out = (np.broadcast_to(share, (len(others),)) >= 1.0) & (others[:, 3] != 0.0)
+    if acceleration is not None:
+        heading = np.column_stack([np.cos(others[:, 2]), np.sin(others[:, 2])])
+        along = np.sum(np.asarray(acceleration, dtype=float).reshape(-1, 2) * heading, axis=1)
+        out &= along * others[:, 3] >= 0.0
+    return out
+
+
 def surroundings(
     obstacles: Array,
     velocities: Array,
@@ -276,6 +302,7 @@ def evasive_references(
 __all__ = [
     "PREDICTION_STEP",
     "Surroundings",
+    "drifting",
     "evasive_input",
     "evasive_references",
     "margins",

@@ -51,7 +51,7 @@ from formula_mpc.barrier_rows import cbf_rows, pair_rows, wall_gaps, wall_planes
 from formula_mpc.barriers.base import Barrier
 from formula_mpc.config import BarrierFilterConfig
 from formula_mpc.dynamics import Unicycle
-from formula_mpc.evasion import evasive_references, surroundings
+from formula_mpc.evasion import drifting, evasive_references, surroundings
 from formula_mpc.filter_pairs import (
     NEIGHBOUR_SHARE,
     inflated,
@@ -156,9 +156,10 @@ class SafetyFilter:
         obstacles_velocity: Sequence[Array | None] | None = None,
     ) -> list[FilterResult]:
         """Closest admissible inputs to ``u_refs`` that satisfy every barrier row, for
-        ``B`` robots (a robot alone is a batch of one). Given ``obstacles_velocity``, a
-        robot whose nominal input would bring it too close to a moving obstacle is
-        projected from an evasive reference instead (:mod:`formula_mpc.evasion`; off with
+        ``B`` robots (a robot alone is a batch of one). Given ``obstacles_velocity`` (or
+        ``others_share``, for failed robots drifting on), a robot whose nominal input would
+        bring it too close to a moving obstacle is projected from an evasive reference
+        instead (:mod:`formula_mpc.evasion`; off with
         ``config.evasion_horizon = 0``), and its result is then ``ACTIVE`` even where no
         row binds.
 
@@ -305,11 +306,10 @@ class SafetyFilter:
     ) -> Array:
         """``u_refs`` with the evasive input of every robot that a moving obstacle it
         perceives would come too close to (:mod:`formula_mpc.evasion`), shape ``(B, 2)``.
-        A moving obstacle is an obstacle with a velocity, or a moving robot that takes no
-        part in the condition (share 1) and does not brake (its known acceleration does not
-        point against its heading: a failed robot drifting on; one stopping is left to the
-        rows). Only robots that perceive one are looked at; a count mismatch of obstacles
-        and velocities is left to :func:`with_obstacle_velocities` to report."""
+        A moving obstacle is an obstacle with a velocity, or a robot that drifts
+        (:func:`formula_mpc.evasion.drifting`). Only robots that perceive one are looked
+        at; a count mismatch of obstacles and velocities is left to
+        :func:`with_obstacle_velocities` to report."""
         looked_at, seen = [], []
         for i in range(len(states)):
             circles = np.asarray(obstacles[i], dtype=float).reshape(-1, 3)
@@ -319,17 +319,11 @@ class SafetyFilter:
             if len(v) != len(circles):
                 continue
             neighbours = np.asarray(others[i], dtype=float).reshape(-1, 4)
-            share = None if others_share is None else others_share[i]
-            adrift = np.zeros(len(neighbours), dtype=bool)
-            if share is not None:
-                adrift = (np.broadcast_to(share, (len(neighbours),)) >= 1.0) & (
-                    neighbours[:, 3] != 0
-                )
-                known = None if others_acceleration is None else others_acceleration[i]
-                if known is not None:
-                    heading = np.column_stack([np.cos(neighbours[:, 2]), np.sin(neighbours[:, 2])])
-                    along = np.sum(np.asarray(known, dtype=float).reshape(-1, 2) * heading, axis=1)
-                    adrift &= along * neighbours[:, 3] >= 0.0
+            adrift = drifting(
+                neighbours,
+                None if others_share is None else others_share[i],
+                None if others_acceleration is None else others_acceleration[i],
+            )
             if not (np.any(v) or adrift.any()):
                 continue
             w = None if walls is None else walls[i]
