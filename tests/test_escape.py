@@ -3,12 +3,15 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from formula_mpc.config import DeadlockConfig
 from formula_mpc.controllers import make_controller
 from formula_mpc.controllers.base import knows_failure
+from formula_mpc.controllers.formula import FormulaState
 from formula_mpc.escape import (
     approach,
     escape_angle,
@@ -162,3 +165,29 @@ def test_the_rest_of_the_team_arrives_where_the_fixed_turn_left_a_follower_stuck
         {"deadlock": {"escape_failures": False}},
     )
     assert not compute_metrics(simulate(scenario, without), scenario)["success"]
+
+
+def _leader_near_its_goal(speed: float, failure_known: bool):
+    """FORMULA's leader of ``paper-4`` at rest (or moving) 0.5 m beside its goal, and its
+    horizon reference at rest on the goal."""
+    scenario = load_scenario("paper-4", seed=0)
+    controller = make_controller("formula", scenario.robot_params(), scenario.sim_config())
+    world = World(scenario)
+    obs = world.reset()[0]
+    spec = world.specs[0]
+    goal = np.asarray(spec.goal, dtype=float)
+    here = np.array([goal[0], goal[1] + 0.5, 0.0, speed])
+    obs = dataclasses.replace(obs, state=here)
+    x_hat = np.tile(np.array([goal[0], goal[1], 0.0, 0.0]), (controller.mpc.horizon_steps + 1, 1))
+    state = FormulaState(spec=spec, failure_known=failure_known)
+    return controller, obs, state, x_hat, goal
+
+
+def test_a_robot_that_has_known_of_a_failure_parks_on_a_target_at_rest():
+    controller, obs, state, x_hat, goal = _leader_near_its_goal(0.0, failure_known=True)
+    assert np.allclose(controller._parking(obs, state, x_hat), goal)
+    # not without a failure known, not while it moves, not beyond park_radius
+    assert controller._parking(*_leader_near_its_goal(0.0, False)[1:4]) is None
+    assert controller._parking(*_leader_near_its_goal(0.2, True)[1:4]) is None
+    far = dataclasses.replace(obs, state=obs.state + np.array([0.0, 1.0, 0.0, 0.0]))
+    assert controller._parking(far, state, x_hat) is None

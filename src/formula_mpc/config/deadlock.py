@@ -79,7 +79,8 @@ class DeadlockConfig:
     one of its sources failed and is relayed) turns along the shortest free path through
     what it perceives (:mod:`formula_mpc.escape`) instead of by ``turn_angle``: a failed
     robot does not yield, so the traffic rule can keep it turning into a blocked side. A
-    FORMULA follower whose source failed also parks on a slot at rest (``park_speed``).
+    FORMULA robot that has known of a failure also parks on a target at rest
+    (``park_radius``).
     ``False``: neither, the fixed rotation always. Worlds without failures never use
     them."""
     escape_cell: float = 0.05
@@ -97,10 +98,14 @@ class DeadlockConfig:
     [rad]."""
     escape_max_time: float = 20.0
     """An escape that has not found the straight way on ends after this long [s]."""
+    park_radius: float = 1.0
+    """A FORMULA robot that has known of a failure, slower than ``speed_threshold``, whose
+    target (a leader's goal, a follower's slot) is at rest nearer than this but not within
+    half the goal tolerance, parks on it: it turns to face it and drives onto it
+    (:func:`formula_mpc.escape.approach`). A unicycle cannot slide sideways, and the
+    MPC-CLF's best plan over its horizon beside a target at rest is to stay put [m]."""
     park_speed: float = 0.1
-    """A follower whose source has failed and whose slot is at rest, nearer than
-    ``distance_threshold`` but not within half the goal tolerance, parks on it at most
-    this fast (:func:`formula_mpc.escape.approach`) [m/s]."""
+    """The speed a parking robot drives at, at most [m/s]."""
     escape_align_angle: float = 0.2
     """A robot escaping turns in place (braking) until it faces within this of the
     escape heading, then drives on its nominal input [rad]."""
@@ -115,6 +120,7 @@ class DeadlockConfig:
             "escape_max_time",
             "escape_align_angle",
             "park_speed",
+            "park_radius",
             "speed_threshold",
             "stall_window",
             "accel_cut_threshold",

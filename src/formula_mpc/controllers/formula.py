@@ -50,6 +50,7 @@ from formula_mpc.controllers.base import (
     advance_detector,
     certify_observations,
     check_param_groups,
+    knows_failure,
 )
 from formula_mpc.controllers.mpc_clf import horizon_references
 from formula_mpc.deadlock import DeadlockState, perturb_nominal
@@ -69,11 +70,14 @@ Array = NDArray[np.float64]
 
 @dataclass(frozen=True)
 class FormulaState:
-    """Per-robot state: spec, the MPC warm start and the deadlock detector."""
+    """Per-robot state: spec, the MPC warm start, the deadlock detector, and whether the
+    robot has known of a failure (:func:`~formula_mpc.controllers.base.knows_failure`, at
+    this step or an earlier one)."""
 
     spec: RobotSpec
     warm: WarmStart | None = None
     deadlock: DeadlockState = field(default_factory=DeadlockState)
+    failure_known: bool = False
 
 
 @dataclass(frozen=True)
@@ -123,6 +127,10 @@ class Formula:
             dt,
             [s.warm for s in states],
         )
+        states = [
+            s if s.failure_known or not knows_failure(o) else replace(s, failure_known=True)
+            for o, s in zip(observations, states, strict=True)
+        ]
         u_nominal = [
             self._aligned(o, s, x_hat, sol.u)
             for o, s, x_hat, sol in zip(observations, states, x_hats, solutions, strict=True)
@@ -148,11 +156,12 @@ class Formula:
         escape's heading turns in place towards it (:func:`formula_mpc.escape.turn_in_place`);
         otherwise the MPC's input ``u``."""
         d = state.deadlock
-        if self.deadlock.enabled and self.deadlock.escape_failures and self._parking(obs, x_hat):
+        target = self._parking(obs, state, x_hat)
+        if target is not None:
             robot = self.robot
             return approach(
                 obs.state,
-                x_hat[0, :2],
+                target,
                 self.deadlock.park_speed,
                 (robot.omega_min, robot.omega_max),
                 (robot.a_min, robot.a_max),
@@ -171,16 +180,22 @@ class Formula:
             self.deadlock.escape_align_angle,
         )
 
-    def _parking(self, obs: Observation, x_hat: Array) -> bool:
-        """A follower that knows of a failure, near a slot at rest but not on it
-        (``goal_tolerance / 2`` to ``distance_threshold`` away), parks on it
+    def _parking(self, obs: Observation, state: FormulaState, x_hat: Array) -> Array | None:
+        """Where a robot that has known of a failure parks, shape ``(2,)``, or ``None``:
+        a slow robot whose target (a leader's goal, a follower's slot) is at rest, farther
+        than ``goal_tolerance / 2`` and not farther than ``park_radius``, drives onto it
         (:func:`formula_mpc.escape.approach`)."""
-        if obs.sources_failed is None or not np.any(obs.sources_failed):
-            return False
-        still = float(np.max(np.abs(x_hat[:, 3]))) < self.deadlock.speed_threshold / 8
-        distance = float(np.hypot(*(x_hat[0, :2] - obs.state[:2])))
-        near = self.sim.goal_tolerance / 2 < distance <= self.deadlock.distance_threshold
-        return still and near
+        cfg = self.deadlock
+        if not (cfg.enabled and cfg.escape_failures and state.failure_known):
+            return None
+        spec = state.spec
+        leader = spec.role == "leader" and spec.goal is not None
+        target = np.asarray(spec.goal, dtype=float)[:2] if leader else x_hat[0, :2]
+        still = float(np.max(np.abs(x_hat[:, 3]))) < cfg.speed_threshold / 8
+        slow = abs(float(obs.state[3])) < cfg.speed_threshold
+        distance = float(np.hypot(*(target - obs.state[:2])))
+        near = self.sim.goal_tolerance / 2 < distance <= cfg.park_radius
+        return target if still and slow and near else None
 
     def _finish(
         self,
@@ -216,7 +231,12 @@ class Formula:
             extra=extra,
             barrier_fallbacks=result.fallbacks,
         )
-        new_state = FormulaState(spec=state.spec, warm=sol.warm_start, deadlock=detector)
+        new_state = FormulaState(
+            spec=state.spec,
+            warm=sol.warm_start,
+            deadlock=detector,
+            failure_known=state.failure_known,
+        )
         return result.u, new_state, info
 
     def parameters(self) -> dict[str, Any]:
