@@ -144,16 +144,22 @@ def test_a_non_finite_perception_leaves_the_reference_to_the_filter() -> None:
 
 
 @pytest.mark.parametrize(
-    ("share", "acceleration", "evades"),
-    [(1.0, None, True), (1.0, (0.0, 0.0), True), (1.0, (1.0, 0.0), False), (0.5, None, False)],
+    ("failed", "share", "acceleration", "evades"),
+    [
+        (True, 1.0, None, True),
+        (True, 1.0, (0.0, 0.0), True),
+        (True, 1.0, (1.0, 0.0), False),
+        (False, 1.0, (0.0, 0.0), False),
+        (False, 0.5, None, False),
+    ],
 )
 def test_a_failed_robot_drifting_at_a_robot_at_rest_is_evaded_like_an_obstacle(
-    share: float, acceleration: tuple[float, float] | None, evades: bool
+    failed: bool, share: float, acceleration: tuple[float, float] | None, evades: bool
 ) -> None:
-    """A failed robot (share 1, it takes no part in the condition) rolling at 0.4 m/s
-    towards a robot at rest: the robot turns away as from a moving obstacle, unless the
-    failed robot is known to brake (acceleration against its motion, -x). A teammate at
-    the same place and speed (share 0.5) is left to the shared rows."""
+    """A failed robot rolling at 0.4 m/s towards a robot at rest: the robot turns away as
+    from a moving obstacle, unless the failed robot is known to brake (acceleration
+    against its motion, -x). A robot that has not failed is left to the rows, whether it
+    shares the condition (0.5) or announced its input in a second round (share 1)."""
     safety = SafetyFilter(
         DistanceBarrier(robot_radius=ROBOT.radius, clearance=S + MARGIN),
         Unicycle(ROBOT),
@@ -171,6 +177,7 @@ def test_a_failed_robot_drifting_at_a_robot_at_rest_is_evaded_like_an_obstacle(
         [np.array([0.1])],
         others_share=[np.array([share])],
         others_acceleration=None if acceleration is None else [np.array([acceleration])],
+        others_failed=[np.array([failed])],
     )
     turned = bool(abs(result.u[1]) > 0.5 * ROBOT.omega_max)
     assert turned is evades

@@ -20,7 +20,7 @@ still decide what is safe.
 
 Everything here is a function of what the robot perceives. The filter calls it only for
 robots that perceive a moving obstacle (an obstacle with a velocity, or a failed robot
-drifting on, which takes no part in the barrier condition) and only with finite inputs;
+drifting on) and only with finite inputs;
 ``BarrierFilterConfig.evasion_horizon = 0`` turns it off, leaving the filter a pure
 projection of the nominal input.
 """
@@ -195,24 +195,23 @@ def evasive_input(
 
 
 def drifting(
-    others: Array, share: Array | float | None, acceleration: Array | None
+    others: Array, failed: NDArray[np.bool_] | None, acceleration: Array | None
 ) -> NDArray[np.bool_]:
-    """Which perceived robots to evade like moving obstacles, shape ``(q,)``: those that
-    take no part in the barrier condition (``share >= 1``: failed), move, and do not brake
-    (their known acceleration does not oppose their motion). A failed robot drifting on is
-    one; a stopping one stands within half a second and is left to the rows.
+    """Which perceived robots to evade like moving obstacles, shape ``(q,)``: failed ones
+    that move and do not brake (their known acceleration does not oppose their motion). A
+    failed robot drifting on is one; a stopping one stands within half a second and is
+    left to the rows.
 
     Args:
         others: The perceived robots ``[x, y, theta, v]``, shape ``(q, 4)``.
-        share: Each one's share of the condition, shape ``(q,)`` or one number; ``None``:
-            all cooperate.
+        failed: Which of them have failed, shape ``(q,)``; ``None``: none.
         acceleration: Their known accelerations, shape ``(q, 2)`` [m/s^2]; ``None``:
             unknown (taken as none).
     """
     others = np.asarray(others, dtype=float).reshape(-1, 4)
-    if share is None:
+    if failed is None:
         return np.zeros(len(others), dtype=bool)
-    out = (np.broadcast_to(share, (len(others),)) >= 1.0) & (others[:, 3] != 0.0)
+    out = np.asarray(failed, dtype=bool).reshape(-1) & (others[:, 3] != 0.0)
     if acceleration is not None:
         heading = np.column_stack([np.cos(others[:, 2]), np.sin(others[:, 2])])
         along = np.sum(np.asarray(acceleration, dtype=float).reshape(-1, 2) * heading, axis=1)

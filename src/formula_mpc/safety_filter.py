@@ -154,12 +154,13 @@ class SafetyFilter:
         others_share: Sequence[Array | None] | None = None,
         others_acceleration: Sequence[Array | None] | None = None,
         obstacles_velocity: Sequence[Array | None] | None = None,
+        others_failed: Sequence[NDArray[np.bool_] | None] | None = None,
     ) -> list[FilterResult]:
         """Closest admissible inputs to ``u_refs`` that satisfy every barrier row, for
         ``B`` robots (a robot alone is a batch of one). Given ``obstacles_velocity`` (or
-        ``others_share``, for failed robots drifting on), a robot whose nominal input would
-        bring it too close to a moving obstacle is projected from an evasive reference
-        instead (:mod:`formula_mpc.evasion`; off with
+        ``others_failed``, for failed robots drifting on), a robot whose nominal input
+        would bring it too close to a moving obstacle is projected from an evasive
+        reference instead (:mod:`formula_mpc.evasion`; off with
         ``config.evasion_horizon = 0``), and its result is then ``ACTIVE`` even where no
         row binds.
 
@@ -181,6 +182,9 @@ class SafetyFilter:
                 condition it takes (or ``None``: zero).
             obstacles_velocity: Per robot, the velocities of the obstacles it perceives,
                 shape ``(m_i, 2)`` [m/s] (or ``None``: static); ``None``: all static.
+            others_failed: Per robot, which of the robots it perceives have failed, shape
+                ``(q_i,)`` (or ``None``: none); a failed one that drifts on is evaded like a
+                moving obstacle (:func:`formula_mpc.evasion.drifting`).
 
         Returns:
             One :class:`FilterResult` per robot, in order.
@@ -201,7 +205,7 @@ class SafetyFilter:
                 f"{len(others_radius)} radius sets"
             )
         references = u_refs
-        anything_moves = obstacles_velocity is not None or others_share is not None
+        anything_moves = obstacles_velocity is not None or others_failed is not None
         if anything_moves and self.config.evasion_horizon > 0.0:
             references = self._evasive(
                 states,
@@ -211,7 +215,7 @@ class SafetyFilter:
                 others,
                 others_radius,
                 walls,
-                others_share,
+                others_failed,
                 others_acceleration,
             )
         reserve = None
@@ -301,7 +305,7 @@ class SafetyFilter:
         others: Sequence[Array],
         others_radius: Sequence[Array | float],
         walls: Sequence[Array | None] | None,
-        others_share: Sequence[Array | None] | None,
+        others_failed: Sequence[NDArray[np.bool_] | None] | None,
         others_acceleration: Sequence[Array | None] | None,
     ) -> Array:
         """``u_refs`` with the evasive input of every robot that a moving obstacle it
@@ -321,7 +325,7 @@ class SafetyFilter:
             neighbours = np.asarray(others[i], dtype=float).reshape(-1, 4)
             adrift = drifting(
                 neighbours,
-                None if others_share is None else others_share[i],
+                None if others_failed is None else others_failed[i],
                 None if others_acceleration is None else others_acceleration[i],
             )
             if not (np.any(v) or adrift.any()):

@@ -160,7 +160,7 @@ def certify_observations(
 ) -> list[FilterResult]:
     """``safety_filter.certify`` of each robot's ``u_nominal`` (shape ``(B, 2)``) against
     everything its observation perceives: obstacles (with their velocities), robots (with
-    their shares and known accelerations) and walls; one batch."""
+    their shares, known accelerations and failures) and walls; one batch."""
     velocities = [o.obstacle_velocities for o in observations]
     return safety_filter.certify(
         np.array([o.state for o in observations], dtype=float).reshape(-1, 4),
@@ -172,6 +172,9 @@ def certify_observations(
         others_share=[o.others_share for o in observations],
         others_acceleration=[o.others_acceleration for o in observations],
         obstacles_velocity=None if all(v is None for v in velocities) else velocities,
+        others_failed=None
+        if all(o.others_failed is None for o in observations)
+        else [o.others_failed for o in observations],
     )
 
 
