@@ -10,8 +10,9 @@ import pytest
 
 from formula_mpc.config import DeadlockConfig
 from formula_mpc.controllers import make_controller
-from formula_mpc.controllers.base import knows_failure
+from formula_mpc.controllers.base import escape_step, knows_failure
 from formula_mpc.controllers.formula import FormulaState
+from formula_mpc.deadlock import DeadlockState
 from formula_mpc.escape import (
     approach,
     escape_angle,
@@ -107,6 +108,8 @@ def test_non_finite_positions_give_no_escape_and_bad_grids_are_refused():
         DeadlockConfig(escape_margin=-0.1)
     with pytest.raises(ValueError, match="escape_cell"):
         DeadlockConfig(escape_cell=0.0)
+    with pytest.raises(ValueError, match="200 cells"):
+        DeadlockConfig(escape_cell=0.005)  # 1.5 m / 5 mm: refused at load, not mid-run
 
 
 def test_turning_in_place_brakes_and_turns_towards_the_heading_until_aligned():
@@ -191,3 +194,46 @@ def test_a_robot_that_has_known_of_a_failure_parks_on_a_target_at_rest():
     assert controller._parking(*_leader_near_its_goal(0.2, True)[1:4]) is None
     far = dataclasses.replace(obs, state=obs.state + np.array([0.0, 1.0, 0.0, 0.0]))
     assert controller._parking(far, state, x_hat) is None
+
+
+def _wedged_follower():
+    """F3 of ``paper-4`` (F1, its source, failed) placed in the wedge, at rest."""
+    scenario = load_scenario("paper-4", seed=0)
+    failing = scenario.model_validate(
+        {**scenario.model_dump(), "faults": {"failures": [{"robot": "F1", "at_s": 0.0}]}}
+    )
+    world = World(failing)
+    f3 = failing.names().index("F3")
+    obs = dataclasses.replace(
+        world.reset()[f3],
+        state=np.array([*WEDGED, 0.0, 0.0]),
+        obstacles=WEDGE,
+        obstacle_velocities=None,
+        others=np.zeros((0, 4)),
+        others_radius=np.zeros(0),
+        others_failed=None,
+        walls=NO_WALLS,
+    )
+    return world.specs[f3], obs, np.array([*SLOT, 0.0, 0.0])
+
+
+def test_an_escape_goes_on_while_the_way_is_blocked_and_times_out_at_its_limit():
+    cfg = DeadlockConfig()
+    spec, obs, x_hat = _wedged_follower()
+    going = escape_step(cfg, DeadlockState(active=True, events=1, angle=0.1), spec, obs, x_hat)
+    assert going.active and abs(going.angle) > cfg.escape_release_angle  # planned again
+    assert going.active_time == pytest.approx(spec.dt)
+    late = DeadlockState(active=True, events=1, angle=2.0, active_time=cfg.escape_max_time)
+    ended = escape_step(cfg, late, spec, obs, x_hat)
+    assert not ended.active and ended.angle is None and ended.timed_out and ended.events == 1
+
+
+def test_an_escape_ends_once_the_way_on_is_straight_but_not_before_its_minimum_time():
+    cfg = DeadlockConfig()
+    spec, obs, _ = _wedged_follower()
+    ahead = np.array([WEDGED[0] - 0.4, WEDGED[1], 0.0, 0.0])  # free, straight to the west
+    early = escape_step(cfg, DeadlockState(active=True, events=1, angle=1.0), spec, obs, ahead)
+    assert early.active and abs(early.angle) <= cfg.escape_release_angle
+    done = DeadlockState(active=True, events=1, angle=1.0, active_time=cfg.min_active_time)
+    released = escape_step(cfg, done, spec, obs, ahead)
+    assert not released.active and released.angle is None and not released.timed_out

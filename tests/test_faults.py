@@ -224,6 +224,9 @@ def test_a_failed_robots_own_contact_with_an_obstacle_is_not_the_teams():
     states[:, 1] = _line([2.0, 0.0], [-1.0, 0.0])
     hit = collision_count(states, 0.1, np.zeros((0, 3)), failed)
     assert hit[0] > 0 and hit == collision_count(states, 0.1, np.zeros((0, 3)))
+    # two failed robots meeting: nobody steers either
+    failed[3:, 1] = True
+    assert collision_count(states, 0.1, np.zeros((0, 3)), failed) == (0, 0)
 
 
 def test_robots_are_adrift_from_the_step_after_they_fail():

@@ -106,7 +106,9 @@ class DeadlockState:
             :func:`formula_mpc.controllers.base.advance_detector`).
         angle: The event's rotation when it is an escape round a failed robot
             (:mod:`formula_mpc.escape`), clockwise positive [rad]; ``None``: the fixed
-            ``turn * turn_angle``. Set when the detector fires, dropped at the release.
+            ``turn * turn_angle``. Set when the detector fires, planned again at every step of
+            the event (:func:`formula_mpc.controllers.base.escape_step`), dropped at the
+            release.
     """
 
     active: bool = False

@@ -20,7 +20,8 @@ returned is the clockwise rotation that turns the robot's bearing to its target 
 heading, ``wrap(bearing - heading)`` (the resolver's ``phi``, with sign).
 
 A pure function of numpy arrays; a few milliseconds on the default grid (about 2,800
-cells), computed only when the detector fires.
+cells), computed when the detector fires for a robot that knows of a failure and at
+every step of the escape that follows (:func:`formula_mpc.controllers.base.escape_step`).
 """
 
 from __future__ import annotations

@@ -23,10 +23,10 @@ robot-obstacle distance.
 * ``min_distance_swept``: the smallest clearance along every step's motion, at and
   between the recorded states (``<= min_distance``) [m].
 * ``collisions_between_states``: the steps of ``collisions`` found only by the swept check.
-* ``team_collisions``: ``collisions`` less a failed robot's own contacts with obstacles
-  after it failed (a robot that drifts on, ``faults.failures`` with ``mode: drift``, has
-  nothing to steer it): the collisions that a robot under control took part in, a failed
-  robot's contacts with the others included. Equal to ``collisions`` without failures.
+* ``team_collisions``: ``collisions`` less the contacts of failed robots, after they
+  failed, with obstacles and with each other (a robot that drifts on, ``faults.failures``
+  with ``mode: drift``, has nothing to steer it): the collisions that a robot under
+  control took part in. Equal to ``collisions`` without failures.
 
 The swept check takes each robot's motion from state ``k`` to ``k + 1`` as the straight
 segment between its two recorded positions, travelled at constant speed over the step
@@ -225,9 +225,9 @@ def collision_count(
         radius: Robot radius [m].
         obstacles: ``[x, y, r]``, shape ``(M, 3)`` [m].
         adrift: Which robots are out of control at each state, shape ``(T + 1, N)``
-            (:func:`adrift`): their contacts with obstacles at those states, and over the
-            steps that start there, are left out (``team_collisions``). ``None``: every
-            contact counts.
+            (:func:`adrift`): their contacts with obstacles, and with each other, at those
+            states and over the steps that start there are left out
+            (``team_collisions``). ``None``: every contact counts.
 
     Returns:
         The states with ``d_min < 0`` plus the steps that overlap something between two
@@ -238,6 +238,10 @@ def collision_count(
     if adrift is not None:
         robot_obstacle = np.where(adrift[:, :, None], np.inf, robot_obstacle)
         swept_obstacle = np.where(adrift[:-1, :, None], np.inf, swept_obstacle)
+        rows, cols = np.triu_indices(states.shape[1], k=1)
+        both = adrift[:, rows] & adrift[:, cols]  # two failed robots: nobody steers either
+        robot_robot = np.where(both, np.inf, robot_robot)
+        swept_robot = np.where(both[:-1], np.inf, swept_robot)
     at_states = _team_min(robot_robot, robot_obstacle) < 0.0
     swept = _team_min(swept_robot, swept_obstacle) < 0.0
     between = int((swept & ~at_states[:-1] & ~at_states[1:]).sum())
@@ -404,7 +408,10 @@ def deadlock_flags(
     Uses only ``trajectory.csv`` data: the speed and target distance at the start of each
     step and the filter's change of the nominal input (against the input box at that
     state). ``flags[k, i]`` is the detector's flag in force during step ``k``, exactly what
-    a controller with the same configuration applies (:func:`formula_mpc.deadlock.replay`).
+    a controller with the same configuration applies (:func:`formula_mpc.deadlock.replay`),
+    except in a run with failures once an escape has run
+    (:func:`formula_mpc.controllers.base.escape_step` releases by its own rules, which
+    need what the robot perceived, not in the record).
 
     Args:
         trajectory: The recorded run.

@@ -88,7 +88,8 @@ class DeadlockConfig:
     escape_lookahead: float = 0.5
     """The escape heading points at the path's point this far along it [m]."""
     escape_reach: float = 1.5
-    """Radius of the escape's search around the robot, at most the sensing radius [m]."""
+    """Radius of the escape's search around the robot, at most 200 ``escape_cell`` and best
+    not beyond the sensing radius (nothing is perceived there) [m]."""
     escape_margin: float = 0.05
     """Gap the escape's path keeps beyond the safety distance, for the filter's margin
     and the grid's spacing [m]."""
@@ -132,6 +133,11 @@ class DeadlockConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.escape_reach / self.escape_cell > 200:
+            raise ValueError(
+                f"escape_reach / escape_cell must be at most 200 cells, got "
+                f"{self.escape_reach} / {self.escape_cell}"
+            )
         if not 0 < self.turn_angle < 3.141592653589793:
             raise ValueError(f"turn_angle must lie in (0, pi), got {self.turn_angle}")
         if not self.release_speed >= self.speed_threshold:

@@ -246,7 +246,7 @@ def advance_detector(
         )
         if turn == 0 and state.turn == 0 and state.timed_out:
             turn = 1  # its last hold timed out: the teammate did not yield, so keep right
-        angle = escape(cfg, spec, obs, x_hat) if cfg.escape_failures else None
+        angle = escape(cfg, spec, obs, x_hat) if cfg.enabled and cfg.escape_failures else None
         if angle is not None:
             turn = 1 if angle >= 0 else -1
         new = replace(new, turn=turn, angle=angle)
@@ -257,8 +257,8 @@ def escape_step(
     cfg: DeadlockConfig, state: DeadlockState, spec: RobotSpec, obs: Observation, x_hat: Array
 ) -> DeadlockState:
     """One step of an escape in progress (``state.angle`` set): the path is planned again
-    from where the robot is; the escape ends once the way on is straight
-    (``escape_release_angle``, after ``min_active_time``), when no path leads on, or after
+    from where the robot is; after ``min_active_time`` the escape ends once the way on is
+    straight (``escape_release_angle``) or no path leads on, and in any case after
     ``escape_max_time``. Motion alone does not end it: a robot released half-way round a
     blockage would turn straight back into it."""
     active_time = state.active_time + spec.dt
@@ -280,13 +280,21 @@ def knows_failure(obs: Observation) -> bool:
     )
 
 
+def escape_target(spec: RobotSpec, x_hat: Array) -> Array:
+    """Where an escape leads, shape ``(2,)`` [m]: a leader's goal (its nominal is its own
+    projection on its path, beside it), a follower's slot ``x_hat[:2]``."""
+    if spec.role == "leader" and spec.goal is not None:
+        return np.asarray(spec.goal, dtype=float)[:2]
+    return np.asarray(x_hat, dtype=float)[:2]
+
+
 def escape(cfg: DeadlockConfig, spec: RobotSpec, obs: Observation, x_hat: Array) -> float | None:
     """The escape's rotation for a robot that knows of a failure
     (:func:`formula_mpc.escape.escape_angle`, ``DeadlockState.angle``) [rad]; ``None`` for
     one that does not, or when no free path leads on."""
     if not knows_failure(obs):
         return None
-    target = spec.goal if spec.role == "leader" and spec.goal is not None else x_hat[:2]
+    target = escape_target(spec, x_hat)
     others = np.asarray(obs.others, dtype=float).reshape(-1, 4)
     circles = np.concatenate(
         [

@@ -50,6 +50,7 @@ from formula_mpc.controllers.base import (
     advance_detector,
     certify_observations,
     check_param_groups,
+    escape_target,
     knows_failure,
 )
 from formula_mpc.controllers.mpc_clf import horizon_references
@@ -172,7 +173,7 @@ class Formula:
             return u
         return turn_in_place(
             obs.state,
-            escape_heading(obs.state, x_hat[0], d.angle),
+            escape_heading(obs.state, escape_target(state.spec, x_hat[0]), d.angle),
             u,
             (self.robot.omega_min, self.robot.omega_max),
             self.robot.a_min,
