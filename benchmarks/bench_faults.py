@@ -29,9 +29,10 @@ from typing import Any
 import numpy as np
 
 from _machine import machine
+from formula_mpc.clearance import clearances, team_min, under_control
 from formula_mpc.controllers import make_controller
 from formula_mpc.faults import Faults, robust_margin
-from formula_mpc.metrics import adrift, clearances, compute_metrics, run_obstacles
+from formula_mpc.metrics import adrift, compute_metrics, run_obstacles
 from formula_mpc.scenarios import load_scenario
 from formula_mpc.simulate import simulate
 
@@ -67,16 +68,14 @@ def with_faults(name: str, seed: int, faults: dict | None):
 
 
 def team_min_distance(trajectory, scenario) -> float:
-    """The smallest clearance at a recorded state, a failed robot's own distances to
-    obstacles after it failed left out (``team_collisions``'s count) [m]."""
+    """The smallest clearance at a recorded state, the contacts nobody steers left out as
+    ``team_collisions`` leaves them out (:func:`formula_mpc.clearance.under_control`) [m]."""
     radius = scenario.robot_params().radius
-    robot_robot, robot_obstacle = clearances(
-        trajectory.states, radius, run_obstacles(trajectory, scenario)
-    )
+    at = clearances(trajectory.states, radius, run_obstacles(trajectory, scenario))
     out_of_control = adrift(scenario, len(trajectory.states))
     if out_of_control is not None:
-        robot_obstacle = np.where(out_of_control[:, :, None], np.inf, robot_obstacle)
-    return float(min(robot_robot.min(initial=np.inf), robot_obstacle.min(initial=np.inf)))
+        at = under_control(*at, out_of_control)
+    return float(team_min(*at).min(initial=np.inf))
 
 
 def run_factor(label: str, seeds: range) -> list[dict[str, Any]]:

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from formula_mpc.bus import MessageBus
+from formula_mpc.clearance import collision_count
 from formula_mpc.controllers import make_controller
 from formula_mpc.faults import CommsFaults, Faults, relay_sources, robust_margin
-from formula_mpc.metrics import adrift, collision_count, compute_metrics
+from formula_mpc.metrics import adrift, compute_metrics
 from formula_mpc.scenarios import ScenarioError, load_scenario, scenario_from_dict
 from formula_mpc.simulate import simulate
 from formula_mpc.world import World

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from formula_mpc.clearance import robot_clearances
 from formula_mpc.controllers.base import FilterStatus
-from formula_mpc.metrics import compute_metrics, mission_time, robot_clearances
+from formula_mpc.metrics import compute_metrics, mission_time
 from formula_mpc.scenarios import Scenario
 from formula_mpc.simulate import Trajectory
 

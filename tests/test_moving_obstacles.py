@@ -10,10 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from formula_mpc.clearance import collision_count
 from formula_mpc.config import BarrierChoice, BarrierFilterConfig, RobotParams, SimConfig
 from formula_mpc.controllers import make_controller
 from formula_mpc.controllers.formula import make_barrier
-from formula_mpc.metrics import collision_count, compute_metrics
+from formula_mpc.metrics import compute_metrics
 from formula_mpc.obstacle_motion import obstacle_tracks
 from formula_mpc.run_output import read_run, write_run
 from formula_mpc.safety_filter import pair_rows

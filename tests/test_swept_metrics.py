@@ -5,12 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from formula_mpc.metrics import (
-    closest_approach,
-    collision_count,
-    compute_metrics,
-    swept_clearances,
-)
+from formula_mpc.clearance import closest_approach, collision_count, swept_clearances
+from formula_mpc.metrics import compute_metrics
 from formula_mpc.scenarios import Scenario
 from formula_mpc.simulate import Trajectory
 

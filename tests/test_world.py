@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from formula_mpc.clearance import clearances
 from formula_mpc.controllers import FilterStatus, make_controller
 from formula_mpc.dynamics import wrap_angle
-from formula_mpc.metrics import SAFETY_TOLERANCE, clearances
+from formula_mpc.metrics import SAFETY_TOLERANCE
 from formula_mpc.scenarios import load_scenario
 from formula_mpc.simulate import simulate
 from formula_mpc.world import World

@@ -135,7 +135,7 @@ class FaultInjector:
                     others_share=np.where(down, 1.0, 0.5) if down.any() else None,
                     others_acceleration=accel[seen] if down.any() else None,
                     source_ages=ages,
-                    others_failed=failed_flags(seen, failed),
+                    others_failed=down if down.any() else None,
                     sources_failed=failed_flags(spec.sources, failed),
                 )
             )

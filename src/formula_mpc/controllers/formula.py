@@ -189,9 +189,7 @@ class Formula:
         cfg = self.deadlock
         if not (cfg.enabled and cfg.escape_failures and state.failure_known):
             return None
-        spec = state.spec
-        leader = spec.role == "leader" and spec.goal is not None
-        target = np.asarray(spec.goal, dtype=float)[:2] if leader else x_hat[0, :2]
+        target = escape_target(state.spec, x_hat[0])
         still = float(np.max(np.abs(x_hat[:, 3]))) < cfg.speed_threshold / 8
         slow = abs(float(obs.state[3])) < cfg.speed_threshold
         distance = float(np.hypot(*(target - obs.state[:2])))
