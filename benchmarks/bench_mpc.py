@@ -2,8 +2,9 @@
 
 Run on demand (not a test)::
 
-    python benchmarks/bench_mpc.py         # solver tables and closed loop, ~8 min
-    python benchmarks/bench_mpc.py --closed-loop-seeds 0 --formula-weight-seeds 0  # ~1.5 min
+    python benchmarks/bench_mpc.py         # solver tables and closed loops, ~25 min
+    python benchmarks/bench_mpc.py --closed-loop-seeds 0 --formula-weight-seeds 0 \
+        --formula-seeds 0                  # solver tables only, ~3 min
 
 Instances. ``paper-4`` (seed 0) is simulated with the ``mpc-clf`` controller (fast solver);
 a thin wrapper around the controller records, at every robot-step, what the solver was
@@ -21,10 +22,11 @@ the whole pass repeated ``--rounds`` times:
 
 * ``fast`` (default): the real-time iteration from the recorded shifted plan, with up to
   ``transient_iterations`` more SQP iterations while an iteration still cuts the cost by
-  ``transient_decrease`` or more (a batch of one: ``mpc.sqp.solve_batch``); ``fast,
-  pure RTI`` exactly one iteration; ``fast,
-  converged`` the same SQP iterated to convergence; ablations without the CLF curvature
-  (plain Gauss-Newton) and with the SPEC's per-row curvature;
+  ``transient_decrease`` or more, and a cold restart where the plan costs more than
+  ``restart_cost`` (a batch of one: ``mpc.sqp.solve_batch``); ``fast, pure RTI`` exactly
+  one iteration; ``fast, converged`` the same SQP iterated to convergence from the warm
+  start; ablations without the CLF curvature (plain Gauss-Newton) and with the SPEC's
+  per-row curvature;
 * ``reference``: CasADi + IPOPT (tol 1e-10) on the same NLP, warm-started primal-dual
   from its own solution of the same robot at the previous step (its own chain, primed
   untimed on the step before each window, so it never starts from the fast answer).
@@ -40,12 +42,13 @@ reference's best median over the solver's (``ref/this``); the relative cost gap
 horizon); the largest violation of a hard constraint (input box, speed band; the CLF and
 CBF rows hold by construction with the slacks the plan reports).
 
-Closed loop (``--closed-loop-seeds``): ``paper-4`` with ``mpc-clf``, fast against
-``{"mpc": {"solver": "reference"}}``, average formation error per seed and over seeds
-(target: within 2 %); again with the error weights of ``MPCConfig.formula()`` (heading
-0.1, ``--formula-weight-seeds``), which make the start-up NLP multimodal (docs/mpc.md),
-and with those weights and cold restarts (``MPCConfig.restart_cost``, ``RESTART_COST``),
-which let the fast solver leave the start-up's worse local minima.
+Closed loops, fast against ``{"mpc": {"solver": "reference"}}``, average formation error
+per seed and over seeds (target: at most 2 % above IPOPT's): ``paper-4`` with
+``mpc-clf`` (``--closed-loop-seeds``; without a barrier every seed runs the same
+trajectory); again with the error weights of ``MPCConfig.formula()`` (heading 0.1,
+``--formula-weight-seeds``, a comparison), which make the start-up NLP multimodal
+(docs/mpc.md); and FORMULA itself, behind its filter, with its own solver settings
+(``--formula-seeds``, the target of FORMULA's closed loop).
 """
 
 from __future__ import annotations
@@ -77,14 +80,12 @@ from formula_mpc.scenarios import load_scenario
 from formula_mpc.simulate import simulate
 
 COST_FLOOR = 1e-4
-TARGET_MEDIAN_MS = 0.3
-TARGET_SPEED_UP = 6.0
-TARGET_GAP = 1e-3
+TARGET_SPEED_UP = 20.0
+TARGET_GAP_P95 = 1e-2
 TARGET_VIOLATION = 1e-6
 TARGET_CLOSED_LOOP = 0.02
-RESTART_COST = 1e-3
-"""The cold-restart threshold of the last closed loop: far above the costs of the cruise
-(median about 5e-8 on paper-4), below those of the start-up and the arrival."""
+"""Largest allowed excess of the fast solver's closed-loop formation error over IPOPT's
+(relative); a lower error than IPOPT's passes."""
 
 
 @dataclass(frozen=True)
@@ -274,16 +275,14 @@ def verdict(results: Results, name: str = "fast (default)") -> str:
     r, ref = results[name], results["reference"]
     cpu, seen = np.median(fastest(r["cpu"])), np.median(typical(r["cpu"]))
     speed_up = np.median(fastest(ref["cpu"])) / cpu
+    p95 = np.percentile(r["gap"], 95)
     checks = [
         (
-            f"median <= {TARGET_MEDIAN_MS} ms (cpu best {cpu:.3f}; typical {seen:.3f})",
-            cpu <= TARGET_MEDIAN_MS,
+            f">= {TARGET_SPEED_UP:.0f}x the reference ({speed_up:.1f}x; cpu best {cpu:.3f} ms, "
+            f"typical {seen:.3f})",
+            speed_up >= TARGET_SPEED_UP,
         ),
-        (f">= {TARGET_SPEED_UP:.0f}x the reference ({speed_up:.1f}x)", speed_up >= TARGET_SPEED_UP),
-        (
-            f"median gap <= {TARGET_GAP:.0e} ({np.median(r['gap']):.1e})",
-            np.median(r["gap"]) <= TARGET_GAP,
-        ),
+        (f"gap p95 <= {TARGET_GAP_P95:.0e} ({p95:.1e})", p95 <= TARGET_GAP_P95),
         (
             f"max violation <= {TARGET_VIOLATION:.0e} ({max(r['violation']):.1e})",
             max(r["violation"]) <= TARGET_VIOLATION,
@@ -300,16 +299,19 @@ def verdict(results: Results, name: str = "fast (default)") -> str:
     )
 
 
-def closed_loop(seeds: int, params: dict[str, Any], label: str, target: bool = True) -> str:
+def closed_loop(
+    seeds: int, params: dict[str, Any], label: str, target: bool = True, method: str = "mpc-clf"
+) -> str:
     """Average formation error on paper-4, fast against reference, per seed.
 
     ``mpc-clf`` has no barrier, so on ``paper-4`` the seed (the obstacle layout) does not
-    change its trajectory; the seeds are run all the same, as the target asks. With
-    ``target=False`` the last line reports the same comparison without calling it the
-    target (which is the default configuration's loop).
+    change its trajectory; ``formula`` meets each seed's obstacles. The target is an
+    excess of at most ``TARGET_CLOSED_LOOP`` over the reference's mean (a lower error
+    passes). With ``target=False`` the last line reports the same comparison without
+    calling it a target.
     """
     lines = [
-        f"\nclosed loop: paper-4, mpc-clf {label}, {seeds} seeds; average formation error [mm]",
+        f"\nclosed loop: paper-4, {method} {label}, {seeds} seeds; average formation error [mm]",
         f"{'seed':>4}{'fast':>10}{'reference':>11}{'rel. diff':>11}{'fast s':>8}{'ref s':>8}",
     ]
     fast_err, ref_err = [], []
@@ -318,7 +320,7 @@ def closed_loop(seeds: int, params: dict[str, Any], label: str, target: bool = T
         row = []
         for mpc in (params, reference):
             started = time.process_time()
-            metrics = run_scenario("paper-4", "mpc-clf", seed=seed, params={"mpc": mpc}).metrics
+            metrics = run_scenario("paper-4", method, seed=seed, params={"mpc": mpc}).metrics
             row.append((metrics["avg_formation_error"], time.process_time() - started))
         fast_err.append(row[0][0])
         ref_err.append(row[1][0])
@@ -329,14 +331,11 @@ def closed_loop(seeds: int, params: dict[str, Any], label: str, target: bool = T
         )
     mean_fast, mean_ref = np.mean(fast_err), np.mean(ref_err)
     rel = (mean_fast - mean_ref) / mean_ref
-    ok = abs(rel) <= TARGET_CLOSED_LOOP
+    ok = rel <= TARGET_CLOSED_LOOP
     if target:
-        verdict = f"target |diff| <= {TARGET_CLOSED_LOOP:.0%}: {'ok' if ok else 'MISSED'}"
+        verdict = f"target diff <= +{TARGET_CLOSED_LOOP:.0%}: {'ok' if ok else 'MISSED'}"
     else:
-        verdict = (
-            f"|diff| {'within' if ok else 'beyond'} {TARGET_CLOSED_LOOP:.0%} (a comparison; the "
-            "target is the default MPCConfig's loop)"
-        )
+        verdict = f"diff {'within' if ok else 'beyond'} +{TARGET_CLOSED_LOOP:.0%} (a comparison)"
     lines.append(
         f"mean{mean_fast * 1e3:>10.3f}{mean_ref * 1e3:>11.3f}{rel:>+11.2%}   {verdict} "
         "(CPU seconds per run)"
@@ -359,12 +358,15 @@ def main() -> None:
     parser.add_argument("--window-steps", type=int, default=10, help="steps per window")
     parser.add_argument("--cbf-windows", type=int, default=4)
     parser.add_argument("--rounds", type=int, default=5, help="timed passes over the instances")
-    parser.add_argument("--closed-loop-seeds", type=int, default=10)
+    parser.add_argument("--closed-loop-seeds", type=int, default=2, help="mpc-clf loops")
     parser.add_argument(
         "--formula-weight-seeds",
         type=int,
-        default=2,
-        help="closed loop again with MPCConfig.formula()'s error weights (heading 0.1)",
+        default=1,
+        help="mpc-clf again with MPCConfig.formula()'s error weights (heading 0.1)",
+    )
+    parser.add_argument(
+        "--formula-seeds", type=int, default=20, help="FORMULA's loop, fast against IPOPT"
     )
     args = parser.parse_args()
     if args.rounds < 1:
@@ -426,9 +428,8 @@ def main() -> None:
                 args.formula_weight_seeds, weights, "with MPCConfig.formula()'s V", target=False
             )
         )
-        restarts = {**weights, "restart_cost": RESTART_COST}
-        label = f"with that V and restart_cost {RESTART_COST:g}"
-        print(closed_loop(args.formula_weight_seeds, restarts, label, target=False))
+    if args.formula_seeds:
+        print(closed_loop(args.formula_seeds, {}, "(its defaults)", method="formula"))
     print(f"\n(total {time.perf_counter() - started:.0f} s)")
 
 

@@ -17,8 +17,9 @@ Contents, every instance self-contained (no scenario is loaded by the test):
   control step of ``bench_control_step.py``): observation, warm start, the controller's
   nominal trajectory, input and plan, and the filter's answer.
 
-Everything runs in the numpy arithmetic (``MPCConfig.kernels = "numpy"``), whose answers
-are reproducible bit for bit on one machine; the test replays them in both arithmetics.
+The answers are reproducible bit for bit on one machine; the test replays them to
+``1e-9``. Every configuration is stored whole in the file's metadata, so the test solves
+with the recorded settings even where the defaults have moved since.
 """
 
 from __future__ import annotations
@@ -41,17 +42,12 @@ from formula_mpc.simulate import simulate
 
 OUT = Path(__file__).resolve().parents[1] / "tests" / "data" / "mpc_regression.npz"
 
-NUMPY = {"mpc": {"kernels": "numpy"}}
-"""The controllers' parameters: the numpy arithmetic."""
 CLF_CONFIGS: dict[str, MPCConfig] = {
-    name: dataclasses.replace(cfg, kernels="numpy")
-    for name, cfg in {
-        "default": MPCConfig(),
-        "rti": MPCConfig.rti(),
-        "converged": MPCConfig.converged(),
-        "gauss_newton": MPCConfig(clf_curvature="none", transient_iterations=0),
-        "rows": MPCConfig(clf_curvature="rows", transient_iterations=0),
-    }.items()
+    "default": MPCConfig(),
+    "rti": MPCConfig.rti(),
+    "converged": MPCConfig.converged(),
+    "gauss_newton": MPCConfig(clf_curvature="none", transient_iterations=0, restart_cost=None),
+    "rows": MPCConfig(clf_curvature="rows", transient_iterations=0, restart_cost=None),
 }
 CBF_CONFIGS: dict[str, MPCCBFConfig] = {
     "default": MPCCBFConfig(),
@@ -234,8 +230,7 @@ def main() -> None:
     def record_family(family: str, method: str, configs: dict[str, Any], windows: int) -> None:
         """Robot-steps of a paper-4 run of ``method``, each solved with every config."""
         scenario = load_scenario("paper-4", seed=0)
-        params = NUMPY if method == "mpc-clf" else {}
-        controller = make_controller(method, scenario.robot_params(), scenario.sim_config(), params)
+        controller = make_controller(method, scenario.robot_params(), scenario.sim_config(), {})
         steps = record("paper-4", controller)
         instances = problems_of(controller, steps, chosen_steps(len(steps), windows, 3))
         solvers = {name: make_solver(cfg) for name, cfg in configs.items()}
@@ -253,7 +248,7 @@ def main() -> None:
     import bench_control_step
 
     scenario = load_scenario("paper-8", seed=0)
-    stack = bench_control_step.filtered(scenario, NUMPY)
+    stack = bench_control_step.filtered(scenario, {})
     steps = record("paper-8", stack)
     count = 0
     for k in chosen_steps(len(steps), 3, 2):

@@ -377,11 +377,18 @@ def test_non_finite_data_returns_a_status_and_a_bounded_input(solver):
     assert sol.status == SolveStatus.INVALID_INPUT
     assert_bounded(sol.u)
     warm = WarmStart(inputs=np.full((20, 2), np.nan))
-    sol = mpc.solve(
-        clf_problem(np.array([0.0, 0.1, 0.0, 0.3]), x_hat, ROBOT, MPCConfig(), DT), warm
-    )
+    problem = clf_problem(np.array([0.0, 0.1, 0.0, 0.3]), x_hat, ROBOT, MPCConfig(), DT)
+    single_start = make_solver(MPCConfig(restart_cost=None), solver)
+    sol = single_start.solve(problem, warm)
     assert sol.status == SolveStatus.INVALID_INPUT
     assert_bounded(sol.u)
+    sol = mpc.solve(problem, warm)  # the default fast solver starts again from zero inputs
+    assert_bounded(sol.u)
+    if solver == "fast":
+        assert sol.ok and sol.info["restarted"] == 1.0
+        assert np.isfinite(sol.inputs).all()
+    else:
+        assert sol.status == SolveStatus.INVALID_INPUT
 
 
 def test_clf_infeasible_without_slack_returns_a_bounded_plan_with_slack():

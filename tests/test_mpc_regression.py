@@ -66,6 +66,16 @@ def _tuples(config: dict[str, Any]) -> dict[str, Any]:
     return {k: tuple(v) if isinstance(v, list) else v for k, v in config.items()}
 
 
+RECORDED_WITHOUT = {"restart_cost": None}
+"""Fields a recorded configuration may lack, at the value they had when it was recorded:
+the file predates ``restart_cost``, so its solves ran without cold restarts."""
+
+
+def recorded_mpc(config: dict[str, Any]) -> MPCConfig:
+    """The ``MPCConfig`` an instance was recorded with (absent fields: ``RECORDED_WITHOUT``)."""
+    return MPCConfig(**{**RECORDED_WITHOUT, **_tuples(config)})
+
+
 def count(family: str) -> int:
     """How many recorded instances of ``family`` the file holds (at least one, or the
     replay below would check nothing)."""
@@ -195,7 +205,7 @@ def _check_valid(family: str, i: int, sol: Any) -> None:
 
 @pytest.mark.parametrize("name", ["default", "rti", "converged", "gauss_newton", "rows"])
 def test_fast_clf_solver_keeps_its_recorded_answers(name: str) -> None:
-    config = MPCConfig(**_tuples(meta()["clf_configs"][name]))
+    config = recorded_mpc(meta()["clf_configs"][name])
     solver = make_solver(config)
     exempt = []
     for i in range(count("clf")):
@@ -253,7 +263,7 @@ def _stack() -> tuple[MpcClf, SafetyFilter]:
     m = meta()
     robot = RobotParams(**m["robot"])
     sim = SimConfig(**m["sim"])
-    mpc = MPCConfig(**_tuples(m["mpc"]))
+    mpc = recorded_mpc(m["mpc"])
     controller = MpcClf(
         robot=robot, sim=sim, mpc=mpc, leader=LeaderConfig(**m["leader"]), solver=make_solver(mpc)
     )

@@ -294,8 +294,11 @@ def _is_finite(value: int | float) -> bool:
 def _check_type(owner: str, name: str, value: Any, default: Any, annotation: str) -> None:
     """Reject a value whose type does not fit the field's default (bool, int, float, str,
     or a tuple of numbers or strings of the default's length, ``tuple[T, ...]`` of any
-    length); a field that defaults to ``None`` takes ``None`` or what its annotation names
-    (a number for ``float | None``, a string for ``str | None``). Numbers must be finite."""
+    length); a field annotated ``... | None`` (or defaulting to ``None``) takes ``None`` or
+    what its annotation names (a number for ``float | None``, a string for ``str |
+    None``). Numbers must be finite."""
+    if value is None and "None" in annotation:
+        return
     if default is None:
         if value is None:
             return

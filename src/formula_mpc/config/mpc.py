@@ -85,21 +85,24 @@ class MPCConfig:
     max_iterations: int = 1
     """SQP iterations per warm-started solve: 1 is the real-time iteration (RTI), more
     runs SQP towards convergence [1]."""
-    transient_iterations: int = 3
+    transient_iterations: int = 10
     """Extra SQP iterations allowed while the last step still cut the cost by at least
-    ``transient_decrease`` (start-up and other fast transients); 0 is the pure RTI [1]."""
-    transient_decrease: float = 0.1
+    ``transient_decrease`` (start-up, arrival and other transients, where one iteration per
+    step lags the optimum); 0 is the pure RTI [1]."""
+    transient_decrease: float = 1.0e-3
     """Relative cost decrease ``(J_old - J_new) / (|J_new| + 1e-4)`` above which a
     warm-started solve keeps iterating (up to ``transient_iterations``) [1]."""
-    cold_start_iterations: int = 20
-    """SQP iterations of a solve without a warm start (the first step of a run) [1]."""
-    restart_cost: float | None = None
+    cold_start_iterations: int = 100
+    """SQP iterations of a solve without a warm start (the first step of a run, and the
+    cold restarts) [1]."""
+    restart_cost: float | None = 1.0e-2
     """If set, a warm-started solve of the fast solver (the reference ignores it) that
     fails or ends with a cost above this is solved again from a cold start (zero inputs,
     ``cold_start_iterations``), and the cold plan is kept where it is cheaper or the
     first solve failed: a second start for transients, where the NLP can have several
-    local minima and the warm start stays on its previous one. Off by default: each such
-    step pays a cold solve (docs/mpc.md, "Cold restarts") [1]."""
+    local minima and the warm start stays on its previous one. The cruise costs about
+    1e-5, the start-up 3e-2 to 0.2; ``None`` never restarts (docs/mpc.md, "Cold
+    restarts") [1]."""
     line_search: bool = True
     """Backtrack on the exact-penalty merit function when a full SQP step does not decrease
     it."""
@@ -145,13 +148,13 @@ class MPCConfig:
 
     @classmethod
     def rti(cls) -> MPCConfig:
-        """Pure real-time iteration: exactly one SQP step per control step."""
-        return cls(transient_iterations=0)
+        """Pure real-time iteration: exactly one SQP step per control step, no restarts."""
+        return cls(transient_iterations=0, restart_cost=None)
 
     @classmethod
     def converged(cls) -> MPCConfig:
-        """SQP iterated to convergence at every control step."""
-        return cls(max_iterations=50, transient_iterations=0)
+        """SQP iterated to convergence at every control step, from the warm start only."""
+        return cls(max_iterations=50, transient_iterations=0, restart_cost=None)
 
     @classmethod
     def reference(cls) -> MPCConfig:
@@ -167,8 +170,21 @@ class MPCConfig:
         off their slots (paper-4, seed 1). A heading weight of 0.1 lets them turn and
         settle: the average formation error over seeds 0-4 drops from 0.129 m (CLF+CBF-QP)
         to 0.090 m on paper-4 (seeds 0-4; 20-seed results in docs/results.md).
+
+        Its solver keeps to the real-time iteration with up to 3 transient iterations
+        (while a step still cuts the cost by 10 %), 20 cold-start iterations and no
+        restarts: the filter changes the applied input at almost every step, so a plan
+        polished further is not what the robot does; over 20 seeds of ``paper-4`` this
+        loop's formation error is within 0.3 % of the same loop with IPOPT
+        (``benchmarks/bench_mpc.py``), where the MPC-CLF defaults cost about 5x the CPU.
         """
-        return cls(error_weights=(1.0, 1.0, 0.1, 1.0))
+        return cls(
+            error_weights=(1.0, 1.0, 0.1, 1.0),
+            transient_iterations=3,
+            transient_decrease=0.1,
+            cold_start_iterations=20,
+            restart_cost=None,
+        )
 
 
 @dataclass(frozen=True)
