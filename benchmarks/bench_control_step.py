@@ -14,7 +14,8 @@ states come from a real closed loop of that stack on ``paper-8`` (seed 0), recor
 each recorded step is then replayed for every robot, so every variant sees exactly the
 same inputs:
 
-* ``MPC-CLF fast + filter``: the default fast solver, the step as the simulator runs it:
+* ``MPC-CLF fast + filter``: the fast solver with the settings of an MPC behind a filter
+  (``MPCConfig.filtered()``, FORMULA's; the MPC-CLF weights), the step as the simulator runs it:
   the team's nominal trajectories, problems and MPCs in one batch (``MpcClf.act_team``,
   ``formula_mpc.mpc.sqp.solve_batch``), then the filters with their barrier rows built in
   one batch (``SafetyFilter.certify``);
@@ -58,7 +59,7 @@ import numpy as np
 from _machine import machine
 from _replay import Wrapper, fastest, typical
 from formula_mpc.barriers import DistanceBarrier
-from formula_mpc.config import BarrierFilterConfig
+from formula_mpc.config import BarrierFilterConfig, MPCConfig, config_to_dict
 from formula_mpc.controllers import make_controller
 from formula_mpc.controllers.base import Observation, StepInfo
 from formula_mpc.dynamics import Unicycle
@@ -122,12 +123,15 @@ class FilteredMpc:
 
 
 def filtered(scenario: Scenario, params: dict[str, Any]) -> FilteredMpc:
-    """MPC-CLF (with ``params``) and the analytic-barrier filter for ``scenario``."""
+    """MPC-CLF and the analytic-barrier filter for ``scenario``: the MPC with the solver
+    settings of an MPC behind a filter (``MPCConfig.filtered()``, FORMULA's), overridden
+    by ``params``."""
     sim, robot = scenario.sim_config(), scenario.robot_params()
     cfg = BarrierFilterConfig()
     barrier = DistanceBarrier(robot_radius=robot.radius, clearance=sim.safety_distance + cfg.margin)
+    mpc = {**config_to_dict(MPCConfig.filtered()), **params.get("mpc", {})}
     return FilteredMpc(
-        mpc=make_controller("mpc-clf", robot, sim, params),
+        mpc=make_controller("mpc-clf", robot, sim, {**params, "mpc": mpc}),
         safety=SafetyFilter(barrier, Unicycle(robot), cfg, sim.dt),
     )
 

@@ -9,7 +9,8 @@ Run on demand (not a test)::
 of the same spacing (0.5 m; the leader front-centre, every follower hearing its grid
 neighbours, the robots beside and behind the leader hearing it) in a clutter scaled with
 the workspace (``paper-8``'s obstacle density and corridor), records a closed loop of
-MPC-CLF and the analytic-barrier QP filter on each, and replays every ``--every``-th
+MPC-CLF (with ``MPCConfig.filtered()``'s solver settings, FORMULA's) and the
+analytic-barrier QP filter on each, and replays every ``--every``-th
 recorded step of the mission (until the leader reaches its goal) as
 ``bench_control_step.py`` does: the team step as the simulator runs it (``act_team``: the
 team's MPCs in one batch, then ``SafetyFilter.certify`` on the batch), and the CLF+CBF-QP

@@ -173,3 +173,16 @@ def test_restarts_lower_the_start_up_formation_error() -> None:
         result = run("paper-4", "mpc-clf", seed=0, params=params)
         errors[restart] = result.metrics["avg_formation_error"]
     assert errors[1.0e-3] < 0.95 * errors[None]  # measured: 0.686 against 0.762 mm
+
+
+def test_an_mpc_behind_a_filter_keeps_the_short_iteration_rule() -> None:
+    # The MPC-CLF defaults restart a costly warm start and iterate on; the settings of an
+    # MPC behind a filter (FORMULA's) take at most 1 + 3 iterations and never restart.
+    for cfg in (MPCConfig.filtered(), MPCConfig.formula()):
+        problem, warm = _problem(SPINNING, cfg), WarmStart(inputs=SPINNING)
+        got = make_solver(cfg).solve(problem, warm)
+        assert got.ok and got.iterations <= 4 and "restarted" not in got.info
+    assert MPCConfig.formula().error_weights == (1.0, 1.0, 0.1, 1.0)
+    cfg = MPCConfig()
+    got = make_solver(cfg).solve(_problem(SPINNING, cfg), WarmStart(inputs=SPINNING))
+    assert got.ok and got.iterations > 4 and "restarted" in got.info

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -162,29 +163,35 @@ class MPCConfig:
         return cls(solver="reference")
 
     @classmethod
+    def filtered(cls) -> MPCConfig:
+        """Solver settings for an MPC whose input a safety filter changes (FORMULA's).
+
+        The real-time iteration with up to 3 transient iterations (while a step still cuts
+        the cost by 10 %), 20 cold-start iterations and no restarts: the filter changes the
+        applied input at most steps, so the warm start is rarely on the plan's minimum and
+        a plan polished further is not what the robot does. Behind FORMULA's filter this
+        matches the closed loop with IPOPT (formation error +0.25 % over 20 seeds of
+        ``paper-4``, ``benchmarks/bench_mpc.py``), where the defaults cost about 5x the CPU.
+        """
+        return cls(
+            transient_iterations=3,
+            transient_decrease=0.1,
+            cold_start_iterations=20,
+            restart_cost=None,
+        )
+
+    @classmethod
     def formula(cls) -> MPCConfig:
-        """FORMULA's MPC-CLF: heading error weighted 0.1 in ``V``.
+        """FORMULA's MPC-CLF: heading error weighted 0.1 in ``V``, the solver settings of
+        :meth:`filtered`.
 
         With the paper's ``V = e^T e`` a unicycle beside its slot cannot turn towards it
         without raising ``V``, so behind a safety filter the followers settle 0.03-0.24 m
         off their slots (paper-4, seed 1). A heading weight of 0.1 lets them turn and
         settle: the average formation error over seeds 0-4 drops from 0.129 m (CLF+CBF-QP)
         to 0.090 m on paper-4 (seeds 0-4; 20-seed results in docs/results.md).
-
-        Its solver keeps to the real-time iteration with up to 3 transient iterations
-        (while a step still cuts the cost by 10 %), 20 cold-start iterations and no
-        restarts: the filter changes the applied input at almost every step, so a plan
-        polished further is not what the robot does; over 20 seeds of ``paper-4`` this
-        loop's formation error is within 0.3 % of the same loop with IPOPT
-        (``benchmarks/bench_mpc.py``), where the MPC-CLF defaults cost about 5x the CPU.
         """
-        return cls(
-            error_weights=(1.0, 1.0, 0.1, 1.0),
-            transient_iterations=3,
-            transient_decrease=0.1,
-            cold_start_iterations=20,
-            restart_cost=None,
-        )
+        return dataclasses.replace(cls.filtered(), error_weights=(1.0, 1.0, 0.1, 1.0))
 
 
 @dataclass(frozen=True)
