@@ -4,13 +4,15 @@ Run on demand (not a test)::
 
     python benchmarks/bench_team_size.py                  # 3x3, 5x5, 7x7 grids
     python benchmarks/bench_team_size.py --sizes 3 5 7 9 --rounds 5
+    python benchmarks/bench_team_size.py --method formula --sizes 5 7 --rounds 1
 
 ``paper-8``'s team is a 3x3 grid behind its leader; this benchmark builds ``g x g`` grids
 of the same spacing (0.5 m; the leader front-centre, every follower hearing its grid
 neighbours, the robots beside and behind the leader hearing it) in a clutter scaled with
 the workspace (``paper-8``'s obstacle density and corridor), records a closed loop of
 MPC-CLF (with ``MPCConfig.filtered()``'s solver settings, FORMULA's) and the
-analytic-barrier QP filter on each, and replays every ``--every``-th
+analytic-barrier QP filter on each (``--method formula``: FORMULA itself, with its
+learned barrier, certified fallback and deadlock resolver), and replays every ``--every``-th
 recorded step of the mission (until the leader reaches its goal) as
 ``bench_control_step.py`` does: the team step as the simulator runs it (``act_team``: the
 team's MPCs in one batch, then ``SafetyFilter.certify`` on the batch), and the CLF+CBF-QP
@@ -125,6 +127,12 @@ def main() -> None:
     parser.add_argument("--every", type=int, default=10, help="replay every k-th recorded step")
     parser.add_argument("--rounds", type=int, default=3, help="timed replays of every step")
     parser.add_argument(
+        "--method",
+        choices=["mpc-clf+filter", "formula"],
+        default="mpc-clf+filter",
+        help="the team's stack: MPC-CLF with the analytic filter, or FORMULA itself",
+    )
+    parser.add_argument(
         "--duration",
         type=float,
         default=None,
@@ -145,7 +153,11 @@ def main() -> None:
         if args.duration is not None:
             scenario = scenario.model_copy(update={"duration": args.duration})
         period_ms = 1e3 * scenario.sim_config().dt  # the control period, the same for all
-        stack = filtered(scenario, {})
+        stack = (
+            filtered(scenario, {})
+            if args.method == "mpc-clf+filter"
+            else make_controller("formula", scenario.robot_params(), scenario.sim_config())
+        )
         recorder = Recorder(stack, scenario.n_robots, [])
         started = time.perf_counter()
         trajectory = simulate(scenario, recorder)
@@ -193,7 +205,7 @@ def main() -> None:
         )
 
     print(
-        f"\nwhole control step (MPC-CLF team step + filter) by team size; ms, median over "
+        f"\nwhole control step ({args.method}, team step) by team size; ms, median over "
         f"steps of each step's fastest / median of {args.rounds} rounds; period: dt = "
         f"{period_ms:.0f} ms; ratio: team step / CLF+CBF-QP's on the same steps)"
     )
