@@ -93,7 +93,7 @@ class MPCConfig:
     transient_decrease: float = 1.0e-3
     """Relative cost decrease ``(J_old - J_new) / (|J_new| + 1e-4)`` above which a
     warm-started solve keeps iterating (up to ``transient_iterations``) [1]."""
-    cold_start_iterations: int = 100
+    cold_start_iterations: int = 30
     """SQP iterations of a solve without a warm start (the first step of a run, and the
     cold restarts) [1]."""
     restart_cost: float | None = 1.0e-2
