@@ -171,7 +171,8 @@ class MPCConfig:
         applied input at most steps, so the warm start is rarely on the plan's minimum and
         a plan polished further is not what the robot does. Behind FORMULA's filter this
         matches the closed loop with IPOPT (formation error +0.25 % over 20 seeds of
-        ``paper-4``, ``benchmarks/bench_mpc.py``), where the defaults cost about 5x the CPU.
+        ``paper-4``, ``benchmarks/bench_mpc.py``); the MPC-CLF defaults there cost 3.4x
+        the CPU and end 11 % higher (seeds 0-4).
         """
         return cls(
             transient_iterations=3,
