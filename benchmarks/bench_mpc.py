@@ -384,10 +384,10 @@ def main() -> None:
             "fast, pure RTI": fast(make_solver(MPCConfig.rti())),
             "fast, converged SQP": fast(make_solver(MPCConfig.converged())),
             "pure RTI, Gauss-Newton": fast(
-                make_solver(MPCConfig(clf_curvature="none", transient_iterations=0))
+                make_solver(dataclasses.replace(MPCConfig.rti(), clf_curvature="none"))
             ),
             "pure RTI, per-row curv.": fast(
-                make_solver(MPCConfig(clf_curvature="rows", transient_iterations=0))
+                make_solver(dataclasses.replace(MPCConfig.rti(), clf_curvature="rows"))
             ),
         },
         chained(make_solver(MPCConfig(), "reference")),

@@ -18,8 +18,9 @@ Contents, every instance self-contained (no scenario is loaded by the test):
   nominal trajectory, input and plan, and the filter's answer.
 
 The answers are reproducible bit for bit on one machine; the test replays them to
-``1e-9``. Every configuration is stored whole in the file's metadata, so the test solves
-with the recorded settings even where the defaults have moved since.
+``1e-9``. Every configuration is stored in the file's metadata, field by field, so the
+test solves with the recorded settings even where the defaults have moved since (a
+field the file predates takes its value at recording: ``RECORDED_WITHOUT`` in the test).
 """
 
 from __future__ import annotations

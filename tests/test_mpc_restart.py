@@ -172,7 +172,7 @@ def test_restarts_lower_the_start_up_formation_error() -> None:
         params = {"mpc": {"error_weights": weights, "restart_cost": restart}}
         result = run("paper-4", "mpc-clf", seed=0, params=params)
         errors[restart] = result.metrics["avg_formation_error"]
-    assert errors[1.0e-3] < 0.95 * errors[None]  # measured: 0.686 against 0.762 mm
+    assert errors[1.0e-3] < 0.85 * errors[None]  # measured: 0.587 against 0.762 mm
 
 
 def test_an_mpc_behind_a_filter_keeps_the_short_iteration_rule() -> None:

@@ -6,7 +6,8 @@ The team's MPCs and filters are built and solved in batches (``mpc.sqp.solve_bat
 sensing leak into another's input. The check: take a real mid-run team step, change one
 robot's observation (its state and what it perceives), and step the team again. That
 robot's input must change, every other robot's must not (to round-off: batched products
-may round differently when the batch's contents change).
+may round differently when the batch's contents change), nor their SQP iteration counts
+or plans.
 """
 
 from __future__ import annotations
@@ -23,8 +24,8 @@ from formula_mpc.world import World
 
 STEPS_BEFORE = 60
 """Team steps run before the checked one (3 s: the team is moving, among obstacles)."""
-INPUT_TOL = 1e-9
-"""Largest change allowed in an unperturbed robot's input [m/s^2, rad/s]."""
+TOL = 1e-12
+"""Largest change allowed in an unperturbed robot's input [m/s^2, rad/s] and plan."""
 
 
 def _mid_run(method: str):
@@ -44,27 +45,38 @@ def _mid_run(method: str):
     return controller, observations, states
 
 
-def _inputs(controller, observations, states) -> np.ndarray:
-    """The team's inputs for one batched step (the states copied: a step may not change
-    the caller's)."""
-    results = controller.act_team(observations, copy.deepcopy(states))
-    return np.array([u for u, _, _ in results])
+def _step(controller, observations, states) -> list:
+    """The team's ``(u, state, info)`` for one batched step (the states copied: a step
+    may not change the caller's)."""
+    return controller.act_team(observations, copy.deepcopy(states))
+
+
+def _without_nearest_obstacle(obs):
+    """``obs`` with its robot moved and the obstacle nearest to it no longer perceived."""
+    moved = obs.state + np.array([0.05, -0.04, 0.3, -0.05])
+    moved[3] = max(moved[3], 0.0)
+    obstacles = obs.obstacles
+    if len(obstacles):
+        nearest = np.argmin(np.hypot(*(obstacles[:, :2] - obs.state[:2]).T) - obstacles[:, 2])
+        obstacles = np.delete(obstacles, nearest, axis=0)
+    return dataclasses.replace(obs, state=moved, obstacles=obstacles)
 
 
 @pytest.mark.parametrize("method", ["formula", "mpc-clf", "mpc-cbf"])
 def test_changing_one_robots_observation_changes_only_its_input(method: str) -> None:
     controller, observations, states = _mid_run(method)
-    before = _inputs(controller, observations, states)
-    assert np.isfinite(before).all()
+    before = _step(controller, observations, states)
+    assert all(np.isfinite(u).all() for u, _, _ in before)
     for j in range(len(observations)):
-        obs = observations[j]
-        moved = obs.state + np.array([0.05, -0.04, 0.3, -0.05])
-        moved[3] = np.clip(moved[3], 0.0, controller.robot.v_max)
-        changed = dataclasses.replace(
-            obs, state=moved, obstacles=obs.obstacles[: max(len(obs.obstacles) - 1, 0)]
-        )
-        perturbed = [changed if i == j else o for i, o in enumerate(observations)]
-        after = _inputs(controller, perturbed, states)
-        others = np.arange(len(observations)) != j
-        np.testing.assert_allclose(after[others], before[others], rtol=0, atol=INPUT_TOL)
-        assert np.abs(after[j] - before[j]).max() > 1e-6, f"robot {j}'s input ignored its change"
+        perturbed = list(observations)
+        perturbed[j] = _without_nearest_obstacle(observations[j])
+        after = _step(controller, perturbed, states)
+        for i, ((u0, _, info0), (u1, _, info1)) in enumerate(zip(before, after, strict=True)):
+            if i == j:
+                assert np.abs(u1 - u0).max() > 1e-6, f"robot {j}'s input ignored its change"
+                continue
+            where = f"robot {i}, robot {j} perturbed"
+            np.testing.assert_allclose(u1, u0, rtol=0, atol=TOL, err_msg=where)
+            np.testing.assert_allclose(info1.plan, info0.plan, rtol=0, atol=TOL, err_msg=where)
+            assert info1.extra.get("iterations") == info0.extra.get("iterations"), where
+            assert info1.filter_status == info0.filter_status, where

@@ -106,7 +106,7 @@ def run(
         controller = recorded.name if recorded is not None else DEFAULT_CONTROLLER
     if params is None:
         replay = recorded is not None and recorded.name == controller
-        params = _replayed(recorded.params) if recorded is not None and replay else {}
+        params = _replayed(recorded.params, controller) if recorded is not None and replay else {}
     params = _overridden(params, overrides or {})
     method = make_controller(controller, resolved.robot_params(), resolved.sim_config(), params)
     folder = None if out is None else output_dir(out)  # refused before simulating, not after
@@ -184,11 +184,21 @@ def _overridden(params: dict[str, Any], overrides: dict[str, dict[str, Any]]) ->
     return merged
 
 
-def _replayed(params: dict[str, Any]) -> dict[str, Any]:
-    """A recorded run's parameters, for its replay. Records from versions that named the
-    fast solver's arithmetic (``mpc.kernels``) replay with that key dropped: the
-    arithmetic is an implementation detail, not part of the method."""
+RECORDED_BEFORE = {"restart_cost": None}
+"""``MPCConfig`` fields that older run records lack, at the value they had then: a record
+of MPC-CLF or FORMULA without ``restart_cost`` was run without cold restarts."""
+
+
+def _replayed(params: dict[str, Any], method: str) -> dict[str, Any]:
+    """A recorded run's parameters, for its replay by ``method``. Records from versions
+    that named the fast solver's arithmetic (``mpc.kernels``) replay with that key
+    dropped: the arithmetic is an implementation detail, not part of the method. A whole
+    ``MPCConfig`` record (MPC-CLF, FORMULA) that predates a field takes the field's value
+    of its time (``RECORDED_BEFORE``), not today's default."""
     mpc = params.get("mpc")
-    if isinstance(mpc, dict) and "kernels" in mpc:
-        return {**params, "mpc": {k: v for k, v in mpc.items() if k != "kernels"}}
-    return params
+    if not isinstance(mpc, dict):
+        return params
+    mpc = {k: v for k, v in mpc.items() if k != "kernels"}
+    if method in ("mpc-clf", "formula") and "cold_start_iterations" in mpc:
+        mpc = {**RECORDED_BEFORE, **mpc}
+    return {**params, "mpc": mpc}
