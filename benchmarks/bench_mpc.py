@@ -358,7 +358,9 @@ def main() -> None:
     parser.add_argument("--window-steps", type=int, default=10, help="steps per window")
     parser.add_argument("--cbf-windows", type=int, default=4)
     parser.add_argument("--rounds", type=int, default=5, help="timed passes over the instances")
-    parser.add_argument("--closed-loop-seeds", type=int, default=2, help="mpc-clf loops")
+    parser.add_argument(
+        "--closed-loop-seeds", type=int, default=1, help="mpc-clf loops (seeds run alike)"
+    )
     parser.add_argument(
         "--formula-weight-seeds",
         type=int,
