@@ -20,7 +20,7 @@ Contents, every instance self-contained (no scenario is loaded by the test):
 The answers are reproducible bit for bit on one machine; the test replays them to
 ``1e-9``. Every configuration is stored in the file's metadata, field by field, so the
 test solves with the recorded settings even where the defaults have moved since (a
-field the file predates takes its value at recording: ``RECORDED_WITHOUT`` in the test).
+field the file predates takes its value at recording: ``run.RECORDED_BEFORE``).
 """
 
 from __future__ import annotations

@@ -144,7 +144,7 @@ def test_batched_team_plans_match_ipopt() -> None:
 
 def test_a_record_that_names_an_arithmetic_replays_anywhere() -> None:
     recorded = {"mpc": {"kernels": "numba", "horizon_steps": 20}, "leader": {}}
-    params = _replayed(recorded, "mpc-clf")
+    params = _replayed(recorded)
     assert "kernels" not in params["mpc"]
     controller = make_controller("mpc-clf", ROBOT, SimConfig(), params)
     assert controller.mpc.horizon_steps == 20
@@ -153,12 +153,10 @@ def test_a_record_that_names_an_arithmetic_replays_anywhere() -> None:
 def test_a_record_older_than_restarts_replays_without_them() -> None:
     old = config_to_dict(MPCConfig())
     del old["restart_cost"]
-    controller = make_controller("mpc-clf", ROBOT, SimConfig(), _replayed({"mpc": old}, "mpc-clf"))
+    controller = make_controller("mpc-clf", ROBOT, SimConfig(), _replayed({"mpc": old}))
     assert controller.mpc.restart_cost is None
     current = config_to_dict(MPCConfig())  # a record that has the field keeps it
-    controller = make_controller(
-        "mpc-clf", ROBOT, SimConfig(), _replayed({"mpc": current}, "mpc-clf")
-    )
+    controller = make_controller("mpc-clf", ROBOT, SimConfig(), _replayed({"mpc": current}))
     assert controller.mpc.restart_cost == MPCConfig().restart_cost
     cbf = config_to_dict(MPCCBFConfig())  # MPC-CBF has no such field
-    assert _replayed({"mpc": cbf}, "mpc-cbf")["mpc"] == cbf
+    assert _replayed({"mpc": cbf})["mpc"] == cbf

@@ -42,6 +42,7 @@ from formula_mpc.mpc import (
     WarmStart,
     make_solver,
 )
+from formula_mpc.run import RECORDED_BEFORE
 from formula_mpc.safety_filter import SafetyFilter
 
 DATA = Path(__file__).parent / "data" / "mpc_regression.npz"
@@ -66,14 +67,10 @@ def _tuples(config: dict[str, Any]) -> dict[str, Any]:
     return {k: tuple(v) if isinstance(v, list) else v for k, v in config.items()}
 
 
-RECORDED_WITHOUT = {"restart_cost": None}
-"""Fields a recorded configuration may lack, at the value they had when it was recorded:
-the file predates ``restart_cost``, so its solves ran without cold restarts."""
-
-
 def recorded_mpc(config: dict[str, Any]) -> MPCConfig:
-    """The ``MPCConfig`` an instance was recorded with (absent fields: ``RECORDED_WITHOUT``)."""
-    return MPCConfig(**{**RECORDED_WITHOUT, **_tuples(config)})
+    """The ``MPCConfig`` an instance was recorded with: the file predates the fields of
+    ``run.RECORDED_BEFORE`` (``restart_cost``), which take their value of its time."""
+    return MPCConfig(**{**RECORDED_BEFORE, **_tuples(config)})
 
 
 def count(family: str) -> int:

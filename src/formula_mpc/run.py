@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 import warnings
@@ -9,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from formula_mpc.config import MPCConfig
 from formula_mpc.controllers import make_controller
 from formula_mpc.errors import InputError
 from formula_mpc.metrics import compute_metrics
@@ -106,7 +108,7 @@ def run(
         controller = recorded.name if recorded is not None else DEFAULT_CONTROLLER
     if params is None:
         replay = recorded is not None and recorded.name == controller
-        params = _replayed(recorded.params, controller) if recorded is not None and replay else {}
+        params = _replayed(recorded.params) if recorded is not None and replay else {}
     params = _overridden(params, overrides or {})
     method = make_controller(controller, resolved.robot_params(), resolved.sim_config(), params)
     folder = None if out is None else output_dir(out)  # refused before simulating, not after
@@ -185,20 +187,21 @@ def _overridden(params: dict[str, Any], overrides: dict[str, dict[str, Any]]) ->
 
 
 RECORDED_BEFORE = {"restart_cost": None}
-"""``MPCConfig`` fields that older run records lack, at the value they had then: a record
-of MPC-CLF or FORMULA without ``restart_cost`` was run without cold restarts."""
+"""``MPCConfig`` fields that older records lack, at the value they had then: a record
+without ``restart_cost`` was run without cold restarts."""
 
 
-def _replayed(params: dict[str, Any], method: str) -> dict[str, Any]:
-    """A recorded run's parameters, for its replay by ``method``. Records from versions
-    that named the fast solver's arithmetic (``mpc.kernels``) replay with that key
-    dropped: the arithmetic is an implementation detail, not part of the method. A whole
-    ``MPCConfig`` record (MPC-CLF, FORMULA) that predates a field takes the field's value
-    of its time (``RECORDED_BEFORE``), not today's default."""
+def _replayed(params: dict[str, Any]) -> dict[str, Any]:
+    """A recorded run's parameters, for its replay. Records from versions that named the
+    fast solver's arithmetic (``mpc.kernels``) replay with that key dropped: the
+    arithmetic is an implementation detail, not part of the method. A whole ``MPCConfig``
+    record (MPC-CLF, FORMULA) that lacks only fields of ``RECORDED_BEFORE`` predates them
+    and takes their value of its time, not today's default."""
     mpc = params.get("mpc")
     if not isinstance(mpc, dict):
         return params
     mpc = {k: v for k, v in mpc.items() if k != "kernels"}
-    if method in ("mpc-clf", "formula") and "cold_start_iterations" in mpc:
-        mpc = {**RECORDED_BEFORE, **mpc}
+    missing = {f.name for f in dataclasses.fields(MPCConfig)} - mpc.keys()
+    if missing and missing <= RECORDED_BEFORE.keys():
+        mpc = {**{k: RECORDED_BEFORE[k] for k in missing}, **mpc}
     return {**params, "mpc": mpc}
