@@ -17,6 +17,8 @@ from formula_mpc import config
 
 BOUND_MODULES = (
     "formula_mpc.scenarios.schema",
+    "formula_mpc.scenarios.parts",
+    "formula_mpc.scenarios.layouts",
     "formula_mpc.scenarios.generators",
     "formula_mpc.scenarios.registry",
     "formula_mpc.scenarios.yaml_loader",

@@ -31,7 +31,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formula_mpc.scenarios.motion import ConstantVelocity, RandomWalk, Waypoints
-from formula_mpc.scenarios.schema import Obstacle, Scenario, Workspace
+from formula_mpc.scenarios.parts import Obstacle, Workspace
+from formula_mpc.scenarios.schema import Scenario
 
 Array = NDArray[np.float64]
 

@@ -7,6 +7,7 @@ Example:
     (5, 4)
 """
 
+from formula_mpc.scenarios.errors import ScenarioError, format_validation_error
 from formula_mpc.scenarios.generators import (
     LAYOUTS,
     corridor_clearance,
@@ -14,6 +15,12 @@ from formula_mpc.scenarios.generators import (
     resolve_scenario,
     rigid_sweep_clearance,
 )
+from formula_mpc.scenarios.layouts import (
+    CorridorClutterLayout,
+    RandomClutterLayout,
+    StartGoalPerturbation,
+)
+from formula_mpc.scenarios.parts import Obstacle, RobotEntry, RobotLimits, Workspace
 from formula_mpc.scenarios.random_clutter import passable, passage, random_clutter
 from formula_mpc.scenarios.registry import (
     SCENARIOS,
@@ -27,19 +34,7 @@ from formula_mpc.scenarios.registry import (
     scenario_names,
     scenario_to_yaml,
 )
-from formula_mpc.scenarios.schema import (
-    CorridorClutterLayout,
-    Obstacle,
-    RandomClutterLayout,
-    RobotEntry,
-    RobotLimits,
-    Scenario,
-    ScenarioError,
-    StartGoalPerturbation,
-    Workspace,
-    format_validation_error,
-    scenario_from_dict,
-)
+from formula_mpc.scenarios.schema import Scenario, scenario_from_dict
 
 __all__ = [
     "LAYOUTS",

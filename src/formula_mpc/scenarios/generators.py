@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 
 from formula_mpc.dynamics import wrap_angle
 from formula_mpc.formation import rotation
+from formula_mpc.scenarios.errors import ScenarioError
 from formula_mpc.scenarios.geometry import (
     DECIMALS,
     check_packing,
@@ -43,13 +44,9 @@ from formula_mpc.scenarios.geometry import (
     leader_path,
     segment_distance,
 )
+from formula_mpc.scenarios.layouts import CorridorClutterLayout
 from formula_mpc.scenarios.random_clutter import random_clutter
-from formula_mpc.scenarios.schema import (
-    CorridorClutterLayout,
-    Scenario,
-    ScenarioError,
-    scenario_from_dict,
-)
+from formula_mpc.scenarios.schema import Scenario, scenario_from_dict
 
 Array = NDArray[np.float64]
 

@@ -12,7 +12,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formula_mpc.formation import rotation
-from formula_mpc.scenarios.schema import Scenario, ScenarioError
+from formula_mpc.scenarios.errors import ScenarioError
+from formula_mpc.scenarios.schema import Scenario
 
 Array = NDArray[np.float64]
 

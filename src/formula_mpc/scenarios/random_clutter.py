@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
+from formula_mpc.scenarios.errors import ScenarioError
 from formula_mpc.scenarios.geometry import (
     DECIMALS,
     check_packing,
@@ -33,7 +34,8 @@ from formula_mpc.scenarios.geometry import (
     goal_footprint,
     leader_path,
 )
-from formula_mpc.scenarios.schema import RandomClutterLayout, Scenario, ScenarioError
+from formula_mpc.scenarios.layouts import RandomClutterLayout
+from formula_mpc.scenarios.schema import Scenario
 
 Array = NDArray[np.float64]
 

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from formula_mpc.scenarios.schema import ScenarioError
+from formula_mpc.scenarios.errors import ScenarioError
 from formula_mpc.scenarios.yaml_loader import dump_yaml, load_yaml
 
 RECORD_FORMAT = "formula-run/1"

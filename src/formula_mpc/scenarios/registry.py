@@ -25,9 +25,10 @@ from typing import Any, NamedTuple
 
 import yaml
 
+from formula_mpc.scenarios.errors import ScenarioError
 from formula_mpc.scenarios.generators import resolve_scenario
 from formula_mpc.scenarios.record import RecordCheck, accept_record, check_record
-from formula_mpc.scenarios.schema import Scenario, ScenarioError, scenario_from_dict
+from formula_mpc.scenarios.schema import Scenario, scenario_from_dict
 from formula_mpc.scenarios.yaml_loader import dump_yaml, load_yaml
 
 MAX_FILE_BYTES = 1 << 20
