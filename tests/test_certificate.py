@@ -13,15 +13,9 @@ import numpy as np
 import pytest
 import yaml
 
-from formula_mpc.barriers.certificate import (
-    CertificateError,
-    Domain,
-    box_bounds,
-    certify,
-    interval_bounds,
-    slope_bounds,
-)
+from formula_mpc.barriers.certificate import CertificateError, Domain, certify
 from formula_mpc.barriers.certified import LearnedBarrier, certified_barrier, load_certified
+from formula_mpc.barriers.intervals import box_bounds, interval_bounds, slope_bounds
 from formula_mpc.barriers.neural import (
     DEFAULT_WEIGHTS,
     TENSOR_SHAPES,
