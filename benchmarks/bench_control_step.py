@@ -173,7 +173,8 @@ def team_step_of(controller: Any) -> Step:
 
 
 def clf_cbf_qp_step(controller: Any, specs: list[Any]) -> Step:
-    """The CLF+CBF-QP baseline on the same observations (its state is only the spec)."""
+    """The CLF+CBF-QP baseline on the same observations, robot by robot (its state is only
+    the spec): the gauge of machine load."""
     states = [controller.init(spec) for spec in specs]
 
     def run(step: list[tuple[Observation, Any]]) -> None:

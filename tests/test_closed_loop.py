@@ -5,7 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from formula_mpc.controllers import make_controller
+from formula_mpc.controllers.clf_cbf_qp_dr import build as build_resolving
 from formula_mpc.run import run
+from formula_mpc.safety_filter import FilterStatus
+from formula_mpc.scenarios import load_scenario
+from formula_mpc.simulate import simulate
 
 SEEDS = range(10)
 
@@ -34,3 +39,22 @@ def test_leader_reaches_its_goal_on_an_open_floor() -> None:
     assert result.metrics["goal_reached"]
     goal = result.scenario.goals()[0]
     assert np.linalg.norm(result.trajectory.states[-1, 0, :2] - goal) <= 0.15
+
+
+@pytest.mark.parametrize("method", ["clf-cbf-qp", "clf-cbf-qp-dr", "clf"])
+def test_the_team_step_gives_the_run_of_every_robot_alone(method: str) -> None:
+    """``act_team`` (one batched filter call for the team) and every robot's own ``act``
+    drive the same closed loop: every state, input and filter status agree to rounding."""
+    scenario = load_scenario("paper-8", seed=3).model_copy(update={"duration": 8.0})
+    if method == "clf-cbf-qp-dr":
+        controller = build_resolving(scenario.robot_params(), scenario.sim_config(), {})
+    else:
+        controller = make_controller(method, scenario.robot_params(), scenario.sim_config())
+    team = simulate(scenario, controller, team_step=True)
+    alone = simulate(scenario, controller, team_step=False)
+    assert team.n_steps == alone.n_steps > 100
+    np.testing.assert_allclose(team.states, alone.states, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(team.inputs, alone.inputs, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(team.filter_status, alone.filter_status)
+    if method != "clf":
+        assert (team.filter_status == FilterStatus.ACTIVE).any()  # the filter acted

@@ -63,8 +63,9 @@ def simulate(
             within the goal tolerance of its nominal position.
         team_step: Compute every robot's step in one batched call where the controller
             can (``act_team``: FORMULA, MPC-CLF and MPC-CBF build and solve the team's MPCs
-            and filters in batches); each robot's ``control_time`` is then its share, the
-            step's time divided by the number of robots. ``False``: every robot's ``act``
+            and filters in batches, the CLF+CBF-QP baselines certify the team in one
+            batch); each robot's ``control_time`` is then its share, the step's time
+            divided by the number of robots. ``False``: every robot's ``act``
             (the same code, a batch of one) timed on its own, as on its own computer.
         deadline: A :func:`time.monotonic` time after which no new step starts: the run
             ends there with the steps recorded so far (``None``: no limit) [s].

@@ -339,8 +339,9 @@ class Controller(Protocol):
     """A control method: pure configuration plus ``init``/``act``.
 
     A method may also offer ``act_team(observations, states) -> [(u, state, info), ...]``,
-    every robot's step in one batched call (FORMULA, MPC-CLF and MPC-CBF do, and their
-    ``act`` is ``act_team`` for a team of one); ``simulate`` uses it by default.
+    every robot's step in one batched call (FORMULA, MPC-CLF, MPC-CBF and both CLF+CBF-QP
+    variants do, and their ``act`` is ``act_team`` for a team of one); ``simulate`` uses it
+    by default.
     """
 
     name: str

@@ -21,6 +21,7 @@ unfiltered formation controller, used to show that the scenarios are not trivial
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -157,17 +158,49 @@ class ClfCbfQp:
         return ClfState(spec=spec)
 
     def act(self, obs: Observation, state: ClfState) -> tuple[Array, ClfState, StepInfo]:
-        """Nominal CLF input, then the analytic CBF filter."""
-        x_hat, p_hat_dot = nominal_target(state.spec, obs, self.leader)
-        u_nominal, V, delta = clf_input(obs.state, x_hat, p_hat_dot, self.robot, self.clf)
-        extra = {"clf_value": V, "clf_slack": delta}
+        """One robot's step: :meth:`act_team` for a team of one."""
+        return self.act_team([obs], [state])[0]
+
+    def act_team(
+        self, observations: Sequence[Observation], states: Sequence[ClfState]
+    ) -> list[tuple[Array, ClfState, StepInfo]]:
+        """Every robot's nominal CLF input, then the analytic CBF filter on the whole team
+        in one batch (:func:`~formula_mpc.controllers.base.certify_observations`)."""
+        nominal = []
+        for obs, state in zip(observations, states, strict=True):
+            x_hat, p_hat_dot = nominal_target(state.spec, obs, self.leader)
+            nominal.append(clf_input(obs.state, x_hat, p_hat_dot, self.robot, self.clf))
         if self.safety_filter is None:
-            u = Unicycle(self.robot).saturate(obs.state, u_nominal, self.sim.dt)
-            return u, state, StepInfo(u_nominal=u_nominal, extra=extra)
-        result = certify_observations(self.safety_filter, [obs], u_nominal)[0]
-        extra["filter_violation"] = result.max_violation
-        info = StepInfo(u_nominal=u_nominal, filter_status=result.status, extra=extra)
-        return result.u, state, info
+            unicycle = Unicycle(self.robot)
+            return [
+                (
+                    unicycle.saturate(obs.state, u_nominal, self.sim.dt),
+                    state,
+                    StepInfo(u_nominal=u_nominal, extra={"clf_value": V, "clf_slack": delta}),
+                )
+                for obs, state, (u_nominal, V, delta) in zip(
+                    observations, states, nominal, strict=True
+                )
+            ]
+        results = certify_observations(
+            self.safety_filter, observations, np.array([u for u, _, _ in nominal])
+        )
+        return [
+            (
+                result.u,
+                state,
+                StepInfo(
+                    u_nominal=u_nominal,
+                    filter_status=result.status,
+                    extra={
+                        "clf_value": V,
+                        "clf_slack": delta,
+                        "filter_violation": result.max_violation,
+                    },
+                ),
+            )
+            for state, (u_nominal, V, delta), result in zip(states, nominal, results, strict=True)
+        ]
 
     def parameters(self) -> dict[str, Any]:
         """Every parameter of the method, for ``scenario.yaml``."""

@@ -19,6 +19,7 @@ paper baseline.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -84,35 +85,51 @@ class ClfCbfQpDr:
     def act(
         self, obs: Observation, state: ResolvingState
     ) -> tuple[Array, ResolvingState, StepInfo]:
-        """Nominal state (perturbed while resolving), CLF input, analytic CBF filter."""
-        x_hat, p_hat_dot = nominal_target(state.spec, obs, self.leader)
-        resolving = self.deadlock.enabled and state.deadlock.active
-        x_ref, v_ref = x_hat, p_hat_dot
-        if resolving:
-            d = state.deadlock
-            x_ref = perturb_nominal(self.deadlock, obs.state, x_hat, d.turn, d.angle)
-            v_ref = perturb_velocity(self.deadlock, p_hat_dot, d.turn, d.angle)
-        u_nominal, V, delta = clf_input(obs.state, x_ref, v_ref, self.robot, self.clf)
-        result = certify_observations(self.safety_filter, [obs], u_nominal)[0]
-        detector = advance_detector(
-            self.deadlock,
-            state.deadlock,
-            state.spec,
-            obs,
-            x_hat,
-            u_nominal,
-            result.u,
-            result.bounds,
+        """One robot's step: :meth:`act_team` for a team of one."""
+        return self.act_team([obs], [state])[0]
+
+    def act_team(
+        self, observations: Sequence[Observation], states: Sequence[ResolvingState]
+    ) -> list[tuple[Array, ResolvingState, StepInfo]]:
+        """Every robot's nominal state (perturbed while resolving) and CLF input, then the
+        analytic CBF filter on the whole team in one batch, then each robot's detector."""
+        targets, nominal = [], []
+        for obs, state in zip(observations, states, strict=True):
+            x_hat, p_hat_dot = nominal_target(state.spec, obs, self.leader)
+            x_ref, v_ref = x_hat, p_hat_dot
+            if self.deadlock.enabled and state.deadlock.active:
+                d = state.deadlock
+                x_ref = perturb_nominal(self.deadlock, obs.state, x_hat, d.turn, d.angle)
+                v_ref = perturb_velocity(self.deadlock, p_hat_dot, d.turn, d.angle)
+            targets.append(x_hat)
+            nominal.append(clf_input(obs.state, x_ref, v_ref, self.robot, self.clf))
+        results = certify_observations(
+            self.safety_filter, observations, np.array([u for u, _, _ in nominal])
         )
-        extra = {
-            "clf_value": V,
-            "clf_slack": delta,
-            "filter_violation": result.max_violation,
-            "resolver_active": float(resolving),
-            "deadlock_detected": float(state.deadlock.active),
-        }
-        info = StepInfo(u_nominal=u_nominal, filter_status=result.status, extra=extra)
-        return result.u, ResolvingState(spec=state.spec, deadlock=detector), info
+        out = []
+        for obs, state, x_hat, (u_nominal, V, delta), result in zip(
+            observations, states, targets, nominal, results, strict=True
+        ):
+            detector = advance_detector(
+                self.deadlock,
+                state.deadlock,
+                state.spec,
+                obs,
+                x_hat,
+                u_nominal,
+                result.u,
+                result.bounds,
+            )
+            extra = {
+                "clf_value": V,
+                "clf_slack": delta,
+                "filter_violation": result.max_violation,
+                "resolver_active": float(self.deadlock.enabled and state.deadlock.active),
+                "deadlock_detected": float(state.deadlock.active),
+            }
+            info = StepInfo(u_nominal=u_nominal, filter_status=result.status, extra=extra)
+            out.append((result.u, ResolvingState(spec=state.spec, deadlock=detector), info))
+        return out
 
     def parameters(self) -> dict[str, Any]:
         """Every parameter of the method, for ``scenario.yaml``."""
