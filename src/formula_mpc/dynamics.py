@@ -91,8 +91,10 @@ class Unicycle:
         # driven back at full authority rather than giving an empty box.
         a_lo = np.minimum(a_lo, p.a_max)
         a_hi = np.maximum(a_hi, np.maximum(a_lo, p.a_min))
-        lower = np.stack([a_lo, np.full_like(v, p.omega_min)], axis=-1)
-        upper = np.stack([a_hi, np.full_like(v, p.omega_max)], axis=-1)
+        lower = np.empty((*np.shape(v), 2))
+        upper = np.empty_like(lower)
+        lower[..., 0], lower[..., 1] = a_lo, p.omega_min
+        upper[..., 0], upper[..., 1] = a_hi, p.omega_max
         return lower, upper
 
     def saturate(self, x: Array, u: Array, dt: float) -> Array:

@@ -142,6 +142,8 @@ def second_rounds(
         dt: Control step [s].
     """
     n = len(results)
+    if not any(result[2].filter_status in COOPERATING for result in results):
+        return  # nobody would take an announced acceleration
     announced: dict[int, Array] = {}
     for _ in range(n):
         fresh = [
