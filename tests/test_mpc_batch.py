@@ -18,6 +18,7 @@ from formula_mpc.mpc import (
     SolveStatus,
     WarmStart,
     cbf_problem,
+    cbf_problems,
     clf_problem,
     make_solver,
     solve_batch,
@@ -127,6 +128,37 @@ def test_far_padding_circles_change_no_mpc_cbf_answer() -> None:
     np.testing.assert_allclose(got.inputs, want.inputs, rtol=0, atol=PLAN_TOL)
     assert got.cost == pytest.approx(want.cost, rel=1e-12)
     assert got.evaluation.cbf_slack[:, 2:].max() == 0.0
+
+
+def test_a_batch_of_mpc_cbf_problems_holds_each_robots_own_problem() -> None:
+    """``cbf_problems`` builds, for every robot of a batch, the problem ``cbf_problem``
+    builds for it alone: the same reference (headings unwrapped towards its own warm
+    start), circles, decays and bounds."""
+    rng = np.random.default_rng(5)
+    cfg = MPCCBFConfig()
+    n, m, b = cfg.horizon_steps, 3, 4
+    states = np.column_stack(
+        [rng.uniform(-1, 1, (b, 2)), rng.uniform(-np.pi, np.pi, b), rng.uniform(0, 0.5, b)]
+    )
+    x_refs = [np.tile([0.5, 0.0, 7.0, 0.3], (n + 1, 1)) for _ in range(b)]  # theta off by 2 pi
+    centers = rng.uniform(-1, 1, (b, n + 1, m, 2))
+    radii = rng.uniform(0.2, 0.4, (b, n + 1, m))
+    gammas = rng.uniform(0.1, 0.3, (b, m))
+    warms = [None, rng.uniform(-1, 1, (n, 2)), None, rng.uniform(-1, 1, (n, 2))]
+    batch = cbf_problems(states, x_refs, centers, radii, gammas, ROBOT, cfg, DT, warms)
+    for r, got in enumerate(batch):
+        want = cbf_problem(
+            states[r], x_refs[r], centers[r], radii[r], gammas[r], ROBOT, cfg, DT, warms[r]
+        )
+        for name in ("x0", "x_ref", "tracking_weights", "v_lower", "v_upper"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+        for name in ("centers", "radii", "decay"):
+            np.testing.assert_array_equal(getattr(got.cbf, name), getattr(want.cbf, name))
+        assert abs(got.x_ref[0, 2] - states[r, 2]) <= np.pi  # unwrapped towards the robot
+        np.testing.assert_array_equal(got.cbf.centers, centers[r])
+        np.testing.assert_allclose(got.cbf.decay, 1.0 - gammas[r], rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match="gammas"):
+        cbf_problems(states, x_refs, centers, radii, gammas[:, :2], ROBOT, cfg, DT, warms)
 
 
 def test_batched_team_plans_match_ipopt() -> None:

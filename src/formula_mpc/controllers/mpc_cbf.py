@@ -40,7 +40,7 @@ from formula_mpc.controllers.mpc_clf import MpcState, horizon_references
 from formula_mpc.dynamics import Unicycle
 from formula_mpc.mpc import (
     HorizonSolver,
-    cbf_problem,
+    cbf_problems,
     circles_over_horizon,
     constant_velocity_plan,
     make_solver,
@@ -83,22 +83,25 @@ class MpcCbf:
         circles = [self._circles(obs) for obs in observations]
         widest = max(len(gammas) for _, _, gammas in circles)
         x_refs = horizon_references([s.spec for s in states], observations, n, dt, self.leader)
-        problems = []
-        for obs, state, x_ref, (centers, radii, gammas) in zip(
-            observations, states, x_refs, circles, strict=True
-        ):
-            pad = widest - len(gammas)
-            if pad:
-                far = np.asarray(obs.state[:2], dtype=float) + FAR
-                centers = np.concatenate([centers, np.broadcast_to(far, (n + 1, pad, 2))], 1)
-                radii = np.concatenate([radii, np.zeros((n + 1, pad))], axis=1)
-                gammas = np.concatenate([gammas, np.full(pad, self.mpc.gamma)])
-            warm = None if state.warm is None else state.warm.inputs
-            problems.append(
-                cbf_problem(
-                    obs.state, x_ref, centers, radii, gammas, self.robot, self.mpc, dt, warm
-                )
-            )
+        b = len(observations)
+        centers = np.empty((b, n + 1, widest, 2))
+        radii = np.zeros((b, n + 1, widest))
+        gammas = np.full((b, widest), self.mpc.gamma)
+        for r, (obs, (c, k, g)) in enumerate(zip(observations, circles, strict=True)):
+            m = len(g)
+            centers[r, :, :m], radii[r, :, :m], gammas[r, :m] = c, k, g
+            centers[r, :, m:] = np.asarray(obs.state[:2], dtype=float) + FAR
+        problems = cbf_problems(
+            np.array([o.state for o in observations], dtype=float),
+            x_refs,
+            centers,
+            radii,
+            gammas,
+            self.robot,
+            self.mpc,
+            dt,
+            [None if s.warm is None else s.warm.inputs for s in states],
+        )
         solutions = self.solver.solve_batch(problems, [s.warm for s in states])
         own = np.array([o.state for o in observations], dtype=float)
         applied = Unicycle(self.robot).saturate(own, np.array([s.u for s in solutions]), dt)

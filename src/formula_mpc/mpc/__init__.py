@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formula_mpc.config import MPCCBFConfig, MPCConfig, RobotParams
-from formula_mpc.mpc.builders import cbf_problem, clf_problem, clf_problems
+from formula_mpc.mpc.builders import cbf_problem, cbf_problems, clf_problem, clf_problems
 from formula_mpc.mpc.evaluation import Evaluation, evaluate
 from formula_mpc.mpc.plans import (
     circles_over_horizon,
@@ -141,6 +141,7 @@ __all__ = [
     "SolveStatus",
     "WarmStart",
     "cbf_problem",
+    "cbf_problems",
     "circles_over_horizon",
     "clf_problem",
     "clf_problems",

@@ -1,8 +1,9 @@
 """Building a :class:`~formula_mpc.mpc.problem.HorizonProblem` from what a robot knows.
 
-:func:`clf_problem` (MPC-CLF, paper eq. 3) and :func:`cbf_problem` (the MPC-CBF baseline)
-turn a state, a nominal or reference trajectory, the robot's limits and the method's
-configuration into the problem both solvers read; the headings of the reference are
+:func:`clf_problems` (MPC-CLF, paper eq. 3) and :func:`cbf_problems` (the MPC-CBF
+baseline), and their single-robot forms :func:`clf_problem` and :func:`cbf_problem`, turn
+states, nominal or reference trajectories, the robot's limits and the method's
+configuration into the problems both solvers read; the headings of the reference are
 unwrapped towards the warm start's predicted headings (:func:`unwrap_reference`).
 """
 
@@ -205,7 +206,8 @@ def cbf_problem(
     dt: float,
     warm_inputs: Array | None = None,
 ) -> HorizonProblem:
-    """MPC-CBF baseline problem (paper IV-B ii) for one robot.
+    """MPC-CBF baseline problem (paper IV-B ii) for one robot: :func:`cbf_problems` for a
+    batch of one.
 
     Args:
         x0: Current state, shape ``(4,)``.
@@ -223,35 +225,100 @@ def cbf_problem(
     Returns:
         The :class:`HorizonProblem`.
     """
-    n = cfg.horizon_steps
-    x0 = np.asarray(x0, dtype=float).reshape(4)
-    x_ref = _check_trajectory("x_ref", x_ref, n)
     centers = np.asarray(centers, dtype=float)
     radii = np.asarray(radii, dtype=float)
-    if centers.ndim != 3 or centers.shape[0] != n + 1 or radii.shape != centers.shape[:2]:
+    return cbf_problems(
+        np.asarray(x0, dtype=float).reshape(1, 4),
+        [x_ref],
+        centers[None],
+        radii[None],
+        np.asarray(gammas, dtype=float).reshape(1, -1),
+        robot,
+        cfg,
+        dt,
+        [warm_inputs],
+    )[0]
+
+
+def cbf_problems(
+    states: Array,
+    x_refs: Sequence[Array],
+    centers: Array,
+    radii: Array,
+    gammas: Array,
+    robot: RobotParams,
+    cfg: MPCCBFConfig,
+    dt: float,
+    warm_inputs: Sequence[Array | None],
+) -> list[HorizonProblem]:
+    """MPC-CBF baseline problems (paper IV-B ii) for ``B`` robots with ``m`` circles each,
+    in a few batched calls.
+
+    Args:
+        states: Current states, shape ``(B, 4)``.
+        x_refs: Each robot's states to track, shape ``(H + 1, 4)``.
+        centers: Circle centres along the horizon, shape ``(B, H + 1, m, 2)`` [m].
+        radii: Keep-out radii, shape ``(B, H + 1, m)`` [m].
+        gammas: CBF decays, shape ``(B, m)`` [1].
+        robot: Input and speed limits (the team's).
+        cfg: Horizon, weights and slack penalties.
+        dt: Step of the horizon [s].
+        warm_inputs: Each robot's warm-start inputs, shape ``(H, 2)``, or ``None``.
+
+    Returns:
+        One :class:`HorizonProblem` per robot, in order.
+    """
+    n = cfg.horizon_steps
+    x0 = np.array(states, dtype=float).reshape(-1, 4)
+    count = len(x0)
+    centers = np.asarray(centers, dtype=float)
+    radii = np.asarray(radii, dtype=float)
+    gammas = np.asarray(gammas, dtype=float)
+    if not len(x_refs) == len(warm_inputs) == count:
         raise ValueError(
-            f"centers must have shape (H + 1, m, 2) and radii (H + 1, m) with H = {n}, got "
-            f"{centers.shape} and {radii.shape}"
+            f"cbf_problems needs one entry per robot: {count} states, {len(x_refs)} "
+            f"references, {len(warm_inputs)} warm starts"
         )
+    if (
+        centers.ndim != 4
+        or centers.shape[:2] != (count, n + 1)
+        or centers.shape[3] != 2
+        or radii.shape != centers.shape[:3]
+        or gammas.shape != (count, centers.shape[2])
+    ):
+        raise ValueError(
+            f"centers must have shape (B, H + 1, m, 2), radii (B, H + 1, m) and gammas (B, m) "
+            f"with B = {count}, H = {n}, got {centers.shape}, {radii.shape} and {gammas.shape}"
+        )
+    x_ref = np.array([_check_trajectory("x_ref", x, n) for x in x_refs]).reshape(count, n + 1, 4)
+    x_ref = unwrap_reference(x_ref, predicted_headings(x0, warm_inputs, n, dt))
     weights = _tracking_weights(
         (cfg.position_weight, cfg.position_weight, cfg.heading_weight, cfg.speed_weight),
         cfg.terminal_weight,
         n,
         float(dt),
     )
-    headings = predicted_headings(x0, warm_inputs, n, dt)
-    return HorizonProblem(
-        x0=x0,
-        x_ref=unwrap_reference(x_ref, headings),
-        dt=float(dt),
-        input_weights=_pair(cfg.input_weights),
-        tracking_weights=weights,
-        cbf=CbfRows(
-            centers=centers,
-            radii=radii,
-            decay=1.0 - np.asarray(gammas, dtype=float).reshape(radii.shape[1]),
-            slack_weight=cfg.slack_weight,
-            slack_quadratic_weight=cfg.slack_quadratic_weight,
-        ),
-        **_bounds(x0, robot, n, dt),
-    )
+    bounds = _bounds(x0, robot, n, dt)
+    input_weights = _pair(cfg.input_weights)
+    decay = 1.0 - gammas
+    return [
+        HorizonProblem(
+            x0=x0[r],
+            x_ref=x_ref[r],
+            dt=float(dt),
+            input_weights=input_weights,
+            tracking_weights=weights,
+            cbf=CbfRows(
+                centers=centers[r],
+                radii=radii[r],
+                decay=decay[r],
+                slack_weight=cfg.slack_weight,
+                slack_quadratic_weight=cfg.slack_quadratic_weight,
+            ),
+            u_lower=bounds["u_lower"],
+            u_upper=bounds["u_upper"],
+            v_lower=bounds["v_lower"][r],
+            v_upper=bounds["v_upper"][r],
+        )
+        for r in range(count)
+    ]
