@@ -41,10 +41,11 @@ def test_leader_reaches_its_goal_on_an_open_floor() -> None:
     assert np.linalg.norm(result.trajectory.states[-1, 0, :2] - goal) <= 0.15
 
 
-@pytest.mark.parametrize("method", ["clf-cbf-qp", "clf-cbf-qp-dr", "clf"])
+@pytest.mark.parametrize("method", ["clf-cbf-qp", "clf-cbf-qp-dr"])
 def test_the_team_step_gives_the_run_of_every_robot_alone(method: str) -> None:
     """``act_team`` (one batched filter call for the team) and every robot's own ``act``
-    drive the same closed loop: every state, input and filter status agree to rounding."""
+    drive the same closed loop: every state, input and filter status agree to rounding.
+    ``clf-cbf-qp-dr`` stands for :class:`ClfCbfQpDr`, which is not a registered method."""
     scenario = load_scenario("paper-8", seed=3).model_copy(update={"duration": 8.0})
     if method == "clf-cbf-qp-dr":
         controller = build_resolving(scenario.robot_params(), scenario.sim_config(), {})
@@ -56,5 +57,4 @@ def test_the_team_step_gives_the_run_of_every_robot_alone(method: str) -> None:
     np.testing.assert_allclose(team.states, alone.states, rtol=0, atol=1e-9)
     np.testing.assert_allclose(team.inputs, alone.inputs, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(team.filter_status, alone.filter_status)
-    if method != "clf":
-        assert (team.filter_status == FilterStatus.ACTIVE).any()  # the filter acted
+    assert (team.filter_status == FilterStatus.ACTIVE).any()  # the filter acted

@@ -140,6 +140,7 @@ def test_a_batch_of_mpc_cbf_problems_holds_each_robots_own_problem() -> None:
     states = np.column_stack(
         [rng.uniform(-1, 1, (b, 2)), rng.uniform(-np.pi, np.pi, b), rng.uniform(0, 0.5, b)]
     )
+    states[2, 3] = 0.7  # above v_max: its band starts above and is driven back
     x_refs = [np.tile([0.5, 0.0, 7.0, 0.3], (n + 1, 1)) for _ in range(b)]  # theta off by 2 pi
     centers = rng.uniform(-1, 1, (b, n + 1, m, 2))
     radii = rng.uniform(0.2, 0.4, (b, n + 1, m))
@@ -154,9 +155,15 @@ def test_a_batch_of_mpc_cbf_problems_holds_each_robots_own_problem() -> None:
             np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
         for name in ("centers", "radii", "decay"):
             np.testing.assert_array_equal(getattr(got.cbf, name), getattr(want.cbf, name))
-        assert abs(got.x_ref[0, 2] - states[r, 2]) <= np.pi  # unwrapped towards the robot
+        # Independently of cbf_problem: the robot's own circles and decays, its heading
+        # unwrapped towards its own, and the speed band of its own speed.
+        assert abs(got.x_ref[0, 2] - states[r, 2]) <= np.pi
+        np.testing.assert_allclose(got.x_ref[:, 2] % (2 * np.pi), 7.0 % (2 * np.pi), atol=1e-12)
         np.testing.assert_array_equal(got.cbf.centers, centers[r])
         np.testing.assert_allclose(got.cbf.decay, 1.0 - gammas[r], rtol=0, atol=1e-15)
+        above = np.maximum(ROBOT.v_max, states[r, 3] + ROBOT.a_min * DT * np.arange(1, n + 1))
+        np.testing.assert_allclose(got.v_upper, above, rtol=0, atol=1e-12)
+        assert (got.v_lower == ROBOT.v_min).all()
     with pytest.raises(ValueError, match="gammas"):
         cbf_problems(states, x_refs, centers, radii, gammas[:, :2], ROBOT, cfg, DT, warms)
 

@@ -43,10 +43,6 @@ COOPERATING = frozenset({FilterStatus.INACTIVE, FilterStatus.ACTIVE})
 """Statuses of a robot that kept its half of every robot-robot condition."""
 
 
-COOPERATING = frozenset({FilterStatus.INACTIVE, FilterStatus.ACTIVE})
-"""Statuses of a robot that kept its half of every robot-robot condition."""
-
-
 def project(
     u_ref: Array,
     A: Array,

@@ -53,13 +53,13 @@ def silu_slope_interval(lower: Array, upper: Array) -> tuple[Array, Array]:
     return low, high
 
 
-def product(a: tuple[Array, Array], b: tuple[Array, Array]) -> tuple[Array, Array]:
+def _product(a: tuple[Array, Array], b: tuple[Array, Array]) -> tuple[Array, Array]:
     """The interval product ``a * b`` (elementwise)."""
     corners = np.stack([a[0] * b[0], a[0] * b[1], a[1] * b[0], a[1] * b[1]])
     return corners.min(axis=0), corners.max(axis=0)
 
 
-def affine(interval: tuple[Array, Array], weight: Array) -> tuple[Array, Array]:
+def _affine(interval: tuple[Array, Array], weight: Array) -> tuple[Array, Array]:
     """``interval @ weight`` in centre-radius form (``weight`` of shape ``(k, m)`` or
     ``(k,)``)."""
     mid = 0.5 * (interval[0] + interval[1]) @ weight
@@ -76,21 +76,21 @@ def slope_bounds(
     Returns:
         ``((h_q_lo, h_q_hi), (h_r_lo, h_r_hi))``, each array of shape ``(n,)``.
     """
-    a1 = first_layer(barrier, q, r)
+    a1 = _first_layer(barrier, q, r)
     slope1 = silu_slope_interval(*a1)
-    a2 = affine(silu_interval(*a1), barrier.w2.T)
+    a2 = _affine(silu_interval(*a1), barrier.w2.T)
     a2 = (a2[0] + barrier.b2, a2[1] + barrier.b2)
     slope2 = silu_slope_interval(*a2)
     out = []
     for weight in (barrier.w_q, barrier.w_r):
         scaled = slope1[0] * weight, slope1[1] * weight  # d(silu(a1))/dq, bounds unordered
         first = np.minimum(*scaled), np.maximum(*scaled)
-        second = product(slope2, affine(first, barrier.w2.T))
-        out.append(affine(second, barrier.w3))
+        second = _product(slope2, _affine(first, barrier.w2.T))
+        out.append(_affine(second, barrier.w3))
     return out[0], out[1]
 
 
-def first_layer(
+def _first_layer(
     barrier: NeuralBarrier, q: tuple[Array, Array], r: tuple[Array, Array]
 ) -> tuple[Array, Array]:
     """The exact range of the first layer's pre-activation ``w_q q + w_r r + b1`` over
@@ -117,9 +117,9 @@ def interval_bounds(
     Returns:
         ``(h_lo, h_hi)``, each shape ``(n,)`` [m^2].
     """
-    a2 = affine(silu_interval(*first_layer(barrier, q, r)), barrier.w2.T)
+    a2 = _affine(silu_interval(*_first_layer(barrier, q, r)), barrier.w2.T)
     a2 = (a2[0] + barrier.b2, a2[1] + barrier.b2)
-    low, high = affine(silu_interval(*a2), barrier.w3)
+    low, high = _affine(silu_interval(*a2), barrier.w3)
     return low + barrier.b3, high + barrier.b3
 
 
@@ -166,11 +166,8 @@ __all__ = [
     "SILU_SLOPE_ARGMAX",
     "SILU_SLOPE_MAX",
     "SILU_SLOPE_MIN",
-    "affine",
     "box_bounds",
-    "first_layer",
     "interval_bounds",
-    "product",
     "silu_interval",
     "silu_slope_interval",
     "slope_bounds",

@@ -79,6 +79,8 @@ class MpcCbf:
         it perceives; the team's problems solved in one batch (each robot's circles padded
         to the team's largest number with circles :data:`FAR` away, whose rows provably
         cannot bind: ``problem.cbf_rows_that_may_bind`` leaves them out of every QP)."""
+        if not observations:
+            return []
         dt, n = self.sim.dt, self.mpc.horizon_steps
         circles = [self._circles(obs) for obs in observations]
         widest = max(len(gammas) for _, _, gammas in circles)

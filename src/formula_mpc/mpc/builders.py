@@ -225,14 +225,20 @@ def cbf_problem(
     Returns:
         The :class:`HorizonProblem`.
     """
+    n = cfg.horizon_steps
     centers = np.asarray(centers, dtype=float)
     radii = np.asarray(radii, dtype=float)
+    if centers.ndim != 3 or centers.shape[0] != n + 1 or radii.shape != centers.shape[:2]:
+        raise ValueError(
+            f"centers must have shape (H + 1, m, 2) and radii (H + 1, m) with H = {n}, got "
+            f"{centers.shape} and {radii.shape}"
+        )
     return cbf_problems(
         np.asarray(x0, dtype=float).reshape(1, 4),
         [x_ref],
         centers[None],
         radii[None],
-        np.asarray(gammas, dtype=float).reshape(1, -1),
+        np.asarray(gammas, dtype=float).reshape(1, radii.shape[1]),
         robot,
         cfg,
         dt,
