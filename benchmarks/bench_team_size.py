@@ -120,6 +120,22 @@ def grid_scenario(size: int, seed: int) -> Scenario:
     return resolve_scenario(scenario, seed)
 
 
+def slot_distances(scenario: Scenario, states: np.ndarray) -> np.ndarray:
+    """Each robot's distance to where it belongs once the team has arrived: the leader's
+    goal, and for a follower its slot around that goal, the formation facing along the
+    leader's path; shape ``(N,)`` [m]. Unlike ``success``, which asks each follower to sit
+    at its nominal position (its neighbours' positions plus offsets), this shows a grid
+    that has stretched out on the way."""
+    leader = scenario.roles().index("leader")
+    start = scenario.start_states()[leader, :2]
+    goal = np.asarray(scenario.goals()[leader], dtype=float)
+    heading = np.arctan2(goal[1] - start[1], goal[0] - start[0])
+    c, s = np.cos(heading), np.sin(heading)
+    slots = scenario.slots()
+    turned = np.column_stack([c * slots[:, 0] - s * slots[:, 1], s * slots[:, 0] + c * slots[:, 1]])
+    return np.linalg.norm(states[:, :2] - (goal + turned), axis=1)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[3, 5, 7], help="odd grid sizes")
@@ -169,12 +185,17 @@ def main() -> None:
         mission = len(recorder.steps) if arrival is None else round(arrival / scenario.dt)
         steps = [s for s in recorder.steps[1:mission] if len(s) == scenario.n_robots]
         steps = steps[:: args.every]
+        far = slot_distances(scenario, trajectory.states[-1])
+        tolerance = scenario.sim_config().goal_tolerance
+        at_slot = int((far <= tolerance).sum())
         print(
             f"{scenario.name}: {scenario.n_robots} robots, {len(scenario.obstacles)} obstacles; "
             f"recorded {trajectory.n_steps} steps in {elapsed:.1f} s (collisions "
             f"{metrics['collisions']}, leader at its goal after "
             f"{'never' if arrival is None else f'{arrival:.1f} s'}, whole team arrived "
-            f"{metrics['success']}, formation error {metrics['avg_formation_error']:.3f} m, "
+            f"{metrics['success']}, at the end {at_slot} of {scenario.n_robots} robots within "
+            f"{tolerance} m of their slot around the goal (farthest {far.max():.2f} m), "
+            f"formation error {metrics['avg_formation_error']:.3f} m, "
             f"filter active {metrics['filter_active_fraction']:.0%} of robot-steps, SQP "
             f"iterations {np.nanmean(trajectory.extras['iterations']):.2f} per solve); "
             f"replaying {len(steps)} steps of the mission x {args.rounds} rounds",
@@ -197,7 +218,8 @@ def main() -> None:
         best, seen = fastest(cpu["team"]), typical(cpu["team"])
         gauge = float(np.median(fastest(cpu["clf-cbf-qp"])))
         arrived = metrics["success"] if args.duration is None else "n/a"
-        rows.append((scenario.n_robots, len(steps), best, seen, gauge, arrived))
+        at_end = f"{at_slot}/{scenario.n_robots}" if args.duration is None else "n/a"
+        rows.append((scenario.n_robots, len(steps), best, seen, gauge, arrived, at_end))
         print(
             f"  team step {np.median(best):.2f} ms cpu best ({np.median(best) / size**2:.3f} "
             f"per robot), CLF+CBF-QP {gauge:.2f} ms",
@@ -212,13 +234,14 @@ def main() -> None:
     print(
         f"{'robots':>7}{'steps':>7}{'cpu best':>10}{'best p95':>10}{'cpu typ':>10}"
         f"{'per robot':>11}{'of period':>11}{'CLF+CBF-QP':>12}{'ratio':>8}{'arrived':>9}"
+        f"{'at slot':>9}"
     )
-    for robots, count, best, seen, gauge, arrived in rows:
+    for robots, count, best, seen, gauge, arrived, at_end in rows:
         median = float(np.median(best))
         print(
             f"{robots:>7}{count:>7}{median:>10.2f}{np.percentile(best, 95):>10.2f}"
             f"{np.median(seen):>10.2f}{median / robots:>11.3f}{median / period_ms:>11.1%}"
-            f"{gauge:>12.2f}{median / gauge:>8.2f}{arrived!s:>9}"
+            f"{gauge:>12.2f}{median / gauge:>8.2f}{arrived!s:>9}{at_end:>9}"
         )
     worst = max((float(np.median(best)) for _, _, best, *_ in rows), default=0.0)
     verdict = "meets" if worst <= TARGET_MS else "misses"
