@@ -20,7 +20,10 @@ baseline on the same observations (the reference of the ratio column).
 Each step is timed in ``--rounds`` interleaved rounds; the table gives, per team size,
 the median over steps of each step's fastest round (process CPU time) and of its median
 round, the time per robot, and the step's share of the control period ``dt`` (50 ms:
-what a real-time loop on one core must stay below).
+what a real-time loop on one core must stay below). For a full-length run (no
+``--duration``) it also says whether the whole team arrived (the metrics' ``success``)
+and how many robots end within the goal tolerance of their slot in the rigid formation
+around the leader (:func:`slot_distances`).
 """
 
 from __future__ import annotations
@@ -121,19 +124,21 @@ def grid_scenario(size: int, seed: int) -> Scenario:
 
 
 def slot_distances(scenario: Scenario, states: np.ndarray) -> np.ndarray:
-    """Each robot's distance to where it belongs once the team has arrived: the leader's
-    goal, and for a follower its slot around that goal, the formation facing along the
-    leader's path; shape ``(N,)`` [m]. Unlike ``success``, which asks each follower to sit
-    at its nominal position (its neighbours' positions plus offsets), this shows a grid
-    that has stretched out on the way."""
+    """Each robot's distance to its slot in the rigid formation around the leader as it
+    stands (its position and heading in ``states``), shape ``(N,)`` [m]; the leader's own
+    entry is its distance to its goal. Unlike ``success``, which asks each follower to sit
+    at its nominal position (its neighbours' positions plus offsets, so errors can add up
+    along the grid), this measures the grid as a whole."""
     leader = scenario.roles().index("leader")
-    start = scenario.start_states()[leader, :2]
-    goal = np.asarray(scenario.goals()[leader], dtype=float)
-    heading = np.arctan2(goal[1] - start[1], goal[0] - start[0])
-    c, s = np.cos(heading), np.sin(heading)
+    x, y, theta = states[leader, :3]
+    c, s = np.cos(theta), np.sin(theta)
     slots = scenario.slots()
-    turned = np.column_stack([c * slots[:, 0] - s * slots[:, 1], s * slots[:, 0] + c * slots[:, 1]])
-    return np.linalg.norm(states[:, :2] - (goal + turned), axis=1)
+    targets = np.column_stack(
+        [x + c * slots[:, 0] - s * slots[:, 1], y + s * slots[:, 0] + c * slots[:, 1]]
+    )
+    out = np.linalg.norm(states[:, :2] - targets, axis=1)
+    out[leader] = np.linalg.norm(states[leader, :2] - np.asarray(scenario.goals()[leader]))
+    return out
 
 
 def main() -> None:
@@ -194,7 +199,8 @@ def main() -> None:
             f"{metrics['collisions']}, leader at its goal after "
             f"{'never' if arrival is None else f'{arrival:.1f} s'}, whole team arrived "
             f"{metrics['success']}, at the end {at_slot} of {scenario.n_robots} robots within "
-            f"{tolerance} m of their slot around the goal (farthest {far.max():.2f} m), "
+            f"{tolerance} m of their slot around the leader or goal (farthest {far.max():.2f} "
+            f"m), "
             f"formation error {metrics['avg_formation_error']:.3f} m, "
             f"filter active {metrics['filter_active_fraction']:.0%} of robot-steps, SQP "
             f"iterations {np.nanmean(trajectory.extras['iterations']):.2f} per solve); "
