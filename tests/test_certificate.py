@@ -322,3 +322,13 @@ def test_the_opt_out_does_not_cover_another_robot_radius(tmp_path: Path) -> None
     params = {"barrier": {"allow_uncertified": True}}
     with pytest.raises(WeightsError, match="another robot"):
         make_controller("formula", RobotParams(radius=0.2), SimConfig(), params)
+
+
+def test_interval_functions_still_import_from_the_certificate_with_a_warning() -> None:
+    from formula_mpc.barriers import certificate, intervals
+
+    with pytest.warns(DeprecationWarning, match="formula_mpc.barriers.intervals"):
+        assert certificate.interval_bounds is intervals.interval_bounds
+    assert certificate.box_bounds is intervals.box_bounds  # the certificate uses it
+    with pytest.raises(AttributeError):
+        _ = certificate.affine  # private in its new module, never exported here

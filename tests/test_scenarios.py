@@ -584,3 +584,15 @@ def test_what_the_writer_dumps_the_strict_loader_reads_back_equal() -> None:
 
     data = {"s": ["1e3", "010", "yes", "1:30", "nan", "2026-01-01"], "f": [1e-5, 0.1, 1e300]}
     assert load_yaml(dump_yaml(data)) == data
+
+
+def test_names_moved_out_of_the_schema_module_still_import_with_a_warning() -> None:
+    from formula_mpc.scenarios import layouts, parts, schema
+
+    with pytest.warns(DeprecationWarning, match="formula_mpc.scenarios.layouts"):
+        from formula_mpc.scenarios.schema import CorridorClutterLayout
+    assert CorridorClutterLayout is layouts.CorridorClutterLayout
+    with pytest.warns(DeprecationWarning, match="formula_mpc.scenarios.parts"):
+        assert schema.Finite is parts.Finite
+    with pytest.raises(AttributeError, match="no attribute 'Nonexistent'"):
+        _ = schema.Nonexistent

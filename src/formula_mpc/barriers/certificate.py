@@ -31,7 +31,9 @@ deterministic, so the same weights and domain give the same certificate.
 
 from __future__ import annotations
 
+import importlib
 import math
+import warnings
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -367,3 +369,34 @@ __all__ = [
     "Domain",
     "certify",
 ]
+
+
+_MOVED = dict.fromkeys(
+    (
+        "interval_bounds",
+        "slope_bounds",
+        "silu_interval",
+        "silu_slope_interval",
+        "SILU_ARGMIN",
+        "SILU_MIN",
+        "SILU_SLOPE_ARGMAX",
+        "SILU_SLOPE_MAX",
+        "SILU_SLOPE_MIN",
+    ),
+    "formula_mpc.barriers.intervals",
+)
+"""Names this module no longer defines, and the module that does."""
+
+
+def __getattr__(name: str) -> Any:
+    """A name that moved to another module: still importable from here, with a
+    :class:`DeprecationWarning` that names its module."""
+    home = _MOVED.get(name)
+    if home is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    warnings.warn(
+        f"{__name__}.{name} is {home}.{name}; import it from there",
+        DeprecationWarning,
+        stacklevel=2,
+    )
+    return getattr(importlib.import_module(home), name)

@@ -19,6 +19,8 @@ field and the problem, for example ``paper-4.yaml: robots.2.slot: Field required
 
 from __future__ import annotations
 
+import importlib
+import warnings
 from typing import Annotated, Any, Self
 
 import numpy as np
@@ -449,3 +451,34 @@ def scenario_from_dict(data: Any, source: str = "<scenario>") -> Scenario:
         return Scenario.model_validate(data)
     except ValidationError as exc:
         raise ScenarioError(format_validation_error(exc, source)) from None
+
+
+_MOVED = {
+    **dict.fromkeys(
+        (
+            "CorridorClutterLayout",
+            "RandomClutterLayout",
+            "MAX_LAYOUT_ATTEMPTS",
+            "MAX_TRIES",
+            "MAX_WORLDS",
+            "MAX_WORLD_ATTEMPTS",
+        ),
+        "formula_mpc.scenarios.layouts",
+    ),
+    **dict.fromkeys(("Finite", "Count"), "formula_mpc.scenarios.parts"),
+}
+"""Names this module no longer defines, and the module that does."""
+
+
+def __getattr__(name: str) -> Any:
+    """A name that moved to another module: still importable from here, with a
+    :class:`DeprecationWarning` that names its module."""
+    home = _MOVED.get(name)
+    if home is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    warnings.warn(
+        f"{__name__}.{name} is {home}.{name}; import it from there",
+        DeprecationWarning,
+        stacklevel=2,
+    )
+    return getattr(importlib.import_module(home), name)
