@@ -360,3 +360,21 @@ def test_a_step_that_starts_inside_the_safety_distance_is_reported_infeasible() 
     assert FILTER.certify_one(state, np.zeros(2), obstacle, np.zeros((0, 4)), 0.1).status != (
         FilterStatus.INFEASIBLE
     )
+
+
+def test_the_inactive_status_is_np_allclose_of_the_boxed_and_nominal_inputs() -> None:
+    """``reference_status`` writes ``np.allclose`` out for two entries; it must agree with
+    it everywhere, at the tolerances' edges and on infinite and NaN inputs too."""
+    from formula_mpc.filter_qp import FilterStatus, reference_status
+
+    rng = np.random.default_rng(11)
+    values = [0.0, 1.0, -1.0, 1e-9, 1e-8, 2e-8, 1.00001, 1.0000099, 0.99999, np.inf, -np.inf]
+    values.append(np.nan)
+    for _ in range(5000):
+        a = rng.choice(values, 2) + (rng.random(2) < 0.3) * rng.normal(0.0, 1e-6, 2)
+        if rng.random() < 0.5:
+            b = rng.choice(values, 2)
+        else:
+            b = a + (rng.random(2) < 0.5) * rng.normal(0.0, 1e-6, 2)
+        want = FilterStatus.INACTIVE if np.allclose(a, b) else FilterStatus.ACTIVE
+        assert reference_status(a, b) == want, (a, b)

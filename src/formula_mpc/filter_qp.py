@@ -129,8 +129,19 @@ def braking(lower: Array, upper: Array) -> Array:
 
 
 def reference_status(u_box: Array, u_ref: Array) -> FilterStatus:
-    """``INACTIVE`` where ``u_box`` is ``np.allclose`` to ``u_ref``, else ``ACTIVE``."""
-    return FilterStatus.INACTIVE if np.allclose(u_box, u_ref) else FilterStatus.ACTIVE
+    """``INACTIVE`` where ``u_box`` is ``np.allclose`` to ``u_ref`` (its default
+    tolerances, entry by entry; non-finite entries must be equal), else ``ACTIVE``.
+    Written out for the two entries of an input: ``np.allclose`` costs tens of
+    microseconds a call."""
+    box = np.asarray(u_box, dtype=float).reshape(-1).tolist()
+    ref = np.asarray(u_ref, dtype=float).reshape(-1).tolist()
+    for a, r in zip(box, ref, strict=True):
+        if math.isfinite(a) and math.isfinite(r):
+            if abs(a - r) > 1e-8 + 1e-5 * abs(r):
+                return FilterStatus.ACTIVE
+        elif a != r:
+            return FilterStatus.ACTIVE
+    return FilterStatus.INACTIVE
 
 
 def project_with_slack(
