@@ -31,9 +31,7 @@ deterministic, so the same weights and domain give the same certificate.
 
 from __future__ import annotations
 
-import importlib
 import math
-import warnings
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -43,6 +41,7 @@ from numpy.typing import NDArray
 from formula_mpc.barriers.intervals import box_bounds
 from formula_mpc.barriers.neural import NeuralBarrier
 from formula_mpc.barriers.weights_file import WeightsError
+from formula_mpc.moved import moved_names
 
 Array = NDArray[np.float64]
 
@@ -371,32 +370,19 @@ __all__ = [
 ]
 
 
-_MOVED = dict.fromkeys(
-    (
-        "interval_bounds",
-        "slope_bounds",
-        "silu_interval",
-        "silu_slope_interval",
-        "SILU_ARGMIN",
-        "SILU_MIN",
-        "SILU_SLOPE_ARGMAX",
-        "SILU_SLOPE_MAX",
-        "SILU_SLOPE_MIN",
-    ),
-    "formula_mpc.barriers.intervals",
+__getattr__ = moved_names(
+    __name__,
+    {
+        "formula_mpc.barriers.intervals": (
+            "interval_bounds",
+            "slope_bounds",
+            "silu_interval",
+            "silu_slope_interval",
+            "SILU_ARGMIN",
+            "SILU_MIN",
+            "SILU_SLOPE_ARGMAX",
+            "SILU_SLOPE_MAX",
+            "SILU_SLOPE_MIN",
+        ),
+    },
 )
-"""Names this module no longer defines, and the module that does."""
-
-
-def __getattr__(name: str) -> Any:
-    """A name that moved to another module: still importable from here, with a
-    :class:`DeprecationWarning` that names its module."""
-    home = _MOVED.get(name)
-    if home is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    warnings.warn(
-        f"{__name__}.{name} is {home}.{name}; import it from there",
-        DeprecationWarning,
-        stacklevel=2,
-    )
-    return getattr(importlib.import_module(home), name)

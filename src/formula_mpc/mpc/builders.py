@@ -104,6 +104,35 @@ def _check_trajectory(name: str, value: Array, n: int) -> Array:
     return value
 
 
+def _team_start(
+    caller: str,
+    name: str,
+    what: str,
+    states: Array,
+    trajectories: Sequence[Array],
+    warm_inputs: Sequence[Array | None],
+    robot: RobotParams,
+    n: int,
+    dt: float,
+) -> tuple[Array, Array, dict[str, Array]]:
+    """What both problem builders take from a batch: the states ``(B, 4)``, the
+    trajectories to follow ``(B, H + 1, 4)`` with headings unwrapped towards each robot's
+    warm start, and the input box and speed bands (:func:`_bounds`). ``caller``, ``name``
+    (of one trajectory) and ``what`` (of the list) word the error messages."""
+    x0 = np.array(states, dtype=float).reshape(-1, 4)
+    count = len(x0)
+    if not len(trajectories) == len(warm_inputs) == count:
+        raise ValueError(
+            f"{caller} needs one entry per robot: {count} states, {len(trajectories)} "
+            f"{what}, {len(warm_inputs)} warm starts"
+        )
+    stacked = np.array([_check_trajectory(name, x, n) for x in trajectories])
+    x_ref = unwrap_reference(
+        stacked.reshape(count, n + 1, 4), predicted_headings(x0, warm_inputs, n, dt)
+    )
+    return x0, x_ref, _bounds(x0, robot, n, dt)
+
+
 def clf_problem(
     x0: Array,
     x_hat: Array,
@@ -165,16 +194,10 @@ def clf_problems(
         One :class:`HorizonProblem` per robot, in order.
     """
     n = cfg.horizon_steps
-    x0 = np.array(states, dtype=float).reshape(-1, 4)
+    x0, x_ref, bounds = _team_start(
+        "clf_problems", "x_hat", "nominal trajectories", states, x_hats, warm_inputs, robot, n, dt
+    )
     count = len(x0)
-    if not len(x_hats) == len(warm_inputs) == count:
-        raise ValueError(
-            f"clf_problems needs one entry per robot: {count} states, {len(x_hats)} nominal "
-            f"trajectories, {len(warm_inputs)} warm starts"
-        )
-    x_hat = np.array([_check_trajectory("x_hat", x, n) for x in x_hats]).reshape(count, n + 1, 4)
-    x_ref = unwrap_reference(x_hat, predicted_headings(x0, warm_inputs, n, dt))
-    bounds = _bounds(x0, robot, n, dt)
     input_weights = _pair(cfg.input_weights)
     clf = _clf_rows(cfg, float(dt))
     no_tracking = np.zeros((n, 4))
@@ -275,16 +298,13 @@ def cbf_problems(
         One :class:`HorizonProblem` per robot, in order.
     """
     n = cfg.horizon_steps
-    x0 = np.array(states, dtype=float).reshape(-1, 4)
+    x0, x_ref, bounds = _team_start(
+        "cbf_problems", "x_ref", "references", states, x_refs, warm_inputs, robot, n, dt
+    )
     count = len(x0)
     centers = np.asarray(centers, dtype=float)
     radii = np.asarray(radii, dtype=float)
     gammas = np.asarray(gammas, dtype=float)
-    if not len(x_refs) == len(warm_inputs) == count:
-        raise ValueError(
-            f"cbf_problems needs one entry per robot: {count} states, {len(x_refs)} "
-            f"references, {len(warm_inputs)} warm starts"
-        )
     if (
         centers.ndim != 4
         or centers.shape[:2] != (count, n + 1)
@@ -296,15 +316,12 @@ def cbf_problems(
             f"centers must have shape (B, H + 1, m, 2), radii (B, H + 1, m) and gammas (B, m) "
             f"with B = {count}, H = {n}, got {centers.shape}, {radii.shape} and {gammas.shape}"
         )
-    x_ref = np.array([_check_trajectory("x_ref", x, n) for x in x_refs]).reshape(count, n + 1, 4)
-    x_ref = unwrap_reference(x_ref, predicted_headings(x0, warm_inputs, n, dt))
     weights = _tracking_weights(
         (cfg.position_weight, cfg.position_weight, cfg.heading_weight, cfg.speed_weight),
         cfg.terminal_weight,
         n,
         float(dt),
     )
-    bounds = _bounds(x0, robot, n, dt)
     input_weights = _pair(cfg.input_weights)
     decay = 1.0 - gammas
     return [

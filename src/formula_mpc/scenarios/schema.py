@@ -19,8 +19,6 @@ field and the problem, for example ``paper-4.yaml: robots.2.slot: Field required
 
 from __future__ import annotations
 
-import importlib
-import warnings
 from typing import Annotated, Any, Self
 
 import numpy as np
@@ -30,6 +28,7 @@ from pydantic import Field, ValidationError, model_validator
 from formula_mpc.config import RobotParams, SimConfig
 from formula_mpc.faults import Faults
 from formula_mpc.formation import Formation, rotation
+from formula_mpc.moved import moved_names
 from formula_mpc.scenarios.errors import ScenarioError, format_validation_error, invalid
 from formula_mpc.scenarios.layouts import Layout, StartGoalPerturbation
 from formula_mpc.scenarios.parts import (
@@ -453,9 +452,10 @@ def scenario_from_dict(data: Any, source: str = "<scenario>") -> Scenario:
         raise ScenarioError(format_validation_error(exc, source)) from None
 
 
-_MOVED = {
-    **dict.fromkeys(
-        (
+__getattr__ = moved_names(
+    __name__,
+    {
+        "formula_mpc.scenarios.layouts": (
             "CorridorClutterLayout",
             "RandomClutterLayout",
             "MAX_LAYOUT_ATTEMPTS",
@@ -463,22 +463,6 @@ _MOVED = {
             "MAX_WORLDS",
             "MAX_WORLD_ATTEMPTS",
         ),
-        "formula_mpc.scenarios.layouts",
-    ),
-    **dict.fromkeys(("Finite", "Count"), "formula_mpc.scenarios.parts"),
-}
-"""Names this module no longer defines, and the module that does."""
-
-
-def __getattr__(name: str) -> Any:
-    """A name that moved to another module: still importable from here, with a
-    :class:`DeprecationWarning` that names its module."""
-    home = _MOVED.get(name)
-    if home is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    warnings.warn(
-        f"{__name__}.{name} is {home}.{name}; import it from there",
-        DeprecationWarning,
-        stacklevel=2,
-    )
-    return getattr(importlib.import_module(home), name)
+        "formula_mpc.scenarios.parts": ("Finite", "Count"),
+    },
+)
