@@ -85,6 +85,7 @@ class MpcCbf:
         circles = [self._circles(obs) for obs in observations]
         widest = max(len(gammas) for _, _, gammas in circles)
         x_refs = horizon_references([s.spec for s in states], observations, n, dt, self.leader)
+        own = np.array([o.state for o in observations], dtype=float)
         b = len(observations)
         centers = np.empty((b, n + 1, widest, 2))
         radii = np.zeros((b, n + 1, widest))
@@ -94,7 +95,7 @@ class MpcCbf:
             centers[r, :, :m], radii[r, :, :m], gammas[r, :m] = c, k, g
             centers[r, :, m:] = np.asarray(obs.state[:2], dtype=float) + FAR
         problems = cbf_problems(
-            np.array([o.state for o in observations], dtype=float),
+            own,
             x_refs,
             centers,
             radii,
@@ -105,7 +106,6 @@ class MpcCbf:
             [None if s.warm is None else s.warm.inputs for s in states],
         )
         solutions = self.solver.solve_batch(problems, [s.warm for s in states])
-        own = np.array([o.state for o in observations], dtype=float)
         applied = Unicycle(self.robot).saturate(own, np.array([s.u for s in solutions]), dt)
         out = []
         for u, state, sol in zip(applied, states, solutions, strict=True):
